@@ -1,0 +1,394 @@
+//! The calibration file: camera intrinsics (level I), camera-to-sensor mount (level II),
+//! inclinometer range, and the optional reference point written by level II.
+
+use crate::camera::CameraIntrinsics;
+use crate::rotation::rotation_from_rpy;
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// `R_SC = Rz(θz)·Ry(θy)·Rx(θx)` (eq 5 order), angles in degrees as in the file.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraMount {
+    pub theta_x_deg: f64,
+    pub theta_y_deg: f64,
+    pub theta_z_deg: f64,
+}
+
+impl CameraMount {
+    /// The nominal mount (table 3, ideal): Z_C = +X_S, X_C = −Y_S, Y_C = −Z_S.
+    pub fn ideal() -> Self {
+        Self {
+            theta_x_deg: -90.0,
+            theta_y_deg: 0.0,
+            theta_z_deg: -90.0,
+        }
+    }
+
+    /// The paper's mean calibrated mount (table 3).
+    pub fn paper() -> Self {
+        Self {
+            theta_x_deg: -89.7123,
+            theta_y_deg: 0.0993,
+            theta_z_deg: -90.3917,
+        }
+    }
+
+    pub fn rotation(&self) -> Matrix3<f64> {
+        rotation_from_rpy(
+            self.theta_x_deg.to_radians(),
+            self.theta_y_deg.to_radians(),
+            self.theta_z_deg.to_radians(),
+        )
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InclinometerConfig {
+    pub range_deg: f64,
+}
+
+impl Default for InclinometerConfig {
+    fn default() -> Self {
+        Self { range_deg: 15.0 }
+    }
+}
+
+/// ˢp_r: the reference prism in frame S (level-II calibration).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReferencePoint {
+    pub x_m: f64,
+    pub y_m: f64,
+    pub z_m: f64,
+}
+
+impl ReferencePoint {
+    pub fn vector(&self) -> Vector3<f64> {
+        Vector3::new(self.x_m, self.y_m, self.z_m)
+    }
+    pub fn from_vector(v: &Vector3<f64>) -> Self {
+        Self {
+            x_m: v.x,
+            y_m: v.y,
+            z_m: v.z,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CalibrationFile {
+    camera: CameraIntrinsics,
+    camera_to_sensor: CameraMount,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    inclinometer: Option<InclinometerConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    reference_point: Option<ReferencePoint>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationError {
+    #[error("cannot read calibration {path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("calibration {origin}: {message}")]
+    Parse { origin: String, message: String },
+    #[error("calibration {origin}: `{key}` {problem}")]
+    Invalid {
+        origin: String,
+        key: &'static str,
+        problem: String,
+    },
+}
+
+/// A validated calibration with its mount rotation precomputed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Calibration {
+    camera: CameraIntrinsics,
+    mount: CameraMount,
+    inclinometer: InclinometerConfig,
+    reference_point: Option<ReferencePoint>,
+    r_sc: Matrix3<f64>,
+    range_rad: f64,
+}
+
+impl Calibration {
+    /// Builds a calibration, checking every value as a file would be checked.
+    pub fn new(
+        camera: CameraIntrinsics,
+        mount: CameraMount,
+        inclinometer: InclinometerConfig,
+        reference_point: Option<ReferencePoint>,
+    ) -> Result<Self, CalibrationError> {
+        let file = CalibrationFile {
+            camera,
+            camera_to_sensor: mount,
+            inclinometer: Some(inclinometer),
+            reference_point,
+        };
+        validate(&file, "(in memory)")?;
+        Ok(Self::from_valid(file))
+    }
+
+    fn from_valid(file: CalibrationFile) -> Self {
+        let inclinometer = file.inclinometer.unwrap_or_default();
+        Self {
+            camera: file.camera,
+            mount: file.camera_to_sensor,
+            r_sc: file.camera_to_sensor.rotation(),
+            range_rad: inclinometer.range_deg.to_radians(),
+            inclinometer,
+            reference_point: file.reference_point,
+        }
+    }
+
+    /// Table 2 ideal column and table 3 ideal mount.
+    pub fn ideal() -> Self {
+        Self::from_valid(CalibrationFile {
+            camera: CameraIntrinsics::ideal(),
+            camera_to_sensor: CameraMount::ideal(),
+            inclinometer: None,
+            reference_point: None,
+        })
+    }
+
+    /// The paper's mean calibrated values (tables 2 and 3).
+    pub fn paper() -> Self {
+        Self::from_valid(CalibrationFile {
+            camera: CameraIntrinsics::paper(),
+            camera_to_sensor: CameraMount::paper(),
+            inclinometer: None,
+            reference_point: None,
+        })
+    }
+
+    pub fn camera(&self) -> &CameraIntrinsics {
+        &self.camera
+    }
+    pub fn mount(&self) -> &CameraMount {
+        &self.mount
+    }
+    pub fn inclinometer(&self) -> &InclinometerConfig {
+        &self.inclinometer
+    }
+    pub fn reference_point(&self) -> Option<&ReferencePoint> {
+        self.reference_point.as_ref()
+    }
+    /// `R_SC`, camera frame to sensor frame.
+    pub fn r_sc(&self) -> &Matrix3<f64> {
+        &self.r_sc
+    }
+    pub fn tilt_range_rad(&self) -> f64 {
+        self.range_rad
+    }
+
+    pub fn with_camera(&self, camera: CameraIntrinsics) -> Result<Self, CalibrationError> {
+        Self::new(camera, self.mount, self.inclinometer, self.reference_point)
+    }
+    pub fn with_mount(&self, mount: CameraMount) -> Result<Self, CalibrationError> {
+        Self::new(self.camera, mount, self.inclinometer, self.reference_point)
+    }
+    pub fn with_reference_point(
+        &self,
+        p: Option<ReferencePoint>,
+    ) -> Result<Self, CalibrationError> {
+        Self::new(self.camera, self.mount, self.inclinometer, p)
+    }
+
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, CalibrationError> {
+        let file: CalibrationFile = toml::from_str(text).map_err(|e| CalibrationError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        validate(&file, origin)?;
+        Ok(Self::from_valid(file))
+    }
+
+    pub fn load(path: &Path) -> Result<Self, CalibrationError> {
+        let text = std::fs::read_to_string(path).map_err(|source| CalibrationError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// The file form; `[inclinometer]` is always written, `[reference_point]` when known.
+    pub fn to_toml_string(&self) -> String {
+        let file = CalibrationFile {
+            camera: self.camera,
+            camera_to_sensor: self.mount,
+            inclinometer: Some(self.inclinometer),
+            reference_point: self.reference_point,
+        };
+        toml::to_string(&file).unwrap_or_else(|e| unreachable!("plain tables serialise: {e}"))
+    }
+}
+
+fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError> {
+    let invalid = |key: &'static str, problem: &str| CalibrationError::Invalid {
+        origin: origin.to_string(),
+        key,
+        problem: problem.to_string(),
+    };
+    let c = &file.camera;
+    for (key, value) in [
+        ("camera.width_px", c.width_px),
+        ("camera.height_px", c.height_px),
+    ] {
+        if value == 0 {
+            return Err(invalid(key, "must be positive"));
+        }
+    }
+    let m = &file.camera_to_sensor;
+    let mut finite: Vec<(&'static str, f64)> = vec![
+        ("camera.ax_px", c.ax_px),
+        ("camera.ay_px", c.ay_px),
+        ("camera.u0_px", c.u0_px),
+        ("camera.v0_px", c.v0_px),
+        ("camera.k1", c.k1),
+        ("camera.k2", c.k2),
+        ("camera_to_sensor.theta_x_deg", m.theta_x_deg),
+        ("camera_to_sensor.theta_y_deg", m.theta_y_deg),
+        ("camera_to_sensor.theta_z_deg", m.theta_z_deg),
+    ];
+    if let Some(i) = &file.inclinometer {
+        finite.push(("inclinometer.range_deg", i.range_deg));
+    }
+    if let Some(p) = &file.reference_point {
+        finite.extend([
+            ("reference_point.x_m", p.x_m),
+            ("reference_point.y_m", p.y_m),
+            ("reference_point.z_m", p.z_m),
+        ]);
+    }
+    for (key, value) in finite {
+        if !value.is_finite() {
+            return Err(invalid(key, "must be a finite number"));
+        }
+    }
+    for (key, value) in [("camera.ax_px", c.ax_px), ("camera.ay_px", c.ay_px)] {
+        if value <= 0.0 {
+            return Err(invalid(key, "must be positive"));
+        }
+    }
+    if let Some(i) = &file.inclinometer
+        && !(i.range_deg > 0.0 && i.range_deg < 90.0)
+    {
+        return Err(invalid(
+            "inclinometer.range_deg",
+            "must lie in (0, 90) degrees",
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PAPER: &str = r#"
+[camera]
+width_px = 1280
+height_px = 1024
+ax_px = 4739.41
+ay_px = 4739.77
+u0_px = 628.18
+v0_px = 510.67
+k1 = 0.039
+k2 = -1.106
+
+[camera_to_sensor]
+theta_x_deg = -89.7123
+theta_y_deg = 0.0993
+theta_z_deg = -90.3917
+
+[inclinometer]
+range_deg = 15.0
+
+[reference_point]
+x_m = 0.021
+y_m = -1.598
+z_m = 0.043
+"#;
+
+    fn err(text: &str) -> String {
+        Calibration::from_toml_str(text, "test.toml")
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn parses_the_documented_form() {
+        let c = Calibration::from_toml_str(PAPER, "test.toml").unwrap();
+        assert_eq!(c.camera(), &CameraIntrinsics::paper());
+        assert_eq!(c.mount(), &CameraMount::paper());
+        assert_eq!(c.reference_point().unwrap().y_m, -1.598);
+        let again = Calibration::from_toml_str(&c.to_toml_string(), "again").unwrap();
+        assert_eq!(again, c);
+    }
+
+    #[test]
+    fn optional_sections_default() {
+        let text = PAPER.split("[inclinometer]").next().unwrap();
+        let c = Calibration::from_toml_str(text, "t").unwrap();
+        assert_eq!(c.inclinometer().range_deg, 15.0);
+        assert!(c.reference_point().is_none());
+    }
+
+    #[test]
+    fn missing_key_is_named() {
+        let e = err(&PAPER.replace("k2 = -1.106\n", ""));
+        assert!(e.contains("k2"), "{e}");
+        let e = err(&PAPER.replace("theta_y_deg = 0.0993\n", ""));
+        assert!(e.contains("theta_y_deg"), "{e}");
+    }
+
+    #[test]
+    fn missing_section_is_named() {
+        let text = PAPER.replace("[camera_to_sensor]", "").replace(
+            "theta_x_deg = -89.7123\ntheta_y_deg = 0.0993\ntheta_z_deg = -90.3917\n",
+            "",
+        );
+        let e = err(&text);
+        assert!(e.contains("camera_to_sensor"), "{e}");
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let e = err(&PAPER.replace("k1 = 0.039", "k1 = 0.039\nk3 = 0.5"));
+        assert!(e.contains("k3"), "{e}");
+        let e = err(&format!("{PAPER}\n[extra]\na = 1\n"));
+        assert!(e.contains("extra"), "{e}");
+    }
+
+    #[test]
+    fn non_finite_is_named() {
+        let e = err(&PAPER.replace("u0_px = 628.18", "u0_px = nan"));
+        assert!(e.contains("camera.u0_px") && e.contains("finite"), "{e}");
+        let e = err(&PAPER.replace("x_m = 0.021", "x_m = inf"));
+        assert!(e.contains("reference_point.x_m"), "{e}");
+    }
+
+    #[test]
+    fn non_positive_scales_and_sizes_are_named() {
+        let e = err(&PAPER.replace("ay_px = 4739.77", "ay_px = -4739.77"));
+        assert!(e.contains("camera.ay_px") && e.contains("positive"), "{e}");
+        let e = err(&PAPER.replace("width_px = 1280", "width_px = 0"));
+        assert!(e.contains("camera.width_px"), "{e}");
+        let e = err(&PAPER.replace("height_px = 1024", "height_px = -3"));
+        assert!(e.contains("height_px"), "{e}");
+        let e = err(&PAPER.replace("range_deg = 15.0", "range_deg = 0.0"));
+        assert!(e.contains("inclinometer.range_deg"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_named() {
+        let e = err(&PAPER.replace("k1 = 0.039", "k1 = \"small\""));
+        assert!(e.contains("k1"), "{e}");
+    }
+}

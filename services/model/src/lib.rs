@@ -1,0 +1,29 @@
+//! The measurement model of Gao, Lin, Yang and Zhu, *Development and calibration of an
+//! accurate 6-degree-of-freedom measurement system with total station*, Meas. Sci. Technol.
+//! 27 (2016) 125103: total station (Hz, V, d) + camera spot (u′, v′) + inclinometer (η, θ)
+//! → position and roll/pitch/yaw of the target sensor.
+//!
+//! Pure functions on plain values: no IPC, no threads, no files (the TOML text of a
+//! calibration is parsed here, reading it from disk is the caller's business).
+
+pub mod calibration;
+pub mod camera;
+pub mod inclinometer;
+pub mod pose;
+pub mod rotation;
+pub mod station;
+
+pub use calibration::{
+    Calibration, CalibrationError, CameraMount, InclinometerConfig, ReferencePoint,
+};
+pub use camera::{CameraChecks, CameraError, CameraIntrinsics, PixelPoint};
+pub use inclinometer::{TiltError, TiltReading, pitch_roll_from_tilt, tilt_from_pitch_roll};
+pub use nalgebra;
+pub use pose::{
+    ModelChecks, ObserveError, Pose, PoseError, PoseSolution, RawObservation, observe,
+    observe_with, solve_pose, solve_pose_with, yaw_from_beams,
+};
+pub use rotation::{
+    pitch_roll_matrix, rot_x, rot_y, rot_z, rotation_from_rpy, rpy_from_rotation, wrap_pi,
+};
+pub use station::StationMeasurement;
