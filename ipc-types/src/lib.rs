@@ -1,18 +1,456 @@
 //! The shared-memory message types and service names of tspose: the public contract between
-//! processes and languages. Service names are `tspose/<instance>/<topic>`.
+//! processes and languages. Every type is `#[repr(C)]` with explicit padding, a stable
+//! `#[type_name]`, and compile-time size/alignment checks; `README.md` beside this crate
+//! documents the byte layouts for C and Python subscribers.
+//!
+//! Times are host CLOCK_MONOTONIC nanoseconds unless a field says `device_`.
+//! Services are named `tspose/<instance>/<topic>`; each topic has a publish-subscribe service
+//! and an event service of the same name (the publisher notifies after each send).
+
+use iceoryx2::prelude::ZeroCopySend;
 
 /// Topics of one pipeline instance.
-pub const TOPICS: [&str; 6] = ["frames", "spot", "tilt", "station", "pose", "truth"];
+pub mod topic {
+    pub const FRAMES: &str = "frames";
+    pub const SPOT: &str = "spot";
+    pub const TILT: &str = "tilt";
+    pub const STATION: &str = "station";
+    pub const POSE: &str = "pose";
+    pub const TRUTH: &str = "truth";
+    pub const STATS: &str = "stats";
+    pub const ALL: [&str; 7] = [FRAMES, SPOT, TILT, STATION, POSE, TRUTH, STATS];
+}
 
 /// The iceoryx2 service name of a topic of an instance.
 pub fn service_name(instance: &str, topic: &str) -> String {
     format!("tspose/{instance}/{topic}")
 }
 
+/// Number of stage slots in a [`StageTrail`].
+pub const MAX_STAGES: usize = 8;
+
+/// Stage indices in a [`StageTrail`]; a zero stamp means "not passed".
+pub mod stage {
+    /// Data complete in host memory (camera: frame rendered or received; serial: line parsed).
+    pub const ACQUIRED: usize = 0;
+    /// The acquisition service sent it.
+    pub const SOURCE_PUBLISHED: usize = 1;
+    /// The spot service took the frame.
+    pub const SPOT_RECEIVED: usize = 2;
+    /// The spot service sent the centroid.
+    pub const SPOT_PUBLISHED: usize = 3;
+    /// The fusion service took the message.
+    pub const FUSION_RECEIVED: usize = 4;
+    /// The fusion service sent the pose.
+    pub const POSE_PUBLISHED: usize = 5;
+    pub const NAMES: [&str; 6] = [
+        "acquired",
+        "source_published",
+        "spot_received",
+        "spot_published",
+        "fusion_received",
+        "pose_published",
+    ];
+}
+
+/// Host monotonic stamps of the stages a message (and its ancestors) went through.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("tspose::StageTrail")]
+#[repr(C)]
+pub struct StageTrail {
+    pub stamps_ns: [u64; MAX_STAGES],
+}
+
+impl StageTrail {
+    pub fn stamp(&mut self, stage: usize, now_ns: u64) {
+        if let Some(s) = self.stamps_ns.get_mut(stage) {
+            *s = now_ns;
+        }
+    }
+    /// `to − from` in nanoseconds when both stages were stamped in that order.
+    pub fn span_ns(&self, from: usize, to: usize) -> Option<u64> {
+        let (a, b) = (*self.stamps_ns.get(from)?, *self.stamps_ns.get(to)?);
+        (a != 0 && b >= a).then(|| b - a)
+    }
+}
+
+/// Messages that carry a trail.
+pub trait Stamped {
+    fn trail(&self) -> &StageTrail;
+    fn trail_mut(&mut self) -> &mut StageTrail;
+}
+
+/// Pixel formats of [`FrameHeader::pixel_format`].
+pub mod pixel_format {
+    pub const MONO8: u32 = 1;
+}
+
+/// User header of a `[u8]` frame slice on the `frames` topic.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("tspose::FrameHeader")]
+#[repr(C)]
+pub struct FrameHeader {
+    pub sequence: u64,
+    /// Mid-exposure time mapped to the host clock: the instant the frame measures.
+    pub exposure_mid_time_ns: u64,
+    /// The device's own timestamp (ticks as the camera reports them; 0 if none).
+    pub device_time_ns: u64,
+    pub width_px: u32,
+    pub height_px: u32,
+    pub stride_bytes: u32,
+    pub pixel_format: u32,
+    pub offset_x_px: u32,
+    pub offset_y_px: u32,
+    pub exposure_us: f32,
+    pub gain_db: f32,
+    pub trail: StageTrail,
+}
+
+/// Flags of [`SpotCentroid::flags`].
+pub mod spot_flags {
+    /// One spot was found and its centroid is usable.
+    pub const VALID: u32 = 1 << 0;
+    pub const NO_SPOT: u32 = 1 << 1;
+    /// More than one spot survived the stray-light rejection; the centroid is not trusted.
+    pub const SEVERAL_SPOTS: u32 = 1 << 2;
+    /// Pixels at full scale: the centroid is biased.
+    pub const SATURATED: u32 = 1 << 3;
+    /// Some components were rejected as stray light (size/shape).
+    pub const STRAY_REJECTED: u32 = 1 << 4;
+    /// The spot touches the image border.
+    pub const AT_EDGE: u32 = 1 << 5;
+    /// Found in a region of interest around the predicted spot (else: full frame).
+    pub const FROM_ROI: u32 = 1 << 6;
+    /// The frame was malformed (size or format); nothing was searched.
+    pub const BAD_FRAME: u32 = 1 << 7;
+}
+
+/// The spot found in one frame (centre of gravity, pixel coordinates of the full sensor).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("tspose::SpotCentroid")]
+#[repr(C)]
+pub struct SpotCentroid {
+    pub sequence: u64,
+    pub frame_sequence: u64,
+    /// The frame's mid-exposure time.
+    pub time_ns: u64,
+    pub u_px: f64,
+    pub v_px: f64,
+    /// Background-subtracted intensity sum of the spot (DN).
+    pub intensity_dn: f64,
+    /// Estimated background level (DN).
+    pub background_dn: f32,
+    /// Peak pixel value (DN).
+    pub peak_dn: u16,
+    pub _pad0: u16,
+    pub area_px: u32,
+    /// Connected components above threshold (before rejection).
+    pub components: u32,
+    pub flags: u32,
+    pub _pad1: u32,
+    pub trail: StageTrail,
+}
+
+/// Flags of [`TiltSample::flags`].
+pub mod tilt_flags {
+    pub const VALID: u32 = 1 << 0;
+    /// A reading beyond the sensor's configured range (value kept, not to be used).
+    pub const OUT_OF_RANGE: u32 = 1 << 1;
+    /// The device clock was reset or the time mapping re-locked.
+    pub const CLOCK_RELOCKED: u32 = 1 << 2;
+}
+
+/// One inclinometer reading mapped onto the paper's (η, θ).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("tspose::TiltSample")]
+#[repr(C)]
+pub struct TiltSample {
+    pub sequence: u64,
+    /// Measurement time on the host clock.
+    pub time_ns: u64,
+    pub device_time_ns: u64,
+    pub receive_time_ns: u64,
+    pub eta_rad: f64,
+    pub theta_rad: f64,
+    /// Sensor temperature, NaN when the device reports none.
+    pub temperature_c: f64,
+    pub flags: u32,
+    pub _pad: u32,
+    pub trail: StageTrail,
+}
+
+/// Flags of [`StationObservation::flags`].
+pub mod station_flags {
+    pub const VALID: u32 = 1 << 0;
+    /// Angles only, no distance (GeoCOM 1285 and kin): not usable for a pose.
+    pub const ANGLES_ONLY: u32 = 1 << 1;
+    /// The instrument warned but the data are usable (GeoCOM 1283/1284).
+    pub const WARNING: u32 = 1 << 2;
+    /// The instrument lost its lock on the prism.
+    pub const LOCK_LOST: u32 = 1 << 3;
+    pub const CLOCK_RELOCKED: u32 = 1 << 4;
+}
+
+/// One polar measurement of the sensor's prism.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("tspose::StationObservation")]
+#[repr(C)]
+pub struct StationObservation {
+    pub sequence: u64,
+    /// Measurement time on the host clock.
+    pub time_ns: u64,
+    pub device_time_ns: u64,
+    pub receive_time_ns: u64,
+    pub hz_rad: f64,
+    pub zenith_rad: f64,
+    pub slope_distance_m: f64,
+    pub flags: u32,
+    /// The instrument's return code (GeoCOM), 0 otherwise.
+    pub return_code: u32,
+    pub trail: StageTrail,
+}
+
+/// Flags of [`Pose::flags`].
+pub mod pose_flags {
+    /// The pose was computed; quality flags below may still exclude it from use.
+    pub const VALID: u32 = 1 << 0;
+    /// Inputs were predicted beyond their latest sample (policy marker, not a fault).
+    pub const EXTRAPOLATED: u32 = 1 << 1;
+    /// The trajectory accelerates enough to corrupt the inclinometer's tilt.
+    pub const TILT_DEGRADED: u32 = 1 << 2;
+    pub const MISSING_SPOT: u32 = 1 << 3;
+    pub const MISSING_TILT: u32 = 1 << 4;
+    pub const MISSING_STATION: u32 = 1 << 5;
+    /// Interpolation timed out waiting for bracketing samples and fell back.
+    pub const TIMEOUT_FALLBACK: u32 = 1 << 6;
+    /// Extrapolated further than the configured horizon.
+    pub const BEYOND_HORIZON: u32 = 1 << 7;
+    /// The spot was flagged (several spots, saturated, at the edge).
+    pub const SPOT_SUSPECT: u32 = 1 << 8;
+    /// The measurement model rejected the inputs (see `model_status`).
+    pub const MODEL_ERROR: u32 = 1 << 9;
+    /// An input is older than the configured staleness limit.
+    pub const STALE_INPUT: u32 = 1 << 10;
+    /// Flags that make a pose unfit for use and for error statistics.
+    pub const QUALITY_MASK: u32 = TILT_DEGRADED
+        | MISSING_SPOT
+        | MISSING_TILT
+        | MISSING_STATION
+        | TIMEOUT_FALLBACK
+        | BEYOND_HORIZON
+        | SPOT_SUSPECT
+        | MODEL_ERROR
+        | STALE_INPUT;
+}
+
+/// Alignment policies of [`Pose::policy`].
+pub mod policy {
+    pub const LATEST: u32 = 0;
+    pub const INTERPOLATE: u32 = 1;
+    pub const EXTRAPOLATE: u32 = 2;
+}
+
+/// Model status codes of [`Pose::model_status`].
+pub mod model_status {
+    pub const OK: u32 = 0;
+    pub const BEAM_OUTSIDE_FOV: u32 = 1;
+    pub const TILT_OUT_OF_RANGE: u32 = 2;
+    pub const INVALID_DISTANCE: u32 = 3;
+    pub const NO_CONVERGENCE: u32 = 4;
+    pub const NON_FINITE_INPUT: u32 = 5;
+    pub const DEGENERATE_GEOMETRY: u32 = 6;
+    /// No model run: an input was missing.
+    pub const NOT_RUN: u32 = 7;
+    pub const NAMES: [&str; 8] = [
+        "ok",
+        "beam_outside_fov",
+        "tilt_out_of_range",
+        "invalid_distance",
+        "no_convergence",
+        "non_finite_input",
+        "degenerate_geometry",
+        "not_run",
+    ];
+    pub fn from_short_name(name: &str) -> u32 {
+        NAMES
+            .iter()
+            .position(|n| *n == name)
+            .map_or(NOT_RUN, |i| i as u32)
+    }
+}
+
+/// Index of each input in [`Pose::input_age_ns`] and [`Pose::input_sequence`].
+pub mod input {
+    pub const SPOT: usize = 0;
+    pub const TILT: usize = 1;
+    pub const STATION: usize = 2;
+}
+
+/// The 6-DOF pose of the sensor (frame S) in the station frame T at one camera frame's time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("tspose::Pose")]
+#[repr(C)]
+pub struct Pose {
+    pub sequence: u64,
+    /// The camera frame's mid-exposure time: the instant the pose describes.
+    pub time_ns: u64,
+    pub frame_sequence: u64,
+    /// Translation t of frame S in T (x north, y east, z up; metres).
+    pub position_m: [f64; 3],
+    pub roll_rad: f64,
+    pub pitch_rad: f64,
+    pub yaw_rad: f64,
+    /// `R_TS` (eq 5) as a unit quaternion (w, x, y, z) of the proper rotation matrix.
+    pub quaternion_wxyz: [f64; 4],
+    /// Standard uncertainty of x, y, z (m) and roll, pitch, yaw (rad).
+    pub sigma: [f64; 6],
+    /// Pose time minus each input's time (spot, tilt, station); negative = input newer.
+    pub input_age_ns: [i64; 3],
+    /// Sequence numbers of the inputs used (spot, tilt, station; latest bracketing sample).
+    pub input_sequence: [u64; 3],
+    /// eq 8's unused third row: camera-and-tilt beam elevation minus the station's (rad).
+    pub beam_elevation_mismatch_rad: f64,
+    pub flags: u32,
+    pub policy: u32,
+    pub model_status: u32,
+    pub _pad: u32,
+    pub trail: StageTrail,
+}
+
+/// The simulator's ground truth at one frame time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("tspose::Truth")]
+#[repr(C)]
+pub struct Truth {
+    pub frame_sequence: u64,
+    pub time_ns: u64,
+    pub position_m: [f64; 3],
+    pub roll_rad: f64,
+    pub pitch_rad: f64,
+    pub yaw_rad: f64,
+    /// The spot centre the renderer drew (px), NaN when off the image.
+    pub spot_u_px: f64,
+    pub spot_v_px: f64,
+}
+
+/// Length of [`ServiceStats::service`].
+pub const SERVICE_NAME_LEN: usize = 32;
+
+/// Once a second from every service: counters since start.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("tspose::ServiceStats")]
+#[repr(C)]
+pub struct ServiceStats {
+    pub time_ns: u64,
+    pub processed: u64,
+    pub published: u64,
+    /// Input messages lost before this service saw them (sequence gaps).
+    pub lost_inputs: u64,
+    /// Device or decoding errors.
+    pub errors: u64,
+    /// CPU time of the whole process.
+    pub process_cpu_ns: u64,
+    /// CPU time of simulation work inside the process (rendering), counted apart.
+    pub sim_cpu_ns: u64,
+    pub pid: u32,
+    pub _pad: u32,
+    /// Service name, NUL padded UTF-8.
+    pub service: [u8; SERVICE_NAME_LEN],
+}
+
+impl Default for ServiceStats {
+    fn default() -> Self {
+        Self {
+            time_ns: 0,
+            processed: 0,
+            published: 0,
+            lost_inputs: 0,
+            errors: 0,
+            process_cpu_ns: 0,
+            sim_cpu_ns: 0,
+            pid: 0,
+            _pad: 0,
+            service: [0; SERVICE_NAME_LEN],
+        }
+    }
+}
+
+impl ServiceStats {
+    pub fn set_service(&mut self, name: &str) {
+        self.service = [0; SERVICE_NAME_LEN];
+        let n = name.len().min(SERVICE_NAME_LEN);
+        self.service[..n].copy_from_slice(&name.as_bytes()[..n]);
+    }
+    pub fn service_name(&self) -> &str {
+        let end = self
+            .service
+            .iter()
+            .position(|&b| b == 0)
+            .unwrap_or(SERVICE_NAME_LEN);
+        std::str::from_utf8(&self.service[..end]).unwrap_or("?")
+    }
+}
+
+macro_rules! stamped {
+    ($($t:ty),*) => {$(
+        impl Stamped for $t {
+            fn trail(&self) -> &StageTrail { &self.trail }
+            fn trail_mut(&mut self) -> &mut StageTrail { &mut self.trail }
+        }
+    )*};
+}
+stamped!(FrameHeader, SpotCentroid, TiltSample, StationObservation, Pose);
+
+/// The byte layout is the contract: these sizes are documented in README.md.
+const _: () = {
+    use core::mem::{align_of, size_of};
+    assert!(size_of::<StageTrail>() == 64 && align_of::<StageTrail>() == 8);
+    assert!(size_of::<FrameHeader>() == 120 && align_of::<FrameHeader>() == 8);
+    assert!(size_of::<SpotCentroid>() == 136 && align_of::<SpotCentroid>() == 8);
+    assert!(size_of::<TiltSample>() == 128 && align_of::<TiltSample>() == 8);
+    assert!(size_of::<StationObservation>() == 128 && align_of::<StationObservation>() == 8);
+    assert!(size_of::<Pose>() == 288 && align_of::<Pose>() == 8);
+    assert!(size_of::<Truth>() == 80 && align_of::<Truth>() == 8);
+    assert!(size_of::<ServiceStats>() == 96 && align_of::<ServiceStats>() == 8);
+};
+
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use core::mem::offset_of;
+
     #[test]
     fn names() {
-        assert_eq!(super::service_name("demo", "pose"), "tspose/demo/pose");
+        assert_eq!(service_name("demo", topic::POSE), "tspose/demo/pose");
+    }
+
+    #[test]
+    fn documented_offsets() {
+        assert_eq!(offset_of!(Pose, position_m), 24);
+        assert_eq!(offset_of!(Pose, quaternion_wxyz), 72);
+        assert_eq!(offset_of!(Pose, sigma), 104);
+        assert_eq!(offset_of!(Pose, input_age_ns), 152);
+        assert_eq!(offset_of!(Pose, flags), 208);
+        assert_eq!(offset_of!(Pose, trail), 224);
+        assert_eq!(offset_of!(FrameHeader, trail), 56);
+        assert_eq!(offset_of!(SpotCentroid, flags), 64);
+        assert_eq!(offset_of!(TiltSample, flags), 56);
+        assert_eq!(offset_of!(StationObservation, flags), 56);
+    }
+
+    #[test]
+    fn trail_spans() {
+        let mut t = StageTrail::default();
+        t.stamp(stage::ACQUIRED, 100);
+        t.stamp(stage::POSE_PUBLISHED, 350);
+        assert_eq!(t.span_ns(stage::ACQUIRED, stage::POSE_PUBLISHED), Some(250));
+        assert_eq!(t.span_ns(stage::SPOT_RECEIVED, stage::POSE_PUBLISHED), None);
+    }
+
+    #[test]
+    fn stats_name() {
+        let mut s = ServiceStats::default();
+        s.set_service("fusion");
+        assert_eq!(s.service_name(), "fusion");
     }
 }

@@ -92,10 +92,7 @@ struct CalibrationFile {
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationError {
     #[error("cannot read calibration {path}: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
+    Io { path: String, source: std::io::Error },
     #[error("calibration {origin}: {message}")]
     Parse { origin: String, message: String },
     #[error("calibration {origin}: `{key}` {problem}")]
@@ -193,10 +190,7 @@ impl Calibration {
     pub fn with_mount(&self, mount: CameraMount) -> Result<Self, CalibrationError> {
         Self::new(self.camera, mount, self.inclinometer, self.reference_point)
     }
-    pub fn with_reference_point(
-        &self,
-        p: Option<ReferencePoint>,
-    ) -> Result<Self, CalibrationError> {
+    pub fn with_reference_point(&self, p: Option<ReferencePoint>) -> Result<Self, CalibrationError> {
         Self::new(self.camera, self.mount, self.inclinometer, p)
     }
 
@@ -236,10 +230,7 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
         problem: problem.to_string(),
     };
     let c = &file.camera;
-    for (key, value) in [
-        ("camera.width_px", c.width_px),
-        ("camera.height_px", c.height_px),
-    ] {
+    for (key, value) in [("camera.width_px", c.width_px), ("camera.height_px", c.height_px)] {
         if value == 0 {
             return Err(invalid(key, "must be positive"));
         }
@@ -279,10 +270,7 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
     if let Some(i) = &file.inclinometer
         && !(i.range_deg > 0.0 && i.range_deg < 90.0)
     {
-        return Err(invalid(
-            "inclinometer.range_deg",
-            "must lie in (0, 90) degrees",
-        ));
+        return Err(invalid("inclinometer.range_deg", "must lie in (0, 90) degrees"));
     }
     Ok(())
 }

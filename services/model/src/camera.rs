@@ -2,7 +2,7 @@
 //!
 //! Pixel coordinates: the centre of the top-left pixel is (0, 0), u along a row, v down.
 
-use nalgebra::Vector3;
+use nalgebra::{Matrix2x3, Matrix2x6, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Newton iterations allowed for the undistortion.
@@ -31,6 +31,15 @@ pub struct CameraIntrinsics {
     pub v0_px: f64,
     pub k1: f64,
     pub k2: f64,
+}
+
+/// Derivatives of eqs 1–3 at one beam.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProjectionJacobian {
+    /// ∂(u′, v′)/∂ᶜv (the beam need not be a unit vector).
+    pub d_pixel_d_beam: Matrix2x3<f64>,
+    /// ∂(u′, v′)/∂(a_x, a_y, u0, v0, k1, k2).
+    pub d_pixel_d_intrinsics: Matrix2x6<f64>,
 }
 
 /// Why a beam has no pixel, or a pixel no beam.
@@ -106,11 +115,7 @@ impl CameraIntrinsics {
     }
 
     /// eqs 1–3: beam ᶜv (light travelling station → prism) → distorted pixel (u′, v′).
-    pub fn project(
-        &self,
-        beam_c: &Vector3<f64>,
-        checks: CameraChecks,
-    ) -> Result<PixelPoint, CameraError> {
+    pub fn project(&self, beam_c: &Vector3<f64>, checks: CameraChecks) -> Result<PixelPoint, CameraError> {
         if !(beam_c.z > 0.0) {
             return Err(CameraError::BehindCamera { v_z: beam_c.z });
         }
@@ -140,6 +145,41 @@ impl CameraIntrinsics {
             });
         }
         Ok(p)
+    }
+
+    /// Jacobian of [`Self::project`] (no validity checks but v_z > 0), for fits.
+    pub fn project_jacobian(&self, beam_c: &Vector3<f64>) -> Result<ProjectionJacobian, CameraError> {
+        if !(beam_c.z > 0.0) {
+            return Err(CameraError::BehindCamera { v_z: beam_c.z });
+        }
+        let x = beam_c.x / beam_c.z; // eq 1
+        let y = beam_c.y / beam_c.z;
+        let r2 = x * x + y * y;
+        let f = self.distortion_factor(r2); // eq 2
+        let df_dr2 = self.k1 + 2.0 * self.k2 * r2;
+        let d_xy = Matrix2x3::new(
+            1.0 / beam_c.z,
+            0.0,
+            -x / beam_c.z,
+            0.0,
+            1.0 / beam_c.z,
+            -y / beam_c.z,
+        );
+        let d_pixel_d_xy = nalgebra::Matrix2::new(
+            self.ax_px * (f + 2.0 * x * x * df_dr2),
+            self.ax_px * 2.0 * x * y * df_dr2,
+            self.ay_px * 2.0 * x * y * df_dr2,
+            self.ay_px * (f + 2.0 * y * y * df_dr2),
+        );
+        #[rustfmt::skip]
+        let d_pixel_d_intrinsics = Matrix2x6::new(
+            x * f, 0.0, 1.0, 0.0, self.ax_px * x * r2, self.ax_px * x * r2 * r2, // eq 3
+            0.0, y * f, 0.0, 1.0, self.ay_px * y * r2, self.ay_px * y * r2 * r2,
+        );
+        Ok(ProjectionJacobian {
+            d_pixel_d_beam: d_pixel_d_xy * d_xy,
+            d_pixel_d_intrinsics,
+        })
     }
 
     /// Inverse of eq 2 on the radius by Newton's method, staying on the monotone branch.
@@ -174,11 +214,7 @@ impl CameraIntrinsics {
     }
 
     /// Inverse model: distorted pixel → normalised beam ᶜv = normalise(x, y, 1).
-    pub fn unproject(
-        &self,
-        p: PixelPoint,
-        checks: CameraChecks,
-    ) -> Result<Vector3<f64>, CameraError> {
+    pub fn unproject(&self, p: PixelPoint, checks: CameraChecks) -> Result<Vector3<f64>, CameraError> {
         if checks.image_bounds && !self.contains(p) {
             return Err(CameraError::OutsideImage {
                 u_px: p.u_px,
@@ -220,9 +256,7 @@ mod tests {
     fn hand_checked_distortion() {
         // x = 0.1, y = 0.05: r² = 0.0125, factor = 1 + 0.039·0.0125 − 1.106·0.0125² = 1.000314687...
         let c = CameraIntrinsics::paper();
-        let p = c
-            .project(&Vector3::new(0.1, 0.05, 1.0).normalize(), ALL)
-            .unwrap();
+        let p = c.project(&Vector3::new(0.1, 0.05, 1.0).normalize(), ALL).unwrap();
         let f = 1.0 + 0.039 * 0.0125 - 1.106 * 0.0125 * 0.0125;
         assert!((p.u_px - (628.18 + 4739.41 * 0.1 * f)).abs() < 1e-9);
         assert!((p.v_px - (510.67 + 4739.77 * 0.05 * f)).abs() < 1e-9);
@@ -258,6 +292,47 @@ mod tests {
     }
 
     #[test]
+    fn projection_jacobian_matches_central_differences() {
+        let c = CameraIntrinsics::paper();
+        let none = CameraChecks {
+            field_of_view: false,
+            image_bounds: false,
+        };
+        let beam = Vector3::new(0.11, -0.07, 0.98);
+        let jac = c.project_jacobian(&beam).unwrap();
+        let pixel = |c: &CameraIntrinsics, b: &Vector3<f64>| {
+            let p = c.project(b, none).unwrap();
+            nalgebra::Vector2::new(p.u_px, p.v_px)
+        };
+        let h = 1e-7;
+        for k in 0..3 {
+            let mut step = Vector3::zeros();
+            step[k] = h;
+            let numeric = (pixel(&c, &(beam + step)) - pixel(&c, &(beam - step))) / (2.0 * h);
+            assert!((jac.d_pixel_d_beam.column(k) - numeric).norm() < 1e-4, "beam {k}");
+        }
+        let fields: [fn(&mut CameraIntrinsics) -> &mut f64; 6] = [
+            |c| &mut c.ax_px,
+            |c| &mut c.ay_px,
+            |c| &mut c.u0_px,
+            |c| &mut c.v0_px,
+            |c| &mut c.k1,
+            |c| &mut c.k2,
+        ];
+        for (k, field) in fields.iter().enumerate() {
+            let (mut plus, mut minus) = (c, c);
+            *field(&mut plus) += 1e-6;
+            *field(&mut minus) -= 1e-6;
+            let numeric = (pixel(&plus, &beam) - pixel(&minus, &beam)) / 2e-6;
+            assert!(
+                (jac.d_pixel_d_intrinsics.column(k) - numeric).norm() < 1e-6,
+                "intrinsic {k}"
+            );
+        }
+        assert!(c.project_jacobian(&-Vector3::z()).is_err());
+    }
+
+    #[test]
     fn fold_back_is_no_convergence() {
         // With k2 < 0 the radial polynomial has a maximum; beyond it there is no inverse.
         let c = CameraIntrinsics {
@@ -279,9 +354,6 @@ mod tests {
             },
             none,
         );
-        assert!(
-            matches!(err, Err(CameraError::NoConvergence { .. })),
-            "{err:?}"
-        );
+        assert!(matches!(err, Err(CameraError::NoConvergence { .. })), "{err:?}");
     }
 }

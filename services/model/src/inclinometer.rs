@@ -24,10 +24,7 @@ pub enum TiltError {
 
 /// eq 6: `β = η`, `γ = asin(sin θ / cos η)`. `range_rad` is the configured sensor range
 /// (`None`: no range check; eq 6's own domain is always checked).
-pub fn pitch_roll_from_tilt(
-    tilt: TiltReading,
-    range_rad: Option<f64>,
-) -> Result<(f64, f64), TiltError> {
+pub fn pitch_roll_from_tilt(tilt: TiltReading, range_rad: Option<f64>) -> Result<(f64, f64), TiltError> {
     let TiltReading { eta_rad, theta_rad } = tilt;
     if let Some(range) = range_rad
         && (eta_rad.abs() > range || theta_rad.abs() > range)

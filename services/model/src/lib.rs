@@ -6,6 +6,9 @@
 //! Pure functions on plain values: no IPC, no threads, no files (the TOML text of a
 //! calibration is parsed here, reading it from disk is the caller's business).
 
+// `!(x > 0.0)` is deliberate: it rejects NaN too.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod calibration;
 pub mod camera;
 pub mod inclinometer;
@@ -13,17 +16,16 @@ pub mod pose;
 pub mod rotation;
 pub mod station;
 
-pub use calibration::{
-    Calibration, CalibrationError, CameraMount, InclinometerConfig, ReferencePoint,
-};
-pub use camera::{CameraChecks, CameraError, CameraIntrinsics, PixelPoint};
+pub use calibration::{Calibration, CalibrationError, CameraMount, InclinometerConfig, ReferencePoint};
+pub use camera::{CameraChecks, CameraError, CameraIntrinsics, PixelPoint, ProjectionJacobian};
 pub use inclinometer::{TiltError, TiltReading, pitch_roll_from_tilt, tilt_from_pitch_roll};
 pub use nalgebra;
 pub use pose::{
-    ModelChecks, ObserveError, Pose, PoseError, PoseSolution, RawObservation, observe,
-    observe_with, solve_pose, solve_pose_with, yaw_from_beams,
+    ModelChecks, ObserveError, Pose, PoseError, PoseSolution, RawObservation, observe, observe_with,
+    solve_pose, solve_pose_with, yaw_from_beams,
 };
 pub use rotation::{
-    pitch_roll_matrix, rot_x, rot_y, rot_z, rotation_from_rpy, rpy_from_rotation, wrap_pi,
+    pitch_roll_matrix, rot_x, rot_y, rot_z, rotation_from_rpy, rotation_from_rpy_partials, rpy_from_rotation,
+    wrap_pi,
 };
 pub use station::StationMeasurement;

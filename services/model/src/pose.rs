@@ -3,7 +3,7 @@
 use crate::calibration::Calibration;
 use crate::camera::{CameraChecks, CameraError, PixelPoint};
 use crate::inclinometer::{TiltError, TiltReading, pitch_roll_from_tilt, tilt_from_pitch_roll};
-use crate::rotation::{pitch_roll_matrix, rotation_from_rpy};
+use crate::rotation::rotation_from_rpy;
 use crate::station::StationMeasurement;
 use nalgebra::{Matrix3, Vector3};
 
@@ -123,13 +123,22 @@ impl ObserveError {
     }
 }
 
-/// A pose and the model's own consistency check.
+/// A pose and what the model's own consistency check needs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseSolution {
     pub pose: Pose,
-    /// Elevation of the beam from the camera and tilt (p_z) minus that from the station (ᵀv_z):
-    /// eq 8's third row, which the model does not use; large values betray a wrong spot.
-    pub beam_elevation_mismatch_rad: f64,
+    /// p_z of eq 9: the beam's vertical component from camera and tilt.
+    pub levelled_beam_z: f64,
+    /// ᵀv_z: the beam's vertical component from the station.
+    pub station_beam_z: f64,
+}
+
+impl PoseSolution {
+    /// Beam elevation from camera and tilt minus that from the station: eq 8's third row,
+    /// which the model does not use; large values betray a wrong spot or a bad tilt.
+    pub fn beam_elevation_mismatch_rad(&self) -> f64 {
+        self.levelled_beam_z.clamp(-1.0, 1.0).asin() - self.station_beam_z.clamp(-1.0, 1.0).asin()
+    }
 }
 
 /// eqs 7–10 (appendix B): yaw from the levelled camera beam p and the station beam ᵀv.
@@ -138,6 +147,20 @@ pub fn yaw_from_beams(p: &Vector3<f64>, tv: &Vector3<f64>) -> Result<f64, PoseEr
         return Err(PoseError::DegenerateGeometry);
     }
     Ok((p.x * tv.y - p.y * tv.x).atan2(p.x * tv.x + p.y * tv.y)) // eq 10
+}
+
+/// eq 6 with the range and domain checks, returning β and sin γ (γ itself costs an asin).
+fn tilt_to_pitch_sin_roll(tilt: TiltReading, range_rad: Option<f64>) -> Result<(f64, f64), PoseError> {
+    let ratio = tilt.theta_rad.sin() / tilt.eta_rad.cos();
+    let in_range = range_rad.is_none_or(|r| tilt.eta_rad.abs() <= r && tilt.theta_rad.abs() <= r);
+    if in_range && tilt.eta_rad.abs() < std::f64::consts::FRAC_PI_2 && ratio.abs() <= 1.0 {
+        return Ok((tilt.eta_rad, ratio));
+    }
+    // The slow path names the reason.
+    match pitch_roll_from_tilt(tilt, range_rad) {
+        Err(e) => Err(PoseError::TiltOutOfRange(e)),
+        Ok((pitch, roll)) => Ok((pitch, roll.sin())),
+    }
 }
 
 /// The pose from one raw observation with every validity rule on.
@@ -170,7 +193,7 @@ pub fn solve_pose_with(
     }
     let t = obs.station.position_m();
     let range = checks.tilt_range.then(|| cal.tilt_range_rad());
-    let (pitch, roll) = pitch_roll_from_tilt(obs.tilt, range).map_err(PoseError::TiltOutOfRange)?; // eq 6
+    let (pitch, sin_roll) = tilt_to_pitch_sin_roll(obs.tilt, range)?; // eq 6
     let beam_c = cal
         .camera()
         .unproject(obs.spot, checks.camera())
@@ -178,17 +201,21 @@ pub fn solve_pose_with(
             CameraError::NoConvergence { .. } => PoseError::NoConvergence(e),
             _ => PoseError::BeamOutsideFov(e),
         })?;
-    let p = pitch_roll_matrix(pitch, roll) * (cal.r_sc() * beam_c); // eq 9
+    let (sb, cb) = pitch.sin_cos();
+    let (sg, cg) = (sin_roll, (1.0 - sin_roll * sin_roll).sqrt());
+    let levelling = Matrix3::new(cb, sb * sg, sb * cg, 0.0, cg, -sg, -sb, cb * sg, cb * cg); // Ry(β)·Rx(γ)
+    let p = levelling * (cal.r_sc() * beam_c); // eq 9
     let tv = t / obs.station.slope_distance_m;
     let yaw = yaw_from_beams(&p, &tv)?; // eq 10
     Ok(PoseSolution {
         pose: Pose {
             position_m: t,
-            roll_rad: roll,
+            roll_rad: sin_roll.asin(),
             pitch_rad: pitch,
             yaw_rad: yaw,
         },
-        beam_elevation_mismatch_rad: p.z.clamp(-1.0, 1.0).asin() - tv.z.clamp(-1.0, 1.0).asin(),
+        levelled_beam_z: p.z,
+        station_beam_z: tv.z,
     })
 }
 
@@ -265,11 +292,7 @@ mod tests {
         let cal = Calibration::ideal();
         let obs = observe(&level_pose(1.0), &cal).unwrap();
         let expected_u = 640.0 + cal.camera().ax_px * 1f64.to_radians().tan();
-        assert!(
-            (obs.spot.u_px - expected_u).abs() < 1e-9,
-            "{}",
-            obs.spot.u_px
-        );
+        assert!((obs.spot.u_px - expected_u).abs() < 1e-9, "{}", obs.spot.u_px);
         assert!((obs.spot.v_px - 512.0).abs() < 1e-9);
         let pose = solve_pose(&obs, &cal).unwrap();
         assert!((pose.yaw_rad - 1f64.to_radians()).abs() < 1e-13);
@@ -306,10 +329,7 @@ mod tests {
             ..obs
         };
         let pose = solve_pose(&obs, &cal).unwrap();
-        assert!(
-            (pose.yaw_rad - (30f64.to_radians() + (100.0 / cal.camera().ax_px).atan())).abs()
-                < 1e-14
-        );
+        assert!((pose.yaw_rad - (30f64.to_radians() + (100.0 / cal.camera().ax_px).atan())).abs() < 1e-14);
     }
 
     #[test]
@@ -341,14 +361,8 @@ mod tests {
             f(&mut o);
             solve_pose(&o, &cal).unwrap_err().short_name()
         };
-        assert_eq!(
-            with(&|o| o.station.slope_distance_m = 0.0),
-            "invalid_distance"
-        );
-        assert_eq!(
-            with(&|o| o.station.slope_distance_m = -3.0),
-            "invalid_distance"
-        );
+        assert_eq!(with(&|o| o.station.slope_distance_m = 0.0), "invalid_distance");
+        assert_eq!(with(&|o| o.station.slope_distance_m = -3.0), "invalid_distance");
         assert_eq!(with(&|o| o.tilt.eta_rad = f64::NAN), "non_finite_input");
         assert_eq!(with(&|o| o.spot.u_px = f64::INFINITY), "non_finite_input");
         assert_eq!(
@@ -361,10 +375,7 @@ mod tests {
             yaw_rad: 10f64.to_radians(),
             ..level_pose(0.0)
         };
-        assert_eq!(
-            observe(&far, &cal).unwrap_err().short_name(),
-            "beam_outside_fov"
-        );
+        assert_eq!(observe(&far, &cal).unwrap_err().short_name(), "beam_outside_fov");
         let steep = Pose {
             pitch_rad: 16f64.to_radians(),
             ..level_pose(0.0)
@@ -398,20 +409,13 @@ mod tests {
         };
         assert!(observe(&pose, &cal).is_err());
         let obs = observe_with(&pose, &cal, ModelChecks::ANALYSIS).unwrap();
-        let back = solve_pose_with(&obs, &cal, ModelChecks::ANALYSIS)
-            .unwrap()
-            .pose;
+        let back = solve_pose_with(&obs, &cal, ModelChecks::ANALYSIS).unwrap().pose;
         assert!((back.pitch_rad - pose.pitch_rad).abs() < 1e-15 && back.yaw_rad.abs() < 1e-12);
     }
 
     fn any_calibration() -> impl Strategy<Value = Calibration> {
         (
-            (
-                3000.0..7000.0f64,
-                0.98..1.02f64,
-                560.0..720.0f64,
-                440.0..580.0f64,
-            ),
+            (3000.0..7000.0f64, 0.98..1.02f64, 560.0..720.0f64, 440.0..580.0f64),
             (-0.2..0.2f64, -2.0..2.0f64),
             (-95.0..-85.0f64, -5.0..5.0f64, -95.0..-85.0f64),
         )
@@ -504,7 +508,7 @@ mod tests {
             if let Some(pose) = pose_on_sensor(&cal, uv, rpy, 40.0)
                 && let Ok(obs) = observe(&pose, &cal) {
                 let s = solve_pose_with(&obs, &cal, ModelChecks::ALL).unwrap();
-                prop_assert!(s.beam_elevation_mismatch_rad.abs() < 1e-12);
+                prop_assert!(s.beam_elevation_mismatch_rad().abs() < 1e-12);
             }
         }
     }

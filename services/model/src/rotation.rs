@@ -35,6 +35,32 @@ pub fn rotation_from_rpy(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> Matrix3
     rot_z(yaw_rad) * pitch_roll_matrix(pitch_rad, roll_rad)
 }
 
+fn d_rot_x(angle_rad: f64) -> Matrix3<f64> {
+    let (s, c) = angle_rad.sin_cos();
+    Matrix3::new(0.0, 0.0, 0.0, 0.0, -s, -c, 0.0, c, -s)
+}
+
+fn d_rot_y(angle_rad: f64) -> Matrix3<f64> {
+    let (s, c) = angle_rad.sin_cos();
+    Matrix3::new(-s, 0.0, c, 0.0, 0.0, 0.0, -c, 0.0, -s)
+}
+
+fn d_rot_z(angle_rad: f64) -> Matrix3<f64> {
+    let (s, c) = angle_rad.sin_cos();
+    Matrix3::new(-s, -c, 0.0, c, -s, 0.0, 0.0, 0.0, 0.0)
+}
+
+/// Partial derivatives of eq 5's `Rz(α)·Ry(β)·Rx(γ)` by roll γ, pitch β and yaw α (in that
+/// order), for Jacobians of fits that parameterise a rotation by these angles.
+pub fn rotation_from_rpy_partials(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> [Matrix3<f64>; 3] {
+    let (rx, ry, rz) = (rot_x(roll_rad), rot_y(pitch_rad), rot_z(yaw_rad));
+    [
+        rz * ry * d_rot_x(roll_rad),
+        rz * d_rot_y(pitch_rad) * rx,
+        d_rot_z(yaw_rad) * ry * rx,
+    ]
+}
+
 /// Inverse of eq 5 for a proper rotation: `(roll, pitch, yaw)` with pitch in [−π/2, π/2].
 pub fn rpy_from_rotation(r: &Matrix3<f64>) -> (f64, f64, f64) {
     let pitch = (-r[(2, 0)]).atan2(r[(0, 0)].hypot(r[(1, 0)]));
@@ -93,6 +119,21 @@ mod tests {
         let r = rotation_from_rpy((-90f64).to_radians(), 0.0, (-90f64).to_radians());
         let expected = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
         assert!((r - expected).norm() < 1e-15, "{r}");
+    }
+
+    #[test]
+    fn rpy_partials_match_central_differences() {
+        let (g, b, a) = (0.3, -0.2, 1.9);
+        let partials = rotation_from_rpy_partials(g, b, a);
+        let h = 1e-6;
+        let numeric = [
+            (rotation_from_rpy(g + h, b, a) - rotation_from_rpy(g - h, b, a)) / (2.0 * h),
+            (rotation_from_rpy(g, b + h, a) - rotation_from_rpy(g, b - h, a)) / (2.0 * h),
+            (rotation_from_rpy(g, b, a + h) - rotation_from_rpy(g, b, a - h)) / (2.0 * h),
+        ];
+        for (analytic, numeric) in partials.iter().zip(numeric.iter()) {
+            assert!((analytic - numeric).norm() < 1e-9, "{analytic} vs {numeric}");
+        }
     }
 
     #[test]

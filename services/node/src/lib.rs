@@ -1,0 +1,607 @@
+//! The node runtime of tspose: every service process runs in one [`Runtime`]. It owns the
+//! iceoryx2 node, opens topics with the instance's sizes (each paired with an event service so
+//! that subscribers wake through a WaitSet), stamps and counts messages, publishes the
+//! service's [`ServiceStats`] once a second, and stops cleanly on SIGINT/SIGTERM.
+
+pub mod clock;
+pub mod topics;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use std::cell::Cell;
+use std::fmt::Debug;
+use std::time::Duration;
+use tspose_ipc_types::{FrameHeader, ServiceStats, Stamped, service_name, stage, topic};
+
+pub use clock::monotonic_ns;
+pub use topics::{TopicSettings, TopicsConfig};
+
+#[derive(Debug, thiserror::Error)]
+pub enum NodeError {
+    #[error("iceoryx2: {what}: {detail}")]
+    Ipc { what: String, detail: String },
+}
+
+fn ipc<E: Debug>(what: impl Into<String>) -> impl FnOnce(E) -> NodeError {
+    let what = what.into();
+    move |e| NodeError::Ipc {
+        what,
+        detail: format!("{e:?}"),
+    }
+}
+
+/// Logs to stderr with `RUST_LOG` (default `info`), iceoryx2's own chatter kept at warnings.
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+    iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn);
+}
+
+/// Counters of a service, reported in its [`ServiceStats`].
+#[derive(Debug, Default)]
+pub struct Counters {
+    pub processed: Cell<u64>,
+    pub published: Cell<u64>,
+    pub lost_inputs: Cell<u64>,
+    pub errors: Cell<u64>,
+    pub sim_cpu_ns: Cell<u64>,
+}
+
+impl Counters {
+    pub fn add(cell: &Cell<u64>, n: u64) {
+        cell.set(cell.get().wrapping_add(n));
+    }
+}
+
+/// Why the event loop woke.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// The n-th listener passed to [`Runtime::run`] was notified.
+    Input(usize),
+    /// The periodic tick.
+    Tick,
+}
+
+/// What the handler wants next.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    Continue,
+    Stop,
+}
+
+/// The per-process runtime.
+pub struct Runtime {
+    node: Node<ipc::Service>,
+    instance: String,
+    service: String,
+    topics: TopicsConfig,
+    counters: Counters,
+    stats: Option<Publisher<ServiceStats>>,
+    started_ns: u64,
+}
+
+impl Runtime {
+    /// Creates the iceoryx2 node `tspose-<instance>-<service>` (which removes the resources of
+    /// dead nodes) and the service's stats publisher.
+    pub fn new(instance: &str, service: &str, topics: TopicsConfig) -> Result<Self, NodeError> {
+        let name = format!("tspose-{instance}-{service}");
+        let node_name: NodeName = name
+            .as_str()
+            .try_into()
+            .map_err(ipc(format!("node name {name}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .create::<ipc::Service>()
+            .map_err(ipc(format!("create node {name}")))?;
+        let cleanup = node.try_cleanup_dead_nodes();
+        tracing::debug!(?cleanup, "dead nodes cleaned");
+        let mut rt = Self {
+            node,
+            instance: instance.to_string(),
+            service: service.to_string(),
+            topics,
+            counters: Counters::default(),
+            stats: None,
+            started_ns: monotonic_ns(),
+        };
+        rt.stats = Some(rt.publisher::<ServiceStats>(topic::STATS)?);
+        Ok(rt)
+    }
+
+    pub fn instance(&self) -> &str {
+        &self.instance
+    }
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+    pub fn topics(&self) -> &TopicsConfig {
+        &self.topics
+    }
+
+    fn event_port(
+        &self,
+        topic: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, NodeError> {
+        let name = service_name(&self.instance, topic);
+        let sn: ServiceName = name
+            .as_str()
+            .try_into()
+            .map_err(ipc(format!("service name {name}")))?;
+        self.node
+            .service_builder(&sn)
+            .event()
+            .max_notifiers(16)
+            .max_listeners(16)
+            .open_or_create()
+            .map_err(ipc(format!("event service {name}")))
+    }
+
+    fn pubsub_name(&self, topic: &str) -> Result<ServiceName, NodeError> {
+        let name = service_name(&self.instance, topic);
+        name.as_str()
+            .try_into()
+            .map_err(ipc(format!("service name {name}")))
+    }
+
+    /// A publisher of fixed-size messages on `tspose/<instance>/<topic>`.
+    pub fn publisher<T: ZeroCopySend + Debug + Copy + 'static>(
+        &self,
+        topic: &str,
+    ) -> Result<Publisher<T>, NodeError> {
+        let s = self.topics.get(topic);
+        let svc = self
+            .node
+            .service_builder(&self.pubsub_name(topic)?)
+            .publish_subscribe::<T>()
+            .max_publishers(s.max_publishers)
+            .max_subscribers(s.max_subscribers)
+            .subscriber_max_buffer_size(s.buffer)
+            .history_size(s.history)
+            .enable_safe_overflow(self.topics.safe_overflow)
+            .open_or_create()
+            .map_err(ipc(format!("topic {topic}")))?;
+        let publisher = svc
+            .publisher_builder()
+            .create()
+            .map_err(ipc(format!("publisher {topic}")))?;
+        let notifier = self
+            .event_port(topic)?
+            .notifier_builder()
+            .create()
+            .map_err(ipc("notifier"))?;
+        Ok(Publisher {
+            publisher,
+            notifier,
+            sequence: Cell::new(0),
+        })
+    }
+
+    /// A subscriber of fixed-size messages with its wake-up listener.
+    pub fn subscriber<T: ZeroCopySend + Debug + Copy + 'static>(
+        &self,
+        topic: &str,
+    ) -> Result<Subscriber<T>, NodeError> {
+        let s = self.topics.get(topic);
+        let svc = self
+            .node
+            .service_builder(&self.pubsub_name(topic)?)
+            .publish_subscribe::<T>()
+            .max_publishers(s.max_publishers)
+            .max_subscribers(s.max_subscribers)
+            .subscriber_max_buffer_size(s.buffer)
+            .history_size(s.history)
+            .enable_safe_overflow(self.topics.safe_overflow)
+            .open_or_create()
+            .map_err(ipc(format!("topic {topic}")))?;
+        let subscriber = svc
+            .subscriber_builder()
+            .create()
+            .map_err(ipc(format!("subscriber {topic}")))?;
+        let listener = self
+            .event_port(topic)?
+            .listener_builder()
+            .create()
+            .map_err(ipc("listener"))?;
+        Ok(Subscriber {
+            subscriber,
+            listener,
+            last_sequence: Cell::new(None),
+            lost: Cell::new(0),
+        })
+    }
+
+    /// The frame topic's publisher: `[u8]` slices of up to `max_frame_bytes` with a [`FrameHeader`].
+    pub fn frame_publisher(&self, max_frame_bytes: usize) -> Result<FramePublisher, NodeError> {
+        let s = self.topics.frames;
+        let svc = self
+            .node
+            .service_builder(&self.pubsub_name(topic::FRAMES)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .max_publishers(s.max_publishers)
+            .max_subscribers(s.max_subscribers)
+            .subscriber_max_buffer_size(s.buffer)
+            .history_size(s.history)
+            .enable_safe_overflow(self.topics.safe_overflow)
+            .open_or_create()
+            .map_err(ipc("topic frames"))?;
+        let publisher = svc
+            .publisher_builder()
+            .initial_max_slice_len(max_frame_bytes)
+            .create()
+            .map_err(ipc("frame publisher"))?;
+        let notifier = self
+            .event_port(topic::FRAMES)?
+            .notifier_builder()
+            .create()
+            .map_err(ipc("notifier"))?;
+        Ok(FramePublisher {
+            publisher,
+            notifier,
+            sequence: Cell::new(0),
+            max_frame_bytes,
+        })
+    }
+
+    pub fn frame_subscriber(&self) -> Result<FrameSubscriber, NodeError> {
+        let s = self.topics.frames;
+        let svc = self
+            .node
+            .service_builder(&self.pubsub_name(topic::FRAMES)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .max_publishers(s.max_publishers)
+            .max_subscribers(s.max_subscribers)
+            .subscriber_max_buffer_size(s.buffer)
+            .history_size(s.history)
+            .enable_safe_overflow(self.topics.safe_overflow)
+            .open_or_create()
+            .map_err(ipc("topic frames"))?;
+        let subscriber = svc
+            .subscriber_builder()
+            .create()
+            .map_err(ipc("frame subscriber"))?;
+        let listener = self
+            .event_port(topic::FRAMES)?
+            .listener_builder()
+            .create()
+            .map_err(ipc("listener"))?;
+        Ok(FrameSubscriber {
+            subscriber,
+            listener,
+            last_sequence: Cell::new(None),
+            lost: Cell::new(0),
+        })
+    }
+
+    /// Tells the launcher that every port is open (a line on stdout it waits for).
+    pub fn signal_ready(&self) {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{READY_LINE}");
+        let _ = out.flush();
+        tracing::info!(instance = %self.instance, "{} ready", self.service);
+    }
+
+    /// Publishes this service's counters now.
+    pub fn publish_stats(&self) {
+        let Some(p) = &self.stats else { return };
+        let c = &self.counters;
+        let mut s = ServiceStats {
+            time_ns: monotonic_ns(),
+            processed: c.processed.get(),
+            published: c.published.get(),
+            lost_inputs: c.lost_inputs.get(),
+            errors: c.errors.get(),
+            process_cpu_ns: clock::process_cpu_ns(),
+            sim_cpu_ns: c.sim_cpu_ns.get(),
+            pid: std::process::id(),
+            ..ServiceStats::default()
+        };
+        s.set_service(&self.service);
+        if let Err(e) = p.send(s) {
+            tracing::debug!("stats not sent: {e}");
+        }
+    }
+
+    /// The event loop: waits on the listeners (and an optional periodic tick) without
+    /// polling, drains each woken listener, and calls `handler`. Stats go out once a second.
+    /// Returns on SIGINT/SIGTERM or when the handler says [`Flow::Stop`].
+    pub fn run(
+        &self,
+        listeners: &[&Listener<ipc::Service>],
+        tick: Option<Duration>,
+        mut handler: impl FnMut(Wake) -> Flow,
+    ) -> Result<(), NodeError> {
+        let waitset = WaitSetBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(ipc("waitset"))?;
+        let mut guards = Vec::with_capacity(listeners.len());
+        for l in listeners {
+            guards.push(waitset.attach_notification(*l).map_err(ipc("attach listener"))?);
+        }
+        let tick_guard = match tick {
+            Some(t) => Some(waitset.attach_interval(t).map_err(ipc("attach tick"))?),
+            None => None,
+        };
+        let stats_guard = waitset
+            .attach_interval(Duration::from_secs(1))
+            .map_err(ipc("attach stats"))?;
+        self.publish_stats();
+        let mut stop = false;
+        while !stop {
+            let result = waitset
+                .wait_and_process_once(|id: WaitSetAttachmentId<ipc::Service>| {
+                    for (i, g) in guards.iter().enumerate() {
+                        if id.has_event_from(g) {
+                            if let Err(e) = listeners[i].try_wait(|_| {}) {
+                                tracing::warn!("listener: {e:?}");
+                            }
+                            if handler(Wake::Input(i)) == Flow::Stop {
+                                stop = true;
+                                return CallbackProgression::Stop;
+                            }
+                        }
+                    }
+                    if let Some(g) = &tick_guard
+                        && id.has_event_from(g)
+                        && handler(Wake::Tick) == Flow::Stop
+                    {
+                        stop = true;
+                        return CallbackProgression::Stop;
+                    }
+                    if id.has_event_from(&stats_guard) {
+                        self.publish_stats();
+                    }
+                    CallbackProgression::Continue
+                })
+                .map_err(ipc("wait"))?;
+            if matches!(
+                result,
+                WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest
+            ) {
+                tracing::info!("{}: termination requested", self.service);
+                break;
+            }
+        }
+        self.publish_stats();
+        tracing::info!(
+            processed = self.counters.processed.get(),
+            published = self.counters.published.get(),
+            lost_inputs = self.counters.lost_inputs.get(),
+            errors = self.counters.errors.get(),
+            uptime_s = (monotonic_ns() - self.started_ns) as f64 * 1e-9,
+            "{} stopped",
+            self.service
+        );
+        Ok(())
+    }
+}
+
+/// The line a service prints on stdout when its ports are open.
+pub const READY_LINE: &str = "tspose-service-ready";
+
+/// Messages with a sequence number (for loss counting).
+pub trait Sequenced {
+    fn sequence(&self) -> u64;
+}
+
+macro_rules! sequenced {
+    ($($t:ty),*) => {$(impl Sequenced for $t { fn sequence(&self) -> u64 { self.sequence } })*};
+}
+use tspose_ipc_types::{Pose, SpotCentroid, StationObservation, TiltSample, Truth};
+sequenced!(FrameHeader, SpotCentroid, TiltSample, StationObservation, Pose);
+impl Sequenced for Truth {
+    fn sequence(&self) -> u64 {
+        self.frame_sequence
+    }
+}
+impl Sequenced for ServiceStats {
+    fn sequence(&self) -> u64 {
+        0
+    }
+}
+
+/// Sequence-gap counting on the receiving side; a restart of the publisher (sequence going
+/// back) starts a new count.
+fn count_gap(last: &Cell<Option<u64>>, lost: &Cell<u64>, seq: u64) -> u64 {
+    let gap = match last.get() {
+        Some(prev) if seq > prev + 1 => seq - prev - 1,
+        _ => 0,
+    };
+    lost.set(lost.get() + gap);
+    last.set(Some(seq));
+    gap
+}
+
+/// A publisher paired with its notifier; numbers its messages.
+pub struct Publisher<T: ZeroCopySend + Debug + Copy + 'static> {
+    publisher: IoxPublisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    sequence: Cell<u64>,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("send failed: {0}")]
+pub struct SendError(String);
+
+impl<T: ZeroCopySend + Debug + Copy + 'static> Publisher<T> {
+    /// The next sequence number (1-based), consumed by [`Self::publish`].
+    pub fn next_sequence(&self) -> u64 {
+        self.sequence.get() + 1
+    }
+
+    /// Sends `msg` as is and wakes the subscribers.
+    pub fn send(&self, msg: T) -> Result<usize, SendError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| SendError(format!("{e:?}")))?;
+        let n = sample
+            .write_payload(msg)
+            .send()
+            .map_err(|e| SendError(format!("{e:?}")))?;
+        self.notifier.notify().map_err(|e| SendError(format!("{e:?}")))?;
+        Ok(n)
+    }
+
+    /// Stamps `stage`, numbers and sends the message built by `fill`, counting it in `counters`.
+    pub fn publish(&self, counters: &Counters, stage_index: usize, mut msg: T) -> Result<u64, SendError>
+    where
+        T: Stamped + SetSequence,
+    {
+        let seq = self.sequence.get() + 1;
+        self.sequence.set(seq);
+        msg.set_sequence(seq);
+        msg.trail_mut().stamp(stage_index, monotonic_ns());
+        self.send(msg)?;
+        Counters::add(&counters.published, 1);
+        Ok(seq)
+    }
+}
+
+/// Messages whose sequence number the publisher assigns.
+pub trait SetSequence {
+    fn set_sequence(&mut self, seq: u64);
+}
+macro_rules! set_sequence {
+    ($($t:ty),*) => {$(impl SetSequence for $t { fn set_sequence(&mut self, s: u64) { self.sequence = s; } })*};
+}
+set_sequence!(SpotCentroid, TiltSample, StationObservation, Pose);
+
+/// A subscriber with its listener and loss counter.
+pub struct Subscriber<T: ZeroCopySend + Debug + Copy + 'static> {
+    subscriber: IoxSubscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    last_sequence: Cell<Option<u64>>,
+    lost: Cell<u64>,
+}
+
+impl<T: ZeroCopySend + Debug + Copy + Sequenced + 'static> Subscriber<T> {
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    /// Calls `f` with every queued message, oldest first; returns how many were lost before them.
+    pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<u64, NodeError> {
+        let mut lost = 0;
+        while let Some(sample) = self.subscriber.receive().map_err(ipc("receive"))? {
+            lost += count_gap(&self.last_sequence, &self.lost, sample.payload().sequence());
+            f(sample.payload());
+        }
+        Ok(lost)
+    }
+
+    /// Messages lost so far (sequence gaps).
+    pub fn lost(&self) -> u64 {
+        self.lost.get()
+    }
+}
+
+/// The frame publisher: loans a slice in shared memory, lets the caller write the pixels in
+/// place, sends it without a copy.
+pub struct FramePublisher {
+    publisher: IoxPublisher<ipc::Service, [u8], FrameHeader>,
+    notifier: Notifier<ipc::Service>,
+    sequence: Cell<u64>,
+    max_frame_bytes: usize,
+}
+
+impl FramePublisher {
+    pub fn max_frame_bytes(&self) -> usize {
+        self.max_frame_bytes
+    }
+
+    /// Loans `len` bytes, calls `fill(header, pixels)` to write every byte and the header,
+    /// stamps, numbers and sends. `fill` returns false to drop the frame unsent.
+    pub fn publish(
+        &self,
+        counters: &Counters,
+        len: usize,
+        fill: impl FnOnce(&mut FrameHeader, &mut [u8]) -> bool,
+    ) -> Result<Option<u64>, SendError> {
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(|e| SendError(format!("{e:?}")))?;
+        let payload = sample.payload_mut();
+        // SAFETY: u8 has no invalid bit patterns; `fill` must write every byte it wants read
+        // (the renderer and device copies write the whole frame before the sample is sent).
+        let pixels: &mut [u8] = unsafe { &mut *(payload as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
+        let mut header = FrameHeader::default();
+        if !fill(&mut header, pixels) {
+            return Ok(None);
+        }
+        let seq = self.sequence.get() + 1;
+        self.sequence.set(seq);
+        header.sequence = seq;
+        header.trail.stamp(stage::SOURCE_PUBLISHED, monotonic_ns());
+        *sample.user_header_mut() = header;
+        // SAFETY: every byte was written by `fill` (see above).
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(|e| SendError(format!("{e:?}")))?;
+        self.notifier.notify().map_err(|e| SendError(format!("{e:?}")))?;
+        Counters::add(&counters.published, 1);
+        Ok(Some(seq))
+    }
+}
+
+/// The frame subscriber.
+pub struct FrameSubscriber {
+    subscriber: IoxSubscriber<ipc::Service, [u8], FrameHeader>,
+    listener: Listener<ipc::Service>,
+    last_sequence: Cell<Option<u64>>,
+    lost: Cell<u64>,
+}
+
+impl FrameSubscriber {
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    /// Calls `f(header, pixels)` for every queued frame (zero-copy views into shared memory).
+    pub fn drain(&self, mut f: impl FnMut(&FrameHeader, &[u8])) -> Result<u64, NodeError> {
+        let mut lost = 0;
+        while let Some(sample) = self.subscriber.receive().map_err(ipc("receive frame"))? {
+            lost += count_gap(&self.last_sequence, &self.lost, sample.user_header().sequence);
+            f(sample.user_header(), sample.payload());
+        }
+        Ok(lost)
+    }
+
+    /// Only the newest queued frame is handed to `f`; older ones are released and counted as
+    /// skipped (returned), so a slow consumer never works on stale frames.
+    pub fn drain_latest(&self, f: impl FnOnce(&FrameHeader, &[u8])) -> Result<(u64, u64), NodeError> {
+        let mut newest = None;
+        let mut skipped = 0;
+        let mut lost = 0;
+        while let Some(sample) = self.subscriber.receive().map_err(ipc("receive frame"))? {
+            lost += count_gap(&self.last_sequence, &self.lost, sample.user_header().sequence);
+            if newest.replace(sample).is_some() {
+                skipped += 1;
+            }
+        }
+        if let Some(s) = newest {
+            f(s.user_header(), s.payload());
+        }
+        Ok((lost, skipped))
+    }
+
+    pub fn lost(&self) -> u64 {
+        self.lost.get()
+    }
+}
