@@ -1,9 +1,14 @@
 //! The `tspose` command.
 
 mod cmd_calibrate;
+mod cmd_echo;
 mod cmd_montecarlo;
 mod cmd_pose;
+mod cmd_service;
 mod csv_io;
+mod launchfile;
+mod runner;
+mod stats;
 
 use clap::{Parser, Subcommand};
 
@@ -28,24 +33,32 @@ enum Command {
     /// Calibration files: presets, level I (camera), level II (mount), verification.
     #[command(subcommand)]
     Calibrate(cmd_calibrate::CalibrateCommand),
-}
-
-fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
+    /// Simulated calibration data (rotary table, rigid bar).
+    #[command(subcommand)]
+    Sim(cmd_calibrate::SimCommand),
+    /// Run a pipeline: every service of a launch file in its own process.
+    Run(runner::RunArgs),
+    /// Print the messages of a topic of a running pipeline.
+    Echo(cmd_echo::EchoArgs),
+    /// Per-stage latency, rates and losses of a running pipeline, refreshed each second.
+    Monitor(cmd_echo::MonitorArgs),
+    /// Run one service (started by `tspose run`).
+    #[command(hide = true)]
+    Service(cmd_service::ServiceArgs),
 }
 
 fn main() -> std::process::ExitCode {
-    init_tracing();
+    tspose_node::init_tracing();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Pose(args) => cmd_pose::run(args),
         Command::Montecarlo(cmd) => cmd_montecarlo::run(cmd),
         Command::Calibrate(cmd) => cmd_calibrate::run(cmd),
+        Command::Sim(cmd) => cmd_calibrate::run_sim(cmd),
+        Command::Run(args) => runner::run(args),
+        Command::Echo(args) => cmd_echo::echo(args),
+        Command::Monitor(args) => cmd_echo::monitor(args),
+        Command::Service(args) => cmd_service::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,9 +1,6 @@
 //! Section 5.1 of the paper: Monte Carlo analysis of the yaw uncertainty caused by spot noise
 //! (fig 7) and by inclinometer noise (fig 6), plus the number lists and plots of the CLI.
 
-// `!(x > 0.0)` is deliberate: it rejects NaN too.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 pub mod list;
 pub mod montecarlo;
 pub mod plot;

@@ -6,9 +6,6 @@
 //! Pure functions on plain values: no IPC, no threads, no files (the TOML text of a
 //! calibration is parsed here, reading it from disk is the caller's business).
 
-// `!(x > 0.0)` is deliberate: it rejects NaN too.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 pub mod calibration;
 pub mod camera;
 pub mod inclinometer;

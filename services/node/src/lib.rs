@@ -4,6 +4,7 @@
 //! service's [`ServiceStats`] once a second, and stops cleanly on SIGINT/SIGTERM.
 
 pub mod clock;
+pub mod context;
 pub mod topics;
 
 use iceoryx2::port::listener::Listener;
@@ -18,6 +19,7 @@ use std::time::Duration;
 use tspose_ipc_types::{FrameHeader, ServiceStats, Stamped, service_name, stage, topic};
 
 pub use clock::monotonic_ns;
+pub use context::ServiceContext;
 pub use topics::{TopicSettings, TopicsConfig};
 
 #[derive(Debug, thiserror::Error)]
@@ -61,15 +63,6 @@ impl Counters {
     }
 }
 
-/// Why the event loop woke.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Wake {
-    /// The n-th listener passed to [`Runtime::run`] was notified.
-    Input(usize),
-    /// The periodic tick.
-    Tick,
-}
-
 /// What the handler wants next.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Flow {
@@ -92,6 +85,13 @@ impl Runtime {
     /// Creates the iceoryx2 node `tspose-<instance>-<service>` (which removes the resources of
     /// dead nodes) and the service's stats publisher.
     pub fn new(instance: &str, service: &str, topics: TopicsConfig) -> Result<Self, NodeError> {
+        let mut rt = Self::new_tool(instance, service, topics)?;
+        rt.stats = Some(rt.publisher::<ServiceStats>(topic::STATS)?);
+        Ok(rt)
+    }
+
+    /// A runtime for tools (launcher, echo, monitor, recorder): no stats of its own.
+    pub fn new_tool(instance: &str, service: &str, topics: TopicsConfig) -> Result<Self, NodeError> {
         let name = format!("tspose-{instance}-{service}");
         let node_name: NodeName = name
             .as_str()
@@ -103,7 +103,7 @@ impl Runtime {
             .map_err(ipc(format!("create node {name}")))?;
         let cleanup = node.try_cleanup_dead_nodes();
         tracing::debug!(?cleanup, "dead nodes cleaned");
-        let mut rt = Self {
+        Ok(Self {
             node,
             instance: instance.to_string(),
             service: service.to_string(),
@@ -111,9 +111,7 @@ impl Runtime {
             counters: Counters::default(),
             stats: None,
             started_ns: monotonic_ns(),
-        };
-        rt.stats = Some(rt.publisher::<ServiceStats>(topic::STATS)?);
-        Ok(rt)
+        })
     }
 
     pub fn instance(&self) -> &str {
@@ -187,6 +185,38 @@ impl Runtime {
             publisher,
             notifier,
             sequence: Cell::new(0),
+        })
+    }
+
+    /// A subscriber of an existing topic, whatever its sizes (for tools attaching to a running
+    /// pipeline).
+    pub fn attach_subscriber<T: ZeroCopySend + Debug + Copy + 'static>(
+        &self,
+        topic: &str,
+    ) -> Result<Subscriber<T>, NodeError> {
+        let svc = self
+            .node
+            .service_builder(&self.pubsub_name(topic)?)
+            .publish_subscribe::<T>()
+            .open()
+            .map_err(ipc(format!(
+                "topic {topic} (is the pipeline of instance `{}` running?)",
+                self.instance
+            )))?;
+        let subscriber = svc
+            .subscriber_builder()
+            .create()
+            .map_err(ipc(format!("subscriber {topic}")))?;
+        let listener = self
+            .event_port(topic)?
+            .listener_builder()
+            .create()
+            .map_err(ipc("listener"))?;
+        Ok(Subscriber {
+            subscriber,
+            listener,
+            last_sequence: Cell::new(None),
+            lost: Cell::new(0),
         })
     }
 
@@ -318,14 +348,13 @@ impl Runtime {
         }
     }
 
-    /// The event loop: waits on the listeners (and an optional periodic tick) without
-    /// polling, drains each woken listener, and calls `handler`. Stats go out once a second.
-    /// Returns on SIGINT/SIGTERM or when the handler says [`Flow::Stop`].
+    /// The event loop: waits on the listeners and the handler's next deadline without
+    /// polling, drains each woken listener, and calls the handler. Stats go out once a
+    /// second. Returns on SIGINT/SIGTERM or when the handler says [`Flow::Stop`].
     pub fn run(
         &self,
         listeners: &[&Listener<ipc::Service>],
-        tick: Option<Duration>,
-        mut handler: impl FnMut(Wake) -> Flow,
+        handler: &mut dyn EventHandler,
     ) -> Result<(), NodeError> {
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
@@ -334,41 +363,42 @@ impl Runtime {
         for l in listeners {
             guards.push(waitset.attach_notification(*l).map_err(ipc("attach listener"))?);
         }
-        let tick_guard = match tick {
-            Some(t) => Some(waitset.attach_interval(t).map_err(ipc("attach tick"))?),
-            None => None,
-        };
         let stats_guard = waitset
             .attach_interval(Duration::from_secs(1))
             .map_err(ipc("attach stats"))?;
         self.publish_stats();
         let mut stop = false;
         while !stop {
+            let deadline = handler.next_deadline_ns();
+            let now = monotonic_ns();
+            if let Some(d) = deadline
+                && d <= now
+            {
+                stop = handler.on_deadline(now) == Flow::Stop;
+                continue;
+            }
+            let timeout = deadline.map_or(Duration::from_secs(1), |d| Duration::from_nanos(d - now));
             let result = waitset
-                .wait_and_process_once(|id: WaitSetAttachmentId<ipc::Service>| {
-                    for (i, g) in guards.iter().enumerate() {
-                        if id.has_event_from(g) {
-                            if let Err(e) = listeners[i].try_wait(|_| {}) {
-                                tracing::warn!("listener: {e:?}");
-                            }
-                            if handler(Wake::Input(i)) == Flow::Stop {
-                                stop = true;
-                                return CallbackProgression::Stop;
+                .wait_and_process_once_with_timeout(
+                    |id: WaitSetAttachmentId<ipc::Service>| {
+                        for (i, g) in guards.iter().enumerate() {
+                            if id.has_event_from(g) {
+                                if let Err(e) = listeners[i].try_wait(|_| {}) {
+                                    tracing::warn!("listener: {e:?}");
+                                }
+                                if handler.on_input(i) == Flow::Stop {
+                                    stop = true;
+                                    return CallbackProgression::Stop;
+                                }
                             }
                         }
-                    }
-                    if let Some(g) = &tick_guard
-                        && id.has_event_from(g)
-                        && handler(Wake::Tick) == Flow::Stop
-                    {
-                        stop = true;
-                        return CallbackProgression::Stop;
-                    }
-                    if id.has_event_from(&stats_guard) {
-                        self.publish_stats();
-                    }
-                    CallbackProgression::Continue
-                })
+                        if id.has_event_from(&stats_guard) {
+                            self.publish_stats();
+                        }
+                        CallbackProgression::Continue
+                    },
+                    timeout.max(Duration::from_micros(1)),
+                )
                 .map_err(ipc("wait"))?;
             if matches!(
                 result,
@@ -389,6 +419,30 @@ impl Runtime {
             self.service
         );
         Ok(())
+    }
+}
+
+/// What a service does when the runtime wakes it.
+pub trait EventHandler {
+    /// The n-th listener passed to [`Runtime::run`] was notified (already drained).
+    fn on_input(&mut self, _index: usize) -> Flow {
+        Flow::Continue
+    }
+    /// The next instant (CLOCK_MONOTONIC ns) the service wants [`Self::on_deadline`] called.
+    fn next_deadline_ns(&mut self) -> Option<u64> {
+        None
+    }
+    fn on_deadline(&mut self, _now_ns: u64) -> Flow {
+        Flow::Continue
+    }
+}
+
+/// An [`EventHandler`] that only reacts to inputs.
+pub struct OnInput<F: FnMut(usize) -> Flow>(pub F);
+
+impl<F: FnMut(usize) -> Flow> EventHandler for OnInput<F> {
+    fn on_input(&mut self, index: usize) -> Flow {
+        (self.0)(index)
     }
 }
 
@@ -459,12 +513,17 @@ impl<T: ZeroCopySend + Debug + Copy + 'static> Publisher<T> {
         Ok(n)
     }
 
-    /// Stamps `stage`, numbers and sends the message built by `fill`, counting it in `counters`.
+    /// Stamps `stage`, numbers (unless the message carries its own non-zero sequence, as
+    /// simulated and replayed sources do) and sends `msg`, counting it in `counters`.
     pub fn publish(&self, counters: &Counters, stage_index: usize, mut msg: T) -> Result<u64, SendError>
     where
-        T: Stamped + SetSequence,
+        T: Stamped + SetSequence + Sequenced,
     {
-        let seq = self.sequence.get() + 1;
+        let seq = if msg.sequence() != 0 {
+            msg.sequence()
+        } else {
+            self.sequence.get() + 1
+        };
         self.sequence.set(seq);
         msg.set_sequence(seq);
         msg.trail_mut().stamp(stage_index, monotonic_ns());
@@ -527,7 +586,7 @@ impl FramePublisher {
     }
 
     /// Loans `len` bytes, calls `fill(header, pixels)` to write every byte and the header,
-    /// stamps, numbers and sends. `fill` returns false to drop the frame unsent.
+    /// stamps, numbers (unless `fill` set a non-zero sequence) and sends. `fill` returns false to drop the frame unsent.
     pub fn publish(
         &self,
         counters: &Counters,
@@ -546,7 +605,11 @@ impl FramePublisher {
         if !fill(&mut header, pixels) {
             return Ok(None);
         }
-        let seq = self.sequence.get() + 1;
+        let seq = if header.sequence != 0 {
+            header.sequence
+        } else {
+            self.sequence.get() + 1
+        };
         self.sequence.set(seq);
         header.sequence = seq;
         header.trail.stamp(stage::SOURCE_PUBLISHED, monotonic_ns());
@@ -604,4 +667,44 @@ impl FrameSubscriber {
     pub fn lost(&self) -> u64 {
         self.lost.get()
     }
+}
+
+/// State of an iceoryx2 node as seen by [`list_nodes`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NodeLiveness {
+    Alive,
+    Dead,
+    Other,
+}
+
+/// The iceoryx2 nodes whose name starts with `tspose-<instance>-`; dead ones are cleaned
+/// up (their stale resources removed) when `cleanup` is set.
+pub fn list_nodes(instance: &str, cleanup: bool) -> Result<Vec<(String, NodeLiveness)>, NodeError> {
+    use iceoryx2::node::NodeView;
+    let prefix = format!("tspose-{instance}-");
+    let mut found = Vec::new();
+    Node::<ipc::Service>::list(Config::global_config(), |state| {
+        let (name, liveness) = match &state {
+            NodeState::Alive(v) => (
+                v.details().as_ref().map(|d| d.name().to_string()),
+                NodeLiveness::Alive,
+            ),
+            NodeState::Dead(v) => {
+                let name = v.details().as_ref().map(|d| d.name().to_string());
+                if cleanup && name.as_deref().is_some_and(|n| n.starts_with(&prefix)) {
+                    let _ = v.clone().try_remove_stale_resources();
+                }
+                (name, NodeLiveness::Dead)
+            }
+            _ => (None, NodeLiveness::Other),
+        };
+        if let Some(n) = name
+            && n.starts_with(&prefix)
+        {
+            found.push((n, liveness));
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(ipc("list nodes"))?;
+    Ok(found)
 }

@@ -1,0 +1,41 @@
+//! `tspose service --spec FILE`: runs one service in this process (started by the launcher).
+
+use crate::launchfile::{ServiceKind, ServiceSpec};
+use anyhow::{Context, Result};
+use std::path::PathBuf;
+use tspose_node::{Runtime, ServiceContext};
+
+#[derive(clap::Args)]
+pub struct ServiceArgs {
+    /// The service spec the launcher wrote.
+    #[arg(long)]
+    spec: PathBuf,
+}
+
+pub fn run(args: &ServiceArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.spec)
+        .with_context(|| format!("cannot read {}", args.spec.display()))?;
+    let spec: ServiceSpec =
+        toml::from_str(&text).with_context(|| format!("service spec {}", args.spec.display()))?;
+    let ctx = ServiceContext {
+        instance: spec.instance.clone(),
+        name: spec.name.clone(),
+        epoch_ns: spec.epoch_ns,
+        scene_path: spec.scene.clone(),
+        base_dir: spec.base_dir.clone(),
+        topics: spec.topics,
+        config: spec.config.clone(),
+    };
+    let rt = Runtime::new(&spec.instance, &spec.name, spec.topics)?;
+    match spec.kind {
+        ServiceKind::Camera => tspose_camera::run(&rt, &ctx)?,
+        ServiceKind::Spot => {
+            let config = ctx.config().map_err(anyhow::Error::msg)?;
+            tspose_spot::run(&rt, &config)?
+        }
+        ServiceKind::Inclinometer => tspose_inclinometer::run(&rt, &ctx)?,
+        ServiceKind::Station => tspose_station::run(&rt, &ctx)?,
+        ServiceKind::Fusion => tspose_fusion::run(&rt, &ctx)?,
+    }
+    Ok(())
+}

@@ -1,0 +1,254 @@
+//! What the launcher and `tspose monitor` compute from the pose stream: per-stage latency
+//! histograms (hdrhistogram), rates, the error against the simulator's truth.
+
+use hdrhistogram::Histogram;
+use serde_json::{Value, json};
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use tspose_ipc_types::{Pose, SpotCentroid, Truth, pose_flags, stage};
+
+/// Latency spans measured on every pose trail: (name, from stage, to stage).
+pub const SPANS: [(&str, usize, usize); 6] = [
+    ("camera_to_spot", stage::SOURCE_PUBLISHED, stage::SPOT_RECEIVED),
+    ("spot", stage::SPOT_RECEIVED, stage::SPOT_PUBLISHED),
+    ("spot_to_fusion", stage::SPOT_PUBLISHED, stage::FUSION_RECEIVED),
+    ("fusion", stage::FUSION_RECEIVED, stage::POSE_PUBLISHED),
+    ("end_to_end", stage::ACQUIRED, stage::POSE_PUBLISHED),
+    ("acquired_to_published", stage::ACQUIRED, stage::SOURCE_PUBLISHED),
+];
+
+pub struct Latencies {
+    hist: Vec<Histogram<u64>>,
+}
+
+fn new_hist() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 60_000_000_000, 3).unwrap_or_else(|_| unreachable!("valid bounds"))
+}
+
+impl Default for Latencies {
+    fn default() -> Self {
+        Self {
+            hist: SPANS.iter().map(|_| new_hist()).collect(),
+        }
+    }
+}
+
+impl Latencies {
+    pub fn record(&mut self, pose: &Pose) {
+        for (h, (_, from, to)) in self.hist.iter_mut().zip(SPANS) {
+            if let Some(ns) = pose.trail.span_ns(from, to) {
+                let _ = h.record(ns.max(1));
+            }
+        }
+    }
+    pub fn reset(&mut self) {
+        self.hist.iter_mut().for_each(Histogram::reset);
+    }
+    pub fn get(&self, name: &str) -> Option<&Histogram<u64>> {
+        SPANS
+            .iter()
+            .position(|(n, _, _)| *n == name)
+            .map(|i| &self.hist[i])
+    }
+    /// `{"spot": {"p50": µs, "p99": …, "p999": …, "max": …}, …}`
+    pub fn to_json(&self) -> Value {
+        let mut m = serde_json::Map::new();
+        for (h, (name, _, _)) in self.hist.iter().zip(SPANS) {
+            if h.is_empty() {
+                continue;
+            }
+            let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
+            m.insert(
+                name.to_string(),
+                json!({"p50": us(0.5), "p99": us(0.99), "p999": us(0.999), "max": h.max() as f64 / 1e3, "count": h.len()}),
+            );
+        }
+        Value::Object(m)
+    }
+    /// Rows of `name p50 p99 p99.9 max` in µs.
+    pub fn table(&self) -> String {
+        let mut out = format!(
+            "{:<22} {:>9} {:>9} {:>9} {:>9} {:>8}\n",
+            "span (µs)", "p50", "p99", "p99.9", "max", "n"
+        );
+        for (h, (name, _, _)) in self.hist.iter().zip(SPANS) {
+            if h.is_empty() {
+                continue;
+            }
+            let us = |v: u64| v as f64 / 1e3;
+            out += &format!(
+                "{name:<22} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>8}\n",
+                us(h.value_at_quantile(0.5)),
+                us(h.value_at_quantile(0.99)),
+                us(h.value_at_quantile(0.999)),
+                us(h.max()),
+                h.len()
+            );
+        }
+        out
+    }
+}
+
+/// Whether a pose counts in accuracy statistics (valid, no quality flag).
+pub fn is_clean(p: &Pose) -> bool {
+    p.flags & pose_flags::VALID != 0 && p.flags & pose_flags::QUALITY_MASK == 0
+}
+
+fn angle_error(a: f64, b: f64) -> f64 {
+    tspose_model::wrap_pi(a - b)
+}
+
+/// Running error of clean poses against the truth of their frame.
+#[derive(Default)]
+pub struct TruthError {
+    truths: HashMap<u64, Truth>,
+    order: VecDeque<u64>,
+    waiting: HashMap<u64, Pose>,
+    waiting_spots: HashMap<u64, SpotCentroid>,
+    pub n: u64,
+    sum_pos2: f64,
+    sum_roll2: f64,
+    sum_pitch2: f64,
+    sum_yaw2: f64,
+    pub spot: SpotNoise,
+    pub unmatched: u64,
+}
+
+const TRUTH_WINDOW: usize = 4096;
+
+impl TruthError {
+    pub fn push_truth(&mut self, t: Truth) {
+        if let Some(p) = self.waiting.remove(&t.frame_sequence) {
+            self.accumulate(&p, &t);
+        }
+        if let Some(s) = self.waiting_spots.remove(&t.frame_sequence) {
+            self.spot.push(s.u_px - t.spot_u_px, s.v_px - t.spot_v_px);
+        }
+        self.truths.insert(t.frame_sequence, t);
+        self.order.push_back(t.frame_sequence);
+        while self.order.len() > TRUTH_WINDOW {
+            if let Some(old) = self.order.pop_front() {
+                self.truths.remove(&old);
+            }
+        }
+        if self.waiting.len() > TRUTH_WINDOW {
+            self.unmatched += self.waiting.len() as u64;
+            self.waiting.clear();
+        }
+        if self.waiting_spots.len() > TRUTH_WINDOW {
+            self.waiting_spots.clear();
+        }
+    }
+
+    /// A valid spot, compared with the rendered spot centre of its frame.
+    pub fn push_spot(&mut self, s: &SpotCentroid) {
+        match self.truths.get(&s.frame_sequence) {
+            Some(t) => self.spot.push(s.u_px - t.spot_u_px, s.v_px - t.spot_v_px),
+            None => {
+                self.waiting_spots.insert(s.frame_sequence, *s);
+            }
+        }
+    }
+
+    /// A clean pose (the caller filters), matched with its frame's truth now or when it comes.
+    pub fn push_pose(&mut self, p: &Pose) {
+        match self.truths.get(&p.frame_sequence) {
+            Some(t) => {
+                let t = *t;
+                self.accumulate(p, &t)
+            }
+            None => {
+                self.waiting.insert(p.frame_sequence, *p);
+            }
+        }
+    }
+
+    fn accumulate(&mut self, p: &Pose, t: &Truth) {
+        if t.time_ns != p.time_ns {
+            self.unmatched += 1;
+            return;
+        }
+        let d2: f64 = (0..3).map(|i| (p.position_m[i] - t.position_m[i]).powi(2)).sum();
+        self.n += 1;
+        self.sum_pos2 += d2;
+        self.sum_roll2 += angle_error(p.roll_rad, t.roll_rad).powi(2);
+        self.sum_pitch2 += angle_error(p.pitch_rad, t.pitch_rad).powi(2);
+        self.sum_yaw2 += angle_error(p.yaw_rad, t.yaw_rad).powi(2);
+    }
+
+    pub fn rms(&self) -> BTreeMap<&'static str, f64> {
+        let n = self.n.max(1) as f64;
+        let mut m = BTreeMap::new();
+        m.insert("position_rms_mm", (self.sum_pos2 / n).sqrt() * 1e3);
+        m.insert("roll_rms_deg", (self.sum_roll2 / n).sqrt().to_degrees());
+        m.insert("pitch_rms_deg", (self.sum_pitch2 / n).sqrt().to_degrees());
+        m.insert("yaw_rms_deg", (self.sum_yaw2 / n).sqrt().to_degrees());
+        m
+    }
+}
+
+/// Centroid error of the spot service against the rendered spot centre (per axis, px).
+#[derive(Default)]
+pub struct SpotNoise {
+    pub n: u64,
+    sum_u2: f64,
+    sum_v2: f64,
+}
+
+impl SpotNoise {
+    pub fn push(&mut self, du: f64, dv: f64) {
+        if du.is_finite() && dv.is_finite() {
+            self.n += 1;
+            self.sum_u2 += du * du;
+            self.sum_v2 += dv * dv;
+        }
+    }
+    pub fn rms_px(&self) -> (f64, f64) {
+        let n = self.n.max(1) as f64;
+        ((self.sum_u2 / n).sqrt(), (self.sum_v2 / n).sqrt())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn truth_matching_either_order() {
+        let mut e = TruthError::default();
+        let t = Truth {
+            frame_sequence: 3,
+            time_ns: 10,
+            position_m: [20.0, 0.0, 0.0],
+            ..Truth::default()
+        };
+        let p = Pose {
+            frame_sequence: 3,
+            time_ns: 10,
+            position_m: [20.001, 0.0, 0.0],
+            ..Pose::default()
+        };
+        e.push_pose(&p);
+        assert_eq!(e.n, 0);
+        e.push_truth(t);
+        assert_eq!(e.n, 1);
+        let p2 = Pose {
+            frame_sequence: 3,
+            ..p
+        };
+        e.push_pose(&p2);
+        assert_eq!(e.n, 2);
+        assert!((e.rms()["position_rms_mm"] - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn latency_spans() {
+        let mut l = Latencies::default();
+        let mut p = Pose::default();
+        p.trail.stamp(stage::ACQUIRED, 1_000);
+        p.trail.stamp(stage::POSE_PUBLISHED, 301_000);
+        l.record(&p);
+        let j = l.to_json();
+        assert!((j["end_to_end"]["p50"].as_f64().unwrap() - 300.0).abs() < 1.0);
+        assert!(j.get("spot").is_none());
+    }
+}

@@ -1,0 +1,134 @@
+//! The fusion service: for each spot, the tilt and station inputs at the frame's instant
+//! (chosen by an alignment policy), the pose from the measurement model, its flags, input
+//! ages and uncertainty, published on `pose`.
+
+pub mod align;
+pub mod pose;
+
+pub use align::{AlignedInputs, Aligner, LatestAligner, Policy};
+pub use pose::{NoiseModel, compute_pose};
+
+use serde::{Deserialize, Serialize};
+use tspose_ipc_types::{Pose, SpotCentroid, StationObservation, TiltSample, stage, topic};
+use tspose_model::Calibration;
+use tspose_node::{
+    Counters, EventHandler, Flow, NodeError, Publisher, Runtime, ServiceContext, Subscriber, monotonic_ns,
+};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FusionConfig {
+    #[serde(default)]
+    pub policy: Policy,
+    /// Calibration file (relative to the launch file), or `paper` / `ideal`.
+    pub calibration: String,
+    /// Inputs older than this (relative to the frame) flag the pose `stale_input`.
+    #[serde(default = "default_max_age_ms")]
+    pub max_input_age_ms: f64,
+    #[serde(default)]
+    pub noise: NoiseModel,
+}
+
+fn default_max_age_ms() -> f64 {
+    500.0
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FusionError {
+    #[error("{0}")]
+    Config(String),
+    #[error(transparent)]
+    Calibration(#[from] tspose_model::CalibrationError),
+    #[error(transparent)]
+    Node(#[from] NodeError),
+}
+
+pub fn load_calibration(ctx: &ServiceContext, name: &str) -> Result<Calibration, FusionError> {
+    Ok(match name {
+        "paper" => Calibration::paper(),
+        "ideal" => Calibration::ideal(),
+        path => Calibration::load(&ctx.resolve(path))?,
+    })
+}
+
+struct FusionLoop<'a> {
+    rt: &'a Runtime,
+    spots: &'a Subscriber<SpotCentroid>,
+    tilts: &'a Subscriber<TiltSample>,
+    stations: &'a Subscriber<StationObservation>,
+    poses: Publisher<Pose>,
+    aligner: Box<dyn Aligner>,
+    calibration: Calibration,
+    config: FusionConfig,
+}
+
+impl FusionLoop<'_> {
+    fn emit_ready(&mut self, now_ns: u64) {
+        let counters = self.rt.counters();
+        while let Some(inputs) = self.aligner.pop_ready(now_ns) {
+            let mut pose = compute_pose(&inputs, &self.calibration, &self.config);
+            pose.policy = self.aligner.policy().code();
+            Counters::add(&counters.processed, 1);
+            if let Err(e) = self.poses.publish(counters, stage::POSE_PUBLISHED, pose) {
+                Counters::add(&counters.errors, 1);
+                tracing::warn!("{e}");
+            }
+        }
+    }
+}
+
+impl EventHandler for FusionLoop<'_> {
+    fn on_input(&mut self, index: usize) -> Flow {
+        let now = monotonic_ns();
+        let counters = self.rt.counters();
+        let aligner = &mut self.aligner;
+        let lost = match index {
+            0 => self.spots.drain(|s| {
+                let mut s = *s;
+                s.trail.stamp(stage::FUSION_RECEIVED, now);
+                aligner.push_spot(s);
+            }),
+            1 => self.tilts.drain(|t| aligner.push_tilt(*t)),
+            _ => self.stations.drain(|s| aligner.push_station(*s)),
+        };
+        match lost {
+            Ok(n) => Counters::add(&counters.lost_inputs, n),
+            Err(e) => tracing::warn!("{e}"),
+        }
+        self.emit_ready(now);
+        Flow::Continue
+    }
+
+    fn next_deadline_ns(&mut self) -> Option<u64> {
+        self.aligner.next_deadline_ns()
+    }
+
+    fn on_deadline(&mut self, now_ns: u64) -> Flow {
+        self.emit_ready(now_ns);
+        Flow::Continue
+    }
+}
+
+pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), FusionError> {
+    let config: FusionConfig = ctx.config().map_err(FusionError::Config)?;
+    let calibration = load_calibration(ctx, &config.calibration)?;
+    let spots = rt.subscriber::<SpotCentroid>(topic::SPOT)?;
+    let tilts = rt.subscriber::<TiltSample>(topic::TILT)?;
+    let stations = rt.subscriber::<StationObservation>(topic::STATION)?;
+    let poses = rt.publisher::<Pose>(topic::POSE)?;
+    let aligner = config.policy.aligner();
+    rt.signal_ready();
+    let listeners = [spots.listener(), tilts.listener(), stations.listener()];
+    let mut handler = FusionLoop {
+        rt,
+        spots: &spots,
+        tilts: &tilts,
+        stations: &stations,
+        poses,
+        aligner,
+        calibration,
+        config,
+    };
+    rt.run(&listeners, &mut handler)?;
+    Ok(())
+}

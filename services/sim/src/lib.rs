@@ -1,0 +1,14 @@
+//! The simulated world every service can be driven by: a scene (TOML) with the station at the
+//! origin, the sensor's trajectory and orientation, the true calibration it is rendered with,
+//! and models of the three instruments. Deterministic: the same seed gives the same samples,
+//! and the ground truth at any instant is a pure function of the scene.
+
+pub mod render;
+pub mod scene;
+pub mod sensors;
+pub mod trajectory;
+
+pub use render::{FrameRenderer, RenderedSpot};
+pub use scene::{CalibrationSource, CameraSim, InclinometerSim, Scene, SceneError, StationSim};
+pub use sensors::{Schedule, SimStationSample, SimTiltSample, sample_rng};
+pub use trajectory::{Oscillation, Trajectory, TruthState};

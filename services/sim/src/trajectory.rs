@@ -1,0 +1,312 @@
+//! The sensor's motion: the prism's path in frame T and the orientation of frame S.
+
+use serde::{Deserialize, Serialize};
+use tspose_model::Pose;
+use tspose_model::nalgebra::Vector3;
+
+/// The prism's path (rotations are about the prism, so they do not move it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Trajectory {
+    Static {
+        position_m: [f64; 3],
+    },
+    /// Constant velocity from `start_m` at scene time 0.
+    Line {
+        start_m: [f64; 3],
+        velocity_m_s: [f64; 3],
+    },
+    /// A horizontal circle about `center_m` at constant speed (positive: clockwise seen from above,
+    /// i.e. from X towards Y, like Hz).
+    Circle {
+        center_m: [f64; 3],
+        radius_m: f64,
+        speed_m_s: f64,
+        #[serde(default)]
+        start_angle_deg: f64,
+    },
+    /// Piecewise cubic Hermite (Catmull-Rom tangents) through timed points; held at the ends.
+    Waypoints {
+        points: Vec<Waypoint>,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Waypoint {
+    pub t_s: f64,
+    pub position_m: [f64; 3],
+}
+
+/// Sinusoids superimposed on the orientation: `offset + amplitude·sin(2π f t + phase)`.
+/// Yaw is relative to the line of sight (the sensor faces the station's beam).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Oscillation {
+    pub roll: Sinusoid,
+    pub pitch: Sinusoid,
+    pub yaw: Sinusoid,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Sinusoid {
+    pub offset_deg: f64,
+    pub amplitude_deg: f64,
+    pub frequency_hz: f64,
+    pub phase_deg: f64,
+}
+
+impl Sinusoid {
+    fn value_rad(&self, t_s: f64) -> f64 {
+        let w = std::f64::consts::TAU * self.frequency_hz;
+        (self.offset_deg + self.amplitude_deg * (w * t_s + self.phase_deg.to_radians()).sin()).to_radians()
+    }
+}
+
+/// Position, velocity and acceleration of the prism at one instant, and the pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TruthState {
+    pub pose: Pose,
+    pub velocity_m_s: Vector3<f64>,
+    pub acceleration_m_s2: Vector3<f64>,
+}
+
+fn v3(a: [f64; 3]) -> Vector3<f64> {
+    Vector3::new(a[0], a[1], a[2])
+}
+
+impl Trajectory {
+    /// Position, velocity, acceleration at scene time `t_s`.
+    pub fn kinematics(&self, t_s: f64) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+        match self {
+            Self::Static { position_m } => (v3(*position_m), Vector3::zeros(), Vector3::zeros()),
+            Self::Line {
+                start_m,
+                velocity_m_s,
+            } => {
+                let v = v3(*velocity_m_s);
+                (v3(*start_m) + v * t_s, v, Vector3::zeros())
+            }
+            Self::Circle {
+                center_m,
+                radius_m,
+                speed_m_s,
+                start_angle_deg,
+            } => {
+                let w = speed_m_s / radius_m;
+                let a = start_angle_deg.to_radians() + w * t_s;
+                let (s, c) = a.sin_cos();
+                let p = v3(*center_m) + *radius_m * Vector3::new(c, s, 0.0);
+                let v = radius_m * w * Vector3::new(-s, c, 0.0);
+                let acc = -radius_m * w * w * Vector3::new(c, s, 0.0);
+                (p, v, acc)
+            }
+            Self::Waypoints { points } => hermite(points, t_s),
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let finite = |a: &[f64]| a.iter().all(|v| v.is_finite());
+        match self {
+            Self::Static { position_m } if !finite(position_m) => Err("position_m must be finite".into()),
+            Self::Line {
+                start_m,
+                velocity_m_s,
+            } if !finite(start_m) || !finite(velocity_m_s) => {
+                Err("start_m and velocity_m_s must be finite".into())
+            }
+            Self::Circle {
+                radius_m,
+                speed_m_s,
+                center_m,
+                start_angle_deg,
+            } => {
+                if !(*radius_m > 0.0)
+                    || !finite(center_m)
+                    || !speed_m_s.is_finite()
+                    || !start_angle_deg.is_finite()
+                {
+                    Err("circle needs a positive radius_m and finite centre, speed and angle".into())
+                } else {
+                    Ok(())
+                }
+            }
+            Self::Waypoints { points } => {
+                if points.len() < 2 {
+                    return Err("waypoints need at least two points".into());
+                }
+                if points.windows(2).any(|w| !(w[1].t_s > w[0].t_s))
+                    || !points.iter().all(|p| finite(&p.position_m))
+                {
+                    return Err("waypoint times must increase and positions be finite".into());
+                }
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Cubic Hermite through the points with Catmull-Rom tangents (zero at the ends).
+fn hermite(points: &[Waypoint], t_s: f64) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+    let n = points.len();
+    if n == 0 {
+        return (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
+    }
+    if n == 1 || t_s <= points[0].t_s {
+        return (v3(points[0].position_m), Vector3::zeros(), Vector3::zeros());
+    }
+    if t_s >= points[n - 1].t_s {
+        return (v3(points[n - 1].position_m), Vector3::zeros(), Vector3::zeros());
+    }
+    let i = points.partition_point(|p| p.t_s <= t_s) - 1;
+    let tangent = |k: usize| -> Vector3<f64> {
+        if k == 0 || k == n - 1 {
+            Vector3::zeros()
+        } else {
+            (v3(points[k + 1].position_m) - v3(points[k - 1].position_m))
+                / (points[k + 1].t_s - points[k - 1].t_s)
+        }
+    };
+    let (p0, p1) = (v3(points[i].position_m), v3(points[i + 1].position_m));
+    let h = points[i + 1].t_s - points[i].t_s;
+    let (m0, m1) = (tangent(i) * h, tangent(i + 1) * h);
+    let s = (t_s - points[i].t_s) / h;
+    let (s2, s3) = (s * s, s * s * s);
+    let p = (2.0 * s3 - 3.0 * s2 + 1.0) * p0
+        + (s3 - 2.0 * s2 + s) * m0
+        + (-2.0 * s3 + 3.0 * s2) * p1
+        + (s3 - s2) * m1;
+    let dp = (6.0 * s2 - 6.0 * s) * p0
+        + (3.0 * s2 - 4.0 * s + 1.0) * m0
+        + (-6.0 * s2 + 6.0 * s) * p1
+        + (3.0 * s2 - 2.0 * s) * m1;
+    let ddp = (12.0 * s - 6.0) * p0 + (6.0 * s - 4.0) * m0 + (-12.0 * s + 6.0) * p1 + (6.0 * s - 2.0) * m1;
+    (p, dp / h, ddp / (h * h))
+}
+
+/// The true state at scene time `t_s`: the sensor faces the station (yaw = the line of sight's
+/// azimuth) plus the oscillation.
+pub fn truth_at(trajectory: &Trajectory, oscillation: &Oscillation, t_s: f64) -> TruthState {
+    let (p, v, a) = trajectory.kinematics(t_s);
+    let line_of_sight_yaw = p.y.atan2(p.x);
+    TruthState {
+        pose: Pose {
+            position_m: p,
+            roll_rad: oscillation.roll.value_rad(t_s),
+            pitch_rad: oscillation.pitch.value_rad(t_s),
+            yaw_rad: tspose_model::wrap_pi(line_of_sight_yaw + oscillation.yaw.value_rad(t_s)),
+        },
+        velocity_m_s: v,
+        acceleration_m_s2: a,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn numeric(traj: &Trajectory, t: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let h = 1e-4;
+        let (pm, _, _) = traj.kinematics(t - h);
+        let (p0, _, _) = traj.kinematics(t);
+        let (pp, _, _) = traj.kinematics(t + h);
+        ((pp - pm) / (2.0 * h), (pp - 2.0 * p0 + pm) / (h * h))
+    }
+
+    #[test]
+    fn derivatives_are_consistent() {
+        let trajectories = [
+            Trajectory::Line {
+                start_m: [12.0, 0.0, 0.0],
+                velocity_m_s: [1.0, 0.2, 0.0],
+            },
+            Trajectory::Circle {
+                center_m: [0.0, 0.0, 0.5],
+                radius_m: 30.0,
+                speed_m_s: 3.0,
+                start_angle_deg: 10.0,
+            },
+            Trajectory::Waypoints {
+                points: vec![
+                    Waypoint {
+                        t_s: 0.0,
+                        position_m: [10.0, 0.0, 0.0],
+                    },
+                    Waypoint {
+                        t_s: 2.0,
+                        position_m: [12.0, 1.0, 0.0],
+                    },
+                    Waypoint {
+                        t_s: 5.0,
+                        position_m: [15.0, -1.0, 0.5],
+                    },
+                    Waypoint {
+                        t_s: 6.0,
+                        position_m: [16.0, 0.0, 0.5],
+                    },
+                ],
+            },
+        ];
+        for traj in &trajectories {
+            for t in [0.7, 1.3, 3.1, 5.5] {
+                let (_, v, a) = traj.kinematics(t);
+                let (vn, an) = numeric(traj, t);
+                assert!((v - vn).norm() < 1e-6, "{traj:?} v at {t}: {v} vs {vn}");
+                assert!((a - an).norm() < 1e-3, "{traj:?} a at {t}: {a} vs {an}");
+            }
+        }
+    }
+
+    #[test]
+    fn circle_has_centripetal_acceleration() {
+        let c = Trajectory::Circle {
+            center_m: [0.0; 3],
+            radius_m: 30.0,
+            speed_m_s: 3.0,
+            start_angle_deg: 0.0,
+        };
+        let (_, v, a) = c.kinematics(2.0);
+        assert!((v.norm() - 3.0).abs() < 1e-12 && (a.norm() - 0.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn waypoints_pass_through_points() {
+        let w = Trajectory::Waypoints {
+            points: vec![
+                Waypoint {
+                    t_s: 0.0,
+                    position_m: [10.0, 0.0, 0.0],
+                },
+                Waypoint {
+                    t_s: 2.0,
+                    position_m: [12.0, 1.0, 0.0],
+                },
+                Waypoint {
+                    t_s: 4.0,
+                    position_m: [13.0, 0.0, 0.0],
+                },
+            ],
+        };
+        assert!((w.kinematics(2.0).0 - Vector3::new(12.0, 1.0, 0.0)).norm() < 1e-12);
+        assert!((w.kinematics(9.0).0 - Vector3::new(13.0, 0.0, 0.0)).norm() < 1e-12);
+        assert!(w.validate().is_ok());
+        let bad = Trajectory::Waypoints {
+            points: vec![Waypoint {
+                t_s: 0.0,
+                position_m: [0.0; 3],
+            }],
+        };
+        assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn sensor_faces_the_station() {
+        let s = Trajectory::Static {
+            position_m: [0.0, 20.0, 0.0],
+        };
+        let t = truth_at(&s, &Oscillation::default(), 0.0);
+        assert!((t.pose.yaw_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
+    }
+}
