@@ -708,3 +708,128 @@ pub fn list_nodes(instance: &str, cleanup: bool) -> Result<Vec<(String, NodeLive
     .map_err(ipc("list nodes"))?;
     Ok(found)
 }
+
+/// Wakes a service's event loop from another thread of the same process (a device reader
+/// that hands samples over an `rtrb` ring). Create it with [`Runtime::wake_channel`], move
+/// the [`WakerSpec`] into the thread and call [`WakerSpec::connect`] there.
+#[derive(Debug, Clone)]
+pub struct WakerSpec {
+    instance: String,
+    service: String,
+    event_name: String,
+}
+
+/// The thread side: `wake()` after pushing into the ring.
+pub struct Waker {
+    _node: Node<ipc::Service>,
+    notifier: Notifier<ipc::Service>,
+}
+
+impl WakerSpec {
+    /// Opens the notifier (call inside the thread that will use it).
+    pub fn connect(self) -> Result<Waker, NodeError> {
+        let name = format!("tspose-{}-{}-waker", self.instance, self.service);
+        let node_name: NodeName = name
+            .as_str()
+            .try_into()
+            .map_err(ipc(format!("node name {name}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(ipc("create waker node"))?;
+        let sn: ServiceName = self.event_name.as_str().try_into().map_err(ipc("service name"))?;
+        let notifier = node
+            .service_builder(&sn)
+            .event()
+            .open_or_create()
+            .map_err(ipc("waker event service"))?
+            .notifier_builder()
+            .create()
+            .map_err(ipc("waker notifier"))?;
+        Ok(Waker {
+            _node: node,
+            notifier,
+        })
+    }
+}
+
+impl Waker {
+    pub fn wake(&self) {
+        if let Err(e) = self.notifier.notify() {
+            tracing::debug!("wake: {e:?}");
+        }
+    }
+}
+
+impl Runtime {
+    /// A listener for the event loop and the spec of a [`Waker`] for another thread.
+    pub fn wake_channel(&self, label: &str) -> Result<(Listener<ipc::Service>, WakerSpec), NodeError> {
+        let event_name = format!("tspose/{}/{}/{label}-wake", self.instance, self.service);
+        let sn: ServiceName = event_name.as_str().try_into().map_err(ipc("service name"))?;
+        let listener = self
+            .node
+            .service_builder(&sn)
+            .event()
+            .open_or_create()
+            .map_err(ipc("wake event service"))?
+            .listener_builder()
+            .create()
+            .map_err(ipc("wake listener"))?;
+        Ok((
+            listener,
+            WakerSpec {
+                instance: self.instance.clone(),
+                service: self.service.clone(),
+                event_name,
+            },
+        ))
+    }
+}
+
+#[cfg(test)]
+mod wake_tests {
+    use super::*;
+
+    #[test]
+    fn a_thread_wakes_the_loop() {
+        let instance = format!("waketest{}", std::process::id());
+        let rt = Runtime::new_tool(&instance, "svc", TopicsConfig::default()).unwrap();
+        let (listener, spec) = rt.wake_channel("dev").unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let t = std::thread::spawn(move || {
+            let waker = spec.connect().unwrap();
+            for _ in 0..3 {
+                rx.recv().unwrap();
+                waker.wake();
+            }
+        });
+        let mut woken = 0;
+        struct H<'a> {
+            woken: &'a mut u32,
+            tx: std::sync::mpsc::Sender<()>,
+        }
+        impl EventHandler for H<'_> {
+            fn on_input(&mut self, _: usize) -> Flow {
+                *self.woken += 1;
+                if *self.woken == 3 {
+                    return Flow::Stop;
+                }
+                let _ = self.tx.send(());
+                Flow::Continue
+            }
+        }
+        tx.send(()).unwrap();
+        rt.run(
+            &[&listener],
+            &mut H {
+                woken: &mut woken,
+                tx: tx.clone(),
+            },
+        )
+        .unwrap();
+        let _ = tx.send(());
+        t.join().unwrap();
+        assert_eq!(woken, 3);
+    }
+}
