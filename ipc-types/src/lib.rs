@@ -9,6 +9,8 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+pub mod client;
+
 /// Topics of one pipeline instance.
 pub mod topic {
     pub const FRAMES: &str = "frames";
@@ -448,9 +450,40 @@ mod tests {
     }
 
     #[test]
+    fn quality_mask_as_documented() {
+        assert_eq!(pose_flags::QUALITY_MASK, 0x7FC);
+    }
+
+    #[test]
     fn stats_name() {
         let mut s = ServiceStats::default();
         s.set_service("fusion");
         assert_eq!(s.service_name(), "fusion");
+    }
+}
+
+#[cfg(test)]
+mod layout_print {
+    use super::*;
+    use core::mem::{offset_of, size_of};
+
+    /// `cargo test -p tspose-ipc-types print_layouts -- --ignored --nocapture` prints the tables
+    /// of README.md.
+    #[test]
+    #[ignore]
+    fn print_layouts() {
+        macro_rules! table {
+            ($t:ty: $($f:ident),*) => {{
+                println!("\n{} ({} bytes)", stringify!($t), size_of::<$t>());
+                $(println!("| {} | {} |", stringify!($f), offset_of!($t, $f));)*
+            }};
+        }
+        table!(FrameHeader: sequence, exposure_mid_time_ns, device_time_ns, width_px, height_px, stride_bytes, pixel_format, offset_x_px, offset_y_px, exposure_us, gain_db, trail);
+        table!(SpotCentroid: sequence, frame_sequence, time_ns, u_px, v_px, intensity_dn, background_dn, peak_dn, _pad0, area_px, components, flags, _pad1, trail);
+        table!(TiltSample: sequence, time_ns, device_time_ns, receive_time_ns, eta_rad, theta_rad, temperature_c, flags, _pad, trail);
+        table!(StationObservation: sequence, time_ns, device_time_ns, receive_time_ns, hz_rad, zenith_rad, slope_distance_m, flags, return_code, trail);
+        table!(Pose: sequence, time_ns, frame_sequence, position_m, roll_rad, pitch_rad, yaw_rad, quaternion_wxyz, sigma, input_age_ns, input_sequence, beam_elevation_mismatch_rad, flags, policy, model_status, _pad, trail);
+        table!(Truth: frame_sequence, time_ns, position_m, roll_rad, pitch_rad, yaw_rad, spot_u_px, spot_v_px);
+        table!(ServiceStats: time_ns, processed, published, lost_inputs, errors, process_cpu_ns, sim_cpu_ns, pid, _pad, service);
     }
 }
