@@ -1,0 +1,407 @@
+//! Mapping a device's clock onto host CLOCK_MONOTONIC.
+//!
+//! Each sample gives a pair (device time d, host receive time h) with
+//! `h = T(d) + L + j`, where `T(d) = a + b·d` is the host time of the device instant, `L` the
+//! link's minimum delay (configured: no filter can see it) and `j ≥ 0` the jitter. The lower
+//! envelope of the points is `T(d) + L`; the estimator is the line below every point of a
+//! sliding window that minimises the summed vertical gap (the linear-programming clock-skew
+//! estimator): an edge of the window's lower convex hull, the one spanning the window's mean
+//! device time. Device clock resets and impossible points (earlier than the envelope allows)
+//! are detected; after a reset the mapping re-locks from new samples and says so.
+
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// How a device's samples get their host time.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClockConfig {
+    /// The device stamps its samples with its own clock.
+    pub device_clock: bool,
+    /// Minimum delay from the device instant to host reception (measurement latency +
+    /// minimum transport time), ms. For devices without a clock: the latency subtracted from
+    /// the receive time.
+    pub min_delay_ms: f64,
+    /// Sliding window of samples used for the fit.
+    pub window_s: f64,
+    /// A sample off the current mapping by more than this is a reset (or a wild outlier).
+    pub reset_threshold_ms: f64,
+    /// Samples needed before the mapping is trusted (also after a re-lock).
+    pub min_samples: usize,
+    /// Largest plausible rate error of the device clock (crystal oscillators: tens of ppm).
+    pub max_drift_ppm: f64,
+}
+
+impl Default for ClockConfig {
+    fn default() -> Self {
+        Self {
+            device_clock: false,
+            min_delay_ms: 0.0,
+            window_s: 30.0,
+            reset_threshold_ms: 500.0,
+            min_samples: 8,
+            max_drift_ppm: 200.0,
+        }
+    }
+}
+
+/// The result of mapping one sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Mapped {
+    /// Host time of the device instant.
+    pub host_ns: u64,
+    /// The mapping was (re)initialised recently: fewer than `min_samples` since.
+    pub relocking: bool,
+    /// This sample started a re-lock (device clock reset or jump).
+    pub reset: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Point {
+    d: f64,
+    h: f64,
+}
+
+/// Device-time → host-time mapper for one device.
+#[derive(Debug, Clone)]
+pub struct ClockMapper {
+    config: ClockConfig,
+    window: VecDeque<Point>,
+    hull: Vec<Point>,
+    /// Line h = a + b·(d − d_ref) of the lower envelope (before subtracting the min delay).
+    line: Option<(f64, f64, f64)>,
+    since_reset: usize,
+    resets: u64,
+    outliers: u64,
+    /// Reference times, subtracted to keep the arithmetic in f64 precise.
+    d0: Option<u64>,
+    h0: u64,
+}
+
+impl ClockMapper {
+    pub fn new(config: ClockConfig) -> Self {
+        Self {
+            config,
+            window: VecDeque::new(),
+            hull: Vec::new(),
+            line: None,
+            since_reset: 0,
+            resets: 0,
+            outliers: 0,
+            d0: None,
+            h0: 0,
+        }
+    }
+
+    pub fn resets(&self) -> u64 {
+        self.resets
+    }
+    pub fn outliers(&self) -> u64 {
+        self.outliers
+    }
+
+    /// Host time of a device instant from this sample's (device time, host receive time).
+    pub fn map(&mut self, device_ns: u64, receive_ns: u64) -> Mapped {
+        let min_delay = self.config.min_delay_ms * 1e6;
+        if !self.config.device_clock {
+            return Mapped {
+                host_ns: (receive_ns as f64 - min_delay).max(0.0) as u64,
+                relocking: false,
+                reset: false,
+            };
+        }
+        let mut reset = false;
+        if self.d0.is_none() {
+            self.start(device_ns, receive_ns);
+        }
+        let mut p = self.point(device_ns, receive_ns);
+        if let Some(pred) = self.envelope_at(p.d) {
+            let gap = p.h - pred; // ≥ 0 up to estimation error for a consistent sample
+            let threshold = self.config.reset_threshold_ms * 1e6;
+            let went_back = self.window.back().is_some_and(|last| p.d < last.d);
+            if went_back || gap.abs() > threshold {
+                if went_back || gap < 0.0 || self.since_reset >= self.config.min_samples {
+                    // A jump of the device clock: start over.
+                    self.resets += 1;
+                    reset = true;
+                    self.start(device_ns, receive_ns);
+                    p = self.point(device_ns, receive_ns);
+                }
+            } else if gap < -0.25 * threshold {
+                // Impossible (earlier than the envelope allows) but not a reset: ignore it.
+                self.outliers += 1;
+                let host = self.host_of(pred - min_delay);
+                return Mapped {
+                    host_ns: host,
+                    relocking: self.since_reset < self.config.min_samples,
+                    reset,
+                };
+            }
+        }
+        self.push(p);
+        let env = self.envelope_at(p.d).unwrap_or(p.h);
+        Mapped {
+            host_ns: self.host_of(env - min_delay),
+            relocking: self.since_reset < self.config.min_samples,
+            reset,
+        }
+    }
+
+    fn start(&mut self, device_ns: u64, receive_ns: u64) {
+        self.window.clear();
+        self.hull.clear();
+        self.line = None;
+        self.since_reset = 0;
+        self.d0 = Some(device_ns);
+        self.h0 = receive_ns;
+    }
+
+    fn point(&self, device_ns: u64, receive_ns: u64) -> Point {
+        let d0 = self.d0.unwrap_or(device_ns);
+        Point {
+            d: device_ns as f64 - d0 as f64,
+            h: receive_ns as f64 - self.h0 as f64,
+        }
+    }
+
+    fn host_of(&self, h_rel: f64) -> u64 {
+        (self.h0 as f64 + h_rel).max(0.0) as u64
+    }
+
+    fn push(&mut self, p: Point) {
+        self.window.push_back(p);
+        self.since_reset += 1;
+        let span = self.config.window_s * 1e9;
+        while self.window.len() > 2 && self.window.front().is_some_and(|f| p.d - f.d > span) {
+            self.window.pop_front();
+        }
+        self.fit();
+    }
+
+    /// Lower convex hull (monotone chain over device time), then the edge spanning the mean.
+    fn fit(&mut self) {
+        self.hull.clear();
+        for &p in &self.window {
+            while self.hull.len() >= 2 {
+                let (a, b) = (self.hull[self.hull.len() - 2], self.hull[self.hull.len() - 1]);
+                // Remove b if it lies on or above the segment a → p.
+                if (b.d - a.d) * (p.h - a.h) - (b.h - a.h) * (p.d - a.d) <= 0.0 {
+                    self.hull.pop();
+                } else {
+                    break;
+                }
+            }
+            if self.hull.last().is_none_or(|l| p.d > l.d) {
+                self.hull.push(p);
+            } else if let Some(l) = self.hull.last_mut()
+                && p.h < l.h
+            {
+                *l = p; // same device time, smaller delay
+            }
+        }
+        let n = self.window.len() as f64;
+        let mean_d = self.window.iter().map(|p| p.d).sum::<f64>() / n;
+        self.line = match self.hull.len() {
+            0 => None,
+            1 => Some((self.hull[0].h, 1.0, self.hull[0].d)),
+            _ => {
+                let i = self
+                    .hull
+                    .windows(2)
+                    .position(|w| w[1].d >= mean_d)
+                    .unwrap_or(self.hull.len() - 2);
+                let (a, b) = (self.hull[i], self.hull[i + 1]);
+                let slope = (b.h - a.h) / (b.d - a.d);
+                let limit = self.config.max_drift_ppm * 1e-6;
+                if (slope - 1.0).abs() <= limit {
+                    Some((a.h, slope, a.d))
+                } else {
+                    // A short hull edge can be steeper than any clock drifts: clamp the rate and
+                    // take the supporting line of that slope.
+                    let slope = slope.clamp(1.0 - limit, 1.0 + limit);
+                    let c = self
+                        .hull
+                        .iter()
+                        .map(|p| p.h - slope * p.d)
+                        .fold(f64::INFINITY, f64::min);
+                    Some((c, slope, 0.0))
+                }
+            }
+        };
+    }
+
+    fn envelope_at(&self, d: f64) -> Option<f64> {
+        self.line.map(|(h, slope, d_ref)| h + slope * (d - d_ref))
+    }
+
+    /// Maps a device instant without adding a sample (e.g. the exposure start of a frame whose
+    /// pair was already added).
+    pub fn host_time_of(&self, device_ns: u64) -> Option<u64> {
+        let d0 = self.d0?;
+        let env = self.envelope_at(device_ns as f64 - d0 as f64)?;
+        Some(self.host_of(env - self.config.min_delay_ms * 1e6))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A device clock with 1 s offset and 50 ppm drift, 20 Hz samples, 2 ms minimum delay
+    /// plus 0–35 ms uniform jitter.
+    struct Device {
+        rng: ChaCha8Rng,
+        offset_ns: f64,
+        drift: f64,
+    }
+
+    impl Device {
+        fn device_time(&self, host_event_ns: f64) -> u64 {
+            (host_event_ns * (1.0 + self.drift) + self.offset_ns) as u64
+        }
+        fn sample(&mut self, host_event_ns: f64) -> (u64, u64) {
+            let delay = 2e6 + self.rng.random_range(0.0..35e6);
+            (self.device_time(host_event_ns), (host_event_ns + delay) as u64)
+        }
+    }
+
+    fn config() -> ClockConfig {
+        ClockConfig {
+            device_clock: true,
+            min_delay_ms: 2.0,
+            ..ClockConfig::default()
+        }
+    }
+
+    /// Worst and RMS mapped-time error over the 5 s after `seconds` of samples.
+    fn errors_after(seed: u64, seconds: f64, rate_hz: f64) -> (f64, f64) {
+        let mut dev = Device {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            offset_ns: 1e9,
+            drift: 50e-6,
+        };
+        let mut m = ClockMapper::new(config());
+        let start = 5e9;
+        let n = (seconds * rate_hz) as usize;
+        let (mut worst, mut sum2, mut count): (f64, f64, f64) = (0.0, 0.0, 0.0);
+        for k in 0..n + (5.0 * rate_hz) as usize {
+            let t = start + k as f64 * 1e9 / rate_hz;
+            let (d, h) = dev.sample(t);
+            let mapped = m.map(d, h);
+            if k >= n {
+                let e = mapped.host_ns as f64 - t;
+                worst = worst.max(e.abs());
+                sum2 += e * e;
+                count += 1.0;
+            }
+        }
+        (worst, (sum2 / count).sqrt())
+    }
+
+    #[test]
+    fn offset_drift_and_jitter_within_half_a_millisecond_after_10_s() {
+        // The error is set by the lowest of the delays seen: with N samples of 0–35 ms jitter
+        // the best one still exceeds 0.5 ms with probability (1 − 0.5/35)^N (6 % at 200
+        // samples, 10 s at 20 Hz). So: RMS over the next 5 s below 0.5 ms on 95 % of 40 seeds
+        // at 100 Hz (an inclinometer), and on most seeds at 20 Hz (a total station).
+        for (rate, fraction) in [(100.0, 0.95), (20.0, 0.6)] {
+            let ok = (0..40)
+                .filter(|&seed| errors_after(seed, 10.0, rate).1 < 0.5e6)
+                .count();
+            assert!(
+                ok as f64 >= fraction * 40.0,
+                "{rate} Hz: {ok} of 40 seeds within 0.5 ms RMS"
+            );
+        }
+    }
+
+    /// `cargo test -p tspose-clock report -- --ignored --nocapture`: the figures of the issue.
+    #[test]
+    #[ignore]
+    fn report() {
+        for rate in [20.0, 50.0, 100.0] {
+            let e: Vec<(f64, f64)> = (0..100).map(|s| errors_after(s, 10.0, rate)).collect();
+            let worst = e.iter().map(|x| x.0).fold(0.0, f64::max) / 1e6;
+            let mut rms: Vec<f64> = e.iter().map(|x| x.1 / 1e6).collect();
+            rms.sort_by(f64::total_cmp);
+            println!(
+                "{rate:>5} Hz: worst {worst:.3} ms, RMS median {:.3} ms, RMS p95 {:.3} ms (100 seeds)",
+                rms[50], rms[95]
+            );
+        }
+    }
+
+    #[test]
+    fn recovers_after_a_device_clock_reset() {
+        let mut dev = Device {
+            rng: ChaCha8Rng::seed_from_u64(3),
+            offset_ns: 1e9,
+            drift: 50e-6,
+        };
+        let mut m = ClockMapper::new(config());
+        let mut t = 1e9;
+        for _ in 0..1000 {
+            let (d, h) = dev.sample(t);
+            m.map(d, h);
+            t += 10e6;
+        }
+        dev.offset_ns = -t + 1e6; // the device restarts from ~0
+        let mut resets = 0;
+        let mut sum2 = 0.0;
+        for k in 0..1500 {
+            let (d, h) = dev.sample(t);
+            let r = m.map(d, h);
+            resets += r.reset as u32;
+            if k == 0 {
+                assert!(r.reset && r.relocking);
+            }
+            if k >= 1000 {
+                assert!(!r.relocking);
+                sum2 += (r.host_ns as f64 - t).powi(2);
+            }
+            t += 10e6;
+        }
+        assert_eq!(resets, 1);
+        assert_eq!(m.resets(), 1);
+        let rms = (sum2 / 500.0).sqrt();
+        assert!(rms < 0.5e6, "after re-lock: {:.3} ms RMS", rms / 1e6);
+    }
+
+    #[test]
+    fn early_outliers_are_ignored() {
+        let mut dev = Device {
+            rng: ChaCha8Rng::seed_from_u64(4),
+            offset_ns: 1e9,
+            drift: -30e-6,
+        };
+        let mut m = ClockMapper::new(config());
+        let mut t = 1e9;
+        let mut worst: f64 = 0.0;
+        for k in 0..600 {
+            let (d, mut h) = dev.sample(t);
+            if k % 97 == 50 {
+                h -= 200_000_000; // a receive stamp 200 ms too early: impossible
+            }
+            let r = m.map(d, h);
+            if k > 300 {
+                worst = worst.max((r.host_ns as f64 - t).abs());
+            }
+            t += 50e6;
+        }
+        assert!(m.outliers() >= 5, "{}", m.outliers());
+        assert_eq!(m.resets(), 0);
+        assert!(worst < 0.5e6, "{:.3} ms", worst / 1e6);
+    }
+
+    #[test]
+    fn devices_without_a_clock_subtract_the_latency() {
+        let mut m = ClockMapper::new(ClockConfig {
+            device_clock: false,
+            min_delay_ms: 5.0,
+            ..ClockConfig::default()
+        });
+        assert_eq!(m.map(0, 1_000_000_000).host_ns, 995_000_000);
+    }
+}
