@@ -1,31 +1,79 @@
-//! Alignment policies: which tilt and station samples go with a spot (the camera frame's
-//! instant). `latest` takes the newest samples as they are (the naive baseline).
+//! Alignment policies: the tilt and station values that go with a spot (the camera frame's
+//! instant).
+//! - `latest`: the newest samples as they are (the naive baseline);
+//! - `interpolate`: hold the spot until samples after its instant have arrived, then
+//!   interpolate (bounded waiting; on timeout, predict and flag `timeout_fallback`);
+//! - `extrapolate`: predict from the newest samples at once (lowest latency), flagged
+//!   `extrapolated`, and `beyond_horizon` past the configured horizon.
 
+use crate::history::{Derivation, History};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
-use tspose_ipc_types::{SpotCentroid, StationObservation, TiltSample, policy};
+use tspose_ipc_types::{SpotCentroid, StationObservation, TiltSample, policy, pose_flags, stage};
+use tspose_model::nalgebra::Vector3;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Policy {
     #[default]
     Latest,
+    Interpolate,
+    Extrapolate,
 }
 
 impl Policy {
+    pub const ALL: [Policy; 3] = [Policy::Latest, Policy::Interpolate, Policy::Extrapolate];
     pub fn code(self) -> u32 {
         match self {
             Self::Latest => policy::LATEST,
+            Self::Interpolate => policy::INTERPOLATE,
+            Self::Extrapolate => policy::EXTRAPOLATE,
         }
     }
     pub fn name(self) -> &'static str {
         match self {
             Self::Latest => "latest",
+            Self::Interpolate => "interpolate",
+            Self::Extrapolate => "extrapolate",
         }
     }
-    pub fn aligner(self) -> Box<dyn Aligner> {
+    pub fn aligner(self, config: &AlignConfig) -> Box<dyn Aligner> {
         match self {
             Self::Latest => Box::new(LatestAligner::default()),
+            Self::Interpolate | Self::Extrapolate => Box::new(HistoryAligner {
+                policy: self,
+                config: *config,
+                history: History::default(),
+                pending: VecDeque::new(),
+            }),
+        }
+    }
+}
+
+/// Parameters of the interpolating and extrapolating policies.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlignConfig {
+    /// `interpolate`: the longest a spot waits for its bracketing samples.
+    pub timeout_ms: f64,
+    /// Predictions further than this beyond the newest sample are flagged `beyond_horizon`.
+    pub horizon_ms: f64,
+    /// Station samples in the constant-velocity fit of a prediction.
+    pub station_fit_samples: usize,
+    /// Tilt samples in the constant-rate fit of a prediction.
+    pub tilt_fit_samples: usize,
+    /// Half-width of the window of the acceleration estimate (tilt degradation check).
+    pub acceleration_half_window_s: f64,
+}
+
+impl Default for AlignConfig {
+    fn default() -> Self {
+        Self {
+            timeout_ms: 250.0,
+            horizon_ms: 250.0,
+            station_fit_samples: 6,
+            tilt_fit_samples: 5,
+            acceleration_half_window_s: 0.5,
         }
     }
 }
@@ -39,6 +87,8 @@ pub struct AlignedInputs {
     pub station: Option<StationObservation>,
     /// Pose flags the policy adds (extrapolated, timeout fallback, beyond horizon …).
     pub flags: u32,
+    /// The prism's acceleration at the spot's instant, when the history allows an estimate.
+    pub acceleration_m_s2: Option<Vector3<f64>>,
 }
 
 pub trait Aligner {
@@ -86,13 +136,125 @@ impl Aligner for LatestAligner {
             tilt: self.tilt,
             station: self.station,
             flags: 0,
+            acceleration_m_s2: None,
         })
+    }
+}
+
+/// `interpolate` and `extrapolate` over a history of samples.
+pub struct HistoryAligner {
+    policy: Policy,
+    config: AlignConfig,
+    history: History,
+    pending: VecDeque<SpotCentroid>,
+}
+
+impl HistoryAligner {
+    fn received_ns(spot: &SpotCentroid) -> u64 {
+        let t = spot.trail.stamps_ns[stage::FUSION_RECEIVED];
+        if t == 0 { spot.time_ns } else { t }
+    }
+
+    fn predict(&self, spot: SpotCentroid, extra_flags: u32) -> AlignedInputs {
+        let t = spot.time_ns;
+        let c = &self.config;
+        let station = self.history.station_at(t, true, c.station_fit_samples);
+        let tilt = self.history.tilt_at(t, true, c.tilt_fit_samples);
+        let horizon_ns = (c.horizon_ms * 1e6) as u64;
+        let mut flags = extra_flags;
+        for how in [station.map(|s| s.1), tilt.map(|s| s.1)].into_iter().flatten() {
+            if let Derivation::Extrapolated { beyond_ns } = how {
+                flags |= pose_flags::EXTRAPOLATED;
+                if beyond_ns > horizon_ns {
+                    flags |= pose_flags::BEYOND_HORIZON;
+                }
+            }
+        }
+        AlignedInputs {
+            spot,
+            tilt: tilt.map(|s| s.0),
+            station: station.map(|s| s.0),
+            flags,
+            acceleration_m_s2: self.history.acceleration_at(t, c.acceleration_half_window_s),
+        }
+    }
+}
+
+impl Aligner for HistoryAligner {
+    fn policy(&self) -> Policy {
+        self.policy
+    }
+    fn push_spot(&mut self, spot: SpotCentroid) {
+        self.pending.push_back(spot);
+    }
+    fn push_tilt(&mut self, tilt: TiltSample) {
+        self.history.push_tilt(tilt);
+    }
+    fn push_station(&mut self, station: StationObservation) {
+        self.history.push_station(station);
+    }
+
+    fn pop_ready(&mut self, now_ns: u64) -> Option<AlignedInputs> {
+        let spot = *self.pending.front()?;
+        let t = spot.time_ns;
+        let bracketed = self.history.newest_station_ns().is_some_and(|s| s >= t)
+            && self.history.newest_tilt_ns().is_some_and(|s| s >= t);
+        let inputs = match self.policy {
+            Policy::Extrapolate => self.predict(spot, 0),
+            _ if bracketed => self.predict(spot, 0),
+            _ => {
+                let waited_ns = now_ns.saturating_sub(Self::received_ns(&spot));
+                if (waited_ns as f64) < self.config.timeout_ms * 1e6 {
+                    return None;
+                }
+                self.predict(spot, pose_flags::TIMEOUT_FALLBACK)
+            }
+        };
+        self.pending.pop_front();
+        Some(inputs)
+    }
+
+    fn next_deadline_ns(&self) -> Option<u64> {
+        if self.policy != Policy::Interpolate {
+            return None;
+        }
+        self.pending
+            .front()
+            .map(|s| Self::received_ns(s) + (self.config.timeout_ms * 1e6) as u64)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tspose_ipc_types::{station_flags, tilt_flags};
+
+    fn tilt(t_ms: u64) -> TiltSample {
+        TiltSample {
+            time_ns: t_ms * 1_000_000,
+            eta_rad: 0.01,
+            flags: tilt_flags::VALID,
+            ..TiltSample::default()
+        }
+    }
+    fn station(t_ms: u64) -> StationObservation {
+        StationObservation {
+            time_ns: t_ms * 1_000_000,
+            hz_rad: 0.0,
+            zenith_rad: 1.5,
+            slope_distance_m: 20.0 + t_ms as f64 * 1e-3,
+            flags: station_flags::VALID,
+            ..StationObservation::default()
+        }
+    }
+    fn spot(t_ms: u64, received_ms: u64) -> SpotCentroid {
+        let mut s = SpotCentroid {
+            time_ns: t_ms * 1_000_000,
+            ..SpotCentroid::default()
+        };
+        s.trail.stamp(stage::FUSION_RECEIVED, received_ms * 1_000_000);
+        s
+    }
 
     #[test]
     fn latest_takes_the_newest_samples() {
@@ -119,5 +281,50 @@ mod tests {
         );
         assert!(r.station.is_none());
         assert!(a.pop_ready(0).is_none());
+    }
+
+    #[test]
+    fn interpolate_waits_for_brackets_then_times_out() {
+        let mut a = Policy::Interpolate.aligner(&AlignConfig::default());
+        for t in [0, 10, 20, 30] {
+            a.push_tilt(tilt(t));
+        }
+        a.push_station(station(0));
+        a.push_spot(spot(25, 27));
+        assert!(
+            a.pop_ready(30_000_000).is_none(),
+            "no station sample after 25 ms yet"
+        );
+        assert_eq!(a.next_deadline_ns(), Some(277_000_000));
+        a.push_station(station(50));
+        let r = a.pop_ready(80_000_000).unwrap();
+        assert_eq!(r.flags, 0);
+        let s = r.station.unwrap();
+        assert_eq!(s.time_ns, 25_000_000);
+        assert!((s.slope_distance_m - 20.025).abs() < 1e-9);
+        // A spot whose samples never come: predicted after the timeout, flagged.
+        a.push_spot(spot(100, 102));
+        assert!(a.pop_ready(200_000_000).is_none());
+        let r = a.pop_ready(352_000_000).unwrap();
+        assert_ne!(r.flags & pose_flags::TIMEOUT_FALLBACK, 0);
+        assert_ne!(r.flags & pose_flags::EXTRAPOLATED, 0);
+    }
+
+    #[test]
+    fn extrapolate_answers_at_once_and_flags_the_horizon() {
+        let mut a = Policy::Extrapolate.aligner(&AlignConfig::default());
+        for t in [0, 10, 20] {
+            a.push_tilt(tilt(t));
+        }
+        for t in [0, 50, 100] {
+            a.push_station(station(t));
+        }
+        a.push_spot(spot(130, 131));
+        let r = a.pop_ready(131_000_000).unwrap();
+        assert_eq!(r.flags, pose_flags::EXTRAPOLATED);
+        assert!((r.station.unwrap().slope_distance_m - 20.130).abs() < 1e-9);
+        a.push_spot(spot(600, 601));
+        let r = a.pop_ready(601_000_000).unwrap();
+        assert_ne!(r.flags & pose_flags::BEYOND_HORIZON, 0);
     }
 }

@@ -3,9 +3,10 @@
 //! ages and uncertainty, published on `pose`.
 
 pub mod align;
+pub mod history;
 pub mod pose;
 
-pub use align::{AlignedInputs, Aligner, LatestAligner, Policy};
+pub use align::{AlignConfig, AlignedInputs, Aligner, LatestAligner, Policy};
 pub use pose::{NoiseModel, compute_pose};
 
 use serde::{Deserialize, Serialize};
@@ -27,6 +28,28 @@ pub struct FusionConfig {
     pub max_input_age_ms: f64,
     #[serde(default)]
     pub noise: NoiseModel,
+    #[serde(default)]
+    pub align: AlignConfig,
+    /// Horizontal acceleration above which the inclinometer's tilt is flagged degraded
+    /// (its reading is specific force: 0.001 m/s² tilts it by 0.0057°).
+    #[serde(default = "default_degraded_acceleration")]
+    pub tilt_degraded_acceleration_m_s2: f64,
+    /// Beam-elevation mismatch (camera and tilt vs station) above which the tilt is flagged.
+    #[serde(default = "default_degraded_mismatch")]
+    pub tilt_degraded_mismatch_deg: f64,
+    /// The topic the poses go to (`pose`; `tspose evaluate` runs one fusion per policy).
+    #[serde(default = "default_topic")]
+    pub output_topic: String,
+}
+
+fn default_degraded_acceleration() -> f64 {
+    0.03
+}
+fn default_degraded_mismatch() -> f64 {
+    0.03
+}
+fn default_topic() -> String {
+    topic::POSE.to_string()
 }
 
 fn default_max_age_ms() -> f64 {
@@ -115,8 +138,8 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), FusionError> {
     let spots = rt.subscriber::<SpotCentroid>(topic::SPOT)?;
     let tilts = rt.subscriber::<TiltSample>(topic::TILT)?;
     let stations = rt.subscriber::<StationObservation>(topic::STATION)?;
-    let poses = rt.publisher::<Pose>(topic::POSE)?;
-    let aligner = config.policy.aligner();
+    let poses = rt.publisher::<Pose>(&config.output_topic)?;
+    let aligner = config.policy.aligner(&config.align);
     rt.signal_ready();
     let listeners = [spots.listener(), tilts.listener(), stations.listener()];
     let mut handler = FusionLoop {

@@ -168,6 +168,14 @@ pub fn compute_pose(inputs: &AlignedInputs, cal: &Calibration, config: &FusionCo
             pose.beam_elevation_mismatch_rad = sol.beam_elevation_mismatch_rad();
             pose.model_status = model_status::OK;
             pose.flags |= pose_flags::VALID;
+            let accelerating = inputs
+                .acceleration_m_s2
+                .is_some_and(|a| a.x.hypot(a.y) > config.tilt_degraded_acceleration_m_s2);
+            let mismatched =
+                pose.beam_elevation_mismatch_rad.abs() > config.tilt_degraded_mismatch_deg.to_radians();
+            if accelerating || mismatched {
+                pose.flags |= pose_flags::TILT_DEGRADED;
+            }
         }
         Err(e) => {
             pose.model_status = model_status::from_short_name(e.short_name());
@@ -190,6 +198,10 @@ mod tests {
             calibration: "paper".into(),
             max_input_age_ms: 500.0,
             noise: NoiseModel::default(),
+            align: crate::AlignConfig::default(),
+            tilt_degraded_acceleration_m_s2: 0.03,
+            tilt_degraded_mismatch_deg: 0.03,
+            output_topic: "pose".into(),
         }
     }
 
@@ -229,6 +241,7 @@ mod tests {
                 ..StationObservation::default()
             }),
             flags: 0,
+            acceleration_m_s2: None,
         }
     }
 

@@ -1,0 +1,332 @@
+//! Recent tilt and station samples, and their values at an arbitrary instant: interpolated
+//! between the samples that bracket it, or predicted beyond the newest (least-squares
+//! constant-rate fit over the last few samples).
+
+use std::collections::VecDeque;
+use tspose_ipc_types::{StationObservation, TiltSample, station_flags, tilt_flags};
+use tspose_model::StationMeasurement;
+use tspose_model::nalgebra::{Matrix3, Vector3};
+
+const MAX_STATION: usize = 256;
+const MAX_TILT: usize = 1024;
+
+/// How a value at an instant was obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Derivation {
+    /// Between two samples.
+    Interpolated,
+    /// Beyond the newest sample, by this many nanoseconds.
+    Extrapolated { beyond_ns: u64 },
+}
+
+#[derive(Debug, Default)]
+pub struct History {
+    station: VecDeque<(StationObservation, Vector3<f64>)>,
+    tilt: VecDeque<TiltSample>,
+}
+
+fn insert_sorted<T>(q: &mut VecDeque<T>, item: T, time: impl Fn(&T) -> u64, cap: usize) {
+    let t = time(&item);
+    let pos = q.iter().rposition(|x| time(x) <= t).map_or(0, |i| i + 1);
+    if pos > 0 && time(&q[pos - 1]) == t {
+        q[pos - 1] = item; // a repeated sample replaces the old one
+    } else {
+        q.insert(pos, item);
+    }
+    while q.len() > cap {
+        q.pop_front();
+    }
+}
+
+/// Least-squares line through (t, y) evaluated at `at` (times in seconds relative to `at`).
+fn line_at(points: &[(f64, f64)]) -> f64 {
+    let n = points.len() as f64;
+    let mt = points.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = points.iter().map(|p| p.1).sum::<f64>() / n;
+    let stt: f64 = points.iter().map(|p| (p.0 - mt).powi(2)).sum();
+    if stt <= 0.0 {
+        return my;
+    }
+    let sty: f64 = points.iter().map(|p| (p.0 - mt) * (p.1 - my)).sum();
+    my - (sty / stt) * mt
+}
+
+impl History {
+    pub fn push_station(&mut self, s: StationObservation) {
+        let usable = s.flags & station_flags::VALID != 0 && s.flags & station_flags::ANGLES_ONLY == 0;
+        if !usable || !(s.slope_distance_m > 0.0) {
+            return; // kept out of interpolation; `latest` still sees it
+        }
+        let p = StationMeasurement {
+            hz_rad: s.hz_rad,
+            zenith_rad: s.zenith_rad,
+            slope_distance_m: s.slope_distance_m,
+        }
+        .position_m();
+        insert_sorted(&mut self.station, (s, p), |x| x.0.time_ns, MAX_STATION);
+    }
+
+    pub fn push_tilt(&mut self, t: TiltSample) {
+        if t.flags & tilt_flags::VALID == 0 {
+            return;
+        }
+        insert_sorted(&mut self.tilt, t, |x| x.time_ns, MAX_TILT);
+    }
+
+    pub fn newest_station_ns(&self) -> Option<u64> {
+        self.station.back().map(|s| s.0.time_ns)
+    }
+    pub fn newest_tilt_ns(&self) -> Option<u64> {
+        self.tilt.back().map(|s| s.time_ns)
+    }
+
+    /// The station observation at `t_ns`: cubic Hermite between the bracketing samples
+    /// (Catmull-Rom tangents; one-sided where a neighbour is missing) or a constant-velocity
+    /// fit over the last `fit_samples` beyond the newest. `None` if the history is empty or
+    /// `t_ns` is older than it (and `allow_extrapolation` is off).
+    pub fn station_at(
+        &self,
+        t_ns: u64,
+        allow_extrapolation: bool,
+        fit_samples: usize,
+    ) -> Option<(StationObservation, Derivation)> {
+        let q = &self.station;
+        let i = q.iter().position(|s| s.0.time_ns >= t_ns);
+        let (p, template, how) = match i {
+            Some(0) if q[0].0.time_ns == t_ns => (q[0].1, q[0].0, Derivation::Interpolated),
+            Some(0) => return None,
+            Some(i) => {
+                let (a, b) = (&q[i - 1], &q[i]);
+                let (ta, tb) = (a.0.time_ns as f64, b.0.time_ns as f64);
+                let h = (tb - ta) * 1e-9;
+                let s = (t_ns as f64 - ta) / (tb - ta);
+                let tangent = |k: usize| -> Vector3<f64> {
+                    let (lo, hi) = (k.saturating_sub(1), (k + 1).min(q.len() - 1));
+                    let dt = (q[hi].0.time_ns as f64 - q[lo].0.time_ns as f64) * 1e-9;
+                    if dt > 0.0 {
+                        (q[hi].1 - q[lo].1) / dt
+                    } else {
+                        Vector3::zeros()
+                    }
+                };
+                let (m0, m1) = (tangent(i - 1) * h, tangent(i) * h);
+                let (s2, s3) = (s * s, s * s * s);
+                let p = (2.0 * s3 - 3.0 * s2 + 1.0) * a.1
+                    + (s3 - 2.0 * s2 + s) * m0
+                    + (-2.0 * s3 + 3.0 * s2) * b.1
+                    + (s3 - s2) * m1;
+                (p, b.0, Derivation::Interpolated)
+            }
+            None => {
+                if !allow_extrapolation || q.is_empty() {
+                    return None;
+                }
+                let newest = q[q.len() - 1].0;
+                let from = q.len().saturating_sub(fit_samples.max(1));
+                let pts: Vec<&(StationObservation, Vector3<f64>)> = q.range(from..).collect();
+                let p = Vector3::from_fn(|axis, _| {
+                    let xy: Vec<(f64, f64)> = pts
+                        .iter()
+                        .map(|s| ((s.0.time_ns as f64 - t_ns as f64) * 1e-9, s.1[axis]))
+                        .collect();
+                    line_at(&xy)
+                });
+                (
+                    p,
+                    newest,
+                    Derivation::Extrapolated {
+                        beyond_ns: t_ns - newest.time_ns,
+                    },
+                )
+            }
+        };
+        let m = StationMeasurement::from_position_m(&p);
+        let obs = StationObservation {
+            time_ns: t_ns,
+            hz_rad: m.hz_rad,
+            zenith_rad: m.zenith_rad,
+            slope_distance_m: m.slope_distance_m,
+            ..template
+        };
+        Some((obs, how))
+    }
+
+    /// The tilt at `t_ns`: linear between the bracketing samples, or a constant-rate fit over
+    /// the last `fit_samples` beyond the newest.
+    pub fn tilt_at(
+        &self,
+        t_ns: u64,
+        allow_extrapolation: bool,
+        fit_samples: usize,
+    ) -> Option<(TiltSample, Derivation)> {
+        let q = &self.tilt;
+        match q.iter().position(|s| s.time_ns >= t_ns) {
+            Some(0) if q[0].time_ns == t_ns => Some((q[0], Derivation::Interpolated)),
+            Some(0) => None,
+            Some(i) => {
+                let (a, b) = (&q[i - 1], &q[i]);
+                let w = (t_ns - a.time_ns) as f64 / (b.time_ns - a.time_ns) as f64;
+                Some((
+                    TiltSample {
+                        time_ns: t_ns,
+                        eta_rad: a.eta_rad + w * (b.eta_rad - a.eta_rad),
+                        theta_rad: a.theta_rad + w * (b.theta_rad - a.theta_rad),
+                        ..*b
+                    },
+                    Derivation::Interpolated,
+                ))
+            }
+            None if allow_extrapolation && !q.is_empty() => {
+                let newest = q[q.len() - 1];
+                let from = q.len().saturating_sub(fit_samples.max(1));
+                let rel = |s: &TiltSample| (s.time_ns as f64 - t_ns as f64) * 1e-9;
+                let eta: Vec<(f64, f64)> = q.range(from..).map(|s| (rel(s), s.eta_rad)).collect();
+                let theta: Vec<(f64, f64)> = q.range(from..).map(|s| (rel(s), s.theta_rad)).collect();
+                Some((
+                    TiltSample {
+                        time_ns: t_ns,
+                        eta_rad: line_at(&eta),
+                        theta_rad: line_at(&theta),
+                        ..newest
+                    },
+                    Derivation::Extrapolated {
+                        beyond_ns: t_ns - newest.time_ns,
+                    },
+                ))
+            }
+            None => None,
+        }
+    }
+
+    /// The prism's acceleration around `t_ns` from a quadratic least-squares fit to the
+    /// station positions within ±`half_window_s` (needs ≥ 5 samples spanning the instant).
+    pub fn acceleration_at(&self, t_ns: u64, half_window_s: f64) -> Option<Vector3<f64>> {
+        let half = (half_window_s * 1e9) as i128;
+        let pts: Vec<(f64, Vector3<f64>)> = self
+            .station
+            .iter()
+            .filter(|s| (s.0.time_ns as i128 - t_ns as i128).abs() <= half)
+            .map(|s| ((s.0.time_ns as f64 - t_ns as f64) * 1e-9, s.1))
+            .collect();
+        if pts.len() < 5 {
+            return None;
+        }
+        // Normal equations of x(t) = c0 + c1 t + c2 t² per axis.
+        let mut ata = Matrix3::zeros();
+        let mut aty = [Vector3::zeros(); 3];
+        for (t, p) in &pts {
+            let row = Vector3::new(1.0, *t, t * t);
+            ata += row * row.transpose();
+            for axis in 0..3 {
+                aty[axis] += row * p[axis];
+            }
+        }
+        let inv = ata.try_inverse()?;
+        Some(Vector3::from_fn(|axis, _| 2.0 * (inv * aty[axis])[2]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn station(k: u64, v_m_s: f64) -> StationObservation {
+        let t = k as f64 * 0.05;
+        let p = Vector3::new(12.0 + v_m_s * t, 0.2 * t, 0.5);
+        let m = StationMeasurement::from_position_m(&p);
+        StationObservation {
+            sequence: k + 1,
+            time_ns: k * 50_000_000,
+            hz_rad: m.hz_rad,
+            zenith_rad: m.zenith_rad,
+            slope_distance_m: m.slope_distance_m,
+            flags: station_flags::VALID,
+            ..StationObservation::default()
+        }
+    }
+
+    fn position(o: &StationObservation) -> Vector3<f64> {
+        StationMeasurement {
+            hz_rad: o.hz_rad,
+            zenith_rad: o.zenith_rad,
+            slope_distance_m: o.slope_distance_m,
+        }
+        .position_m()
+    }
+
+    #[test]
+    fn interpolation_and_extrapolation_are_exact_for_constant_velocity() {
+        let mut h = History::default();
+        for k in [0, 2, 1, 3, 4, 5] {
+            h.push_station(station(k, 1.0)); // out of order arrival is sorted
+        }
+        let (o, how) = h.station_at(123_000_000, false, 6).unwrap();
+        assert_eq!(how, Derivation::Interpolated);
+        let expected = Vector3::new(12.0 + 0.123, 0.2 * 0.123, 0.5);
+        assert!(
+            (position(&o) - expected).norm() < 1e-9,
+            "{}",
+            position(&o) - expected
+        );
+        assert!(h.station_at(300_000_000, false, 6).is_none());
+        let (o, how) = h.station_at(300_000_000, true, 6).unwrap();
+        assert_eq!(
+            how,
+            Derivation::Extrapolated {
+                beyond_ns: 50_000_000
+            }
+        );
+        assert!((position(&o) - Vector3::new(12.3, 0.06, 0.5)).norm() < 1e-9);
+        assert!(h.station_at(0, false, 6).is_some());
+    }
+
+    #[test]
+    fn acceleration_of_a_circle() {
+        let mut h = History::default();
+        let (r, v) = (30.0, 3.0);
+        for k in 0..40u64 {
+            let a = v / r * k as f64 * 0.1;
+            let p = Vector3::new(r * a.cos(), r * a.sin(), 0.0);
+            let m = StationMeasurement::from_position_m(&p);
+            h.push_station(StationObservation {
+                time_ns: k * 100_000_000,
+                hz_rad: m.hz_rad,
+                zenith_rad: m.zenith_rad,
+                slope_distance_m: m.slope_distance_m,
+                flags: station_flags::VALID,
+                ..StationObservation::default()
+            });
+        }
+        let a = h.acceleration_at(2_000_000_000, 0.5).unwrap();
+        assert!((a.norm() - 0.3).abs() < 0.005, "{a}");
+        let mut line = History::default();
+        for k in 0..20 {
+            line.push_station(station(k, 1.0));
+        }
+        assert!(line.acceleration_at(500_000_000, 0.5).unwrap().norm() < 1e-6);
+    }
+
+    #[test]
+    fn tilt_linear_between_samples() {
+        let mut h = History::default();
+        for k in 0..5u64 {
+            h.push_tilt(TiltSample {
+                time_ns: k * 10_000_000,
+                eta_rad: k as f64 * 0.001,
+                theta_rad: -(k as f64) * 0.002,
+                flags: tilt_flags::VALID,
+                ..TiltSample::default()
+            });
+        }
+        let (t, _) = h.tilt_at(15_000_000, false, 5).unwrap();
+        assert!((t.eta_rad - 0.0015).abs() < 1e-15 && (t.theta_rad + 0.003).abs() < 1e-15);
+        let (t, how) = h.tilt_at(50_000_000, true, 5).unwrap();
+        assert!((t.eta_rad - 0.005).abs() < 1e-12);
+        assert_eq!(
+            how,
+            Derivation::Extrapolated {
+                beyond_ns: 10_000_000
+            }
+        );
+    }
+}
