@@ -163,7 +163,8 @@ impl TruthError {
     }
 
     fn accumulate(&mut self, p: &Pose, t: &Truth) {
-        if t.time_ns != p.time_ns {
+        // Same frame; the pose's time is the mapped one, the truth's the true instant.
+        if (t.time_ns as i128 - p.time_ns as i128).abs() > 50_000_000 {
             self.unmatched += 1;
             return;
         }

@@ -3,6 +3,7 @@
 //! from the scene; the ground truth goes out on `truth`).
 
 use serde::{Deserialize, Serialize};
+use tspose_clock::{ClockConfig, ClockMapper};
 use tspose_ipc_types::{FrameHeader, Truth, pixel_format, stage, topic};
 use tspose_model::{Calibration, observe};
 use tspose_node::{Counters, EventHandler, Flow, NodeError, Runtime, ServiceContext, clock, monotonic_ns};
@@ -18,6 +19,10 @@ pub enum CameraSourceKind {
 #[serde(deny_unknown_fields)]
 pub struct CameraConfig {
     pub source: CameraSourceKind,
+    /// Frame times: the camera's timestamp (exposure start) mapped to the host clock, or the
+    /// receive time minus a latency (`min_delay_ms`: exposure + readout + minimum transfer).
+    #[serde(default)]
+    pub clock: ClockConfig,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -80,7 +85,14 @@ impl FrameSource for SimFrameSource {
     }
 
     fn next_due_ns(&mut self) -> Option<u64> {
-        Some(self.schedule.due_ns(self.next_k))
+        Some(
+            self.schedule.due_ns(self.next_k)
+                + self
+                    .scene
+                    .camera
+                    .transport
+                    .delay_ns(self.scene.seed, 1, self.next_k),
+        )
     }
 
     fn fill(&mut self, header: &mut FrameHeader, pixels: &mut [u8], counters: &Counters) -> Option<Truth> {
@@ -97,8 +109,11 @@ impl FrameSource for SimFrameSource {
         let (w, h) = self.size();
         *header = FrameHeader {
             sequence: k + 1,
-            exposure_mid_time_ns: self.schedule.time_ns(k),
-            device_time_ns: 0,
+            device_time_ns: self
+                .scene
+                .camera
+                .clock
+                .device_ns(t_s - self.scene.camera.exposure_us * 0.5e-6),
             width_px: w,
             height_px: h,
             stride_bytes: w,
@@ -126,6 +141,7 @@ struct CameraLoop<'a, S: FrameSource> {
     source: S,
     frames: tspose_node::FramePublisher,
     truth: tspose_node::Publisher<Truth>,
+    clock: ClockMapper,
 }
 
 impl<S: FrameSource> EventHandler for CameraLoop<'_, S> {
@@ -138,9 +154,12 @@ impl<S: FrameSource> EventHandler for CameraLoop<'_, S> {
         let len = w as usize * h as usize;
         let counters = self.rt.counters();
         let mut truth = None;
-        let source = &mut self.source;
+        let (source, clock) = (&mut self.source, &mut self.clock);
         let sent = self.frames.publish(counters, len, |header, pixels| {
             truth = source.fill(header, pixels, counters);
+            // The device stamps the exposure start; the frame measures its middle.
+            let start = clock.map(header.device_time_ns, header.trail.stamps_ns[stage::ACQUIRED]);
+            header.exposure_mid_time_ns = start.host_ns + (f64::from(header.exposure_us) * 500.0) as u64;
             true
         });
         match sent {
@@ -172,6 +191,7 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), CameraError> {
             let frames = rt.frame_publisher(w as usize * h as usize)?;
             let truth = rt.publisher::<Truth>(topic::TRUTH)?;
             rt.signal_ready();
+            let clock = ClockMapper::new(config.clock);
             rt.run(
                 &[],
                 &mut CameraLoop {
@@ -179,6 +199,7 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), CameraError> {
                     source,
                     frames,
                     truth,
+                    clock,
                 },
             )?;
         }

@@ -1,6 +1,7 @@
 //! The inclinometer service: publishes (η, θ) samples on `tilt`. Sources: `sim`.
 
 use serde::{Deserialize, Serialize};
+use tspose_clock::{ClockConfig, ClockMapper};
 use tspose_ipc_types::{TiltSample, stage, tilt_flags, topic};
 use tspose_node::{
     Counters, EventHandler, Flow, NodeError, Publisher, Runtime, ServiceContext, monotonic_ns,
@@ -17,6 +18,12 @@ pub enum TiltSourceKind {
 #[serde(deny_unknown_fields)]
 pub struct InclinometerConfig {
     pub source: TiltSourceKind,
+    /// How measurement times are obtained (device clock mapping or receive time − latency).
+    #[serde(default)]
+    pub clock: ClockConfig,
+    /// The sensor's filter delay: a reading shows the tilt of this long before its stamp.
+    #[serde(default)]
+    pub filter_delay_ms: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -58,19 +65,26 @@ impl SimTiltSource {
     }
 }
 
+impl SimTiltSource {
+    fn arrival_ns(&self, k: u64) -> u64 {
+        self.schedule.due_ns(k) + self.scene.inclinometer.transport.delay_ns(self.scene.seed, 2, k)
+    }
+}
+
 impl TiltSource for SimTiltSource {
     fn next_due_ns(&mut self) -> Option<u64> {
-        Some(self.schedule.due_ns(self.next_k))
+        Some(self.arrival_ns(self.next_k))
     }
 
     fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(TiltSample)) {
-        while self.schedule.due_ns(self.next_k) <= now_ns {
+        while self.arrival_ns(self.next_k) <= now_ns {
             let k = self.next_k;
             self.next_k += 1;
-            let s = self.scene.tilt_sample(k, self.schedule.scene_time_s(k));
+            let t_s = self.schedule.scene_time_s(k);
+            let s = self.scene.tilt_sample(k, t_s);
             let mut msg = TiltSample {
                 sequence: k + 1,
-                time_ns: self.schedule.time_ns(k),
+                device_time_ns: self.scene.inclinometer.clock.device_ns(t_s),
                 receive_time_ns: now_ns,
                 eta_rad: s.reading.eta_rad,
                 theta_rad: s.reading.theta_rad,
@@ -92,6 +106,8 @@ struct TiltLoop<'a, S: TiltSource> {
     rt: &'a Runtime,
     source: S,
     tilt: Publisher<TiltSample>,
+    clock: ClockMapper,
+    filter_delay_ns: u64,
 }
 
 impl<S: TiltSource> EventHandler for TiltLoop<'_, S> {
@@ -99,8 +115,18 @@ impl<S: TiltSource> EventHandler for TiltLoop<'_, S> {
         self.source.next_due_ns()
     }
     fn on_deadline(&mut self, now_ns: u64) -> Flow {
-        let (counters, tilt) = (self.rt.counters(), &self.tilt);
-        self.source.poll(now_ns, &mut |msg| {
+        let (counters, tilt, clock, delay) = (
+            self.rt.counters(),
+            &self.tilt,
+            &mut self.clock,
+            self.filter_delay_ns,
+        );
+        self.source.poll(now_ns, &mut |mut msg| {
+            let mapped = clock.map(msg.device_time_ns, msg.receive_time_ns);
+            msg.time_ns = mapped.host_ns.saturating_sub(delay);
+            if mapped.relocking {
+                msg.flags |= tilt_flags::CLOCK_RELOCKED;
+            }
             Counters::add(&counters.processed, 1);
             if let Err(e) = tilt.publish(counters, stage::SOURCE_PUBLISHED, msg) {
                 Counters::add(&counters.errors, 1);
@@ -122,7 +148,18 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), InclinometerError> 
                 .ok_or_else(|| InclinometerError::Config("source `sim` needs a scene".into()))?;
             let source = SimTiltSource::new(Scene::load(path)?, ctx.epoch_ns, monotonic_ns());
             rt.signal_ready();
-            rt.run(&[], &mut TiltLoop { rt, source, tilt })?;
+            let clock = ClockMapper::new(config.clock);
+            let filter_delay_ns = (config.filter_delay_ms.max(0.0) * 1e6) as u64;
+            rt.run(
+                &[],
+                &mut TiltLoop {
+                    rt,
+                    source,
+                    tilt,
+                    clock,
+                    filter_delay_ns,
+                },
+            )?;
         }
     }
     Ok(())
@@ -148,7 +185,7 @@ mod tests {
         src.poll(120_000_000, &mut |m| got.push(m));
         assert_eq!(got.len(), 2);
         assert_eq!(
-            (got[0].sequence, got[0].time_ns, got[1].time_ns),
+            (got[0].sequence, got[0].device_time_ns, got[1].device_time_ns),
             (1, 0, 100_000_000)
         );
         assert_eq!(got[0].flags, tilt_flags::VALID);

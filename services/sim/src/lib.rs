@@ -9,6 +9,9 @@ pub mod sensors;
 pub mod trajectory;
 
 pub use render::{FrameRenderer, RenderedSpot};
-pub use scene::{CalibrationSource, CameraSim, InclinometerSim, Scene, SceneError, StationSim};
+pub use scene::{
+    CalibrationSource, CameraSim, DeviceClockSim, InclinometerSim, Scene, SceneError, StationSim,
+    TransportSim,
+};
 pub use sensors::{Schedule, SimStationSample, SimTiltSample, sample_rng};
 pub use trajectory::{Oscillation, Trajectory, TruthState};

@@ -48,6 +48,45 @@ pub struct StrayLight {
     pub peak_dn: f64,
 }
 
+/// A device's own clock: `device = offset + (1 + drift)·(scene time)`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeviceClockSim {
+    pub offset_s: f64,
+    pub drift_ppm: f64,
+}
+
+impl DeviceClockSim {
+    /// The device's clock reading (ns) at scene time `t_s`.
+    pub fn device_ns(&self, t_s: f64) -> u64 {
+        ((self.offset_s + t_s * (1.0 + self.drift_ppm * 1e-6)) * 1e9)
+            .max(0.0)
+            .round() as u64
+    }
+}
+
+/// The link from the device to the host: serial time of the message plus jitter.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TransportSim {
+    /// Message length; with `baud` > 0 it takes `bytes·10/baud` on the wire.
+    pub bytes: u32,
+    pub baud: f64,
+    /// Uniform extra delay 0…jitter.
+    pub jitter_ms: f64,
+}
+
+impl TransportSim {
+    /// The fixed part of the delay, s.
+    pub fn wire_s(&self) -> f64 {
+        if self.baud > 0.0 {
+            f64::from(self.bytes) * 10.0 / self.baud
+        } else {
+            0.0
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CameraSim {
@@ -63,6 +102,9 @@ pub struct CameraSim {
     /// Shot noise: variance (DN²) per DN of signal (the conversion gain, DN per electron).
     pub gain_dn_per_e: f64,
     pub stray_light: Vec<StrayLight>,
+    /// The camera's timestamp counter (stamps the exposure start).
+    pub clock: DeviceClockSim,
+    pub transport: TransportSim,
 }
 
 impl Default for CameraSim {
@@ -77,6 +119,8 @@ impl Default for CameraSim {
             read_noise_dn: 3.0,
             gain_dn_per_e: 0.5,
             stray_light: Vec::new(),
+            clock: DeviceClockSim::default(),
+            transport: TransportSim::default(),
         }
     }
 }
@@ -87,8 +131,12 @@ pub struct InclinometerSim {
     pub rate_hz: f64,
     pub sigma_deg: f64,
     pub range_deg: f64,
-    /// From the measurement instant to the sample reaching the host.
+    /// From the measurement instant to the sample being sent.
     pub latency_ms: f64,
+    /// The sensor's low-pass filter: a reading shows the tilt of this long ago.
+    pub filter_delay_ms: f64,
+    pub clock: DeviceClockSim,
+    pub transport: TransportSim,
 }
 
 impl Default for InclinometerSim {
@@ -98,6 +146,9 @@ impl Default for InclinometerSim {
             sigma_deg: 0.005,
             range_deg: 15.0,
             latency_ms: 5.0,
+            filter_delay_ms: 0.0,
+            clock: DeviceClockSim::default(),
+            transport: TransportSim::default(),
         }
     }
 }
@@ -111,8 +162,11 @@ pub struct StationSim {
     /// Distance σ = `distance_sigma_mm` + `distance_ppm`·d.
     pub distance_sigma_mm: f64,
     pub distance_ppm: f64,
-    /// From the measurement instant to the observation reaching the host.
+    /// From the measurement instant to the observation being sent (the instrument's own
+    /// measurement latency).
     pub latency_ms: f64,
+    pub clock: DeviceClockSim,
+    pub transport: TransportSim,
 }
 
 impl Default for StationSim {
@@ -123,8 +177,49 @@ impl Default for StationSim {
             distance_sigma_mm: 1.0,
             distance_ppm: 1.5,
             latency_ms: 30.0,
+            clock: DeviceClockSim::default(),
+            transport: TransportSim::default(),
         }
     }
+}
+
+/// A lock loss of the emulated total station: from scene time `at_s`, for `duration_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LockLoss {
+    pub at_s: f64,
+    pub duration_s: f64,
+}
+
+/// Faults a device emulator injects into its replies (or output frames). `*_every = N`: the
+/// N-th, 2N-th … reply (0: never); at most one fault per reply, never two replies in a row.
+/// Each injected fault is counted by the emulator so that tests compare it with the errors
+/// the driver reports.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeviceFaults {
+    /// Random bytes (no line end, no frame start) written before the reply.
+    pub garbage_every: u32,
+    /// The reply's checksum altered (GeoCOM: only when the request carried a CRC).
+    pub bad_checksum_every: u32,
+    /// The reply cut short (GeoCOM: still terminated, at least its last field missing).
+    pub truncated_every: u32,
+    /// The reply sent `late_reply_ms` late (longer than the driver's timeout: it times out
+    /// and must drop the late reply by its transaction id).
+    pub late_reply_every: u32,
+    pub late_reply_ms: f64,
+    /// No reply at all.
+    pub timeout_every: u32,
+    /// Lock losses (total station only).
+    pub lock_loss: Vec<LockLoss>,
+}
+
+/// The `[faults]` section: per emulated device.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Faults {
+    pub station: DeviceFaults,
+    pub inclinometer: DeviceFaults,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -144,6 +239,9 @@ pub struct Scene {
     pub inclinometer: InclinometerSim,
     #[serde(default)]
     pub station: StationSim,
+    /// Faults of the device emulators.
+    #[serde(default)]
+    pub faults: Faults,
     /// Directory that relative paths are resolved against (not in the file).
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -206,10 +304,38 @@ impl Scene {
             ("station.distance_sigma_mm", self.station.distance_sigma_mm),
             ("station.distance_ppm", self.station.distance_ppm),
             ("station.latency_ms", self.station.latency_ms),
+            ("inclinometer.filter_delay_ms", self.inclinometer.filter_delay_ms),
+            ("camera.transport.jitter_ms", self.camera.transport.jitter_ms),
+            (
+                "inclinometer.transport.jitter_ms",
+                self.inclinometer.transport.jitter_ms,
+            ),
+            ("station.transport.jitter_ms", self.station.transport.jitter_ms),
+            ("camera.transport.baud", self.camera.transport.baud),
+            ("inclinometer.transport.baud", self.inclinometer.transport.baud),
+            ("station.transport.baud", self.station.transport.baud),
         ];
         for (key, v) in non_negative {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err(format!("`{key}` must be a non-negative number"));
+            }
+        }
+        for (device, f) in [
+            ("station", &self.faults.station),
+            ("inclinometer", &self.faults.inclinometer),
+        ] {
+            if !(f.late_reply_ms >= 0.0 && f.late_reply_ms.is_finite()) {
+                return Err(format!(
+                    "`faults.{device}.late_reply_ms` must be a non-negative number"
+                ));
+            }
+            if f.lock_loss
+                .iter()
+                .any(|l| !(l.at_s.is_finite() && l.duration_s > 0.0 && l.duration_s.is_finite()))
+            {
+                return Err(format!(
+                    "`faults.{device}.lock_loss` needs finite `at_s` and positive `duration_s`"
+                ));
             }
         }
         Ok(())
@@ -240,6 +366,26 @@ mod tests {
         .unwrap();
         assert_eq!(s.camera.fps, 100.0);
         assert_eq!(s.true_calibration().unwrap(), Calibration::paper());
+    }
+
+    #[test]
+    fn faults_parse_and_default_to_none() {
+        let s = Scene::from_toml_str(
+            "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[faults.station]\ngarbage_every = 7\n[[faults.station.lock_loss]]\nat_s = 2.0\nduration_s = 0.5\n",
+            "t",
+            Path::new("."),
+        )
+        .unwrap();
+        assert_eq!(s.faults.station.garbage_every, 7);
+        assert_eq!(s.faults.station.lock_loss.len(), 1);
+        assert_eq!(s.faults.inclinometer, DeviceFaults::default());
+        let e = Scene::from_toml_str(
+            "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[[faults.station.lock_loss]]\nat_s = 2.0\nduration_s = 0.0\n",
+            "t",
+            Path::new("."),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("lock_loss"), "{e}");
     }
 
     #[test]

@@ -5,7 +5,7 @@ use crate::scene::Scene;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use tspose_model::{StationMeasurement, TiltReading, tilt_from_pitch_roll};
+use tspose_model::{StationMeasurement, TiltReading};
 
 /// Random stream of sample `k` of `stream` (1 camera, 2 inclinometer, 3 station, 4 render tiles).
 pub fn sample_rng(seed: u64, stream: u64, k: u64) -> ChaCha8Rng {
@@ -18,6 +18,11 @@ pub const STREAM_CAMERA: u64 = 1;
 pub const STREAM_INCLINOMETER: u64 = 2;
 pub const STREAM_STATION: u64 = 3;
 pub const STREAM_TILES: u64 = 4;
+/// Transport jitter of each device: stream `STREAM_TRANSPORT + device stream`.
+pub const STREAM_TRANSPORT: u64 = 16;
+
+/// Standard gravity (m/s²).
+pub const GRAVITY_M_S2: f64 = 9.80665;
 
 /// Samples at `epoch + k·period`, each available `latency` later.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -70,16 +75,45 @@ pub struct SimStationSample {
     pub measurement: StationMeasurement,
 }
 
+/// What an ideal inclinometer reads: the axes' inclinations to the plane normal to the
+/// specific force `f = a + g·ẑ` (η: depression of +X_S, θ: elevation of +Y_S). At rest this is
+/// the forward form of eq 6.
+pub fn sensed_tilt(truth: &crate::TruthState) -> TiltReading {
+    let f = truth.acceleration_m_s2 + tspose_model::nalgebra::Vector3::new(0.0, 0.0, GRAVITY_M_S2);
+    let up = f.normalize();
+    let r = truth.pose.rotation();
+    let x = r.column(0).dot(&up);
+    let y = r.column(1).dot(&up);
+    TiltReading {
+        eta_rad: (-x).clamp(-1.0, 1.0).asin(),
+        theta_rad: y.clamp(-1.0, 1.0).asin(),
+    }
+}
+
+impl crate::scene::TransportSim {
+    /// The delay of message `k` on this link: wire time plus uniform jitter.
+    pub fn delay_ns(&self, seed: u64, stream: u64, k: u64) -> u64 {
+        let jitter = if self.jitter_ms > 0.0 {
+            use rand::Rng;
+            sample_rng(seed, STREAM_TRANSPORT + stream, k).random_range(0.0..self.jitter_ms * 1e-3)
+        } else {
+            0.0
+        };
+        ((self.wire_s() + jitter) * 1e9).round() as u64
+    }
+}
+
 fn normal(sigma: f64) -> Normal<f64> {
     Normal::new(0.0, sigma.abs()).unwrap_or_else(|_| unreachable!("σ is finite"))
 }
 
 impl Scene {
-    /// The inclinometer's reading at scene time `t_s` (sample `k`): tilt of the true attitude
-    /// plus Gaussian noise on each axis.
+    /// The inclinometer's reading at scene time `t_s` (sample `k`). It senses specific force
+    /// (gravity minus the trajectory's acceleration), not tilt, through its filter (the reading
+    /// shows the state `filter_delay_ms` earlier), plus Gaussian noise on each axis.
     pub fn tilt_sample(&self, k: u64, t_s: f64) -> SimTiltSample {
-        let truth = self.truth(t_s);
-        let ideal = tilt_from_pitch_roll(truth.pose.pitch_rad, truth.pose.roll_rad);
+        let truth = self.truth(t_s - self.inclinometer.filter_delay_ms * 1e-3);
+        let ideal = sensed_tilt(&truth);
         let mut rng = sample_rng(self.seed, STREAM_INCLINOMETER, k);
         let n = normal(self.inclinometer.sigma_deg.to_radians());
         let reading = TiltReading {
@@ -139,6 +173,53 @@ mod tests {
         assert_eq!(s.next_after(1_000 + 5_000_000), 1);
         assert_eq!(s.next_after(1_000 + 5_000_000 + 10_000_000 - 1), 1);
         assert_eq!(s.next_after(1_000 + 5_000_000 + 10_000_000), 2);
+    }
+
+    #[test]
+    fn at_rest_the_inclinometer_reads_eq_6() {
+        let mut s = scene();
+        s.oscillation.pitch.offset_deg = 5.0;
+        s.oscillation.roll.offset_deg = -3.0;
+        let t = s.truth(0.0);
+        let r = sensed_tilt(&t);
+        let e = tspose_model::tilt_from_pitch_roll(t.pose.pitch_rad, t.pose.roll_rad);
+        assert!((r.eta_rad - e.eta_rad).abs() < 1e-15 && (r.theta_rad - e.theta_rad).abs() < 1e-15);
+    }
+
+    #[test]
+    fn acceleration_tilts_the_reading() {
+        // Accelerating along +X at a: the sensed "up" leans back, X reads a depression of
+        // −atan(a/g) (the nose seems to rise).
+        let s = Scene::from_toml_str(
+            "[trajectory]\nkind = \"circle\"\ncenter_m = [0.0, 0.0, 0.0]\nradius_m = 30.0\nspeed_m_s = 3.0\n",
+            "t",
+            Path::new("."),
+        )
+        .unwrap();
+        let t = s.truth(0.0); // at (30, 0): centripetal 0.3 m/s² towards −X, sensor facing +X
+        let r = sensed_tilt(&t);
+        assert!(
+            (r.eta_rad - (0.3f64 / GRAVITY_M_S2).atan()).abs() < 1e-9,
+            "{}",
+            r.eta_rad.to_degrees()
+        );
+        assert!(r.theta_rad.abs() < 1e-12);
+    }
+
+    #[test]
+    fn transport_delay() {
+        let t = crate::scene::TransportSim {
+            bytes: 70,
+            baud: 115200.0,
+            jitter_ms: 5.0,
+        };
+        let d: Vec<u64> = (0..1000).map(|k| t.delay_ns(1, 3, k)).collect();
+        let wire = 70.0 * 10.0 / 115200.0 * 1e9;
+        assert!(
+            d.iter()
+                .all(|&x| x as f64 >= wire - 1.0 && (x as f64) < wire + 5e6)
+        );
+        assert_eq!(t.delay_ns(1, 3, 7), d[7]);
     }
 
     #[test]

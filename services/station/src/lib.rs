@@ -1,7 +1,13 @@
 //! The total-station service: publishes polar observations of the sensor's prism on
-//! `station`. Sources: `sim`.
+//! `station`. Sources: `sim` (the scene's model) and `geocom` (a Leica instrument in tracking
+//! mode over serial or TCP, or the emulated instrument with `emulate = true`).
+
+pub mod geocom_source;
+
+pub use geocom_source::{GeocomSource, GeocomSourceConfig};
 
 use serde::{Deserialize, Serialize};
+use tspose_clock::{ClockConfig, ClockMapper};
 use tspose_ipc_types::{StationObservation, stage, station_flags, topic};
 use tspose_node::{
     Counters, EventHandler, Flow, NodeError, Publisher, Runtime, ServiceContext, monotonic_ns,
@@ -12,12 +18,20 @@ use tspose_sim::{Scene, Schedule};
 #[serde(rename_all = "snake_case")]
 pub enum StationSourceKind {
     Sim,
+    Geocom,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StationConfig {
     pub source: StationSourceKind,
+    /// How measurement times are obtained: the instrument's clock mapped to the host, or the
+    /// receive time minus a latency.
+    #[serde(default)]
+    pub clock: ClockConfig,
+    /// `source = "geocom"`: the link and the tracking session.
+    #[serde(default)]
+    pub geocom: Option<GeocomSourceConfig>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -34,6 +48,14 @@ pub enum StationError {
 pub trait StationSource {
     fn next_due_ns(&mut self) -> Option<u64>;
     fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(StationObservation));
+    /// Device errors since the last call (counted in the service's stats).
+    fn take_errors(&mut self) -> u64 {
+        0
+    }
+    /// Observations lost inside the source (a full ring) since the last call.
+    fn take_lost(&mut self) -> u64 {
+        0
+    }
 }
 
 pub struct SimStationSource {
@@ -54,19 +76,27 @@ impl SimStationSource {
     }
 }
 
+impl SimStationSource {
+    /// Measured at `t_k`, sent after the instrument's latency, on the wire for its transport time.
+    fn arrival_ns(&self, k: u64) -> u64 {
+        self.schedule.due_ns(k) + self.scene.station.transport.delay_ns(self.scene.seed, 3, k)
+    }
+}
+
 impl StationSource for SimStationSource {
     fn next_due_ns(&mut self) -> Option<u64> {
-        Some(self.schedule.due_ns(self.next_k))
+        Some(self.arrival_ns(self.next_k))
     }
 
     fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(StationObservation)) {
-        while self.schedule.due_ns(self.next_k) <= now_ns {
+        while self.arrival_ns(self.next_k) <= now_ns {
             let k = self.next_k;
             self.next_k += 1;
-            let s = self.scene.station_sample(k, self.schedule.scene_time_s(k));
+            let t_s = self.schedule.scene_time_s(k);
+            let s = self.scene.station_sample(k, t_s);
             let mut msg = StationObservation {
                 sequence: k + 1,
-                time_ns: self.schedule.time_ns(k),
+                device_time_ns: self.scene.station.clock.device_ns(t_s),
                 receive_time_ns: now_ns,
                 hz_rad: s.measurement.hz_rad,
                 zenith_rad: s.measurement.zenith_rad,
@@ -84,21 +114,32 @@ struct StationLoop<'a, S: StationSource> {
     rt: &'a Runtime,
     source: S,
     station: Publisher<StationObservation>,
+    clock: ClockMapper,
 }
 
 impl<S: StationSource> EventHandler for StationLoop<'_, S> {
     fn next_deadline_ns(&mut self) -> Option<u64> {
         self.source.next_due_ns()
     }
+    fn on_input(&mut self, _index: usize) -> Flow {
+        self.on_deadline(monotonic_ns())
+    }
     fn on_deadline(&mut self, now_ns: u64) -> Flow {
-        let (counters, station) = (self.rt.counters(), &self.station);
-        self.source.poll(now_ns, &mut |msg| {
+        let (counters, station, clock) = (self.rt.counters(), &self.station, &mut self.clock);
+        self.source.poll(now_ns, &mut |mut msg| {
+            let mapped = clock.map(msg.device_time_ns, msg.receive_time_ns);
+            msg.time_ns = mapped.host_ns;
+            if mapped.relocking {
+                msg.flags |= station_flags::CLOCK_RELOCKED;
+            }
             Counters::add(&counters.processed, 1);
             if let Err(e) = station.publish(counters, stage::SOURCE_PUBLISHED, msg) {
                 Counters::add(&counters.errors, 1);
                 tracing::warn!("{e}");
             }
         });
+        Counters::add(&counters.errors, self.source.take_errors());
+        Counters::add(&counters.lost_inputs, self.source.take_lost());
         Flow::Continue
     }
 }
@@ -114,7 +155,89 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), StationError> {
                 .ok_or_else(|| StationError::Config("source `sim` needs a scene".into()))?;
             let source = SimStationSource::new(Scene::load(path)?, ctx.epoch_ns, monotonic_ns());
             rt.signal_ready();
-            rt.run(&[], &mut StationLoop { rt, source, station })?;
+            let clock = ClockMapper::new(config.clock);
+            rt.run(
+                &[],
+                &mut StationLoop {
+                    rt,
+                    source,
+                    station,
+                    clock,
+                },
+            )?;
+        }
+        StationSourceKind::Geocom => {
+            let g = config.geocom.clone().ok_or_else(|| {
+                StationError::Config("source `geocom` needs a [config.geocom] table".into())
+            })?;
+            g.validate().map_err(StationError::Config)?;
+            let (link, emulator) = if g.emulate {
+                let path = ctx
+                    .scene_path
+                    .as_ref()
+                    .ok_or_else(|| StationError::Config("geocom `emulate` needs a scene".into()))?;
+                let scene = Scene::load(path)?;
+                let io = |e: std::io::Error| StationError::Config(format!("cannot start the emulator: {e}"));
+                match &g.tcp {
+                    Some(addr) => {
+                        let options = tspose_sim::emulators::geocom::GeocomOptions { baud: 0 };
+                        let emu =
+                            tspose_sim::emulators::geocom::spawn_tcp(scene, ctx.epoch_ns, addr, options)
+                                .map_err(io)?;
+                        let link = tspose_devices::LinkConfig::Tcp {
+                            addr: emu.path().to_string(),
+                        };
+                        (link, Some(emu))
+                    }
+                    None => {
+                        let options = tspose_sim::emulators::geocom::GeocomOptions { baud: g.baud };
+                        let emu = tspose_sim::emulators::geocom::spawn_pty(scene, ctx.epoch_ns, options)
+                            .map_err(io)?;
+                        let link = tspose_devices::LinkConfig::Serial {
+                            path: emu.path().to_string(),
+                            baud: g.baud,
+                        };
+                        (link, Some(emu))
+                    }
+                }
+            } else if let Some(port) = &g.port {
+                let link = tspose_devices::LinkConfig::Serial {
+                    path: port.clone(),
+                    baud: g.baud,
+                };
+                (link, None)
+            } else {
+                let addr = g.tcp.clone().unwrap_or_default();
+                (tspose_devices::LinkConfig::Tcp { addr }, None)
+            };
+            tracing::info!(?link, crc = g.crc, "geocom source");
+            let (listener, waker) = rt.wake_channel("geocom")?;
+            let source = GeocomSource::spawn(g, link, Some(waker), emulator)?;
+            rt.signal_ready();
+            let clock = ClockMapper::new(config.clock);
+            let mut handler = StationLoop {
+                rt,
+                source,
+                station,
+                clock,
+            };
+            let result = rt.run(&[&listener], &mut handler);
+            let errors = handler.source.errors();
+            if let Some(f) = handler.source.stop() {
+                tracing::info!(
+                    total = f.total(),
+                    garbage = f.garbage,
+                    bad_checksum = f.bad_checksum,
+                    truncated = f.truncated,
+                    late = f.late,
+                    timeout = f.timeout,
+                    lock_loss = f.lock_loss,
+                    replies = f.replies,
+                    device_errors = errors,
+                    "station emulator: faults injected"
+                );
+            }
+            result?;
         }
     }
     Ok(())
@@ -140,6 +263,9 @@ mod tests {
         let m = got[3];
         assert!((m.hz_rad - std::f64::consts::FRAC_PI_2).abs() < 3e-5);
         assert!((m.slope_distance_m - 20.0).abs() < 0.006);
-        assert_eq!(m.time_ns, 150_000_000);
+        assert_eq!(
+            m.device_time_ns, 150_000_000,
+            "device clock = scene time by default"
+        );
     }
 }
