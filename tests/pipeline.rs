@@ -121,7 +121,11 @@ fn demo_graph_gives_accurate_poses_and_stops_clean() {
     }
     assert!(s["render_cpu_percent"].as_f64().is_some());
     // Frames are only dropped when the spot service falls behind (a loaded machine).
-    assert!(s["dropped"]["frames"].as_f64().unwrap() <= 0.02 * frames, "{}", s["dropped"]);
+    assert!(
+        s["dropped"]["frames"].as_f64().unwrap() <= 0.02 * frames,
+        "{}",
+        s["dropped"]
+    );
     assert_clean_shutdown(&inst);
     std::fs::remove_file(&summary).ok();
 }

@@ -233,6 +233,20 @@ pub mod pose_flags {
     pub const MODEL_ERROR: u32 = 1 << 9;
     /// An input is older than the configured staleness limit.
     pub const STALE_INPUT: u32 = 1 << 10;
+    /// Names of the bits, lowest first.
+    pub const NAMES: [&str; 11] = [
+        "valid",
+        "extrapolated",
+        "tilt_degraded",
+        "missing_spot",
+        "missing_tilt",
+        "missing_station",
+        "timeout_fallback",
+        "beyond_horizon",
+        "spot_suspect",
+        "model_error",
+        "stale_input",
+    ];
     /// Flags that make a pose unfit for use and for error statistics.
     pub const QUALITY_MASK: u32 = TILT_DEGRADED
         | MISSING_SPOT

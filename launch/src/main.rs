@@ -2,6 +2,7 @@
 
 mod cmd_calibrate;
 mod cmd_echo;
+mod cmd_evaluate;
 mod cmd_montecarlo;
 mod cmd_pose;
 mod cmd_service;
@@ -38,6 +39,8 @@ enum Command {
     Sim(cmd_calibrate::SimCommand),
     /// Run a pipeline: every service of a launch file in its own process.
     Run(runner::RunArgs),
+    /// Run a scenario once with every alignment policy and compare them against truth.
+    Evaluate(cmd_evaluate::EvaluateArgs),
     /// Print the messages of a topic of a running pipeline.
     Echo(cmd_echo::EchoArgs),
     /// Per-stage latency, rates and losses of a running pipeline, refreshed each second.
@@ -56,6 +59,7 @@ fn main() -> std::process::ExitCode {
         Command::Calibrate(cmd) => cmd_calibrate::run(cmd),
         Command::Sim(cmd) => cmd_calibrate::run_sim(cmd),
         Command::Run(args) => runner::run(args),
+        Command::Evaluate(args) => cmd_evaluate::run(args),
         Command::Echo(args) => cmd_echo::echo(args),
         Command::Monitor(args) => cmd_echo::monitor(args),
         Command::Service(args) => cmd_service::run(args),

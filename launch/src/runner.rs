@@ -2,7 +2,7 @@
 //! them (restart per policy), shows a status line a second, and stops everything cleanly.
 
 use crate::launchfile::{LaunchFile, RestartPolicy, ServiceEntry, ServiceSpec, check_instance};
-use crate::stats::{Latencies, TruthError, is_clean};
+use crate::stats::{ErrorLog, Latencies, TruthError, is_clean};
 use anyhow::{Context, Result, bail};
 use crossbeam::channel::{Receiver, Sender, unbounded};
 use serde_json::json;
@@ -18,19 +18,22 @@ use tspose_node::{EventHandler, Flow, READY_LINE, Runtime, Subscriber, monotonic
 #[derive(clap::Args)]
 pub struct RunArgs {
     /// The launch file.
-    file: PathBuf,
+    pub file: PathBuf,
     /// Instance name (default: the launch file's): services are `tspose/<instance>/<topic>`.
     #[arg(long)]
-    instance: Option<String>,
+    pub instance: Option<String>,
     /// Stop after this many seconds (counted from all services being ready).
     #[arg(long)]
-    duration: Option<f64>,
+    pub duration: Option<f64>,
     /// Write the run summary (JSON) here at exit.
     #[arg(long)]
-    summary_json: Option<PathBuf>,
+    pub summary_json: Option<PathBuf>,
     /// No status line on stdout.
     #[arg(long)]
-    quiet: bool,
+    pub quiet: bool,
+    /// Evaluation only: seconds after start-up whose poses are not counted.
+    #[arg(skip)]
+    pub warmup_s: f64,
 }
 
 const SUPERVISE_PERIOD: Duration = Duration::from_millis(20);
@@ -131,7 +134,31 @@ fn spawn(m: &mut Managed, events: &Sender<ChildEvent>) -> Result<()> {
     Ok(())
 }
 
+/// An extra pose topic the launcher watches (`tspose evaluate`: one per fusion policy).
+pub struct PoseStream<'a> {
+    /// Poses of frames before this instant are not counted (clock mappings settling).
+    pub count_from_ns: u64,
+    pub sub: &'a Subscriber<Pose>,
+    pub latencies: Latencies,
+    pub errors: ErrorLog,
+    pub count: u64,
+    pub flagged: u64,
+    pub flag_counts: [u64; 32],
+}
+
+/// What a stream gave over the run.
+pub struct StreamReport {
+    pub latency_us: serde_json::Value,
+    pub errors_all: serde_json::Value,
+    pub errors_clean: serde_json::Value,
+    pub poses: u64,
+    pub flagged: u64,
+    /// Poses carrying each flag bit, by name.
+    pub flag_counts: serde_json::Value,
+}
+
 struct Monitor<'a> {
+    extra: Vec<PoseStream<'a>>,
     poses: &'a Subscriber<Pose>,
     truths: &'a Subscriber<Truth>,
     spots: &'a Subscriber<SpotCentroid>,
@@ -160,22 +187,47 @@ impl Monitor<'_> {
                 }
                 self.last_pose = Some(*p);
             }),
-            1 => self.truths.drain(|t| self.truth_error.push_truth(*t)),
+            1 => self.truths.drain(|t| {
+                self.truth_error.push_truth(*t);
+                for x in &mut self.extra {
+                    x.errors.truth_arrived(t);
+                }
+            }),
             2 => self.spots.drain(|s| {
                 if s.flags & spot_flags::VALID != 0 {
                     self.truth_error.push_spot(s);
                 }
             }),
-            _ => self.stats.drain(|s| {
+            3 => self.stats.drain(|s| {
                 self.last_stats.insert((s.service_name().to_string(), s.pid), *s);
             }),
+            i => match self.extra.get_mut(i - 4) {
+                Some(x) => {
+                    let truths = &self.truth_error;
+                    x.sub.drain(|p| {
+                        if p.time_ns < x.count_from_ns {
+                            return;
+                        }
+                        x.count += 1;
+                        if !is_clean(p) {
+                            x.flagged += 1;
+                        }
+                        for (bit, c) in x.flag_counts.iter_mut().enumerate() {
+                            *c += u64::from(p.flags >> bit & 1);
+                        }
+                        x.latencies.record(p);
+                        x.errors.push(p, truths.truth_of(p.frame_sequence));
+                    })
+                }
+                None => Ok(0),
+            },
         };
         if let Err(e) = r {
             tracing::warn!("{e}");
         }
     }
     fn drain_all(&mut self) {
-        (0..4).for_each(|i| self.drain(i));
+        (0..4 + self.extra.len()).for_each(|i| self.drain(i));
     }
     /// Sums over the lives (pids) of a service.
     fn service_totals(&self, name: &str) -> ServiceStats {
@@ -415,6 +467,12 @@ fn stop_all(services: &mut [Managed], monitor: &mut Monitor<'_>) {
 
 pub fn run(args: &RunArgs) -> Result<()> {
     let lf = LaunchFile::load(&args.file)?;
+    run_launch(args, &lf, &[]).map(|_| ())
+}
+
+/// Runs a loaded launch file; `extra_topics` are further pose topics to evaluate.
+pub fn run_launch(args: &RunArgs, lf: &LaunchFile, extra_topics: &[String]) -> Result<Vec<StreamReport>> {
+    let lf = lf.clone();
     let instance = args.instance.clone().unwrap_or_else(|| lf.instance.clone());
     check_instance(&instance)?;
     if let Some(d) = args.duration
@@ -424,12 +482,18 @@ pub fn run(args: &RunArgs) -> Result<()> {
     }
     let run_dir = std::env::temp_dir().join(format!("tspose-{instance}-{}", std::process::id()));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    let result = run_in(args, &lf, &instance, &run_dir);
+    let result = run_in(args, &lf, &instance, &run_dir, extra_topics);
     let _ = std::fs::remove_dir_all(&run_dir);
     result
 }
 
-fn run_in(args: &RunArgs, lf: &LaunchFile, instance: &str, run_dir: &std::path::Path) -> Result<()> {
+fn run_in(
+    args: &RunArgs,
+    lf: &LaunchFile,
+    instance: &str,
+    run_dir: &std::path::Path,
+    extra_topics: &[String],
+) -> Result<Vec<StreamReport>> {
     let base_dir = std::fs::canonicalize(&lf.base_dir).unwrap_or_else(|_| lf.base_dir.clone());
     let scene_path = match &lf.scene {
         Some(scene) => {
@@ -447,6 +511,10 @@ fn run_in(args: &RunArgs, lf: &LaunchFile, instance: &str, run_dir: &std::path::
     let truths = rt.subscriber::<Truth>(topic::TRUTH)?;
     let spots = rt.subscriber::<SpotCentroid>(topic::SPOT)?;
     let stats = rt.subscriber::<ServiceStats>(topic::STATS)?;
+    let extra_subs = extra_topics
+        .iter()
+        .map(|t| rt.subscriber::<Pose>(t))
+        .collect::<Result<Vec<_>, _>>()?;
     let epoch_ns = monotonic_ns();
     let (events, ready_rx) = unbounded();
     let mut services: Vec<Managed> = Vec::new();
@@ -481,6 +549,19 @@ fn run_in(args: &RunArgs, lf: &LaunchFile, instance: &str, run_dir: &std::path::
         });
     }
     let mut monitor = Monitor {
+        extra: extra_topics
+            .iter()
+            .zip(&extra_subs)
+            .map(|(_, sub)| PoseStream {
+                count_from_ns: 0,
+                sub,
+                latencies: Latencies::default(),
+                errors: ErrorLog::default(),
+                count: 0,
+                flagged: 0,
+                flag_counts: [0; 32],
+            })
+            .collect(),
         poses: &poses,
         truths: &truths,
         spots: &spots,
@@ -513,9 +594,19 @@ fn run_in(args: &RunArgs, lf: &LaunchFile, instance: &str, run_dir: &std::path::
     monitor.drain_all();
     monitor.latencies.reset();
     monitor.pose_count = 0;
+    let warmup_ns = (args.warmup_s.max(0.0) * 1e9) as u64;
+    for x in &mut monitor.extra {
+        x.count_from_ns = monotonic_ns() + warmup_ns;
+        x.latencies.reset();
+        x.errors = ErrorLog::default();
+        x.count = 0;
+        x.flagged = 0;
+        x.flag_counts = [0; 32];
+    }
     let frames_at_start = monitor
         .service_totals_kind(&services, crate::launchfile::ServiceKind::Camera)
         .published;
+    let stats_at_start = monitor.last_stats.clone();
     tracing::info!(instance, services = services.len(), "pipeline ready");
     let mut sup = Supervisor {
         monitor,
@@ -530,12 +621,13 @@ fn run_in(args: &RunArgs, lf: &LaunchFile, instance: &str, run_dir: &std::path::
         quiet: args.quiet,
         fatal: None,
     };
-    let listeners = [
+    let mut listeners = vec![
         poses.listener(),
         truths.listener(),
         spots.listener(),
         stats.listener(),
     ];
+    listeners.extend(extra_subs.iter().map(|s| s.listener()));
     let run_result = rt.run(&listeners, &mut sup);
     let elapsed_s = started.elapsed().as_secs_f64();
     let Supervisor {
@@ -553,7 +645,14 @@ fn run_in(args: &RunArgs, lf: &LaunchFile, instance: &str, run_dir: &std::path::
     if alive.len() > 1 {
         tracing::warn!("nodes still alive after stop: {alive:?}");
     }
-    let summary = summary_json(instance, elapsed_s, &monitor, &services, frames_at_start);
+    let summary = summary_json(
+        instance,
+        elapsed_s,
+        &monitor,
+        &services,
+        frames_at_start,
+        &stats_at_start,
+    );
     if let Some(path) = &args.summary_json {
         std::fs::write(path, serde_json::to_string_pretty(&summary)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
@@ -573,7 +672,26 @@ fn run_in(args: &RunArgs, lf: &LaunchFile, instance: &str, run_dir: &std::path::
     if let Some(f) = fatal {
         bail!(f);
     }
-    Ok(())
+    Ok(monitor
+        .extra
+        .iter()
+        .map(|x| StreamReport {
+            latency_us: x.latencies.to_json(),
+            errors_all: x.errors.table(false),
+            errors_clean: x.errors.table(true),
+            poses: x.count,
+            flagged: x.flagged,
+            flag_counts: {
+                let mut m = serde_json::Map::new();
+                for (bit, name) in tspose_ipc_types::pose_flags::NAMES.iter().enumerate() {
+                    if x.flag_counts[bit] > 0 {
+                        m.insert(name.to_string(), json!(x.flag_counts[bit]));
+                    }
+                }
+                serde_json::Value::Object(m)
+            },
+        })
+        .collect())
 }
 
 impl Monitor<'_> {
@@ -601,8 +719,47 @@ fn summary_json(
     m: &Monitor<'_>,
     services: &[Managed],
     frames_at_start: u64,
+    stats_at_start: &BTreeMap<(String, u32), ServiceStats>,
 ) -> serde_json::Value {
     use crate::launchfile::ServiceKind;
+    // Publishing rate of the services of a kind, over each process's own stats timeline
+    // (the last stats before the run against the last one received): samples published
+    // before the run or while the pipeline stops are not counted.
+    let rate_hz = |kind: ServiceKind| -> f64 {
+        let (mut published, mut span_ns) = (0u64, 0u64);
+        for svc in services.iter().filter(|s| s.entry.kind == kind) {
+            for ((name, pid), last) in &m.last_stats {
+                if *name != svc.entry.name {
+                    continue;
+                }
+                match stats_at_start.get(&(name.clone(), *pid)) {
+                    Some(first) if last.time_ns > first.time_ns => {
+                        published += last.published.saturating_sub(first.published);
+                        span_ns = span_ns.max(last.time_ns - first.time_ns);
+                    }
+                    _ => published += last.published,
+                }
+            }
+        }
+        let span_s = if span_ns > 0 {
+            span_ns as f64 * 1e-9
+        } else {
+            elapsed_s
+        };
+        published as f64 / span_s.max(1e-9)
+    };
+    let mut device_errors = serde_json::Map::new();
+    for svc in services.iter().filter(|s| {
+        matches!(
+            s.entry.kind,
+            ServiceKind::Camera | ServiceKind::Inclinometer | ServiceKind::Station
+        )
+    }) {
+        device_errors.insert(
+            svc.entry.name.clone(),
+            json!(m.service_totals(&svc.entry.name).errors),
+        );
+    }
     let frames = m
         .service_totals_kind(services, ServiceKind::Camera)
         .published
@@ -659,5 +816,11 @@ fn summary_json(
         "render_cpu_percent": 100.0 * render_ns / elapsed_ns.max(1.0),
         "pipeline_cpu_percent_without_render": pipeline_cpu - 100.0 * render_ns / elapsed_ns.max(1.0),
         "restarts": restarts,
+        "rates_hz": {
+            "frames": rate_hz(ServiceKind::Camera),
+            "tilt": rate_hz(ServiceKind::Inclinometer),
+            "station": rate_hz(ServiceKind::Station),
+        },
+        "device_errors": device_errors,
     })
 }

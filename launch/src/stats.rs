@@ -253,3 +253,84 @@ mod tests {
         assert!(j.get("spot").is_none());
     }
 }
+
+/// Per-pose errors against truth for one pose stream (one fusion policy), for RMS, p95 and
+/// max tables: all valid poses and those without quality flags.
+#[derive(Default)]
+pub struct ErrorLog {
+    /// (clean, [position mm, roll °, pitch °, yaw °]).
+    pub rows: Vec<(bool, [f64; 4])>,
+    pending: HashMap<u64, Pose>,
+}
+
+impl ErrorLog {
+    pub fn push(&mut self, p: &Pose, truth: Option<&Truth>) {
+        if p.flags & pose_flags::VALID == 0 {
+            return;
+        }
+        match truth {
+            Some(t) => self.record(p, t),
+            None => {
+                if self.pending.len() < TRUTH_WINDOW {
+                    self.pending.insert(p.frame_sequence, *p);
+                }
+            }
+        }
+    }
+    pub fn truth_arrived(&mut self, t: &Truth) {
+        if let Some(p) = self.pending.remove(&t.frame_sequence) {
+            self.record(&p, t);
+        }
+    }
+    fn record(&mut self, p: &Pose, t: &Truth) {
+        let d2: f64 = (0..3).map(|i| (p.position_m[i] - t.position_m[i]).powi(2)).sum();
+        self.rows.push((
+            is_clean(p),
+            [
+                d2.sqrt() * 1e3,
+                angle_error(p.roll_rad, t.roll_rad).to_degrees().abs(),
+                angle_error(p.pitch_rad, t.pitch_rad).to_degrees().abs(),
+                angle_error(p.yaw_rad, t.yaw_rad).to_degrees().abs(),
+            ],
+        ));
+    }
+    /// `{"position_mm": {"rms", "p95", "max"}, "roll_deg": …, …, "n": …}` over all valid poses
+    /// or the clean ones.
+    pub fn table(&self, clean_only: bool) -> Value {
+        let names = ["position_mm", "roll_deg", "pitch_deg", "yaw_deg"];
+        let rows: Vec<&[f64; 4]> = self
+            .rows
+            .iter()
+            .filter(|r| !clean_only || r.0)
+            .map(|r| &r.1)
+            .collect();
+        let mut m = serde_json::Map::new();
+        for (i, name) in names.iter().enumerate() {
+            let mut v: Vec<f64> = rows.iter().map(|r| r[i]).collect();
+            v.sort_by(f64::total_cmp);
+            let n = v.len();
+            let rms = if n == 0 {
+                f64::NAN
+            } else {
+                (v.iter().map(|x| x * x).sum::<f64>() / n as f64).sqrt()
+            };
+            let p95 = if n == 0 {
+                f64::NAN
+            } else {
+                v[((n - 1) as f64 * 0.95).round() as usize]
+            };
+            m.insert(
+                name.to_string(),
+                json!({"rms": rms, "p95": p95, "max": v.last().copied().unwrap_or(f64::NAN)}),
+            );
+        }
+        m.insert("n".into(), json!(rows.len()));
+        Value::Object(m)
+    }
+}
+
+impl TruthError {
+    pub fn truth_of(&self, frame_sequence: u64) -> Option<&Truth> {
+        self.truths.get(&frame_sequence)
+    }
+}

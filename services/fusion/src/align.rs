@@ -73,10 +73,13 @@ impl Default for AlignConfig {
             horizon_ms: 250.0,
             station_fit_samples: 6,
             tilt_fit_samples: 5,
-            acceleration_half_window_s: 0.5,
+            acceleration_half_window_s: 1.0,
         }
     }
 }
+
+/// Samples needed before a rate fit counts as a prediction.
+const MIN_FIT_SAMPLES: usize = 3;
 
 /// The inputs of one pose: the spot, and tilt/station values at the spot's time (raw
 /// samples, or values the policy derived from several samples).
@@ -162,10 +165,12 @@ impl HistoryAligner {
         let tilt = self.history.tilt_at(t, true, c.tilt_fit_samples);
         let horizon_ns = (c.horizon_ms * 1e6) as u64;
         let mut flags = extra_flags;
-        for how in [station.map(|s| s.1), tilt.map(|s| s.1)].into_iter().flatten() {
-            if let Derivation::Extrapolated { beyond_ns } = how {
+        let (n_station, n_tilt) = self.history.sample_counts();
+        for (how, n) in [(station.map(|s| s.1), n_station), (tilt.map(|s| s.1), n_tilt)] {
+            if let Some(Derivation::Extrapolated { beyond_ns }) = how {
                 flags |= pose_flags::EXTRAPOLATED;
-                if beyond_ns > horizon_ns {
+                // A rate needs a few samples; a prediction from fewer is no prediction.
+                if beyond_ns > horizon_ns || n < MIN_FIT_SAMPLES {
                     flags |= pose_flags::BEYOND_HORIZON;
                 }
             }

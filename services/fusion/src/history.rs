@@ -73,6 +73,11 @@ impl History {
         insert_sorted(&mut self.tilt, t, |x| x.time_ns, MAX_TILT);
     }
 
+    /// Station and tilt samples held.
+    pub fn sample_counts(&self) -> (usize, usize) {
+        (self.station.len(), self.tilt.len())
+    }
+
     pub fn newest_station_ns(&self) -> Option<u64> {
         self.station.back().map(|s| s.0.time_ns)
     }

@@ -1,0 +1,63 @@
+//! `tspose evaluate launch/dynamic.toml`: one run, three fusion processes (one per policy) on
+//! the same inputs, errors against the simulator's truth.
+
+use std::path::Path;
+use std::process::Command;
+
+#[test]
+fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let json = std::env::temp_dir().join(format!("tspose-eval-{}.json", std::process::id()));
+    let out = Command::new(env!("CARGO_BIN_EXE_tspose"))
+        .arg("evaluate")
+        .arg(root.join("dynamic.toml"))
+        .args([
+            "--duration",
+            "4",
+            "--warmup",
+            "2",
+            "--instance",
+            &format!("t-eval-{}", std::process::id()),
+            "--json",
+        ])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        table.contains("interpolate") && table.contains("position RMS ratio"),
+        "{table}"
+    );
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for policy in ["latest", "interpolate", "extrapolate"] {
+        for key in [
+            "position_rms_mm",
+            "roll_rms_deg",
+            "pitch_rms_deg",
+            "yaw_rms_deg",
+            "end_to_end_p99_us",
+            "poses",
+            "flagged",
+        ] {
+            assert!(r[policy][key].as_f64().is_some(), "{policy}.{key} in {r}");
+        }
+    }
+    let i = &r["interpolate"];
+    assert!(i["position_rms_mm"].as_f64().unwrap() < 1.5, "{i}");
+    assert!(i["yaw_rms_deg"].as_f64().unwrap() < 0.01, "{i}");
+    assert!(
+        i["roll_rms_deg"].as_f64().unwrap() < 0.01 && i["pitch_rms_deg"].as_f64().unwrap() < 0.01,
+        "{i}"
+    );
+    assert!(
+        r["position_ratio_latest_over_interpolate"].as_f64().unwrap() > 20.0,
+        "{r}"
+    );
+    assert!(
+        r["extrapolate"]["position_rms_mm"].as_f64().unwrap() < 5.0,
+        "{}",
+        r["extrapolate"]
+    );
+    std::fs::remove_file(&json).ok();
+}
