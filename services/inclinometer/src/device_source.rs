@@ -1,7 +1,8 @@
 //! Serial inclinometers: `source = "hca"` (the binary `0x68` family, ±15° class) and
 //! `source = "nivel"` (Leica Nivel210/220, a few mrad). A reader thread owns the port and the
 //! driver, pushes samples into an `rtrb` ring and wakes the service loop; device errors are
-//! counted by the thread and reported through the source.
+//! counted by the thread and reported through the source. These sensors have no clock: the
+//! service's `clock` table gives the time (receive time − `min_delay_ms`).
 
 use crate::{InclinometerError, TiltSource};
 use serde::{Deserialize, Serialize};
@@ -34,8 +35,6 @@ pub struct HcaSourceConfig {
     /// Automatic mode: the byte sent with command 0x0C (the model's rate code).
     pub auto_code: u8,
     pub timeout_ms: u64,
-    /// From the measurement to the first byte on the wire (the sensor has no clock).
-    pub latency_ms: f64,
     /// Readings beyond this are flagged out of range.
     pub range_deg: f64,
     pub mapping: AxisMapping,
@@ -54,7 +53,6 @@ impl Default for HcaSourceConfig {
             poll_rate_hz: 50.0,
             auto_code: 0x05,
             timeout_ms: 100,
-            latency_ms: 5.0,
             range_deg: 15.0,
             mapping: AxisMapping::default(),
             ring_capacity: 512,
@@ -78,7 +76,6 @@ pub struct NivelSourceConfig {
     pub range_mrad: f64,
     /// Ask for the status every this many polls (0: never).
     pub status_every: u32,
-    pub latency_ms: f64,
     pub mapping: AxisMapping,
     pub ring_capacity: usize,
 }
@@ -95,7 +92,6 @@ impl Default for NivelSourceConfig {
             timeout_ms: 500,
             range_mrad: 1.51,
             status_every: 10,
-            latency_ms: 0.0,
             mapping: AxisMapping::default(),
             ring_capacity: 64,
         }
@@ -104,7 +100,10 @@ impl Default for NivelSourceConfig {
 
 fn check_link(port: &Option<String>, emulate: bool, baud: u32, what: &str) -> Result<(), String> {
     if !tspose_devices::STANDARD_BAUDS.contains(&baud) {
-        return Err(format!("{what}.baud {baud} is not one of {:?}", tspose_devices::STANDARD_BAUDS));
+        return Err(format!(
+            "{what}.baud {baud} is not one of {:?}",
+            tspose_devices::STANDARD_BAUDS
+        ));
     }
     if emulate == port.is_some() {
         return Err(format!("{what}: give `port` or `emulate = true` (not both)"));
@@ -119,8 +118,8 @@ impl HcaSourceConfig {
         if !(self.poll_rate_hz > 0.0 && self.poll_rate_hz.is_finite()) {
             return Err("hca.poll_rate_hz must be positive".into());
         }
-        if !(self.range_deg > 0.0 && self.latency_ms >= 0.0) || self.timeout_ms == 0 || self.ring_capacity == 0 {
-            return Err("hca: range_deg, timeout_ms and ring_capacity must be positive, latency_ms non-negative".into());
+        if !(self.range_deg > 0.0) || self.timeout_ms == 0 || self.ring_capacity == 0 {
+            return Err("hca: range_deg, timeout_ms and ring_capacity must be positive".into());
         }
         if self.mode == OutputMode::Auto && self.auto_code == 0 {
             return Err("hca: auto_code 0 is the answer (polled) mode".into());
@@ -136,7 +135,8 @@ impl HcaSourceConfig {
             poll_rate_hz: self.poll_rate_hz,
             auto_code: self.auto_code,
             timeout: Duration::from_millis(self.timeout_ms),
-            latency: Duration::from_secs_f64(self.latency_ms * 1e-3),
+            // Timing is the service's `clock` table (receive time − min_delay_ms).
+            latency: Duration::ZERO,
             mapping: self.mapping,
             range_deg: self.range_deg,
         }
@@ -148,12 +148,14 @@ impl NivelSourceConfig {
         check_link(&self.port, self.emulate, self.baud, "nivel")?;
         self.mapping.validate()?;
         let addr_ok = |a: &str, first: char| {
-            a.len() == 2 && a.starts_with(first) && a.chars().nth(1).is_some_and(|c| c.is_ascii_alphanumeric())
+            a.len() == 2
+                && a.starts_with(first)
+                && a.chars().nth(1).is_some_and(|c| c.is_ascii_alphanumeric())
         };
         if !addr_ok(&self.sensor_address, 'N') || !addr_ok(&self.host_address, 'C') {
             return Err("nivel: sensor_address is `N` + one character, host_address `C` + one".into());
         }
-        if !(self.range_mrad > 0.0 && self.latency_ms >= 0.0)
+        if !(self.range_mrad > 0.0)
             || self.poll_period_ms == 0
             || self.timeout_ms == 0
             || self.ring_capacity == 0
@@ -171,7 +173,7 @@ impl NivelSourceConfig {
             timeout: Duration::from_millis(self.timeout_ms),
             range_mrad: self.range_mrad,
             status_every: self.status_every,
-            latency: Duration::from_secs_f64(self.latency_ms * 1e-3),
+            latency: Duration::ZERO,
             mapping: self.mapping,
         }
     }
@@ -201,16 +203,27 @@ impl Driver {
                 eta_rad: eta,
                 theta_rad: theta,
                 temperature_c: t_c,
-                flags: if out { tilt_flags::OUT_OF_RANGE } else { tilt_flags::VALID },
+                flags: if out {
+                    tilt_flags::OUT_OF_RANGE
+                } else {
+                    tilt_flags::VALID
+                },
                 ..TiltSample::default()
             };
             m.trail.stamp(stage::ACQUIRED, receive_ns);
             m
         };
         Ok(match self {
-            Self::Hca(d) => d
-                .next_sample()?
-                .map(|s| msg(s.time_ns, s.receive_ns, s.eta_rad, s.theta_rad, f64::NAN, s.out_of_range)),
+            Self::Hca(d) => d.next_sample()?.map(|s| {
+                msg(
+                    s.time_ns,
+                    s.receive_ns,
+                    s.eta_rad,
+                    s.theta_rad,
+                    f64::NAN,
+                    s.out_of_range,
+                )
+            }),
             Self::Nivel(d) => d.next_sample()?.map(|s| {
                 msg(
                     s.time_ns,
@@ -243,6 +256,7 @@ struct Shared {
     stop: AtomicBool,
     errors: AtomicU64,
     dropped: AtomicU64,
+    produced: AtomicU64,
 }
 
 pub struct DeviceTiltSource {
@@ -277,6 +291,19 @@ impl DeviceTiltSource {
             thread: Some(thread),
             emulator,
         })
+    }
+
+    /// Waits until the first sample is in the ring (or `limit` passed): a service is "ready"
+    /// once its device produces. Returns whether a sample came.
+    pub fn wait_first(&self, limit: Duration) -> bool {
+        let end = monotonic_ns() + limit.as_nanos() as u64;
+        while monotonic_ns() < end {
+            if self.shared.produced.load(Ordering::Relaxed) > 0 {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        false
     }
 
     /// Stops the reader and the emulator; returns what the emulator injected.
@@ -392,6 +419,7 @@ fn reader(
             }
             match r {
                 Ok(Some(m)) => {
+                    shared.produced.fetch_add(1, Ordering::Relaxed);
                     if producer.push(m).is_err() {
                         shared.dropped.fetch_add(1, Ordering::Relaxed);
                     }

@@ -3,6 +3,7 @@
 //! and models of the three instruments. Deterministic: the same seed gives the same samples,
 //! and the ground truth at any instant is a pure function of the scene.
 
+pub mod emulators;
 pub mod render;
 pub mod scene;
 pub mod sensors;

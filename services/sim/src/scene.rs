@@ -204,8 +204,9 @@ pub struct DeviceFaults {
     pub bad_checksum_every: u32,
     /// The reply cut short (GeoCOM: still terminated, at least its last field missing).
     pub truncated_every: u32,
-    /// The reply sent `late_reply_ms` late (longer than the driver's timeout: it times out
-    /// and must drop the late reply by its transaction id).
+    /// The reply sent `late_reply_ms` late: longer than the driver's timeout (it times out and
+    /// must drop the late reply by its transaction id), shorter than twice it (or the next
+    /// request times out too).
     pub late_reply_every: u32,
     pub late_reply_ms: f64,
     /// No reply at all.

@@ -2,7 +2,9 @@
 //! emulated one with `emulate = true`). A reader thread owns the link and the tracking
 //! session, pushes observations into an `rtrb` ring and wakes the service loop, which
 //! drains the ring and publishes. Device errors are counted by the thread and reported
-//! through the source.
+//! through the source. The observations carry the instrument's DistTime as `device_time_ns`;
+//! the service's `clock` table maps it to host time (`device_clock = true`, `min_delay_ms` ≈
+//! processing + the reply's time on the wire).
 
 use crate::{StationError, StationSource};
 use serde::{Deserialize, Serialize};
@@ -164,6 +166,7 @@ struct Shared {
     stop: AtomicBool,
     errors: AtomicU64,
     dropped: AtomicU64,
+    produced: AtomicU64,
 }
 
 /// The reader thread's end: the ring consumer and the counters.
@@ -199,6 +202,19 @@ impl GeocomSource {
             thread: Some(thread),
             emulator,
         })
+    }
+
+    /// Waits until the first sample is in the ring (or `limit` passed): a service is "ready"
+    /// once its device produces. Returns whether a sample came.
+    pub fn wait_first(&self, limit: Duration) -> bool {
+        let end = monotonic_ns() + limit.as_nanos() as u64;
+        while monotonic_ns() < end {
+            if self.shared.produced.load(Ordering::Relaxed) > 0 {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        false
     }
 
     /// Stops the reader thread and the emulator; returns the faults the emulator injected.
@@ -317,6 +333,7 @@ fn reader(
             }
             match step {
                 Ok(Some(o)) => {
+                    shared.produced.fetch_add(1, Ordering::Relaxed);
                     if producer.push(to_message(&o)).is_err() {
                         shared.dropped.fetch_add(1, Ordering::Relaxed);
                     }

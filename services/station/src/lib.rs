@@ -213,6 +213,9 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), StationError> {
             tracing::info!(?link, crc = g.crc, "geocom source");
             let (listener, waker) = rt.wake_channel("geocom")?;
             let source = GeocomSource::spawn(g, link, Some(waker), emulator)?;
+            if !source.wait_first(std::time::Duration::from_secs(3)) {
+                tracing::warn!("geocom: no observation yet; ready anyway (the session keeps trying)");
+            }
             rt.signal_ready();
             let clock = ClockMapper::new(config.clock);
             let mut handler = StationLoop {
@@ -222,8 +225,12 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), StationError> {
                 clock,
             };
             let result = rt.run(&[&listener], &mut handler);
+            let faults = handler.source.stop();
+            // Errors the reader counted after the loop's last wake-up, in a last report.
+            Counters::add(&rt.counters().errors, handler.source.take_errors());
+            rt.publish_stats();
             let errors = handler.source.errors();
-            if let Some(f) = handler.source.stop() {
+            if let Some(f) = faults {
                 tracing::info!(
                     total = f.total(),
                     garbage = f.garbage,
@@ -246,6 +253,33 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), StationError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The station configs of the shipped launch files parse and validate.
+    #[test]
+    fn shipped_geocom_configs_are_valid() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../launch");
+        let mut n = 0;
+        for file in ["emulated.toml", "hardware.example.toml"] {
+            let text = std::fs::read_to_string(dir.join(file)).unwrap();
+            let doc: toml::Table = toml::from_str(&text).unwrap();
+            for svc in doc["service"].as_array().unwrap() {
+                if svc["kind"].as_str() != Some("station") {
+                    continue;
+                }
+                let config: StationConfig = svc["config"].clone().try_into().unwrap();
+                assert_eq!(config.source, StationSourceKind::Geocom);
+                config.geocom.unwrap().validate().unwrap();
+                n += 1;
+            }
+        }
+        assert_eq!(n, 2);
+        let bad: Result<StationConfig, _> =
+            toml::from_str("source = \"geocom\"\n[geocom]\nbaud = 1234\nport = \"/dev/x\"\n");
+        assert!(bad.unwrap().geocom.unwrap().validate().is_err());
+        let both: StationConfig =
+            toml::from_str("source = \"geocom\"\n[geocom]\nport = \"/dev/x\"\ntcp = \"h:1\"\n").unwrap();
+        assert!(both.geocom.unwrap().validate().is_err());
+    }
     use std::path::Path;
 
     #[test]

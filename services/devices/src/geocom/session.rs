@@ -1,0 +1,401 @@
+//! A tracking session: ATR and LOCK on, fine adjust and lock-in, tracking EDM mode,
+//! continuous distance measurement, then TMC_GetFullMeas polled as fast as the link allows
+//! (the next request as soon as the previous reply is in). The instrument's time field
+//! (DistTime, ms of its own clock) gives the measurement time through a [`ClockMap`]. Lock
+//! loss is detected (MOT_ReadLockStatus after an angles-only or no-target result), reported
+//! on the observations, and re-lock is tried on a [`RelockPolicy`].
+
+use super::client::{CallError, Client};
+use super::frame::{Reply, ReplyError};
+use super::rc::{RcClass, ReturnCode};
+use super::{lock_status, measure_prg, rpc};
+use crate::clock::{ClockMap, monotonic_ns};
+use std::time::Duration;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RelockPolicy {
+    /// Time between AUT_LockIn attempts while the lock is lost.
+    pub interval: Duration,
+    /// Attempts before giving up (0: never give up).
+    pub max_attempts: u32,
+}
+
+impl Default for RelockPolicy {
+    fn default() -> Self {
+        Self {
+            interval: Duration::from_millis(200),
+            max_attempts: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackingConfig {
+    /// WaitTime of TMC_GetFullMeas (ms).
+    pub wait_ms: u32,
+    /// `TMC_INCLINE_PRG`: 0 measure, 1 automatic, 2 model.
+    pub incline_mode: u8,
+    /// EDM mode set before the continuous measurement is started.
+    pub edm_mode: u8,
+    /// Run AUT_FineAdjust before AUT_LockIn (the manual requires a fine-adjusted target).
+    pub fine_adjust: bool,
+    /// Search window of AUT_FineAdjust (rad).
+    pub search_hz_rad: f64,
+    pub search_v_rad: f64,
+    /// Timeout of the set-up and re-lock calls (they move the telescope).
+    pub setup_timeout: Duration,
+    pub relock: RelockPolicy,
+}
+
+impl Default for TrackingConfig {
+    fn default() -> Self {
+        Self {
+            wait_ms: 0,
+            incline_mode: 1,
+            edm_mode: super::edm_mode::CONT_DYNAMIC,
+            fine_adjust: true,
+            search_hz_rad: 0.0175,
+            search_v_rad: 0.0175,
+            setup_timeout: Duration::from_secs(5),
+            relock: RelockPolicy::default(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    #[error("link: {0}")]
+    Link(CallError),
+    #[error("set-up: RPC {rpc} failed: {detail}")]
+    Setup { rpc: u16, detail: String },
+}
+
+/// The values of TMC_GetFullMeas (RPC 2167): Hz, V, AngleAccuracy, CrossIncline,
+/// LengthIncline, AccuracyIncline, SlopeDistance, DistTime.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FullMeasurement {
+    pub hz_rad: f64,
+    pub v_rad: f64,
+    pub angle_accuracy_rad: f64,
+    pub cross_incline_rad: f64,
+    pub length_incline_rad: f64,
+    pub incline_accuracy_rad: f64,
+    pub slope_distance_m: f64,
+    pub dist_time_ms: i64,
+}
+
+impl FullMeasurement {
+    pub const FIELDS: usize = 8;
+
+    pub fn from_reply(r: &Reply) -> Result<Self, ReplyError> {
+        r.expect_values(Self::FIELDS)?;
+        let m = Self {
+            hz_rad: r.f64_at(0)?,
+            v_rad: r.f64_at(1)?,
+            angle_accuracy_rad: r.f64_at(2)?,
+            cross_incline_rad: r.f64_at(3)?,
+            length_incline_rad: r.f64_at(4)?,
+            incline_accuracy_rad: r.f64_at(5)?,
+            slope_distance_m: r.f64_at(6)?,
+            dist_time_ms: r.i64_at(7)?,
+        };
+        if m.dist_time_ms < 0 {
+            return Err(ReplyError::Value {
+                index: 7,
+                text: m.dist_time_ms.to_string(),
+                kind: "non-negative time",
+            });
+        }
+        Ok(m)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObservationKind {
+    Full,
+    /// Values usable, the instrument warned (1283/1284).
+    Warning,
+    /// Angles only, no distance.
+    AnglesOnly,
+}
+
+/// One new measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    pub hz_rad: f64,
+    pub zenith_rad: f64,
+    /// NaN when the instrument gave no distance.
+    pub slope_distance_m: f64,
+    pub device_time_ms: i64,
+    /// Measurement time on the host clock.
+    pub time_ns: u64,
+    pub receive_ns: u64,
+    pub return_code: ReturnCode,
+    pub kind: ObservationKind,
+    pub lock_lost: bool,
+    pub clock_relocked: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SessionState {
+    Idle,
+    Tracking,
+    Lost {
+        attempts: u32,
+        next_attempt_ns: u64,
+    },
+    /// The re-lock policy is exhausted; angles are still polled.
+    GaveUp,
+}
+
+pub struct TrackingSession {
+    client: Client,
+    config: TrackingConfig,
+    clock: Box<dyn ClockMap>,
+    state: SessionState,
+    last_device_time_ms: Option<i64>,
+    /// Lock losses detected (each one a device error).
+    pub lock_losses: u64,
+    pub relocks: u64,
+    /// Error return codes of measurement calls.
+    pub instrument_errors: u64,
+    /// Replies that repeated an already delivered measurement.
+    pub repeats: u64,
+}
+
+const MAX_SETUP_TRIES: u32 = 3;
+
+impl TrackingSession {
+    pub fn new(client: Client, config: TrackingConfig, clock: Box<dyn ClockMap>) -> Self {
+        Self {
+            client,
+            config,
+            clock,
+            state: SessionState::Idle,
+            last_device_time_ms: None,
+            lock_losses: 0,
+            relocks: 0,
+            instrument_errors: 0,
+            repeats: 0,
+        }
+    }
+
+    pub fn state(&self) -> SessionState {
+        self.state
+    }
+
+    pub fn client(&self) -> &Client {
+        &self.client
+    }
+
+    pub fn client_mut(&mut self) -> &mut Client {
+        &mut self.client
+    }
+
+    /// Device errors: the link's (corrupted stretches, timeouts, I/O) plus lock losses and
+    /// instrument error codes.
+    pub fn errors(&self) -> u64 {
+        self.client.errors() + self.lock_losses + self.instrument_errors
+    }
+
+    /// A set-up call, retried on timeouts and corrupt replies.
+    fn setup_call(&mut self, rpc: u16, params: &str) -> Result<ReturnCode, SessionError> {
+        let mut last = String::new();
+        for _ in 0..MAX_SETUP_TRIES {
+            match self
+                .client
+                .call_with_timeout(rpc, params, self.config.setup_timeout)
+            {
+                Ok(r) => return Ok(ReturnCode::from_code(r.reply.rc)),
+                Err(e @ (CallError::Io(_) | CallError::Transport(_))) => return Err(SessionError::Link(e)),
+                Err(e) => last = e.to_string(),
+            }
+        }
+        Err(SessionError::Setup { rpc, detail: last })
+    }
+
+    fn require_ok(&mut self, rpc: u16, params: &str) -> Result<(), SessionError> {
+        match self.setup_call(rpc, params)? {
+            ReturnCode::Ok => Ok(()),
+            rc => Err(SessionError::Setup {
+                rpc,
+                detail: format!("return code {}", rc.code()),
+            }),
+        }
+    }
+
+    fn start_measuring(&mut self) -> Result<bool, SessionError> {
+        let params = format!("{},{}", measure_prg::DEF_DIST, self.config.incline_mode);
+        Ok(self.setup_call(rpc::TMC_DO_MEASURE, &params)? == ReturnCode::Ok)
+    }
+
+    /// Tries AUT_FineAdjust (if configured), AUT_LockIn and the continuous measurement.
+    fn lock_in(&mut self) -> Result<bool, SessionError> {
+        if self.config.fine_adjust {
+            let params = format!("{},{},0", self.config.search_hz_rad, self.config.search_v_rad);
+            let rc = self.setup_call(rpc::AUT_FINE_ADJUST, &params)?;
+            if rc != ReturnCode::Ok {
+                tracing::debug!(rc = rc.code(), "fine adjust failed");
+                return Ok(false);
+            }
+        }
+        let rc = self.setup_call(rpc::AUT_LOCK_IN, "")?;
+        if rc != ReturnCode::Ok {
+            tracing::debug!(rc = rc.code(), "lock-in failed");
+            return Ok(false);
+        }
+        self.start_measuring()
+    }
+
+    /// The set-up sequence. A missing target is not an error here: the session starts in
+    /// the lost state and the re-lock policy takes over.
+    pub fn start(&mut self) -> Result<(), SessionError> {
+        self.require_ok(rpc::COM_NULL_PROC, "")?;
+        self.require_ok(rpc::AUS_SET_USER_ATR_STATE, "1")?;
+        self.require_ok(rpc::AUS_SET_USER_LOCK_STATE, "1")?;
+        let edm = self.config.edm_mode.to_string();
+        self.require_ok(rpc::TMC_SET_EDM_MODE, &edm)?;
+        if self.lock_in()? {
+            self.state = SessionState::Tracking;
+            tracing::info!("geocom: tracking on {}", self.client.describe());
+        } else {
+            self.state = SessionState::Lost {
+                attempts: 1,
+                next_attempt_ns: monotonic_ns() + self.config.relock.interval.as_nanos() as u64,
+            };
+            self.client.warn("no target at start; re-lock policy takes over");
+        }
+        Ok(())
+    }
+
+    fn lost(&mut self, rc: ReturnCode) {
+        self.lock_losses += 1;
+        self.state = SessionState::Lost {
+            attempts: 0,
+            next_attempt_ns: monotonic_ns(),
+        };
+        self.client
+            .warn(format_args!("lock lost (return code {})", rc.code()));
+    }
+
+    /// Whether the instrument still holds its lock (MOT_ReadLockStatus).
+    fn still_locked(&mut self) -> Result<bool, SessionError> {
+        match self.client.call(rpc::MOT_READ_LOCK_STATUS, "") {
+            Ok(r) if r.reply.rc == 0 => match r.reply.i64_at(0) {
+                Ok(s) => Ok(s == lock_status::LOCKED_IN),
+                Err(e) => {
+                    self.client.warn(format_args!("lock status: {e}"));
+                    Ok(false)
+                }
+            },
+            Ok(_) => Ok(false),
+            Err(e @ (CallError::Io(_) | CallError::Transport(_))) => Err(SessionError::Link(e)),
+            Err(_) => Ok(true),
+        }
+    }
+
+    fn relock_attempt(&mut self, attempts: u32) -> Result<(), SessionError> {
+        let policy = self.config.relock;
+        if self.lock_in()? {
+            self.relocks += 1;
+            self.state = SessionState::Tracking;
+            tracing::info!(attempts, "geocom: re-locked");
+        } else if policy.max_attempts > 0 && attempts >= policy.max_attempts {
+            self.state = SessionState::GaveUp;
+            self.client
+                .warn(format_args!("re-lock given up after {attempts} attempts"));
+        } else {
+            self.state = SessionState::Lost {
+                attempts,
+                next_attempt_ns: monotonic_ns() + policy.interval.as_nanos() as u64,
+            };
+        }
+        Ok(())
+    }
+
+    /// One step: a measurement poll (or a re-lock attempt when due). Returns a new
+    /// observation, or `None` (repeat, corrupt reply, timeout — counted — or a re-lock call).
+    pub fn step(&mut self) -> Result<Option<Observation>, SessionError> {
+        if let SessionState::Lost {
+            attempts,
+            next_attempt_ns,
+        } = self.state
+            && monotonic_ns() >= next_attempt_ns
+        {
+            self.relock_attempt(attempts + 1)?;
+            return Ok(None);
+        }
+        let params = format!("{},{}", self.config.wait_ms, self.config.incline_mode);
+        let received = match self.client.call(rpc::TMC_GET_FULL_MEAS, &params) {
+            Ok(r) => r,
+            Err(e @ (CallError::Io(_) | CallError::Transport(_))) => return Err(SessionError::Link(e)),
+            Err(_) => return Ok(None),
+        };
+        let rc = ReturnCode::from_code(received.reply.rc);
+        let tracking = self.state == SessionState::Tracking;
+        let kind = match rc.class() {
+            RcClass::Ok => ObservationKind::Full,
+            RcClass::Warning => ObservationKind::Warning,
+            RcClass::AnglesOnly | RcClass::NoTarget | RcClass::NotLocked => {
+                if tracking && !self.still_locked()? {
+                    self.lost(rc);
+                }
+                ObservationKind::AnglesOnly
+            }
+            RcClass::Busy | RcClass::Timeout => {
+                // Do not hammer a busy instrument.
+                std::thread::sleep(Duration::from_millis(5));
+                return Ok(None);
+            }
+            RcClass::Error => {
+                self.instrument_errors += 1;
+                self.client
+                    .warn(format_args!("measurement return code {}", rc.code()));
+                return Ok(None);
+            }
+        };
+        if !tracking && kind != ObservationKind::AnglesOnly {
+            // Distances are back without our re-lock (the instrument found the prism).
+            self.relocks += 1;
+            self.state = SessionState::Tracking;
+            tracing::info!("geocom: lock regained");
+        }
+        let m = match FullMeasurement::from_reply(&received.reply) {
+            Ok(m) => m,
+            Err(_) if kind == ObservationKind::AnglesOnly && received.reply.values.is_empty() => {
+                return Ok(None);
+            }
+            Err(e) => {
+                self.client.framing.failure();
+                self.client.warn(format_args!("measurement reply: {e}"));
+                return Ok(None);
+            }
+        };
+        if self.last_device_time_ms == Some(m.dist_time_ms) {
+            self.repeats += 1;
+            return Ok(None);
+        }
+        self.last_device_time_ms = Some(m.dist_time_ms);
+        let device_ns = m.dist_time_ms.saturating_mul(1_000_000);
+        let sent_at_ns = received.receive_ns.saturating_sub(received.wire_ns);
+        let clock_relocked = self.clock.observe(device_ns, sent_at_ns);
+        let time_ns = self.clock.to_host_ns(device_ns).unwrap_or(sent_at_ns);
+        let lock_lost = self.state != SessionState::Tracking;
+        Ok(Some(Observation {
+            hz_rad: m.hz_rad,
+            zenith_rad: m.v_rad,
+            slope_distance_m: if kind == ObservationKind::AnglesOnly {
+                f64::NAN
+            } else {
+                m.slope_distance_m
+            },
+            device_time_ms: m.dist_time_ms,
+            time_ns,
+            receive_ns: received.receive_ns,
+            return_code: rc,
+            kind,
+            lock_lost,
+            clock_relocked,
+        }))
+    }
+}

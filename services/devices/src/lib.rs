@@ -1,0 +1,43 @@
+//! Device protocols of tspose, free of IPC: the Leica GeoCOM client and tracking session,
+//! the binary `0x68` family of two-axis inclinometers (Rion HCA726-class), the Leica
+//! Nivel210/220 ASCII protocol, the axis mapping of a tilt sensor onto the paper's (η, θ),
+//! byte-stream framers that resynchronise after garbage, serial and TCP transports, and the
+//! mapping of a device clock onto the host clock.
+//!
+//! Parsers never panic on any input: every field is checked, every error is a value.
+
+pub mod clock;
+pub mod geocom;
+pub mod hca;
+pub mod mapping;
+pub mod nivel;
+pub mod ratelog;
+pub mod sync;
+pub mod transport;
+
+pub use clock::{ClockMap, MinDelayOffset, monotonic_ns};
+pub use mapping::{AxisMapping, AxisSource};
+pub use ratelog::RateLimitedLog;
+pub use sync::SyncCounter;
+pub use transport::{LinkConfig, SerialTransport, TcpTransport, Transport, TransportError};
+
+/// Serial rates a link may be configured with (8N1).
+pub const STANDARD_BAUDS: [u32; 8] = [1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200];
+
+/// Nanoseconds `n` bytes take on a serial line at `baud` (10 bits a byte: start, 8 data, stop).
+pub fn wire_time_ns(n: usize, baud: u32) -> u64 {
+    if baud == 0 {
+        return 0;
+    }
+    (n as u64).saturating_mul(10_000_000_000) / u64::from(baud)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn wire_time() {
+        // A 70-character GeoCOM reply at 19200 baud: ~36 ms.
+        assert_eq!(super::wire_time_ns(70, 19200) / 1_000_000, 36);
+        assert_eq!(super::wire_time_ns(10, 0), 0);
+    }
+}

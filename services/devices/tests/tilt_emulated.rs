@@ -1,0 +1,190 @@
+//! The inclinometer drivers against the emulated sensors on pseudo-terminal pairs: values
+//! mapped back onto the scene's (η, θ), every injected fault counted once.
+
+use std::path::Path;
+use std::time::Duration;
+use tspose_devices::hca::{HcaConfig, HcaDriver, OutputMode, Resolution};
+use tspose_devices::nivel::{NivelConfig, NivelDriver};
+use tspose_devices::{AxisMapping, AxisSource, SerialTransport, monotonic_ns};
+use tspose_model::tilt_from_pitch_roll;
+use tspose_sim::Scene;
+use tspose_sim::emulators::{hca, nivel};
+
+const MAPPING: AxisMapping = AxisMapping {
+    eta: AxisSource::MinusY,
+    theta: AxisSource::PlusX,
+    zero_eta_deg: 0.02,
+    zero_theta_deg: -0.01,
+};
+
+fn scene(pitch_deg: f64, roll_deg: f64, sigma_deg: f64, faults: &str) -> Scene {
+    let text = format!(
+        "seed = 3\n[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n\
+         [oscillation.pitch]\noffset_deg = {pitch_deg}\n[oscillation.roll]\noffset_deg = {roll_deg}\n\
+         [inclinometer]\nrate_hz = 100.0\nsigma_deg = {sigma_deg}\n{faults}"
+    );
+    Scene::from_toml_str(&text, "test", Path::new(".")).unwrap()
+}
+
+fn hca_config(mode: OutputMode, res: Resolution) -> HcaConfig {
+    HcaConfig {
+        address: 0,
+        resolution: res,
+        mode,
+        poll_rate_hz: 50.0,
+        auto_code: 0x06,
+        timeout: Duration::from_millis(120),
+        latency: Duration::ZERO,
+        mapping: MAPPING,
+        range_deg: 15.0,
+    }
+}
+
+fn hca_emulator(scene: &Scene, baud: u32, res: Resolution) -> tspose_sim::emulators::EmulatorHandle {
+    let options = hca::HcaOptions {
+        baud,
+        address: 0,
+        angle_bytes: res.bytes,
+        decimals: res.decimals,
+        to_device: Box::new(|eta, theta| MAPPING.invert(eta, theta)),
+        auto_at_start: false,
+    };
+    hca::spawn_pty(scene.clone(), monotonic_ns(), options).unwrap()
+}
+
+#[test]
+fn hca_automatic_output_maps_onto_eta_theta_and_counts_faults() {
+    let faults = "[faults.inclinometer]\ngarbage_every = 17\nbad_checksum_every = 19\ntruncated_every = 23\n";
+    let s = scene(5.0, -3.0, 0.0, faults);
+    let truth = s.truth(0.0).pose;
+    let expect = tilt_from_pitch_roll(truth.pitch_rad, truth.roll_rad);
+    let res = Resolution::BCD4_DEG_0_0001;
+    let emu = hca_emulator(&s, 115_200, res);
+    let t = SerialTransport::open(emu.path(), 115_200).unwrap();
+    let mut d = HcaDriver::new(Box::new(t), hca_config(OutputMode::Auto, res));
+    d.start().unwrap();
+    let t0 = monotonic_ns();
+    let mut n = 0;
+    while monotonic_ns() < t0 + 2_000_000_000 {
+        if let Some(x) = d.next_sample().unwrap() {
+            n += 1;
+            assert!((x.eta_rad - expect.eta_rad).abs().to_degrees() < 6e-5, "{x:?}");
+            assert!(
+                (x.theta_rad - expect.theta_rad).abs().to_degrees() < 6e-5,
+                "{x:?}"
+            );
+            assert!(!x.out_of_range);
+        }
+    }
+    // Back to answer mode: once acknowledged, every frame the sensor sent has been read.
+    d.set_output_mode(0).unwrap();
+    let injected = emu.stop();
+    let errors = d.errors();
+    let rate = n as f64 / 2.0;
+    println!("hca auto 115200 baud: {rate:.1} Hz, errors {errors}, injected {injected:?}");
+    assert!(rate > 85.0, "{rate}");
+    assert!(injected.total() > 15, "{injected:?}");
+    assert_eq!(errors, injected.total(), "{injected:?}");
+}
+
+#[test]
+fn hca_polled_with_timeouts_and_late_replies() {
+    let faults = "[faults.inclinometer]\ngarbage_every = 7\nbad_checksum_every = 9\ntruncated_every = 11\n\
+                  timeout_every = 13\nlate_reply_every = 17\nlate_reply_ms = 180\n";
+    let s = scene(-10.0, 12.0, 0.005, faults);
+    let res = Resolution::BCD3_DEG_0_001;
+    let emu = hca_emulator(&s, 9600, res);
+    let t = SerialTransport::open(emu.path(), 9600).unwrap();
+    let mut d = HcaDriver::new(Box::new(t), hca_config(OutputMode::Polled, res));
+    d.start().unwrap();
+    let mut n = 0;
+    for _ in 0..120 {
+        if d.next_sample().unwrap().is_some() {
+            n += 1;
+        }
+    }
+    let errors = d.errors();
+    let (d_framing, d_timeouts, d_bad) = (d.framer.sync.errors, d.timeouts, d.bad_frames);
+    drop(d);
+    let injected = emu.stop();
+    println!(
+        "hca polled 9600 baud: {n} samples of 120 polls, errors {errors} (framing {} timeouts {} bad {}), injected {injected:?}",
+        d_framing, d_timeouts, d_bad
+    );
+    assert_eq!(errors, injected.total(), "{injected:?}");
+    assert!(
+        injected.timeout > 3 && injected.late > 2 && injected.truncated > 3,
+        "{injected:?}"
+    );
+}
+
+#[test]
+fn nivel_maps_flags_saturation_and_counts_faults() {
+    let faults = "[faults.inclinometer]\ngarbage_every = 5\nbad_checksum_every = 7\ntruncated_every = 9\n\
+                  timeout_every = 11\nlate_reply_every = 13\nlate_reply_ms = 250\n";
+    // Near level: 0.03° = 0.52 mrad of pitch.
+    let s = scene(0.03, -0.02, 0.0, faults);
+    let truth = s.truth(0.0).pose;
+    let expect = tilt_from_pitch_roll(truth.pitch_rad, truth.roll_rad);
+    let options = nivel::NivelOptions {
+        baud: 38_400,
+        address: "N1".into(),
+        range_mrad: 1.51,
+        to_device: Box::new(|eta, theta| MAPPING.invert(eta, theta)),
+    };
+    let emu = nivel::spawn_pty(s.clone(), monotonic_ns(), options).unwrap();
+    let t = SerialTransport::open(emu.path(), 38_400).unwrap();
+    let config = NivelConfig {
+        sensor_address: "N1".into(),
+        host_address: "C1".into(),
+        poll_period: Duration::from_millis(20),
+        timeout: Duration::from_millis(150),
+        range_mrad: 1.51,
+        status_every: 4,
+        latency: Duration::ZERO,
+        mapping: MAPPING,
+    };
+    let mut d = NivelDriver::new(Box::new(t), config);
+    let mut n = 0;
+    for _ in 0..80 {
+        if let Some(x) = d.next_sample().unwrap() {
+            n += 1;
+            // Resolution 0.001 mrad.
+            assert!((x.eta_rad - expect.eta_rad).abs() < 1.5e-6, "{x:?} {expect:?}");
+            assert!((x.theta_rad - expect.theta_rad).abs() < 1.5e-6, "{x:?}");
+            assert!(x.temperature_c.is_finite() && !x.out_of_range);
+        }
+    }
+    let errors = d.errors();
+    drop(d);
+    let injected = emu.stop();
+    println!("nivel: {n} samples, errors {errors}, injected {injected:?}");
+    assert_eq!(errors, injected.total(), "{injected:?}");
+    assert!(n > 30);
+
+    // Beyond its range (0.2° ≈ 3.5 mrad) the sensor saturates and says F: flagged.
+    let s = scene(0.2, 0.0, 0.0, "");
+    let options = nivel::NivelOptions {
+        baud: 38_400,
+        address: "N1".into(),
+        range_mrad: 1.51,
+        to_device: Box::new(|eta, theta| MAPPING.invert(eta, theta)),
+    };
+    let emu = nivel::spawn_pty(s, monotonic_ns(), options).unwrap();
+    let t = SerialTransport::open(emu.path(), 38_400).unwrap();
+    let config = NivelConfig {
+        sensor_address: "N1".into(),
+        host_address: "C1".into(),
+        poll_period: Duration::from_millis(20),
+        timeout: Duration::from_millis(150),
+        range_mrad: 1.51,
+        status_every: 1,
+        latency: Duration::ZERO,
+        mapping: MAPPING,
+    };
+    let mut d = NivelDriver::new(Box::new(t), config);
+    let x = (0..5).find_map(|_| d.next_sample().unwrap()).unwrap();
+    assert!(x.out_of_range && x.status_failed, "{x:?}");
+    drop(d);
+    emu.stop();
+}

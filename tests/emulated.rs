@@ -1,0 +1,114 @@
+//! The whole pipeline through the device emulators (`launch/emulated.toml`): GeoCOM over a
+//! 115200-baud pseudo-terminal, the 0x68-family inclinometer over another, the simulated
+//! camera. Checks the rates, the poses against the truth, and that every fault the emulators
+//! injected is counted once in the run summary's `device_errors`.
+
+use std::io::Read;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Strips ANSI colour codes from a log line.
+fn plain(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// `total=N` of the emulator's "faults injected" line of a service.
+fn injected(log: &str, service: &str) -> Option<u64> {
+    log.lines().map(plain).find_map(|l| {
+        if !l.starts_with(&format!("[{service}]")) || !l.contains("faults injected") {
+            return None;
+        }
+        let rest = l.split("total=").nth(1)?;
+        rest.split_whitespace().next()?.parse().ok()
+    })
+}
+
+#[test]
+fn emulated_devices_pipeline_meets_the_acceptance_numbers() {
+    let instance = format!("t-emulated-{}", std::process::id());
+    let summary_path = std::env::temp_dir().join(format!("{instance}.json"));
+    let launch = Path::new(env!("CARGO_MANIFEST_DIR")).join("emulated.toml");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tspose"))
+        .arg("run")
+        .arg(&launch)
+        .args([
+            "--duration",
+            "8",
+            "--instance",
+            &instance,
+            "--quiet",
+            "--summary-json",
+        ])
+        .arg(&summary_path)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("tspose runs");
+    let mut stderr = child.stderr.take().expect("stderr");
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = stderr.read_to_string(&mut s);
+        s
+    });
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(90), "tspose run did not exit");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let log = reader.join().unwrap();
+    assert!(status.success(), "tspose run exited with {status}\n{log}");
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary_path).unwrap()).unwrap();
+    let _ = std::fs::remove_file(&summary_path);
+
+    let rates = &s["rates_hz"];
+    let frames = s["frames"].as_f64().unwrap();
+    let poses = s["poses"].as_f64().unwrap();
+    let e = &s["truth_error"];
+    println!(
+        "emulated run: station {:.2} Hz, tilt {:.2} Hz, frames {:.2} Hz; poses {poses} of {frames} frames; \
+         yaw rms {:.5}°, position rms {:.3} mm; device_errors {}",
+        rates["station"].as_f64().unwrap(),
+        rates["tilt"].as_f64().unwrap(),
+        rates["frames"].as_f64().unwrap(),
+        e["yaw_rms_deg"].as_f64().unwrap(),
+        e["position_rms_mm"].as_f64().unwrap(),
+        s["device_errors"]
+    );
+    assert!(rates["station"].as_f64().unwrap() >= 19.0, "{rates}");
+    assert!(rates["tilt"].as_f64().unwrap() > 80.0, "{rates}");
+    assert!(
+        poses >= 0.95 * frames && frames > 600.0,
+        "poses {poses} of {frames} frames"
+    );
+    assert!(e["yaw_rms_deg"].as_f64().unwrap() < 0.01, "{e}");
+    assert!(e["position_rms_mm"].as_f64().unwrap() < 3.0, "{e}");
+    assert!(e["poses_compared"].as_f64().unwrap() > 0.8 * frames, "{e}");
+
+    for service in ["station", "inclinometer"] {
+        let injected =
+            injected(&log, service).unwrap_or_else(|| panic!("no fault count from {service}\n{log}"));
+        let counted = s["device_errors"][service].as_u64().unwrap();
+        println!("{service}: {injected} faults injected, {counted} device errors counted");
+        assert!(injected > 5, "{service}: faults were injected");
+        assert_eq!(counted, injected, "{service}: every injected fault counted once");
+    }
+    assert_eq!(s["device_errors"]["camera"].as_u64(), Some(0));
+}
