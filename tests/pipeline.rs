@@ -15,7 +15,27 @@ fn instance(tag: &str) -> String {
     format!("t-{tag}-{}", std::process::id())
 }
 
-fn start(instance: &str, duration_s: Option<f64>, summary: &Path) -> Child {
+/// Kills the launcher (and so, through PR_SET_PDEATHSIG, its services) if a test panics.
+struct Guard(Option<Child>);
+
+impl Guard {
+    fn child(&mut self) -> &mut Child {
+        self.0.as_mut().unwrap()
+    }
+}
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if let Some(c) = &mut self.0
+            && c.try_wait().ok().flatten().is_none()
+        {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn start(instance: &str, duration_s: Option<f64>, summary: &Path) -> Guard {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_tspose"));
     cmd.arg("run")
         .arg(launch_file("demo.toml"))
@@ -24,10 +44,12 @@ fn start(instance: &str, duration_s: Option<f64>, summary: &Path) -> Child {
     if let Some(d) = duration_s {
         cmd.args(["--duration", &d.to_string()]);
     }
-    cmd.stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("tspose runs")
+    Guard(Some(
+        cmd.stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("tspose runs"),
+    ))
 }
 
 /// PIDs of this instance's service processes, by service name (from /proc cmdlines).
@@ -93,7 +115,7 @@ fn demo_graph_gives_accurate_poses_and_stops_clean() {
     let inst = instance("demo");
     let summary = std::env::temp_dir().join(format!("{inst}.json"));
     let mut child = start(&inst, Some(4.0), &summary);
-    let status = wait_exit(&mut child, Duration::from_secs(60));
+    let status = wait_exit(child.child(), Duration::from_secs(60));
     assert!(status.success(), "tspose run exited with {status}");
     let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     let frames = s["frames"].as_f64().unwrap();
@@ -210,8 +232,8 @@ fn sigkill_of_any_service_is_restarted_and_poses_resume() {
     }
     eprintln!("{}", report.join("\n"));
     // SAFETY: SIGINT to the launcher: the Ctrl-C path.
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-    let status = wait_exit(&mut child, Duration::from_secs(60));
+    unsafe { libc::kill(child.child().id() as i32, libc::SIGINT) };
+    let status = wait_exit(child.child(), Duration::from_secs(60));
     assert!(status.success(), "{status}");
     drop(sub);
     drop(rt);

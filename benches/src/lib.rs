@@ -1,4 +1,9 @@
-//! Helpers shared by the benchmarks: robust timing statistics and JSON results.
+//! Helpers shared by the benchmarks: robust timing statistics and JSON results; and the
+//! benchmarks themselves as library functions (each returns a result struct with a table and
+//! a JSON form), so that `tspose bench` can run them too.
+
+pub mod frame_hop;
+pub mod spot;
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -39,6 +44,21 @@ pub fn results_path(name: &str) -> PathBuf {
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/bench-results"));
     let _ = std::fs::create_dir_all(&dir);
     dir.join(format!("{name}.json"))
+}
+
+/// The 1-minute load average (`/proc/loadavg`): latency figures from a shared machine need it.
+pub fn load_average_1min() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// A load average for a table ("?" when unknown).
+pub(crate) fn fmt_load(load: Option<f64>) -> String {
+    load.map_or_else(|| "?".into(), |l| format!("{l:.2}"))
 }
 
 /// Prints `machine` facts worth quoting with a figure.

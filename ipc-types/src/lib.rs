@@ -407,6 +407,33 @@ impl ServiceStats {
     }
 }
 
+/// The message types as bytes (for recordings): every type here is `repr(C)` with explicit
+/// padding fields, so all its bytes are initialised.
+pub trait Wire: Copy + Default {
+    fn as_bytes(&self) -> &[u8] {
+        // SAFETY: Self is one of the repr(C) types below, without implicit padding (their
+        // sizes are asserted), so every byte is initialised; the slice borrows self.
+        unsafe {
+            core::slice::from_raw_parts((self as *const Self).cast::<u8>(), core::mem::size_of::<Self>())
+        }
+    }
+    /// The message from exactly `size_of::<Self>()` bytes (any alignment), or `None`.
+    fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        if bytes.len() != core::mem::size_of::<Self>() {
+            return None;
+        }
+        // SAFETY: the length matches; every bit pattern is a valid value of these plain
+        // integer/float structs; read_unaligned copes with any alignment.
+        Some(unsafe { core::ptr::read_unaligned(bytes.as_ptr().cast::<Self>()) })
+    }
+}
+impl Wire for FrameHeader {}
+impl Wire for SpotCentroid {}
+impl Wire for TiltSample {}
+impl Wire for StationObservation {}
+impl Wire for Pose {}
+impl Wire for Truth {}
+
 macro_rules! stamped {
     ($($t:ty),*) => {$(
         impl Stamped for $t {
@@ -461,6 +488,21 @@ mod tests {
         t.stamp(stage::POSE_PUBLISHED, 350);
         assert_eq!(t.span_ns(stage::ACQUIRED, stage::POSE_PUBLISHED), Some(250));
         assert_eq!(t.span_ns(stage::SPOT_RECEIVED, stage::POSE_PUBLISHED), None);
+    }
+
+    #[test]
+    fn wire_round_trip() {
+        let mut p = Pose {
+            sequence: 9,
+            yaw_rad: 0.25,
+            flags: 3,
+            ..Pose::default()
+        };
+        p.trail.stamp(stage::ACQUIRED, 77);
+        let b = p.as_bytes().to_vec();
+        assert_eq!(b.len(), 288);
+        assert_eq!(Pose::from_bytes(&b), Some(p));
+        assert_eq!(Pose::from_bytes(&b[1..]), None);
     }
 
     #[test]

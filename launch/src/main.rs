@@ -1,5 +1,7 @@
 //! The `tspose` command.
 
+mod bench_micro;
+mod cmd_bench;
 mod cmd_calibrate;
 mod cmd_echo;
 mod cmd_evaluate;
@@ -8,6 +10,7 @@ mod cmd_pose;
 mod cmd_service;
 mod csv_io;
 mod launchfile;
+mod record;
 mod runner;
 mod stats;
 
@@ -45,6 +48,12 @@ enum Command {
     Echo(cmd_echo::EchoArgs),
     /// Per-stage latency, rates and losses of a running pipeline, refreshed each second.
     Monitor(cmd_echo::MonitorArgs),
+    /// Record an instance's topics to MCAP.
+    Record(record::RecordArgs),
+    /// Replay a recording's acquisition streams (frames, tilt, station) into an instance.
+    Replay(record::ReplayArgs),
+    /// Load and latency benchmarks on replayed streams, frame hop, spot detection.
+    Bench(cmd_bench::BenchArgs),
     /// Run one service (started by `tspose run`).
     #[command(hide = true)]
     Service(cmd_service::ServiceArgs),
@@ -62,6 +71,9 @@ fn main() -> std::process::ExitCode {
         Command::Evaluate(args) => cmd_evaluate::run(args),
         Command::Echo(args) => cmd_echo::echo(args),
         Command::Monitor(args) => cmd_echo::monitor(args),
+        Command::Record(args) => record::record(args),
+        Command::Replay(args) => record::replay(args),
+        Command::Bench(args) => cmd_bench::run(args),
         Command::Service(args) => cmd_service::run(args),
     };
     match result {

@@ -1,6 +1,9 @@
 //! The camera service: acquires Mono8 frames and publishes them zero-copy on `frames` (the
 //! pixels are written straight into the loaned shared-memory slice). Sources: `sim` (rendered
-//! from the scene; the ground truth goes out on `truth`).
+//! from the scene; the ground truth goes out on `truth`) and `genicam` (a GigE Vision / USB3
+//! Vision camera through Aravis; cargo feature `genicam`, see [`genicam`]).
+
+pub mod genicam;
 
 use serde::{Deserialize, Serialize};
 use tspose_clock::{ClockConfig, ClockMapper};
@@ -13,6 +16,8 @@ use tspose_sim::{FrameRenderer, Scene, Schedule};
 #[serde(rename_all = "snake_case")]
 pub enum CameraSourceKind {
     Sim,
+    /// Needs the cargo feature `genicam` (and the `genicam` table).
+    Genicam,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -23,6 +28,9 @@ pub struct CameraConfig {
     /// receive time minus a latency (`min_delay_ms`: exposure + readout + minimum transfer).
     #[serde(default)]
     pub clock: ClockConfig,
+    /// `source = "genicam"`: the camera and its settings.
+    #[serde(default)]
+    pub genicam: Option<genicam::GenicamConfig>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -44,6 +52,15 @@ pub trait FrameSource {
     /// Writes the next frame into `pixels` (exactly width·height bytes) and its header;
     /// returns the ground truth when the source knows it.
     fn fill(&mut self, header: &mut FrameHeader, pixels: &mut [u8], counters: &Counters) -> Option<Truth>;
+    /// Whether a frame is there to [`Self::fill`] (a device source may have been woken for
+    /// errors only).
+    fn ready(&mut self) -> bool {
+        true
+    }
+    /// Device errors (incomplete or lost frames) since the last call.
+    fn take_errors(&mut self) -> u64 {
+        0
+    }
 }
 
 /// Frames rendered from the simulated scene.
@@ -140,7 +157,8 @@ struct CameraLoop<'a, S: FrameSource> {
     rt: &'a Runtime,
     source: S,
     frames: tspose_node::FramePublisher,
-    truth: tspose_node::Publisher<Truth>,
+    /// Only sources that know the ground truth publish it.
+    truth: Option<tspose_node::Publisher<Truth>>,
     clock: ClockMapper,
 }
 
@@ -149,10 +167,21 @@ impl<S: FrameSource> EventHandler for CameraLoop<'_, S> {
         self.source.next_due_ns()
     }
 
+    fn on_input(&mut self, _index: usize) -> Flow {
+        // A device reader woke the loop: the frames are published from `on_deadline` (the
+        // source says they are due now); only the errors are taken here.
+        Counters::add(&self.rt.counters().errors, self.source.take_errors());
+        Flow::Continue
+    }
+
     fn on_deadline(&mut self, _now_ns: u64) -> Flow {
+        let counters = self.rt.counters();
+        Counters::add(&counters.errors, self.source.take_errors());
+        if !self.source.ready() {
+            return Flow::Continue;
+        }
         let (w, h) = self.source.size();
         let len = w as usize * h as usize;
-        let counters = self.rt.counters();
         let mut truth = None;
         let (source, clock) = (&mut self.source, &mut self.clock);
         let sent = self.frames.publish(counters, len, |header, pixels| {
@@ -169,8 +198,8 @@ impl<S: FrameSource> EventHandler for CameraLoop<'_, S> {
                 tracing::warn!("frame not sent: {e}");
             }
         }
-        if let Some(t) = truth
-            && let Err(e) = self.truth.send(t)
+        if let (Some(t), Some(p)) = (truth, &self.truth)
+            && let Err(e) = p.send(t)
         {
             tracing::debug!("truth not sent: {e}");
         }
@@ -189,7 +218,7 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), CameraError> {
             let source = SimFrameSource::new(Scene::load(path)?, ctx.epoch_ns, monotonic_ns())?;
             let (w, h) = source.size();
             let frames = rt.frame_publisher(w as usize * h as usize)?;
-            let truth = rt.publisher::<Truth>(topic::TRUTH)?;
+            let truth = Some(rt.publisher::<Truth>(topic::TRUTH)?);
             rt.signal_ready();
             let clock = ClockMapper::new(config.clock);
             rt.run(
@@ -203,7 +232,57 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), CameraError> {
                 },
             )?;
         }
+        CameraSourceKind::Genicam => run_genicam(rt, &config)?,
     }
+    Ok(())
+}
+
+#[cfg(not(feature = "genicam"))]
+fn run_genicam(_rt: &Runtime, _config: &CameraConfig) -> Result<(), CameraError> {
+    Err(CameraError::Config(
+        "source `genicam` needs tspose built with the cargo feature `genicam` \
+         (`cargo build -p tspose --features genicam`; Debian libaravis-dev, libusb-1.0-0-dev)"
+            .into(),
+    ))
+}
+
+#[cfg(feature = "genicam")]
+fn run_genicam(rt: &Runtime, config: &CameraConfig) -> Result<(), CameraError> {
+    let g = config
+        .genicam
+        .clone()
+        .ok_or_else(|| CameraError::Config("source `genicam` needs a `genicam` table".into()))?;
+    let (listener, waker) = rt.wake_channel("genicam")?;
+    let source = genicam::GenicamFrameSource::open(&g, Some(waker))?;
+    let (w, h) = source.size();
+    let frames = rt.frame_publisher(w as usize * h as usize)?;
+    if !source.wait_first(std::time::Duration::from_secs(3)) {
+        tracing::warn!("genicam: no frame yet; ready anyway (a triggered camera waits for its trigger)");
+    }
+    rt.signal_ready();
+    let mut handler = CameraLoop {
+        rt,
+        source,
+        frames,
+        truth: None,
+        clock: ClockMapper::new(config.clock),
+    };
+    let result = rt.run(&[&listener], &mut handler);
+    handler.source.stop();
+    // Errors the reader counted after the loop's last wake-up, in a last report.
+    Counters::add(&rt.counters().errors, handler.source.take_errors());
+    rt.publish_stats();
+    let (completed, failures, underruns) = handler.source.statistics();
+    tracing::info!(
+        camera = handler.source.model(),
+        frames = handler.source.produced(),
+        errors = handler.source.errors(),
+        completed,
+        failures,
+        underruns,
+        "genicam source stopped"
+    );
+    result?;
     Ok(())
 }
 
@@ -211,6 +290,38 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), CameraError> {
 mod tests {
     use super::*;
     use std::path::Path;
+
+    /// The camera config of launch/genicam-fake.toml parses and validates (in every build).
+    #[test]
+    fn shipped_genicam_config_is_valid() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../launch/genicam-fake.toml");
+        let doc: toml::Table = toml::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let svc = doc["service"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["kind"].as_str() == Some("camera"))
+            .unwrap();
+        let config: CameraConfig = svc["config"].clone().try_into().unwrap();
+        assert_eq!(config.source, CameraSourceKind::Genicam);
+        assert!(config.clock.device_clock);
+        let g = config.genicam.unwrap();
+        g.validate().unwrap();
+        assert_eq!(
+            (g.width_px, g.height_px, g.trigger),
+            (Some(640), Some(480), genicam::Trigger::FreeRun)
+        );
+        let bad: CameraConfig =
+            toml::from_str("source = \"genicam\"\n[genicam]\ntrigger = \"software\"\n").unwrap();
+        assert!(
+            bad.genicam.unwrap().validate().is_err(),
+            "software trigger without fps"
+        );
+        assert!(toml::from_str::<CameraConfig>("source = \"genicam\"\n[genicam]\nwidth = 3\n").is_err());
+        assert!(
+            toml::from_str::<CameraConfig>("source = \"genicam\"\n[genicam]\ntrigger = \"line1\"\n").is_err()
+        );
+    }
 
     #[test]
     fn sim_source_renders_the_spot_where_the_model_puts_it() {

@@ -86,7 +86,7 @@ impl History {
     }
 
     /// The station observation at `t_ns`: cubic Hermite between the bracketing samples
-    /// (Catmull-Rom tangents; one-sided where a neighbour is missing) or a constant-velocity
+    /// (tangent at the first from its predecessor to the second, at the second the chord) or a constant-velocity
     /// fit over the last `fit_samples` beyond the newest. `None` if the history is empty or
     /// `t_ns` is older than it (and `allow_extrapolation` is off).
     pub fn station_at(
@@ -105,8 +105,9 @@ impl History {
                 let (ta, tb) = (a.0.time_ns as f64, b.0.time_ns as f64);
                 let h = (tb - ta) * 1e-9;
                 let s = (t_ns as f64 - ta) / (tb - ta);
-                let tangent = |k: usize| -> Vector3<f64> {
-                    let (lo, hi) = (k.saturating_sub(1), (k + 1).min(q.len() - 1));
+                // Tangents from the bracket and the samples before it only: the result must
+                // not depend on whether a later sample happened to arrive already (replays).
+                let tangent = |lo: usize, hi: usize| -> Vector3<f64> {
                     let dt = (q[hi].0.time_ns as f64 - q[lo].0.time_ns as f64) * 1e-9;
                     if dt > 0.0 {
                         (q[hi].1 - q[lo].1) / dt
@@ -114,7 +115,7 @@ impl History {
                         Vector3::zeros()
                     }
                 };
-                let (m0, m1) = (tangent(i - 1) * h, tangent(i) * h);
+                let (m0, m1) = (tangent((i - 1).saturating_sub(1), i) * h, tangent(i - 1, i) * h);
                 let (s2, s3) = (s * s, s * s * s);
                 let p = (2.0 * s3 - 3.0 * s2 + 1.0) * a.1
                     + (s3 - 2.0 * s2 + s) * m0
@@ -204,13 +205,19 @@ impl History {
     }
 
     /// The prism's acceleration around `t_ns` from a quadratic least-squares fit to the
-    /// station positions within ±`half_window_s` (needs ≥ 5 samples spanning the instant).
+    /// station positions within ±`half_window_s`, using no sample later than the first one at
+    /// or after `t_ns` (so that the answer does not depend on arrival timing); ≥ 5 samples.
     pub fn acceleration_at(&self, t_ns: u64, half_window_s: f64) -> Option<Vector3<f64>> {
         let half = (half_window_s * 1e9) as i128;
+        let until = self
+            .station
+            .iter()
+            .find(|s| s.0.time_ns >= t_ns)
+            .map_or(u64::MAX, |s| s.0.time_ns);
         let pts: Vec<(f64, Vector3<f64>)> = self
             .station
             .iter()
-            .filter(|s| (s.0.time_ns as i128 - t_ns as i128).abs() <= half)
+            .filter(|s| s.0.time_ns <= until && (s.0.time_ns as i128 - t_ns as i128).abs() <= half)
             .map(|s| ((s.0.time_ns as f64 - t_ns as f64) * 1e-9, s.1))
             .collect();
         if pts.len() < 5 {

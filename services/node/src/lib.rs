@@ -39,7 +39,7 @@ fn ipc<E: Debug>(what: impl Into<String>) -> impl FnOnce(E) -> NodeError {
 /// Logs to stderr with `RUST_LOG` (default `info`), iceoryx2's own chatter kept at warnings.
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=warn"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=error"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
@@ -287,6 +287,35 @@ impl Runtime {
         })
     }
 
+    /// The frame subscriber of a running pipeline, whatever its sizes (recorder, tools).
+    pub fn attach_frame_subscriber(&self) -> Result<FrameSubscriber, NodeError> {
+        let svc = self
+            .node
+            .service_builder(&self.pubsub_name(topic::FRAMES)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .open()
+            .map_err(ipc(format!(
+                "topic frames (is the pipeline of instance `{}` running?)",
+                self.instance
+            )))?;
+        let subscriber = svc
+            .subscriber_builder()
+            .create()
+            .map_err(ipc("frame subscriber"))?;
+        let listener = self
+            .event_port(topic::FRAMES)?
+            .listener_builder()
+            .create()
+            .map_err(ipc("listener"))?;
+        Ok(FrameSubscriber {
+            subscriber,
+            listener,
+            last_sequence: Cell::new(None),
+            lost: Cell::new(0),
+        })
+    }
+
     pub fn frame_subscriber(&self) -> Result<FrameSubscriber, NodeError> {
         let s = self.topics.frames;
         let svc = self
@@ -445,6 +474,9 @@ impl<F: FnMut(usize) -> Flow> EventHandler for OnInput<F> {
         (self.0)(index)
     }
 }
+
+/// The wake-up listener type every port pairs with.
+pub type NodeListener = Listener<ipc::Service>;
 
 /// The line a service prints on stdout when its ports are open.
 pub const READY_LINE: &str = "tspose-service-ready";

@@ -1,13 +1,35 @@
 //! The spot service: subscribes to frames, finds the laser spot, publishes its centroid.
+//!
+//! The detector tracks the spot: it searches a window around the last good centroid first
+//! (results flagged [`spot_flags::FROM_ROI`]) and the full frame when the spot is not cleanly
+//! there; the threshold pass uses AVX2 when the CPU has it. See [`detect`].
 
 pub mod detect;
+#[cfg(test)]
+mod detect_reference;
 
-pub use detect::{Detection, Detector, DetectorConfig, FrameError};
+pub use detect::{BufferCapacities, Detection, Detector, DetectorConfig, FrameError, ScanKernel};
 
 use serde::{Deserialize, Serialize};
 use tspose_ipc_types::{SpotCentroid, pixel_format, spot_flags, stage, topic};
 use tspose_node::{Counters, Flow, NodeError, OnInput, Runtime, monotonic_ns};
 
+/// The spot service's `config` table in a launch file; every field is optional, e.g.
+///
+/// ```toml
+/// [[service]]
+/// name = "spot"
+/// kind = "spot"
+/// [service.config.detector]
+/// threshold_sigma = 6.0     # threshold above background, in noise σ
+/// min_threshold_dn = 10.0   # ... and at least this many DN
+/// min_area_px = 3           # smaller components are noise
+/// max_area_px = 400         # larger ones are stray light
+/// max_elongation = 3.0      # so are more elongated ones
+/// background_step = 61      # full-frame background: every 61st pixel of every 7th row
+/// secondary_fraction = 0.2  # a second spot counts from this fraction of the brightest
+/// roi_half_px = 32          # search 64×64 px around the last centroid first; 0: full frame
+/// ```
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SpotServiceConfig {
@@ -30,6 +52,7 @@ pub fn centroid_message(
     msg.trail.stamp(stage::SPOT_RECEIVED, received_ns);
     let geometry_ok = header.pixel_format == pixel_format::MONO8;
     let det = if geometry_ok {
+        detector.set_origin(header.offset_x_px, header.offset_y_px);
         detector.detect(
             pixels,
             header.width_px as usize,
@@ -68,6 +91,11 @@ pub fn run(rt: &Runtime, config: &SpotServiceConfig) -> Result<(), NodeError> {
     let frames = rt.frame_subscriber()?;
     let spots = rt.publisher::<SpotCentroid>(topic::SPOT)?;
     let mut detector = Detector::new(config.detector.clone());
+    tracing::info!(
+        kernel = detector.kernel().name(),
+        roi_half_px = config.detector.roi_half_px,
+        "spot detector"
+    );
     rt.signal_ready();
     let counters: &Counters = rt.counters();
     rt.run(
@@ -90,4 +118,51 @@ pub fn run(rt: &Runtime, config: &SpotServiceConfig) -> Result<(), NodeError> {
             Flow::Continue
         }),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn configs_without_the_new_fields_still_load() {
+        let old: SpotServiceConfig = toml::from_str("[detector]\nthreshold_sigma = 5.0\n").unwrap();
+        assert_eq!(old.detector.threshold_sigma, 5.0);
+        assert_eq!(old.detector.roi_half_px, 32);
+        let off: SpotServiceConfig = toml::from_str("[detector]\nroi_half_px = 0\n").unwrap();
+        assert_eq!(off.detector.roi_half_px, 0);
+        assert!(toml::from_str::<SpotServiceConfig>("[detector]\nroi = 3\n").is_err());
+    }
+
+    #[test]
+    fn centroids_are_in_sensor_pixels_when_the_camera_window_moves() {
+        let cfg = tspose_sim::scene::CameraSim::default();
+        let r = tspose_sim::FrameRenderer::new(320, 240, &cfg, 5);
+        let mut d = Detector::new(DetectorConfig::default());
+        let mut header = tspose_ipc_types::FrameHeader {
+            width_px: 320,
+            height_px: 240,
+            stride_bytes: 320,
+            pixel_format: pixel_format::MONO8,
+            ..Default::default()
+        };
+        let mut f = vec![0; r.frame_bytes()];
+        // The spot stays at sensor (500, 300) while the camera window moves.
+        for (k, (ox, oy)) in [(300u32, 200u32), (310, 190), (250, 150)].into_iter().enumerate() {
+            header.offset_x_px = ox;
+            header.offset_y_px = oy;
+            r.render(
+                k as u64,
+                Some((500.0 - f64::from(ox), 300.0 - f64::from(oy))),
+                &mut f,
+            );
+            let msg = centroid_message(&mut d, &header, &f, 0);
+            assert_ne!(msg.flags & spot_flags::VALID, 0, "{msg:?}");
+            assert_eq!(msg.flags & spot_flags::FROM_ROI != 0, k > 0, "{msg:?}");
+            assert!(
+                (msg.u_px - 500.0).abs() < 0.2 && (msg.v_px - 300.0).abs() < 0.2,
+                "{msg:?}"
+            );
+        }
+    }
 }

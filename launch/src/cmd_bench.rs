@@ -1,0 +1,285 @@
+//! `tspose bench [--quick] --json FILE`: the load and latency benchmarks on replayed streams,
+//! plus the frame hop and spot detection micro-benchmarks; tables on stdout, JSON out.
+
+use anyhow::{Context, Result, bail};
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// A short run (under a minute) for CI smoke tests.
+    #[arg(long)]
+    quick: bool,
+    /// Write the results here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// A recording to replay (default: record a 10 s, 100 fps demo first).
+    #[arg(long)]
+    recording: Option<PathBuf>,
+}
+
+fn exe() -> Result<PathBuf> {
+    std::env::current_exe().context("cannot find the tspose binary")
+}
+
+fn launch_dir() -> PathBuf {
+    // The launch files ship beside the workspace; fall back to the current directory.
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    if here.join("demo.toml").exists() {
+        here.to_path_buf()
+    } else {
+        PathBuf::from("launch")
+    }
+}
+
+fn spawn(args: &[&str]) -> Result<Child> {
+    Command::new(exe()?)
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .context("spawn tspose")
+}
+
+fn run_ok(args: &[&str]) -> Result<()> {
+    let out = Command::new(exe()?)
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .output()?;
+    if !out.status.success() {
+        bail!(
+            "tspose {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    Ok(())
+}
+
+/// Retries `tspose record …` until the instance's topics exist.
+fn start_recorder(instance: &str, out: &Path, topics: &str, duration_s: f64) -> Result<Child> {
+    let t0 = Instant::now();
+    loop {
+        let mut c = spawn(&[
+            "record",
+            "--instance",
+            instance,
+            "--topics",
+            topics,
+            "--duration",
+            &duration_s.to_string(),
+            "--output",
+            &out.to_string_lossy(),
+        ])?;
+        std::thread::sleep(Duration::from_millis(300));
+        if c.try_wait()?.is_none() {
+            return Ok(c);
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            bail!("recorder cannot attach to {instance}");
+        }
+    }
+}
+
+fn wait_for_topics(instance: &str) -> Result<()> {
+    let rt = tspose_node::Runtime::new_tool(
+        instance,
+        &format!("bench-probe-{}", std::process::id()),
+        Default::default(),
+    )?;
+    let t0 = Instant::now();
+    while rt
+        .attach_subscriber::<tspose_ipc_types::Pose>(tspose_ipc_types::topic::POSE)
+        .is_err()
+    {
+        if t0.elapsed() > Duration::from_secs(30) {
+            bail!("pipeline {instance} did not come up");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    Ok(())
+}
+
+fn record_demo(dir: &Path, seconds: f64) -> Result<PathBuf> {
+    let instance = format!("bench-rec-{}", std::process::id());
+    let file = dir.join("demo.mcap");
+    let demo = launch_dir().join("demo.toml");
+    let mut run = spawn(&[
+        "run",
+        &demo.to_string_lossy(),
+        "--instance",
+        &instance,
+        "--quiet",
+        "--duration",
+        &(seconds + 3.0).to_string(),
+    ])?;
+    let mut rec = start_recorder(&instance, &file, "frames,tilt,station", seconds)?;
+    rec.wait()?;
+    run.wait()?;
+    eprintln!("bench: recorded {seconds} s of the demo to {}", file.display());
+    Ok(file)
+}
+
+/// The processing pipeline (spot + fusion, policy extrapolate) fed by a replay.
+fn replay_run(
+    recording: &Path,
+    dir: &Path,
+    tag: &str,
+    speed: f64,
+    frames: Option<u64>,
+    seconds: f64,
+) -> Result<(Value, Value)> {
+    let instance = format!("bench-{tag}-{}", std::process::id());
+    let template = std::fs::read_to_string(launch_dir().join("replay.toml"))?;
+    let file = launch_dir().join(format!(".bench-{tag}-{}.toml", std::process::id()));
+    std::fs::write(
+        &file,
+        template.replace("policy = \"interpolate\"", "policy = \"extrapolate\""),
+    )?;
+    let summary = dir.join(format!("{tag}.summary.json"));
+    let report = dir.join(format!("{tag}.replay.json"));
+    let mut run = spawn(&[
+        "run",
+        &file.to_string_lossy(),
+        "--instance",
+        &instance,
+        "--quiet",
+        "--duration",
+        &seconds.to_string(),
+        "--summary-json",
+        &summary.to_string_lossy(),
+    ])?;
+    let result = (|| -> Result<()> {
+        wait_for_topics(&instance)?;
+        let mut args = vec![
+            "replay".to_string(),
+            recording.to_string_lossy().into_owned(),
+            "--instance".into(),
+            instance.clone(),
+            "--lossless".into(),
+            "--speed".into(),
+            speed.to_string(),
+            "--report-json".into(),
+            report.to_string_lossy().into_owned(),
+        ];
+        if let Some(n) = frames {
+            args.extend(["--loop".into(), "--frames".into(), n.to_string()]);
+        }
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        run_ok(&a)
+    })();
+    // SAFETY: SIGINT to our child launcher: it stops its services and writes the summary.
+    unsafe { libc::kill(run.id() as i32, libc::SIGINT) };
+    run.wait()?;
+    let _ = std::fs::remove_file(&file);
+    result?;
+    let s: Value = serde_json::from_str(&std::fs::read_to_string(&summary)?)?;
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&report)?)?;
+    Ok((s, r))
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+fn latency_table(title: &str, s: &Value) {
+    println!("\n{title}");
+    println!(
+        "{:<22} {:>9} {:>9} {:>9} {:>9}",
+        "span (µs)", "p50", "p99", "p99.9", "max"
+    );
+    for span in ["camera_to_spot", "spot", "spot_to_fusion", "fusion", "end_to_end"] {
+        let l = &s["latency_us"][span];
+        println!(
+            "{span:<22} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+            f(&l["p50"]),
+            f(&l["p99"]),
+            f(&l["p999"]),
+            f(&l["max"])
+        );
+    }
+    let cpu = &s["cpu_percent"];
+    println!(
+        "poses {} ({:.1}/s), dropped {}, CPU % of a core: {}",
+        s["poses"],
+        f(&s["pose_rate_hz"]),
+        s["dropped"],
+        cpu
+    );
+}
+
+pub fn run(args: &BenchArgs) -> Result<()> {
+    let dir = std::env::temp_dir().join(format!("tspose-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let result = run_in(args, &dir);
+    let _ = std::fs::remove_dir_all(&dir);
+    result
+}
+
+fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
+    let machine = tspose_benches::machine_description();
+    println!(
+        "tspose bench on {machine}{}",
+        if args.quick { " (quick)" } else { "" }
+    );
+    let recording = match &args.recording {
+        Some(r) => r.clone(),
+        None => record_demo(dir, if args.quick { 3.0 } else { 10.0 })?,
+    };
+    let rt_seconds = if args.quick { 4.0 } else { 12.0 };
+    let (rt, _) = replay_run(&recording, dir, "realtime", 1.0, None, rt_seconds + 10.0)?;
+    latency_table(
+        "pipeline, replay at recorded pace (100 fps), policy extrapolate",
+        &rt,
+    );
+    let max_frames = if args.quick { 1000 } else { 5000 };
+    let (mx, rep) = replay_run(&recording, dir, "maxspeed", 0.0, Some(max_frames), 120.0)?;
+    let fps = f(&rep["frames_per_s"]);
+    latency_table(
+        "pipeline, replay as fast as possible, lossless, policy extrapolate",
+        &mx,
+    );
+    let losses = mx["dropped"]["frames"].as_u64().unwrap_or(0)
+        + mx["dropped"]["spots"].as_u64().unwrap_or(0)
+        + mx["dropped"]["poses"].as_u64().unwrap_or(0)
+        + (rep["frames"].as_u64().unwrap_or(0)).saturating_sub(mx["poses"].as_u64().unwrap_or(0));
+    println!(
+        "max speed: {} frames in {:.2} s = {fps:.0} frames/s, poses {}, losses {losses}",
+        rep["frames"],
+        f(&rep["seconds"]),
+        mx["poses"]
+    );
+    let mut out = json!({
+        "machine": machine,
+        "quick": args.quick,
+        "realtime_100fps": {
+            "end_to_end_p50_us": rt["latency_us"]["end_to_end"]["p50"],
+            "end_to_end_p99_us": rt["latency_us"]["end_to_end"]["p99"],
+            "end_to_end_p999_us": rt["latency_us"]["end_to_end"]["p999"],
+            "end_to_end_max_us": rt["latency_us"]["end_to_end"]["max"],
+            "latency_us": rt["latency_us"],
+            "poses_per_s": rt["pose_rate_hz"],
+            "dropped": rt["dropped"],
+            "cpu_percent": rt["cpu_percent"],
+        },
+        "replay_max_speed": {
+            "frames_per_s": fps,
+            "frames": rep["frames"],
+            "poses": mx["poses"],
+            "losses": losses,
+            "latency_us": mx["latency_us"],
+            "cpu_percent": mx["cpu_percent"],
+        },
+    });
+    crate::bench_micro::run(args.quick, &mut out)?;
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&out)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        println!("\nresults: {}", path.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,530 @@
+//! `source = "genicam"`: a GigE Vision / USB3 Vision camera through Aravis (cargo feature
+//! `genicam`; Debian `libaravis-dev` and `libusb-1.0-0-dev`). The configuration types are
+//! always built so that a launch file naming the source parses (and says which feature is
+//! missing); the source itself exists only with the feature.
+//!
+//! Data path: Aravis's stream thread fills a pool of `buffers` Aravis buffers; a reader
+//! thread pops them, counts incomplete or failed ones (and frames lost for want of a free
+//! buffer) as errors and gives those straight back, and hands complete ones over an `rtrb`
+//! ring to the service loop, waking it. The loop copies the pixels once into the loaned
+//! shared-memory slice and gives the buffer back to the stream.
+//!
+//! Times: the buffer timestamp (the camera's clock, in ns: Aravis converts GigE Vision ticks
+//! with the device's tick frequency) goes into `FrameHeader::device_time_ns`, the instant the
+//! reader popped the buffer into the ACQUIRED stamp; the camera loop maps the pair with the
+//! service's `clock` table (`device_clock = true`, `min_delay_ms` ≈ exposure + readout +
+//! transfer). The timestamp is taken as the exposure start, as for `sim`; cameras differ
+//! (some stamp the frame start or the end of the readout), so check the model's manual.
+
+use serde::{Deserialize, Serialize};
+
+/// How frames are started.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trigger {
+    /// The camera runs at its own rate (`fps` sets AcquisitionFrameRate when given).
+    #[default]
+    FreeRun,
+    /// The reader thread sends TriggerSoftware at `fps`.
+    Software,
+    /// Rising edge on Line0 (hardware trigger); `fps` is ignored.
+    Line0,
+}
+
+/// The `genicam` table of the camera service's config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GenicamConfig {
+    /// The camera as Aravis names it (`<vendor>-<model>-<serial>` or `<vendor>-<serial>`,
+    /// e.g. `Aravis-Fake-GV01`; a GigE Vision camera also by its IP address). None: the
+    /// first camera found.
+    pub device_id: Option<String>,
+    /// Region of interest; None keeps the camera's current width/height.
+    pub width_px: Option<u32>,
+    pub height_px: Option<u32>,
+    pub offset_x_px: u32,
+    pub offset_y_px: u32,
+    /// Exposure time (auto exposure is switched off); None keeps the camera's setting.
+    pub exposure_us: Option<f64>,
+    /// Gain (auto gain is switched off); None keeps the camera's setting.
+    pub gain_db: Option<f64>,
+    /// Frame rate: AcquisitionFrameRate in `free_run`, the trigger rate in `software`.
+    pub fps: Option<f64>,
+    pub trigger: Trigger,
+    /// Aravis buffers in the pool (frames in flight between the camera and the loop).
+    pub buffers: usize,
+}
+
+impl Default for GenicamConfig {
+    fn default() -> Self {
+        Self {
+            device_id: None,
+            width_px: None,
+            height_px: None,
+            offset_x_px: 0,
+            offset_y_px: 0,
+            exposure_us: None,
+            gain_db: None,
+            fps: None,
+            trigger: Trigger::FreeRun,
+            buffers: 8,
+        }
+    }
+}
+
+impl GenicamConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.buffers < 2 {
+            return Err("genicam.buffers must be at least 2".into());
+        }
+        if self.width_px == Some(0) || self.height_px == Some(0) {
+            return Err("genicam: width_px and height_px must be positive".into());
+        }
+        for (name, v) in [("fps", self.fps), ("exposure_us", self.exposure_us)] {
+            if let Some(v) = v
+                && !(v > 0.0 && v.is_finite())
+            {
+                return Err(format!("genicam.{name} must be positive, not {v}"));
+            }
+        }
+        if let Some(g) = self.gain_db
+            && !g.is_finite()
+        {
+            return Err(format!("genicam.gain_db must be finite, not {g}"));
+        }
+        if self.trigger == Trigger::Software && self.fps.is_none() {
+            return Err("genicam: trigger = \"software\" needs `fps` (the trigger rate)".into());
+        }
+        Ok(())
+    }
+}
+
+#[cfg(feature = "genicam")]
+pub use source::GenicamFrameSource;
+
+#[cfg(feature = "genicam")]
+mod source {
+    use super::{GenicamConfig, Trigger};
+    use crate::{CameraError, FrameSource};
+    use aravis::glib::prelude::Cast;
+    use aravis::prelude::*;
+    use aravis::{
+        Buffer, BufferPayloadType, BufferStatus, Camera, GvStream, GvStreamOption, PixelFormat, Stream,
+    };
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    use std::thread::JoinHandle;
+    use std::time::Duration;
+    use tspose_ipc_types::{FrameHeader, Truth, pixel_format, stage};
+    use tspose_node::{Counters, WakerSpec, monotonic_ns};
+
+    /// The fixed receive socket buffer of a GigE Vision stream: with the default (auto-sized)
+    /// buffer nearly every frame arrives with missing packets.
+    const SOCKET_BUFFER_BYTES: i32 = 4_000_000;
+    /// How long the reader blocks in one pop (bounds the reaction to `stop`).
+    const POP_TIMEOUT_US: u64 = 100_000;
+
+    fn arv(what: &str) -> impl FnOnce(aravis::glib::Error) -> CameraError + '_ {
+        move |e| CameraError::Config(format!("genicam: {what}: {e}"))
+    }
+
+    /// A complete frame on its way from the reader to the loop.
+    struct Pending {
+        buffer: Buffer,
+        acquired_ns: u64,
+    }
+
+    #[derive(Debug, Default)]
+    struct Shared {
+        stop: AtomicBool,
+        /// Incomplete or failed buffers, frames lost for want of a buffer, failed triggers.
+        errors: AtomicU64,
+        /// Complete frames handed to the loop.
+        produced: AtomicU64,
+    }
+
+    /// The geometry every buffer must have.
+    #[derive(Debug, Clone, Copy)]
+    struct Geometry {
+        width: u32,
+        height: u32,
+    }
+
+    impl Geometry {
+        fn accepts(&self, b: &Buffer) -> bool {
+            b.status() == BufferStatus::Success
+                && matches!(
+                    b.payload_type(),
+                    BufferPayloadType::Image | BufferPayloadType::ExtendedChunkData
+                )
+                && b.image_pixel_format() == PixelFormat::MONO_8
+                && i64::from(b.image_width()) == i64::from(self.width)
+                && i64::from(b.image_height()) == i64::from(self.height)
+                && b.image_padding() == (0, 0)
+        }
+    }
+
+    /// An open camera streaming into the buffer pool.
+    pub struct GenicamFrameSource {
+        camera: Camera,
+        stream: Stream,
+        consumer: rtrb::Consumer<Pending>,
+        shared: Arc<Shared>,
+        thread: Option<JoinHandle<()>>,
+        geometry: Geometry,
+        offset: (u32, u32),
+        exposure_us: f32,
+        gain_db: f32,
+        reported_errors: u64,
+        model: String,
+    }
+
+    impl GenicamFrameSource {
+        /// Opens the camera, configures it (Mono8, ROI, exposure, gain, trigger), starts the
+        /// acquisition and the reader thread; `waker` (from `Runtime::wake_channel`) wakes the
+        /// loop for each frame.
+        pub fn open(config: &GenicamConfig, waker: Option<WakerSpec>) -> Result<Self, CameraError> {
+            config.validate().map_err(CameraError::Config)?;
+            let camera = Camera::new(config.device_id.as_deref()).map_err(arv(match &config.device_id {
+                Some(_) => "cannot open the camera",
+                None => "no camera found",
+            }))?;
+            let model = format!(
+                "{} {} ({})",
+                camera.vendor_name().map(|s| s.to_string()).unwrap_or_default(),
+                camera.model_name().map(|s| s.to_string()).unwrap_or_default(),
+                camera.device_id().map(|s| s.to_string()).unwrap_or_default()
+            );
+            // Stop a previous session's acquisition (a crashed service leaves it running).
+            let _ = camera.stop_acquisition();
+            camera
+                .set_pixel_format(PixelFormat::MONO_8)
+                .map_err(arv("Mono8"))?;
+            let (_, _, cur_w, cur_h) = camera.region().map_err(arv("region"))?;
+            let want = (
+                config.offset_x_px,
+                config.offset_y_px,
+                config.width_px.unwrap_or(cur_w.max(0) as u32),
+                config.height_px.unwrap_or(cur_h.max(0) as u32),
+            );
+            let int = |v: u32| i32::try_from(v).map_err(|_| CameraError::Config(format!("genicam: {v} px")));
+            camera
+                .set_region(int(want.0)?, int(want.1)?, int(want.2)?, int(want.3)?)
+                .map_err(arv("region"))?;
+            let (x, y, w, h) = camera.region().map_err(arv("region"))?;
+            let got = (x.max(0) as u32, y.max(0) as u32, w.max(0) as u32, h.max(0) as u32);
+            if got != want {
+                return Err(CameraError::Config(format!(
+                    "genicam: the camera set the region (x, y, w, h) = {got:?}, not {want:?} (check \
+                     its increments and bounds)"
+                )));
+            }
+            if let Some(us) = config.exposure_us {
+                if camera.is_exposure_auto_available().unwrap_or(false) {
+                    camera
+                        .set_exposure_time_auto(aravis::Auto::Off)
+                        .map_err(arv("exposure auto off"))?;
+                }
+                camera.set_exposure_time(us).map_err(arv("exposure"))?;
+            }
+            if let Some(db) = config.gain_db {
+                if camera.is_gain_auto_available().unwrap_or(false) {
+                    camera
+                        .set_gain_auto(aravis::Auto::Off)
+                        .map_err(arv("gain auto off"))?;
+                }
+                camera.set_gain(db).map_err(arv("gain"))?;
+            }
+            let exposure_us = camera.exposure_time().unwrap_or(f64::NAN) as f32;
+            let gain_db = camera.gain().unwrap_or(f64::NAN) as f32;
+            camera
+                .set_acquisition_mode(aravis::AcquisitionMode::Continuous)
+                .map_err(arv("continuous acquisition"))?;
+            match config.trigger {
+                Trigger::FreeRun => {
+                    // Also switches the frame trigger off.
+                    camera.clear_triggers().map_err(arv("trigger off"))?;
+                    if let Some(fps) = config.fps {
+                        camera.set_frame_rate(fps).map_err(arv("frame rate"))?;
+                    }
+                }
+                Trigger::Software => camera.set_trigger("Software").map_err(arv("software trigger"))?,
+                Trigger::Line0 => camera.set_trigger("Line0").map_err(arv("Line0 trigger"))?,
+            }
+            if camera.is_gv_device() {
+                // Before the stream exists: it picks its receive path at creation.
+                camera.gv_set_stream_options(GvStreamOption::PACKET_SOCKET_DISABLED);
+            }
+            let stream = camera.create_stream().map_err(arv("stream"))?;
+            if let Some(gv) = stream.downcast_ref::<GvStream>() {
+                gv.set_socket_buffer(aravis::GvStreamSocketBuffer::Fixed);
+                gv.set_socket_buffer_size(SOCKET_BUFFER_BYTES);
+            }
+            let payload = camera.payload().map_err(arv("payload size"))? as usize;
+            let geometry = Geometry {
+                width: got.2,
+                height: got.3,
+            };
+            if payload < geometry.width as usize * geometry.height as usize {
+                return Err(CameraError::Config(format!(
+                    "genicam: payload {payload} B is smaller than a {}×{} Mono8 frame",
+                    geometry.width, geometry.height
+                )));
+            }
+            // The pool: Aravis allocates each buffer. It could fill memory of ours
+            // (`Buffer::new_preallocated_*`), but a buffer must stay with the stream until it
+            // is popped, while a loaned iceoryx2 slice exists only inside one
+            // `FramePublisher::publish` call (loan, fill, send): so the loop copies each frame
+            // once from the Aravis buffer into the loaned slice.
+            for _ in 0..config.buffers {
+                stream.push_buffer(Buffer::new_allocate(payload));
+            }
+            let (producer, consumer) = rtrb::RingBuffer::new(config.buffers);
+            let shared = Arc::new(Shared::default());
+            camera.start_acquisition().map_err(arv("start acquisition"))?;
+            let period = match config.trigger {
+                Trigger::Software => config.fps.map(|f| Duration::from_secs_f64(1.0 / f)),
+                _ => None,
+            };
+            let reader = Reader {
+                camera: camera.clone(),
+                stream: stream.clone(),
+                geometry,
+                period,
+                producer,
+                shared: shared.clone(),
+            };
+            let thread = std::thread::Builder::new()
+                .name("genicam-reader".into())
+                .spawn(move || reader.run(waker))
+                .map_err(|e| CameraError::Config(format!("cannot start the reader thread: {e}")));
+            let thread = match thread {
+                Ok(t) => t,
+                Err(e) => {
+                    let _ = camera.stop_acquisition();
+                    return Err(e);
+                }
+            };
+            tracing::info!(
+                camera = %model,
+                width = geometry.width,
+                height = geometry.height,
+                offset_x = got.0,
+                offset_y = got.1,
+                exposure_us,
+                gain_db,
+                trigger = ?config.trigger,
+                fps = ?config.fps,
+                buffers = config.buffers,
+                "genicam source"
+            );
+            Ok(Self {
+                camera,
+                stream,
+                consumer,
+                shared,
+                thread: Some(thread),
+                geometry,
+                offset: (got.0, got.1),
+                exposure_us,
+                gain_db,
+                reported_errors: 0,
+                model,
+            })
+        }
+
+        /// Vendor, model and id of the camera.
+        pub fn model(&self) -> &str {
+            &self.model
+        }
+
+        /// Waits until the first complete frame arrived (or `limit` passed).
+        pub fn wait_first(&self, limit: Duration) -> bool {
+            let end = monotonic_ns() + limit.as_nanos() as u64;
+            while monotonic_ns() < end {
+                if self.shared.produced.load(Ordering::Relaxed) > 0 {
+                    return true;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            false
+        }
+
+        /// Complete frames received so far.
+        pub fn produced(&self) -> u64 {
+            self.shared.produced.load(Ordering::Relaxed)
+        }
+
+        /// Errors counted so far (see [`FrameSource::take_errors`]).
+        pub fn errors(&self) -> u64 {
+            self.shared.errors.load(Ordering::Relaxed)
+        }
+
+        /// Aravis's stream statistics: (completed buffers, failures, underruns).
+        pub fn statistics(&self) -> (u64, u64, u64) {
+            self.stream.statistics()
+        }
+
+        /// Stops the reader and the acquisition (also on drop).
+        pub fn stop(&mut self) {
+            self.shared.stop.store(true, Ordering::Relaxed);
+            if let Some(t) = self.thread.take() {
+                let _ = t.join();
+                if let Err(e) = self.camera.stop_acquisition() {
+                    tracing::warn!("genicam: stop acquisition: {e}");
+                }
+            }
+        }
+    }
+
+    impl Drop for GenicamFrameSource {
+        fn drop(&mut self) {
+            self.stop();
+        }
+    }
+
+    impl FrameSource for GenicamFrameSource {
+        fn size(&self) -> (u32, u32) {
+            (self.geometry.width, self.geometry.height)
+        }
+
+        fn next_due_ns(&mut self) -> Option<u64> {
+            if self.consumer.is_empty() {
+                // The reader wakes the loop; this only bounds a missed wake-up.
+                Some(monotonic_ns() + 250_000_000)
+            } else {
+                Some(0)
+            }
+        }
+
+        fn ready(&mut self) -> bool {
+            !self.consumer.is_empty()
+        }
+
+        fn fill(
+            &mut self,
+            header: &mut FrameHeader,
+            pixels: &mut [u8],
+            _counters: &Counters,
+        ) -> Option<Truth> {
+            let Ok(Pending { buffer, acquired_ns }) = self.consumer.pop() else {
+                // `ready()` said there is one; never leave the slice unwritten.
+                pixels.fill(0);
+                return None;
+            };
+            let mut size = 0usize;
+            // SAFETY: `buffer` is a live ArvBuffer that the stream does not touch until it is
+            // pushed back below; the returned pointer and size describe its image part.
+            let data = unsafe {
+                use aravis::glib::translate::ToGlibPtr;
+                aravis_sys::arv_buffer_get_image_data(buffer.to_glib_none().0, &mut size)
+            };
+            let len = pixels.len();
+            if data.is_null() || size < len {
+                pixels.fill(0);
+                tracing::warn!(size, len, "genicam: image data shorter than the frame");
+            } else {
+                // SAFETY: `data` points to `size >= len` readable bytes (see above).
+                pixels.copy_from_slice(unsafe { std::slice::from_raw_parts(data, len) });
+            }
+            let (w, h) = self.size();
+            *header = FrameHeader {
+                device_time_ns: buffer.timestamp(),
+                width_px: w,
+                height_px: h,
+                stride_bytes: w,
+                pixel_format: pixel_format::MONO8,
+                offset_x_px: self.offset.0,
+                offset_y_px: self.offset.1,
+                exposure_us: self.exposure_us,
+                gain_db: self.gain_db,
+                ..FrameHeader::default()
+            };
+            header.trail.stamp(stage::ACQUIRED, acquired_ns);
+            self.stream.push_buffer(buffer);
+            None
+        }
+
+        fn take_errors(&mut self) -> u64 {
+            let e = self.shared.errors.load(Ordering::Relaxed);
+            let d = e.saturating_sub(self.reported_errors);
+            self.reported_errors = e;
+            d
+        }
+    }
+
+    struct Reader {
+        camera: Camera,
+        stream: Stream,
+        geometry: Geometry,
+        /// Software trigger period.
+        period: Option<Duration>,
+        producer: rtrb::Producer<Pending>,
+        shared: Arc<Shared>,
+    }
+
+    impl Reader {
+        fn run(mut self, waker: Option<WakerSpec>) {
+            let waker = waker.and_then(|spec| match spec.connect() {
+                Ok(w) => Some(w),
+                Err(e) => {
+                    tracing::warn!("genicam: no waker ({e}); the loop polls");
+                    None
+                }
+            });
+            let wake = || {
+                if let Some(w) = &waker {
+                    w.wake();
+                }
+            };
+            let mut underruns = self.stream.statistics().2;
+            let mut next_trigger = monotonic_ns();
+            let mut failed_triggers = 0u64;
+            while !self.shared.stop.load(Ordering::Relaxed) {
+                let mut timeout_us = POP_TIMEOUT_US;
+                if let Some(period) = self.period {
+                    let now = monotonic_ns();
+                    if now >= next_trigger {
+                        if let Err(e) = self.camera.software_trigger() {
+                            failed_triggers += 1;
+                            if failed_triggers.is_power_of_two() {
+                                tracing::warn!(failed_triggers, "genicam: software trigger: {e}");
+                            }
+                            self.shared.errors.fetch_add(1, Ordering::Relaxed);
+                            wake();
+                        }
+                        next_trigger += period.as_nanos() as u64;
+                        if next_trigger < now {
+                            next_trigger = now + period.as_nanos() as u64;
+                        }
+                    }
+                    timeout_us = timeout_us.min((next_trigger.saturating_sub(monotonic_ns()) / 1000).max(1));
+                }
+                let popped = self.stream.timeout_pop_buffer(timeout_us);
+                // Frames the camera sent while every buffer was taken.
+                let u = self.stream.statistics().2;
+                if u > underruns {
+                    self.shared.errors.fetch_add(u - underruns, Ordering::Relaxed);
+                    underruns = u;
+                    wake();
+                }
+                let Some(buffer) = popped else { continue };
+                let acquired_ns = monotonic_ns();
+                if !self.geometry.accepts(&buffer) {
+                    self.shared.errors.fetch_add(1, Ordering::Relaxed);
+                    tracing::debug!(status = ?buffer.status(), "genicam: buffer dropped");
+                    self.stream.push_buffer(buffer);
+                    wake();
+                    continue;
+                }
+                // The ring holds as many entries as there are buffers: it cannot be full.
+                if let Err(rtrb::PushError::Full(p)) = self.producer.push(Pending { buffer, acquired_ns }) {
+                    self.shared.errors.fetch_add(1, Ordering::Relaxed);
+                    self.stream.push_buffer(p.buffer);
+                }
+                self.shared.produced.fetch_add(1, Ordering::Relaxed);
+                wake();
+            }
+        }
+    }
+}

@@ -1,0 +1,199 @@
+//! Record a live moving-target run to MCAP, replay its acquisition streams lossless at full
+//! speed into a second pipeline, and compare the poses (policy `interpolate`: same inputs,
+//! same times, same poses). Also: a recorder killed with SIGKILL leaves a readable file.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn tspose() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_tspose"))
+}
+
+fn launch(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(name)
+}
+
+/// Kills the process if a test panics (services follow their launcher).
+struct Guard(Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+fn spawn_run(file: &str, instance: &str, duration: f64) -> Guard {
+    Guard(
+        tspose()
+            .arg("run")
+            .arg(launch(file))
+            .args([
+                "--instance",
+                instance,
+                "--quiet",
+                "--duration",
+                &duration.to_string(),
+            ])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+fn record(instance: &str, out: &Path, topics: &str, duration: f64) -> Child {
+    // The topics exist once the pipeline is up: retry until the recorder attaches.
+    let t0 = Instant::now();
+    loop {
+        let mut c = tspose()
+            .args([
+                "record",
+                "--instance",
+                instance,
+                "--topics",
+                topics,
+                "--duration",
+                &duration.to_string(),
+                "--output",
+            ])
+            .arg(out)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+        match c.try_wait().unwrap() {
+            None => return c,
+            Some(_) => assert!(
+                t0.elapsed() < Duration::from_secs(30),
+                "recorder cannot attach to {instance}"
+            ),
+        }
+    }
+}
+
+/// Pose channel of a recording: frame sequence → (flags, [x, y, z, roll, pitch, yaw]).
+fn poses(path: &Path) -> BTreeMap<u64, (u32, [f64; 6])> {
+    let bytes = std::fs::read(path).unwrap();
+    let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
+    let mut out = BTreeMap::new();
+    for m in mcap::MessageStream::new_with_options(&bytes, options).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic != "/pose" {
+            continue;
+        }
+        let d = &m.data;
+        let f64_at = |o: usize| f64::from_le_bytes(d[o..o + 8].try_into().unwrap());
+        let frame = u64::from_le_bytes(d[16..24].try_into().unwrap());
+        let flags = u32::from_le_bytes(d[208..212].try_into().unwrap());
+        out.insert(
+            frame,
+            (
+                flags,
+                [
+                    f64_at(24),
+                    f64_at(32),
+                    f64_at(40),
+                    f64_at(48),
+                    f64_at(56),
+                    f64_at(64),
+                ],
+            ),
+        );
+    }
+    out
+}
+
+#[test]
+fn replayed_poses_equal_the_live_ones() {
+    let pid = std::process::id();
+    let dir = std::env::temp_dir().join(format!("tspose-rr-{pid}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (live, rep) = (format!("t-live-{pid}"), format!("t-rep-{pid}"));
+    let live_file = dir.join("live.mcap");
+    let mut run = spawn_run("dynamic.toml", &live, 5.0);
+    let mut rec = record(&live, &live_file, "frames,tilt,station,pose", 3.0);
+    assert!(rec.wait().unwrap().success());
+    assert!(run.0.wait().unwrap().success());
+
+    let rep_file = dir.join("replay.mcap");
+    let mut run = spawn_run("replay.toml", &rep, 8.0);
+    let mut rec = record(&rep, &rep_file, "pose", 4.0);
+    let out = tspose()
+        .arg("replay")
+        .arg(&live_file)
+        .args(["--instance", &rep, "--lossless", "--speed", "0"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(rec.wait().unwrap().success());
+    // SAFETY: SIGINT to our child.
+    unsafe { libc::kill(run.0.id() as i32, libc::SIGINT) };
+    let _ = run.0.wait();
+
+    let (a, b) = (poses(&live_file), poses(&rep_file));
+    assert!(
+        a.len() > 200 && b.len() > 200,
+        "{} live, {} replayed poses",
+        a.len(),
+        b.len()
+    );
+    let mut compared = 0;
+    let first = *a.keys().next().unwrap();
+    for (frame, (flags_a, va)) in &a {
+        let Some((flags_b, vb)) = b.get(frame) else {
+            continue;
+        };
+        // The recording's edges: the replay's first frames have no earlier station sample
+        // (missing_station, 0x20) and its history windows are shorter; time-outs (0x40) end
+        // the live run. Compare every pose both computed.
+        // The first second of the recording: its first station samples lack the predecessors
+        // the live run had (tangents, history windows).
+        let edge = 0x20 | 0x10 | 0x40;
+        if (flags_a | flags_b) & edge != 0 || flags_a & 1 == 0 || frame - first < 100 {
+            continue;
+        }
+        assert_eq!(flags_a, flags_b, "frame {frame}");
+        for i in 0..6 {
+            assert!(
+                (va[i] - vb[i]).abs() <= 1e-12,
+                "frame {frame} value {i}: {} vs {}",
+                va[i],
+                vb[i]
+            );
+        }
+        compared += 1;
+    }
+    assert!(compared > 150, "only {compared} poses compared");
+    eprintln!("{compared} replayed poses equal to the live ones within 1e-12");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_recorder_killed_mid_run_leaves_a_readable_file() {
+    let pid = std::process::id();
+    let inst = format!("t-kill-rec-{pid}");
+    let file = std::env::temp_dir().join(format!("tspose-killed-{pid}.mcap"));
+    let mut run = spawn_run("demo.toml", &inst, 6.0);
+    let mut rec = record(&inst, &file, "frames,spot,tilt,station,pose,truth", 10.0);
+    std::thread::sleep(Duration::from_millis(1500));
+    rec.kill().unwrap(); // SIGKILL
+    let _ = rec.wait();
+    let _ = run.0.wait();
+    let bytes = std::fs::read(&file).unwrap();
+    let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
+    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+    for m in mcap::read::RawMessageStream::new_with_options(&bytes, options).unwrap() {
+        match m {
+            Ok(_) => *counts.entry("messages".into()).or_default() += 1,
+            Err(_) => break, // the cut-off last record
+        }
+    }
+    assert!(counts["messages"] > 100, "{counts:?}");
+    std::fs::remove_file(&file).ok();
+}
