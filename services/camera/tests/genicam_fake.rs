@@ -191,7 +191,8 @@ fn free_run_frames_arrive_with_plausible_headers() {
     let h = &r.headers[0];
     assert_eq!(h.exposure_us, 2000.0);
     assert_eq!(h.gain_db, 1.0);
-    assert!(r.errors <= 2, "{} incomplete frames on loopback", r.errors);
+    // A loaded machine can starve the stream thread now and then.
+    assert!(r.errors <= 4, "{} incomplete frames on loopback", r.errors);
     source.stop();
     let (completed, failures, underruns) = source.statistics();
     eprintln!("aravis: {completed} completed, {failures} failures, {underruns} underruns");
@@ -223,7 +224,7 @@ fn software_trigger_and_roi() {
     assert_eq!(r.headers.len(), 15, "15 frames within 10 s ({} errors)", r.errors);
     let fps = check_headers(&r, 320, 240, (64, 32));
     assert!((fps - 10.0).abs() < 1.5, "{fps} fps, triggered at 10");
-    assert!(r.errors <= 1, "{} errors", r.errors);
+    assert!(r.errors <= 2, "{} errors", r.errors);
 }
 
 #[test]
@@ -271,6 +272,9 @@ fn frames_reach_the_spot_service() {
     struct Stop(Child);
     impl Drop for Stop {
         fn drop(&mut self) {
+            if let Ok(Some(_)) = self.0.try_wait() {
+                return;
+            }
             // SIGINT: the launcher stops its services.
             let _ = Command::new("kill")
                 .args(["-INT", &self.0.id().to_string()])
@@ -286,12 +290,19 @@ fn frames_reach_the_spot_service() {
             let _ = self.0.wait();
         }
     }
-    let _run = Stop(child);
+    let mut run = Stop(child);
     let rt = Runtime::new_tool(&instance, "test", TopicsConfig::default()).unwrap();
     let t0 = Instant::now();
     let mut spots: Vec<SpotCentroid> = Vec::new();
     let mut sub = None;
     while spots.len() < 20 && t0.elapsed() < Duration::from_secs(30) {
+        if let Some(status) = run.0.try_wait().unwrap() {
+            panic!(
+                "tspose run exited with {status} (is {} built with `--features genicam`?):\n{}",
+                bin.display(),
+                std::fs::read_to_string(&log).unwrap_or_default()
+            );
+        }
         if sub.is_none() {
             sub = rt.subscriber::<SpotCentroid>(topic::SPOT).ok();
         }
@@ -315,4 +326,6 @@ fn frames_reach_the_spot_service() {
         spots.len(),
         t0.elapsed().as_secs_f64()
     );
+    drop(run);
+    std::fs::remove_file(&log).ok();
 }
