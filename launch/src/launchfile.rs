@@ -66,6 +66,16 @@ impl Default for RestartBackoff {
     }
 }
 
+/// `[realtime]`: system settings held for the duration of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealtimeConfig {
+    /// A PM QoS request on `/dev/cpu_dma_latency` (µs; 0: idle cores poll instead of
+    /// sleeping deeply), so that event wake-ups do not pay the CPU's exit latency. Needs root;
+    /// released when the launcher exits.
+    pub cpu_dma_latency_us: Option<i32>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LaunchFile {
@@ -78,6 +88,9 @@ pub struct LaunchFile {
     pub topics: TopicsConfig,
     #[serde(default)]
     pub restart: RestartBackoff,
+    /// Real-time tuning the launcher applies while the pipeline runs.
+    #[serde(default)]
+    pub realtime: RealtimeConfig,
     #[serde(rename = "service")]
     pub services: Vec<ServiceEntry>,
     #[serde(skip)]

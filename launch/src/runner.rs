@@ -487,6 +487,32 @@ pub fn run_launch(args: &RunArgs, lf: &LaunchFile, extra_topics: &[String]) -> R
     result
 }
 
+/// Holds a PM QoS CPU wake-latency request while alive (the kernel drops it on close).
+struct CpuLatencyRequest(#[allow(dead_code)] std::fs::File);
+
+fn cpu_latency_request(us: i32) -> Option<CpuLatencyRequest> {
+    let mut f = match std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+    {
+        Ok(f) => f,
+        Err(e) => {
+            tracing::warn!("cpu_dma_latency_us ignored: cannot open /dev/cpu_dma_latency: {e}");
+            return None;
+        }
+    };
+    match f.write_all(&us.to_ne_bytes()) {
+        Ok(()) => {
+            tracing::info!("holding a {us} µs CPU wake-latency request");
+            Some(CpuLatencyRequest(f))
+        }
+        Err(e) => {
+            tracing::warn!("cpu_dma_latency_us ignored: {e}");
+            None
+        }
+    }
+}
+
 fn run_in(
     args: &RunArgs,
     lf: &LaunchFile,
@@ -495,6 +521,7 @@ fn run_in(
     extra_topics: &[String],
 ) -> Result<Vec<StreamReport>> {
     let base_dir = std::fs::canonicalize(&lf.base_dir).unwrap_or_else(|_| lf.base_dir.clone());
+    let _latency = lf.realtime.cpu_dma_latency_us.and_then(cpu_latency_request);
     let scene_path = match &lf.scene {
         Some(scene) => {
             let path = run_dir.join("scene.toml");
