@@ -28,6 +28,22 @@ pub enum NodeError {
     Ipc { what: String, detail: String },
 }
 
+type PubSubFactory<T, H> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, H>;
+
+/// The instance's queue sizes on a publish-subscribe service builder.
+macro_rules! with_sizes {
+    ($builder:expr, $s:expr, $overflow:expr) => {{
+        let s: TopicSettings = $s;
+        $builder
+            .max_publishers(s.max_publishers)
+            .max_subscribers(s.max_subscribers)
+            .subscriber_max_buffer_size(s.buffer)
+            .history_size(s.history)
+            .enable_safe_overflow($overflow)
+    }};
+}
+
 fn ipc<E: Debug>(what: impl Into<String>) -> impl FnOnce(E) -> NodeError {
     let what = what.into();
     move |e| NodeError::Ipc {
@@ -155,68 +171,107 @@ impl Runtime {
             .map_err(ipc(format!("service name {name}")))
     }
 
+    /// The publish-subscribe service of a topic: opened or created with the instance's sizes
+    /// (`sized`), or opened whatever its sizes (tools attaching to a running pipeline).
+    fn typed_service<T: ZeroCopySend + Debug + Copy + 'static>(
+        &self,
+        topic: &str,
+        sized: bool,
+    ) -> Result<PubSubFactory<T, ()>, NodeError> {
+        let b = self
+            .node
+            .service_builder(&self.pubsub_name(topic)?)
+            .publish_subscribe::<T>();
+        if sized {
+            with_sizes!(b, self.topics.get(topic), self.topics.safe_overflow)
+                .open_or_create()
+                .map_err(ipc(format!("topic {topic}")))
+        } else {
+            b.open().map_err(ipc(format!(
+                "topic {topic} (is the pipeline of instance `{}` running?)",
+                self.instance
+            )))
+        }
+    }
+
+    fn frame_service(&self, sized: bool) -> Result<PubSubFactory<[u8], FrameHeader>, NodeError> {
+        let b = self
+            .node
+            .service_builder(&self.pubsub_name(topic::FRAMES)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>();
+        if sized {
+            with_sizes!(b, self.topics.frames, self.topics.safe_overflow)
+                .open_or_create()
+                .map_err(ipc("topic frames"))
+        } else {
+            b.open().map_err(ipc(format!(
+                "topic frames (is the pipeline of instance `{}` running?)",
+                self.instance
+            )))
+        }
+    }
+
+    fn listener(&self, topic: &str) -> Result<Listener<ipc::Service>, NodeError> {
+        self.event_port(topic)?
+            .listener_builder()
+            .create()
+            .map_err(ipc("listener"))
+    }
+
+    fn notifier(&self, topic: &str) -> Result<Notifier<ipc::Service>, NodeError> {
+        self.event_port(topic)?
+            .notifier_builder()
+            .create()
+            .map_err(ipc("notifier"))
+    }
+
+    fn typed_subscriber<T: ZeroCopySend + Debug + Copy + 'static>(
+        &self,
+        topic: &str,
+        sized: bool,
+    ) -> Result<Subscriber<T>, NodeError> {
+        let subscriber = self
+            .typed_service::<T>(topic, sized)?
+            .subscriber_builder()
+            .create()
+            .map_err(ipc(format!("subscriber {topic}")))?;
+        Ok(Subscriber {
+            subscriber,
+            listener: self.listener(topic)?,
+            last_sequence: Cell::new(None),
+            lost: Cell::new(0),
+        })
+    }
+
+    fn frame_subscriber_of(&self, sized: bool) -> Result<FrameSubscriber, NodeError> {
+        let subscriber = self
+            .frame_service(sized)?
+            .subscriber_builder()
+            .create()
+            .map_err(ipc("frame subscriber"))?;
+        Ok(FrameSubscriber {
+            subscriber,
+            listener: self.listener(topic::FRAMES)?,
+            last_sequence: Cell::new(None),
+            lost: Cell::new(0),
+        })
+    }
+
     /// A publisher of fixed-size messages on `tspose/<instance>/<topic>`.
     pub fn publisher<T: ZeroCopySend + Debug + Copy + 'static>(
         &self,
         topic: &str,
     ) -> Result<Publisher<T>, NodeError> {
-        let s = self.topics.get(topic);
-        let svc = self
-            .node
-            .service_builder(&self.pubsub_name(topic)?)
-            .publish_subscribe::<T>()
-            .max_publishers(s.max_publishers)
-            .max_subscribers(s.max_subscribers)
-            .subscriber_max_buffer_size(s.buffer)
-            .history_size(s.history)
-            .enable_safe_overflow(self.topics.safe_overflow)
-            .open_or_create()
-            .map_err(ipc(format!("topic {topic}")))?;
-        let publisher = svc
+        let publisher = self
+            .typed_service::<T>(topic, true)?
             .publisher_builder()
             .create()
             .map_err(ipc(format!("publisher {topic}")))?;
-        let notifier = self
-            .event_port(topic)?
-            .notifier_builder()
-            .create()
-            .map_err(ipc("notifier"))?;
         Ok(Publisher {
             publisher,
-            notifier,
+            notifier: self.notifier(topic)?,
             sequence: Cell::new(0),
-        })
-    }
-
-    /// A subscriber of an existing topic, whatever its sizes (for tools attaching to a running
-    /// pipeline).
-    pub fn attach_subscriber<T: ZeroCopySend + Debug + Copy + 'static>(
-        &self,
-        topic: &str,
-    ) -> Result<Subscriber<T>, NodeError> {
-        let svc = self
-            .node
-            .service_builder(&self.pubsub_name(topic)?)
-            .publish_subscribe::<T>()
-            .open()
-            .map_err(ipc(format!(
-                "topic {topic} (is the pipeline of instance `{}` running?)",
-                self.instance
-            )))?;
-        let subscriber = svc
-            .subscriber_builder()
-            .create()
-            .map_err(ipc(format!("subscriber {topic}")))?;
-        let listener = self
-            .event_port(topic)?
-            .listener_builder()
-            .create()
-            .map_err(ipc("listener"))?;
-        Ok(Subscriber {
-            subscriber,
-            listener,
-            last_sequence: Cell::new(None),
-            lost: Cell::new(0),
         })
     }
 
@@ -225,63 +280,29 @@ impl Runtime {
         &self,
         topic: &str,
     ) -> Result<Subscriber<T>, NodeError> {
-        let s = self.topics.get(topic);
-        let svc = self
-            .node
-            .service_builder(&self.pubsub_name(topic)?)
-            .publish_subscribe::<T>()
-            .max_publishers(s.max_publishers)
-            .max_subscribers(s.max_subscribers)
-            .subscriber_max_buffer_size(s.buffer)
-            .history_size(s.history)
-            .enable_safe_overflow(self.topics.safe_overflow)
-            .open_or_create()
-            .map_err(ipc(format!("topic {topic}")))?;
-        let subscriber = svc
-            .subscriber_builder()
-            .create()
-            .map_err(ipc(format!("subscriber {topic}")))?;
-        let listener = self
-            .event_port(topic)?
-            .listener_builder()
-            .create()
-            .map_err(ipc("listener"))?;
-        Ok(Subscriber {
-            subscriber,
-            listener,
-            last_sequence: Cell::new(None),
-            lost: Cell::new(0),
-        })
+        self.typed_subscriber(topic, true)
+    }
+
+    /// A subscriber of an existing topic, whatever its sizes (for tools attaching to a running
+    /// pipeline).
+    pub fn attach_subscriber<T: ZeroCopySend + Debug + Copy + 'static>(
+        &self,
+        topic: &str,
+    ) -> Result<Subscriber<T>, NodeError> {
+        self.typed_subscriber(topic, false)
     }
 
     /// The frame topic's publisher: `[u8]` slices of up to `max_frame_bytes` with a [`FrameHeader`].
     pub fn frame_publisher(&self, max_frame_bytes: usize) -> Result<FramePublisher, NodeError> {
-        let s = self.topics.frames;
-        let svc = self
-            .node
-            .service_builder(&self.pubsub_name(topic::FRAMES)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FrameHeader>()
-            .max_publishers(s.max_publishers)
-            .max_subscribers(s.max_subscribers)
-            .subscriber_max_buffer_size(s.buffer)
-            .history_size(s.history)
-            .enable_safe_overflow(self.topics.safe_overflow)
-            .open_or_create()
-            .map_err(ipc("topic frames"))?;
-        let publisher = svc
+        let publisher = self
+            .frame_service(true)?
             .publisher_builder()
             .initial_max_slice_len(max_frame_bytes)
             .create()
             .map_err(ipc("frame publisher"))?;
-        let notifier = self
-            .event_port(topic::FRAMES)?
-            .notifier_builder()
-            .create()
-            .map_err(ipc("notifier"))?;
         Ok(FramePublisher {
             publisher,
-            notifier,
+            notifier: self.notifier(topic::FRAMES)?,
             sequence: Cell::new(0),
             max_frame_bytes,
         })
@@ -289,62 +310,11 @@ impl Runtime {
 
     /// The frame subscriber of a running pipeline, whatever its sizes (recorder, tools).
     pub fn attach_frame_subscriber(&self) -> Result<FrameSubscriber, NodeError> {
-        let svc = self
-            .node
-            .service_builder(&self.pubsub_name(topic::FRAMES)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FrameHeader>()
-            .open()
-            .map_err(ipc(format!(
-                "topic frames (is the pipeline of instance `{}` running?)",
-                self.instance
-            )))?;
-        let subscriber = svc
-            .subscriber_builder()
-            .create()
-            .map_err(ipc("frame subscriber"))?;
-        let listener = self
-            .event_port(topic::FRAMES)?
-            .listener_builder()
-            .create()
-            .map_err(ipc("listener"))?;
-        Ok(FrameSubscriber {
-            subscriber,
-            listener,
-            last_sequence: Cell::new(None),
-            lost: Cell::new(0),
-        })
+        self.frame_subscriber_of(false)
     }
 
     pub fn frame_subscriber(&self) -> Result<FrameSubscriber, NodeError> {
-        let s = self.topics.frames;
-        let svc = self
-            .node
-            .service_builder(&self.pubsub_name(topic::FRAMES)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FrameHeader>()
-            .max_publishers(s.max_publishers)
-            .max_subscribers(s.max_subscribers)
-            .subscriber_max_buffer_size(s.buffer)
-            .history_size(s.history)
-            .enable_safe_overflow(self.topics.safe_overflow)
-            .open_or_create()
-            .map_err(ipc("topic frames"))?;
-        let subscriber = svc
-            .subscriber_builder()
-            .create()
-            .map_err(ipc("frame subscriber"))?;
-        let listener = self
-            .event_port(topic::FRAMES)?
-            .listener_builder()
-            .create()
-            .map_err(ipc("listener"))?;
-        Ok(FrameSubscriber {
-            subscriber,
-            listener,
-            last_sequence: Cell::new(None),
-            lost: Cell::new(0),
-        })
+        self.frame_subscriber_of(true)
     }
 
     /// Tells the launcher that every port is open (a line on stdout it waits for).
