@@ -16,7 +16,8 @@ use std::path::PathBuf;
 use tspose_ipc_types::{
     FrameHeader, Pose, SpotCentroid, StationObservation, TiltSample, Truth, Wire, pose_flags, stage, topic,
 };
-use tspose_node::{EventHandler, Flow, Runtime, TopicsConfig, clock, monotonic_ns};
+use tspose_node::{EventHandler, Flow, Runtime, TopicsConfig, monotonic_ns};
+use tspose_time as clock;
 
 pub const MESSAGE_ENCODING: &str = "tspose-repr-c";
 const SCHEMA_ENCODING: &str = "tspose-layout";

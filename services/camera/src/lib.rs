@@ -6,11 +6,12 @@
 pub mod genicam;
 
 use serde::{Deserialize, Serialize};
-use tspose_clock::{ClockConfig, ClockMapper};
 use tspose_ipc_types::{FrameHeader, Truth, pixel_format, stage, topic};
 use tspose_model::{Calibration, observe};
-use tspose_node::{Counters, EventHandler, Flow, NodeError, Runtime, ServiceContext, clock, monotonic_ns};
+use tspose_node::{Counters, EventHandler, Flow, NodeError, Runtime, ServiceContext, monotonic_ns};
 use tspose_sim::{FrameRenderer, Scene, Schedule};
+use tspose_time as clock;
+use tspose_time::{ClockConfig, ClockMapper};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -7,12 +7,12 @@ pub mod device_source;
 pub use device_source::{DeviceTiltSource, DriverSpec, HcaSourceConfig, NivelSourceConfig};
 
 use serde::{Deserialize, Serialize};
-use tspose_clock::{ClockConfig, ClockMapper};
 use tspose_ipc_types::{TiltSample, stage, tilt_flags, topic};
 use tspose_node::{
     Counters, EventHandler, Flow, NodeError, Publisher, Runtime, ServiceContext, monotonic_ns,
 };
 use tspose_sim::{Scene, Schedule};
+use tspose_time::{ClockConfig, ClockMapper};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -317,7 +317,7 @@ mod tests {
         }
     }
 
-    /// `cargo test -p tspose-clock report -- --ignored --nocapture`: the figures of the issue.
+    /// `cargo test -p tspose-time report -- --ignored --nocapture`: the figures of the issue.
     #[test]
     #[ignore]
     fn report() {

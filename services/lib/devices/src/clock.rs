@@ -2,19 +2,7 @@
 
 use std::collections::VecDeque;
 
-/// CLOCK_MONOTONIC in nanoseconds (the time base of every message).
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes into the timespec we own; CLOCK_MONOTONIC always exists on Linux.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    if rc != 0 {
-        return 0;
-    }
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
+pub use tspose_time::monotonic_ns;
 
 /// Maps a device's own clock onto host time from (device time, host receive time) pairs.
 /// Kept behind a trait so that an offset-and-drift estimator can replace the simple one.

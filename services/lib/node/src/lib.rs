@@ -3,7 +3,6 @@
 //! that subscribers wake through a WaitSet), stamps and counts messages, publishes the
 //! service's [`ServiceStats`] once a second, and stops cleanly on SIGINT/SIGTERM.
 
-pub mod clock;
 pub mod context;
 pub mod topics;
 
@@ -18,9 +17,9 @@ use std::fmt::Debug;
 use std::time::Duration;
 use tspose_ipc_types::{FrameHeader, ServiceStats, Stamped, service_name, stage, topic};
 
-pub use clock::monotonic_ns;
 pub use context::ServiceContext;
 pub use topics::{TopicSettings, TopicsConfig};
+pub use tspose_time::monotonic_ns;
 
 #[derive(Debug, thiserror::Error)]
 pub enum NodeError {
@@ -336,7 +335,7 @@ impl Runtime {
             published: c.published.get(),
             lost_inputs: c.lost_inputs.get(),
             errors: c.errors.get(),
-            process_cpu_ns: clock::process_cpu_ns(),
+            process_cpu_ns: tspose_time::process_cpu_ns(),
             sim_cpu_ns: c.sim_cpu_ns.get(),
             pid: std::process::id(),
             ..ServiceStats::default()
