@@ -257,7 +257,7 @@ struct Receive<'a> {
 }
 
 impl EventHandler for Receive<'_> {
-    fn on_input(&mut self, _index: usize) -> Flow {
+    fn on_input(&mut self, _input: &str) -> Flow {
         let latencies = &mut self.latencies;
         if let Err(e) = self.frames.drain(|h, p| record(latencies, h, p)) {
             self.error = Some(e.into());
@@ -322,7 +322,7 @@ fn iceoryx2_receiver(
         last_ns: monotonic_ns(),
         error: None,
     };
-    rt.run(&[frames.listener()], &mut handler)?;
+    rt.run(&[frames.input()], &mut handler)?;
     match handler.error {
         Some(e) => Err(e),
         None if handler.latencies.len() < total => Err(failed("receiver interrupted")),

@@ -73,7 +73,7 @@ pub fn echo(args: &EchoArgs) -> Result<()> {
         ($t:ty, $name:expr, $fmt:expr) => {{
             let sub = rt.attach_subscriber::<$t>($name)?;
             rt.run(
-                &[sub.listener()],
+                &[sub.input()],
                 &mut OnInput(|_| {
                     let _ = sub.drain(|m| {
                         if n < limit {
@@ -132,8 +132,8 @@ struct MonitorLoop<'a> {
 }
 
 impl EventHandler for MonitorLoop<'_> {
-    fn on_input(&mut self, index: usize) -> Flow {
-        let r = if index == 0 {
+    fn on_input(&mut self, input: &str) -> Flow {
+        let r = if input == topic::POSE {
             self.poses.drain(|p| {
                 self.poses_in_window += 1;
                 self.window.record(p);
@@ -228,6 +228,6 @@ pub fn monitor(args: &MonitorArgs) -> Result<()> {
             .duration
             .map(|d| now + Duration::from_secs_f64(d.max(0.0)).as_nanos() as u64),
     };
-    rt.run(&[poses.listener(), stats.listener()], &mut handler)?;
+    rt.run(&[poses.input(), stats.input()], &mut handler)?;
     Ok(())
 }

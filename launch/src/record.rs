@@ -113,7 +113,6 @@ struct Recorder<'a, W: Write + Seek> {
     writer: mcap::Writer<W>,
     channels: Channels,
     frames: Option<&'a tspose_node::FrameSubscriber>,
-    small: Vec<(usize, &'static str)>,
     spots: Option<&'a tspose_node::Subscriber<SpotCentroid>>,
     tilts: Option<&'a tspose_node::Subscriber<TiltSample>>,
     stations: Option<&'a tspose_node::Subscriber<StationObservation>>,
@@ -144,8 +143,8 @@ impl<W: Write + Seek> Recorder<'_, W> {
 }
 
 impl<W: Write + Seek> EventHandler for Recorder<'_, W> {
-    fn on_input(&mut self, index: usize) -> Flow {
-        let Some(&(_, topic)) = self.small.iter().find(|(i, _)| *i == index) else {
+    fn on_input(&mut self, input: &str) -> Flow {
+        let Some(topic) = topic::ALL.iter().copied().find(|t| *t == input) else {
             return Flow::Continue;
         };
         let mut batch: Vec<(u64, u64, Vec<u8>)> = Vec::new();
@@ -286,37 +285,17 @@ pub fn record(args: &RecordArgs) -> Result<()> {
         .library(concat!("tspose ", env!("CARGO_PKG_VERSION")));
     let mut writer = options.create(BufWriter::with_capacity(1 << 20, file))?;
     let channels = add_channels(&mut writer, &topics)?;
-    let mut small = Vec::new();
-    let mut ls: Vec<&tspose_node::NodeListener> = Vec::new();
-    if let Some(f) = &frames {
-        small.push((ls.len(), topic::FRAMES));
-        ls.push(f.listener());
-    }
-    if let Some(s) = &spots {
-        small.push((ls.len(), topic::SPOT));
-        ls.push(s.listener());
-    }
-    if let Some(s) = &tilts {
-        small.push((ls.len(), topic::TILT));
-        ls.push(s.listener());
-    }
-    if let Some(s) = &stations {
-        small.push((ls.len(), topic::STATION));
-        ls.push(s.listener());
-    }
-    if let Some(s) = &poses {
-        small.push((ls.len(), topic::POSE));
-        ls.push(s.listener());
-    }
-    if let Some(s) = &truths {
-        small.push((ls.len(), topic::TRUTH));
-        ls.push(s.listener());
-    }
+    let mut ls: Vec<tspose_node::Input<'_>> = Vec::new();
+    ls.extend(frames.as_ref().map(|f| f.input()));
+    ls.extend(spots.as_ref().map(|s| s.input()));
+    ls.extend(tilts.as_ref().map(|s| s.input()));
+    ls.extend(stations.as_ref().map(|s| s.input()));
+    ls.extend(poses.as_ref().map(|s| s.input()));
+    ls.extend(truths.as_ref().map(|s| s.input()));
     let mut rec = Recorder {
         writer,
         channels,
         frames: frames.as_ref(),
-        small,
         spots: spots.as_ref(),
         tilts: tilts.as_ref(),
         stations: stations.as_ref(),

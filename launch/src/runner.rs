@@ -174,9 +174,9 @@ struct Monitor<'a> {
 }
 
 impl Monitor<'_> {
-    fn drain(&mut self, index: usize) {
-        let r = match index {
-            0 => self.poses.drain(|p| {
+    fn drain(&mut self, input: &str) {
+        let r = match input {
+            topic::POSE => self.poses.drain(|p| {
                 self.pose_count += 1;
                 self.window_poses += 1;
                 self.latencies.record(p);
@@ -187,21 +187,21 @@ impl Monitor<'_> {
                 }
                 self.last_pose = Some(*p);
             }),
-            1 => self.truths.drain(|t| {
+            topic::TRUTH => self.truths.drain(|t| {
                 self.truth_error.push_truth(*t);
                 for x in &mut self.extra {
                     x.errors.truth_arrived(t);
                 }
             }),
-            2 => self.spots.drain(|s| {
+            topic::SPOT => self.spots.drain(|s| {
                 if s.flags & spot_flags::VALID != 0 {
                     self.truth_error.push_spot(s);
                 }
             }),
-            3 => self.stats.drain(|s| {
+            topic::STATS => self.stats.drain(|s| {
                 self.last_stats.insert((s.service_name().to_string(), s.pid), *s);
             }),
-            i => match self.extra.get_mut(i - 4) {
+            name => match self.extra.iter_mut().find(|x| x.sub.topic() == name) {
                 Some(x) => {
                     let truths = &self.truth_error;
                     x.sub.drain(|p| {
@@ -227,7 +227,13 @@ impl Monitor<'_> {
         }
     }
     fn drain_all(&mut self) {
-        (0..4 + self.extra.len()).for_each(|i| self.drain(i));
+        for t in [topic::POSE, topic::TRUTH, topic::SPOT, topic::STATS] {
+            self.drain(t);
+        }
+        let extra: Vec<String> = self.extra.iter().map(|x| x.sub.topic().to_string()).collect();
+        for t in &extra {
+            self.drain(t);
+        }
     }
     /// Sums over the lives (pids) of a service.
     fn service_totals(&self, name: &str) -> ServiceStats {
@@ -370,8 +376,8 @@ impl Supervisor<'_> {
 }
 
 impl EventHandler for Supervisor<'_> {
-    fn on_input(&mut self, index: usize) -> Flow {
-        self.monitor.drain(index);
+    fn on_input(&mut self, input: &str) -> Flow {
+        self.monitor.drain(input);
         Flow::Continue
     }
     fn next_deadline_ns(&mut self) -> Option<u64> {
@@ -648,13 +654,8 @@ fn run_in(
         quiet: args.quiet,
         fatal: None,
     };
-    let mut listeners = vec![
-        poses.listener(),
-        truths.listener(),
-        spots.listener(),
-        stats.listener(),
-    ];
-    listeners.extend(extra_subs.iter().map(|s| s.listener()));
+    let mut listeners = vec![poses.input(), truths.input(), spots.input(), stats.input()];
+    listeners.extend(extra_subs.iter().map(|s| s.input()));
     let run_result = rt.run(&listeners, &mut sup);
     let elapsed_s = started.elapsed().as_secs_f64();
     let Supervisor {

@@ -168,7 +168,7 @@ impl<S: FrameSource> EventHandler for CameraLoop<'_, S> {
         self.source.next_due_ns()
     }
 
-    fn on_input(&mut self, _index: usize) -> Flow {
+    fn on_input(&mut self, _input: &str) -> Flow {
         // A device reader woke the loop: the frames are published from `on_deadline` (the
         // source says they are due now); only the errors are taken here.
         Counters::add(&self.rt.counters().errors, self.source.take_errors());
@@ -268,7 +268,13 @@ fn run_genicam(rt: &Runtime, config: &CameraConfig) -> Result<(), CameraError> {
         truth: None,
         clock: ClockMapper::new(config.clock),
     };
-    let result = rt.run(&[&listener], &mut handler);
+    let result = rt.run(
+        &[tspose_node::Input {
+            name: "device",
+            listener: &listener,
+        }],
+        &mut handler,
+    );
     handler.source.stop();
     // Errors the reader counted after the loop's last wake-up, in a last report.
     Counters::add(&rt.counters().errors, handler.source.take_errors());

@@ -101,18 +101,19 @@ impl FusionLoop<'_> {
 }
 
 impl EventHandler for FusionLoop<'_> {
-    fn on_input(&mut self, index: usize) -> Flow {
+    fn on_input(&mut self, input: &str) -> Flow {
         let now = monotonic_ns();
         let counters = self.rt.counters();
         let aligner = &mut self.aligner;
-        let lost = match index {
-            0 => self.spots.drain(|s| {
+        let lost = match input {
+            topic::SPOT => self.spots.drain(|s| {
                 let mut s = *s;
                 s.trail.stamp(stage::FUSION_RECEIVED, now);
                 aligner.push_spot(s);
             }),
-            1 => self.tilts.drain(|t| aligner.push_tilt(*t)),
-            _ => self.stations.drain(|s| aligner.push_station(*s)),
+            topic::TILT => self.tilts.drain(|t| aligner.push_tilt(*t)),
+            topic::STATION => self.stations.drain(|s| aligner.push_station(*s)),
+            _ => Ok(0),
         };
         match lost {
             Ok(n) => Counters::add(&counters.lost_inputs, n),
@@ -141,7 +142,7 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), FusionError> {
     let poses = rt.publisher::<Pose>(&config.output_topic)?;
     let aligner = config.policy.aligner(&config.align);
     rt.signal_ready();
-    let listeners = [spots.listener(), tilts.listener(), stations.listener()];
+    let listeners = [spots.input(), tilts.input(), stations.input()];
     let mut handler = FusionLoop {
         rt,
         spots: &spots,

@@ -136,7 +136,7 @@ impl<S: TiltSource> EventHandler for TiltLoop<'_, S> {
     fn next_deadline_ns(&mut self) -> Option<u64> {
         self.source.next_due_ns()
     }
-    fn on_input(&mut self, _index: usize) -> Flow {
+    fn on_input(&mut self, _input: &str) -> Flow {
         self.on_deadline(monotonic_ns())
     }
     fn on_deadline(&mut self, now_ns: u64) -> Flow {
@@ -291,7 +291,13 @@ fn run_device(
         clock,
         filter_delay_ns,
     };
-    let result = rt.run(&[&listener], &mut handler);
+    let result = rt.run(
+        &[tspose_node::Input {
+            name: "device",
+            listener: &listener,
+        }],
+        &mut handler,
+    );
     let faults = handler.source.stop();
     // Errors the reader counted after the loop's last wake-up, in a last report.
     Counters::add(&rt.counters().errors, handler.source.take_errors());

@@ -236,6 +236,7 @@ impl Runtime {
             .create()
             .map_err(ipc(format!("subscriber {topic}")))?;
         Ok(Subscriber {
+            topic: topic.to_string(),
             subscriber,
             listener: self.listener(topic)?,
             last_sequence: Cell::new(None),
@@ -349,17 +350,17 @@ impl Runtime {
     /// The event loop: waits on the listeners and the handler's next deadline without
     /// polling, drains each woken listener, and calls the handler. Stats go out once a
     /// second. Returns on SIGINT/SIGTERM or when the handler says [`Flow::Stop`].
-    pub fn run(
-        &self,
-        listeners: &[&Listener<ipc::Service>],
-        handler: &mut dyn EventHandler,
-    ) -> Result<(), NodeError> {
+    pub fn run(&self, inputs: &[Input<'_>], handler: &mut dyn EventHandler) -> Result<(), NodeError> {
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
             .map_err(ipc("waitset"))?;
-        let mut guards = Vec::with_capacity(listeners.len());
-        for l in listeners {
-            guards.push(waitset.attach_notification(*l).map_err(ipc("attach listener"))?);
+        let mut guards = Vec::with_capacity(inputs.len());
+        for input in inputs {
+            guards.push(
+                waitset
+                    .attach_notification(input.listener)
+                    .map_err(ipc("attach listener"))?,
+            );
         }
         let stats_guard = waitset
             .attach_interval(Duration::from_secs(1))
@@ -381,10 +382,10 @@ impl Runtime {
                     |id: WaitSetAttachmentId<ipc::Service>| {
                         for (i, g) in guards.iter().enumerate() {
                             if id.has_event_from(g) {
-                                if let Err(e) = listeners[i].try_wait(|_| {}) {
+                                if let Err(e) = inputs[i].listener.try_wait(|_| {}) {
                                     tracing::warn!("listener: {e:?}");
                                 }
-                                if handler.on_input(i) == Flow::Stop {
+                                if handler.on_input(inputs[i].name) == Flow::Stop {
                                     stop = true;
                                     return CallbackProgression::Stop;
                                 }
@@ -422,8 +423,8 @@ impl Runtime {
 
 /// What a service does when the runtime wakes it.
 pub trait EventHandler {
-    /// The n-th listener passed to [`Runtime::run`] was notified (already drained).
-    fn on_input(&mut self, _index: usize) -> Flow {
+    /// The input of this name (a topic, or a wake channel's label) was notified (already drained).
+    fn on_input(&mut self, _input: &str) -> Flow {
         Flow::Continue
     }
     /// The next instant (CLOCK_MONOTONIC ns) the service wants [`Self::on_deadline`] called.
@@ -436,12 +437,19 @@ pub trait EventHandler {
 }
 
 /// An [`EventHandler`] that only reacts to inputs.
-pub struct OnInput<F: FnMut(usize) -> Flow>(pub F);
+pub struct OnInput<F: FnMut(&str) -> Flow>(pub F);
 
-impl<F: FnMut(usize) -> Flow> EventHandler for OnInput<F> {
-    fn on_input(&mut self, index: usize) -> Flow {
-        (self.0)(index)
+impl<F: FnMut(&str) -> Flow> EventHandler for OnInput<F> {
+    fn on_input(&mut self, input: &str) -> Flow {
+        (self.0)(input)
     }
+}
+
+/// A named input of the event loop: a topic's wake-up listener, or a wake channel.
+#[derive(Clone, Copy)]
+pub struct Input<'a> {
+    pub name: &'a str,
+    pub listener: &'a NodeListener,
 }
 
 /// The wake-up listener type every port pairs with.
@@ -545,6 +553,7 @@ set_sequence!(SpotCentroid, TiltSample, StationObservation, Pose);
 
 /// A subscriber with its listener and loss counter.
 pub struct Subscriber<T: ZeroCopySend + Debug + Copy + 'static> {
+    topic: String,
     subscriber: IoxSubscriber<ipc::Service, T, ()>,
     listener: Listener<ipc::Service>,
     last_sequence: Cell<Option<u64>>,
@@ -554,6 +563,18 @@ pub struct Subscriber<T: ZeroCopySend + Debug + Copy + 'static> {
 impl<T: ZeroCopySend + Debug + Copy + Sequenced + 'static> Subscriber<T> {
     pub fn listener(&self) -> &Listener<ipc::Service> {
         &self.listener
+    }
+
+    pub fn topic(&self) -> &str {
+        &self.topic
+    }
+
+    /// This subscriber as an input of [`Runtime::run`], named by its topic.
+    pub fn input(&self) -> Input<'_> {
+        Input {
+            name: &self.topic,
+            listener: &self.listener,
+        }
     }
 
     /// Calls `f` with every queued message, oldest first; returns how many were lost before them.
@@ -635,6 +656,14 @@ pub struct FrameSubscriber {
 impl FrameSubscriber {
     pub fn listener(&self) -> &Listener<ipc::Service> {
         &self.listener
+    }
+
+    /// This subscriber as an input of [`Runtime::run`] (named `frames`).
+    pub fn input(&self) -> Input<'_> {
+        Input {
+            name: topic::FRAMES,
+            listener: &self.listener,
+        }
     }
 
     /// Calls `f(header, pixels)` for every queued frame (zero-copy views into shared memory).
@@ -811,7 +840,7 @@ mod wake_tests {
             tx: std::sync::mpsc::Sender<()>,
         }
         impl EventHandler for H<'_> {
-            fn on_input(&mut self, _: usize) -> Flow {
+            fn on_input(&mut self, _: &str) -> Flow {
                 *self.woken += 1;
                 if *self.woken == 3 {
                     return Flow::Stop;
@@ -822,7 +851,10 @@ mod wake_tests {
         }
         tx.send(()).unwrap();
         rt.run(
-            &[&listener],
+            &[Input {
+                name: "dev",
+                listener: &listener,
+            }],
             &mut H {
                 woken: &mut woken,
                 tx: tx.clone(),
