@@ -26,7 +26,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use tspose_ipc_types::{pixel_format, stage};
 use tspose_node::{
-    Counters, EventHandler, Flow, FrameSubscriber, NodeError, Runtime, TopicsConfig, Waker, WakerSpec,
+    Counters, EventHandler, Flow, FrameSubscriber, NodeError, Runtime, TopicsConfig, Waker,
     monotonic_ns,
 };
 
@@ -286,12 +286,11 @@ fn iceoryx2_receiver(
     busy_poll: bool,
     total: usize,
     timeout: Duration,
-    ack: WakerSpec,
+    ack: Waker,
     ready: mpsc::Sender<()>,
 ) -> Result<Vec<u64>, HopError> {
     let rt = Runtime::new_tool(instance, "hop-rx", TopicsConfig::default())?;
     let frames = rt.frame_subscriber()?;
-    let ack = ack.connect()?;
     let _ = ready.send(());
     if busy_poll {
         let mut latencies = Vec::with_capacity(total);
@@ -340,6 +339,7 @@ fn iceoryx2_hops(cfg: &FrameHopConfig, busy_poll: bool) -> Result<(Vec<u64>, Vec
     let rt = Runtime::new_tool(&instance, "hop-tx", TopicsConfig::default())?;
     let publisher = rt.frame_publisher(bytes)?;
     let (ack, spec) = rt.wake_channel("ack")?;
+    // `spec`: the receiver thread's end of the acknowledgement channel.
     let (ready_tx, ready_rx) = mpsc::channel();
     let rx_instance = instance.clone();
     let receiver = std::thread::Builder::new()
@@ -356,7 +356,7 @@ fn iceoryx2_hops(cfg: &FrameHopConfig, busy_poll: bool) -> Result<(Vec<u64>, Vec
             let mut filled_ns = 0;
             publisher
                 .publish(&counters, bytes, |h, px| {
-                    px.copy_from_slice(&source);
+                    px.write_from(&source);
                     h.width_px = cfg.width_px as u32;
                     h.height_px = cfg.height_px as u32;
                     h.stride_bytes = cfg.width_px as u32;
@@ -366,17 +366,8 @@ fn iceoryx2_hops(cfg: &FrameHopConfig, busy_poll: bool) -> Result<(Vec<u64>, Vec
                 })
                 .map_err(|e| failed(e.to_string()))?;
             send_ns.push(monotonic_ns().saturating_sub(filled_ns));
-            let deadline = Instant::now() + timeout;
-            loop {
-                let n = ack
-                    .timed_wait(|_| {}, timeout)
-                    .map_err(|e| failed(format!("ack: {e:?}")))?;
-                if n > 0 {
-                    break;
-                }
-                if Instant::now() > deadline {
-                    return Err(failed("no ack from the receiver"));
-                }
+            if !ack.wait_timeout(timeout) {
+                return Err(failed("no ack from the receiver"));
             }
             if cfg.gap_us > 0 {
                 std::thread::sleep(Duration::from_micros(cfg.gap_us));

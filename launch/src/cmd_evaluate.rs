@@ -2,7 +2,7 @@
 //! alignment policy (the same inputs for all three), then the error against truth per DOF
 //! (all valid poses, and those without quality flags) and the latency each policy costs.
 
-use crate::launchfile::{LaunchFile, ServiceKind};
+use crate::launchfile::LaunchFile;
 use crate::runner::{RunArgs, run_launch};
 use anyhow::{Context, Result, bail};
 use serde_json::{Value, json};
@@ -33,7 +33,7 @@ fn num(v: &Value) -> f64 {
 
 pub fn run(args: &EvaluateArgs) -> Result<()> {
     let mut lf = LaunchFile::load(&args.file)?;
-    let Some(idx) = lf.services.iter().position(|s| s.kind == ServiceKind::Fusion) else {
+    let Some(idx) = lf.services.iter().position(|s| s.kind == "fusion") else {
         bail!("{}: no fusion service to evaluate", args.file.display());
     };
     let template = lf.services.remove(idx);
@@ -49,6 +49,7 @@ pub fn run(args: &EvaluateArgs) -> Result<()> {
             .config
             .insert("output_topic".into(), toml::Value::String(topic.clone()));
         lf.services.push(entry);
+        lf.topics.extra.insert(topic.clone(), lf.topics.pose);
         topics.push(topic);
     }
     // The summary's own `pose` topic stays unused; the policies publish on their topics.

@@ -1,6 +1,6 @@
 //! `tspose service --spec FILE`: runs one service in this process (started by the launcher).
 
-use crate::launchfile::{ServiceKind, ServiceSpec};
+use crate::launchfile::ServiceSpec;
 use anyhow::{Context, Result};
 use std::path::PathBuf;
 use tspose_node::{Runtime, ServiceContext};
@@ -23,19 +23,10 @@ pub fn run(args: &ServiceArgs) -> Result<()> {
         epoch_ns: spec.epoch_ns,
         scene_path: spec.scene.clone(),
         base_dir: spec.base_dir.clone(),
-        topics: spec.topics,
+        topics: spec.topics.clone(),
         config: spec.config.clone(),
     };
-    let rt = Runtime::new(&spec.instance, &spec.name, spec.topics)?;
-    match spec.kind {
-        ServiceKind::Camera => tspose_camera::run(&rt, &ctx)?,
-        ServiceKind::Spot => {
-            let config = ctx.config().map_err(anyhow::Error::msg)?;
-            tspose_spot::run(&rt, &config)?
-        }
-        ServiceKind::Inclinometer => tspose_inclinometer::run(&rt, &ctx)?,
-        ServiceKind::Station => tspose_station::run(&rt, &ctx)?,
-        ServiceKind::Fusion => tspose_fusion::run(&rt, &ctx)?,
-    }
-    Ok(())
+    let kind = crate::registry::kind(&spec.kind)?;
+    let rt = Runtime::new(&spec.instance, &spec.name, spec.topics.clone())?;
+    kind.run(&rt, &ctx)
 }

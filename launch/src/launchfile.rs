@@ -4,29 +4,7 @@
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use tspose_node::TopicsConfig;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ServiceKind {
-    Camera,
-    Spot,
-    Inclinometer,
-    Station,
-    Fusion,
-}
-
-impl ServiceKind {
-    /// Consumers start before producers so that no early sample is lost.
-    pub fn start_rank(self) -> u8 {
-        match self {
-            Self::Fusion => 0,
-            Self::Spot => 1,
-            Self::Inclinometer | Self::Station => 2,
-            Self::Camera => 3,
-        }
-    }
-}
+use tspose_node::{ServiceContext, TopicsConfig};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -40,7 +18,9 @@ pub enum RestartPolicy {
 #[serde(deny_unknown_fields)]
 pub struct ServiceEntry {
     pub name: String,
-    pub kind: ServiceKind,
+    /// A kind of the service registry (`camera`, `spot`, `inclinometer`, `station`, `fusion`,
+    /// `emulator`).
+    pub kind: String,
     #[serde(default)]
     pub restart: RestartPolicy,
     #[serde(default)]
@@ -95,6 +75,9 @@ pub struct LaunchFile {
     pub services: Vec<ServiceEntry>,
     #[serde(skip)]
     pub base_dir: PathBuf,
+    /// The file it was read from (for messages).
+    #[serde(skip)]
+    pub path: PathBuf,
 }
 
 fn default_instance() -> String {
@@ -123,6 +106,7 @@ impl LaunchFile {
         lf.base_dir = path
             .parent()
             .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
+        lf.path = path.to_path_buf();
         lf.validate()
             .with_context(|| format!("launch file {}", path.display()))?;
         Ok(lf)
@@ -139,9 +123,70 @@ impl LaunchFile {
                 bail!("service name `{}` appears twice", s.name);
             }
             check_instance(&s.name).with_context(|| format!("service name `{}`", s.name))?;
+            crate::registry::kind(&s.kind).with_context(|| format!("service `{}`", s.name))?;
         }
         Ok(())
     }
+
+    /// Every service's context as its process will see it: `${run_dir}` and `${instance}` in
+    /// the config's strings expanded.
+    pub fn contexts(&self, instance: &str, run_dir: &Path, epoch_ns: u64, scene: Option<PathBuf>) -> Vec<ServiceContext> {
+        let base_dir = std::fs::canonicalize(&self.base_dir).unwrap_or_else(|_| self.base_dir.clone());
+        self.services
+            .iter()
+            .map(|s| ServiceContext {
+                instance: instance.to_string(),
+                name: s.name.clone(),
+                epoch_ns,
+                scene_path: scene.clone(),
+                base_dir: base_dir.clone(),
+                topics: self.topics.clone(),
+                config: expand(&s.config, instance, run_dir),
+            })
+            .collect()
+    }
+
+    /// Parses and checks every service's config (before any process starts): the first
+    /// error names the file, the service, its kind and the key. Returns each service's ports.
+    pub fn check_services(&self, contexts: &[ServiceContext]) -> Result<Vec<crate::registry::Ports>> {
+        self.services
+            .iter()
+            .zip(contexts)
+            .map(|(s, ctx)| {
+                crate::registry::kind(&s.kind)?.check(ctx).with_context(|| {
+                    format!(
+                        "launch file {}: service `{}` (kind {})",
+                        self.path.display(),
+                        s.name,
+                        s.kind
+                    )
+                })
+            })
+            .collect()
+    }
+}
+
+/// `${run_dir}` and `${instance}` in every string of a config table.
+fn expand(table: &toml::Table, instance: &str, run_dir: &Path) -> toml::Table {
+    fn value(v: &toml::Value, instance: &str, run_dir: &str) -> toml::Value {
+        match v {
+            toml::Value::String(s) => {
+                toml::Value::String(s.replace("${run_dir}", run_dir).replace("${instance}", instance))
+            }
+            toml::Value::Array(a) => toml::Value::Array(a.iter().map(|x| value(x, instance, run_dir)).collect()),
+            toml::Value::Table(t) => toml::Value::Table(
+                t.iter()
+                    .map(|(k, x)| (k.clone(), value(x, instance, run_dir)))
+                    .collect(),
+            ),
+            other => other.clone(),
+        }
+    }
+    let run_dir = run_dir.to_string_lossy();
+    table
+        .iter()
+        .map(|(k, v)| (k.clone(), value(v, instance, &run_dir)))
+        .collect()
 }
 
 /// What the launcher hands one service process (written to a file it reads at start).
@@ -150,7 +195,7 @@ impl LaunchFile {
 pub struct ServiceSpec {
     pub instance: String,
     pub name: String,
-    pub kind: ServiceKind,
+    pub kind: String,
     pub epoch_ns: u64,
     pub scene: Option<PathBuf>,
     pub base_dir: PathBuf,

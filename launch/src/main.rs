@@ -11,6 +11,7 @@ mod cmd_service;
 mod csv_io;
 mod launchfile;
 mod record;
+mod registry;
 mod runner;
 mod stats;
 

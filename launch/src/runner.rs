@@ -46,6 +46,8 @@ enum ChildEvent {
 
 struct Managed {
     entry: ServiceEntry,
+    ports: crate::registry::Ports,
+    start_rank: u8,
     spec_path: PathBuf,
     child: Option<std::process::Child>,
     pid: u32,
@@ -59,6 +61,15 @@ struct Managed {
     cpu_ns_done: u64,
     cpu_at_ready: u64,
     failed_for_good: bool,
+}
+
+impl Managed {
+    fn publishes(&self, topic: &str) -> bool {
+        self.ports.publishes.iter().any(|t| t == topic)
+    }
+    fn subscribes(&self, topic: &str) -> bool {
+        self.ports.subscribes.iter().any(|t| t == topic)
+    }
 }
 
 fn mark_ready(m: &mut Managed) {
@@ -438,7 +449,7 @@ fn signal(pid: u32, sig: i32) {
 fn stop_all(services: &mut [Managed], monitor: &mut Monitor<'_>) {
     // Producers first, so that the last frames still become poses; consumers last.
     let mut order: Vec<usize> = (0..services.len()).collect();
-    order.sort_by_key(|&i| std::cmp::Reverse(services[i].entry.kind.start_rank()));
+    order.sort_by_key(|&i| std::cmp::Reverse(services[i].start_rank));
     for i in order {
         let m = &mut services[i];
         let Some(child) = &mut m.child else { continue };
@@ -539,7 +550,11 @@ fn run_in(
         }
         None => None,
     };
-    let rt = Runtime::new_tool(instance, &format!("launcher-{}", std::process::id()), lf.topics)?;
+    // Every service's config is checked before anything starts.
+    let epoch_ns = monotonic_ns();
+    let contexts = lf.contexts(instance, run_dir, epoch_ns, scene_path.clone());
+    let ports = lf.check_services(&contexts)?;
+    let rt = Runtime::new_tool(instance, &format!("launcher-{}", std::process::id()), lf.topics.clone())?;
     let poses = rt.subscriber::<Pose>(topic::POSE)?;
     let truths = rt.subscriber::<Truth>(topic::TRUTH)?;
     let spots = rt.subscriber::<SpotCentroid>(topic::SPOT)?;
@@ -548,24 +563,25 @@ fn run_in(
         .iter()
         .map(|t| rt.subscriber::<Pose>(t))
         .collect::<Result<Vec<_>, _>>()?;
-    let epoch_ns = monotonic_ns();
     let (events, ready_rx) = unbounded();
     let mut services: Vec<Managed> = Vec::new();
-    for entry in &lf.services {
+    for ((entry, ctx), ports) in lf.services.iter().zip(&contexts).zip(ports) {
         let spec = ServiceSpec {
             instance: instance.to_string(),
             name: entry.name.clone(),
-            kind: entry.kind,
+            kind: entry.kind.clone(),
             epoch_ns,
             scene: scene_path.clone(),
             base_dir: base_dir.clone(),
-            topics: lf.topics,
-            config: entry.config.clone(),
+            topics: lf.topics.clone(),
+            config: ctx.config.clone(),
         };
         let spec_path = run_dir.join(format!("{}.spec.toml", entry.name));
         std::fs::write(&spec_path, toml::to_string(&spec).context("service spec")?)?;
         services.push(Managed {
             entry: entry.clone(),
+            ports,
+            start_rank: crate::registry::kind(&entry.kind)?.start_rank(),
             spec_path,
             child: None,
             pid: 0,
@@ -609,7 +625,7 @@ fn run_in(
         last_stats: BTreeMap::new(),
     };
     let mut order: Vec<usize> = (0..services.len()).collect();
-    order.sort_by_key(|&i| services[i].entry.kind.start_rank());
+    order.sort_by_key(|&i| services[i].start_rank);
     let mut start_error = None;
     for i in order {
         if let Err(e) =
@@ -637,7 +653,7 @@ fn run_in(
         x.flag_counts = [0; 32];
     }
     let frames_at_start = monitor
-        .service_totals_kind(&services, crate::launchfile::ServiceKind::Camera)
+        .service_totals_where(&services, |m| m.publishes(topic::FRAMES))
         .published;
     let stats_at_start = monitor.last_stats.clone();
     tracing::info!(instance, services = services.len(), "pipeline ready");
@@ -723,13 +739,9 @@ fn run_in(
 }
 
 impl Monitor<'_> {
-    fn service_totals_kind(
-        &self,
-        services: &[Managed],
-        kind: crate::launchfile::ServiceKind,
-    ) -> ServiceStats {
+    fn service_totals_where(&self, services: &[Managed], which: impl Fn(&Managed) -> bool) -> ServiceStats {
         let mut t = ServiceStats::default();
-        for m in services.iter().filter(|m| m.entry.kind == kind) {
+        for m in services.iter().filter(|m| which(m)) {
             let s = self.service_totals(&m.entry.name);
             t.processed += s.processed;
             t.published += s.published;
@@ -749,13 +761,12 @@ fn summary_json(
     frames_at_start: u64,
     stats_at_start: &BTreeMap<(String, u32), ServiceStats>,
 ) -> serde_json::Value {
-    use crate::launchfile::ServiceKind;
     // Publishing rate of the services of a kind, over each process's own stats timeline
     // (the last stats before the run against the last one received): samples published
     // before the run or while the pipeline stops are not counted.
-    let rate_hz = |kind: ServiceKind| -> f64 {
+    let rate_hz = |of: &str| -> f64 {
         let (mut published, mut span_ns) = (0u64, 0u64);
-        for svc in services.iter().filter(|s| s.entry.kind == kind) {
+        for svc in services.iter().filter(|s| s.publishes(of)) {
             for ((name, pid), last) in &m.last_stats {
                 if *name != svc.entry.name {
                     continue;
@@ -778,10 +789,9 @@ fn summary_json(
     };
     let mut device_errors = serde_json::Map::new();
     for svc in services.iter().filter(|s| {
-        matches!(
-            s.entry.kind,
-            ServiceKind::Camera | ServiceKind::Inclinometer | ServiceKind::Station
-        )
+        [topic::FRAMES, topic::TILT, topic::STATION]
+            .iter()
+            .any(|t| s.publishes(t))
     }) {
         device_errors.insert(
             svc.entry.name.clone(),
@@ -789,7 +799,7 @@ fn summary_json(
         );
     }
     let frames = m
-        .service_totals_kind(services, ServiceKind::Camera)
+        .service_totals_where(services, |m| m.publishes(topic::FRAMES))
         .published
         .saturating_sub(frames_at_start);
     let elapsed_ns = elapsed_s * 1e9;
@@ -806,7 +816,7 @@ fn summary_json(
             json!({"count": s.restarts, "ready_ms": s.restart_ms}),
         );
     }
-    let render_ns = m.service_totals_kind(services, ServiceKind::Camera).sim_cpu_ns as f64;
+    let render_ns = m.service_totals_where(services, |m| m.publishes(topic::FRAMES)).sim_cpu_ns as f64;
     let (spot_u, spot_v) = m.truth_error.spot.rms_px();
     let mut truth = serde_json::Map::new();
     for (k, v) in m.truth_error.rms() {
@@ -834,8 +844,8 @@ fn summary_json(
         "clean_poses": m.clean_count,
         "pose_rate_hz": m.pose_count as f64 / elapsed_s.max(1e-9),
         "dropped": {
-            "frames": m.service_totals_kind(services, ServiceKind::Spot).lost_inputs,
-            "spots": m.service_totals_kind(services, ServiceKind::Fusion).lost_inputs,
+            "frames": m.service_totals_where(services, |m| m.subscribes(topic::FRAMES)).lost_inputs,
+            "spots": m.service_totals_where(services, |m| m.subscribes(topic::SPOT)).lost_inputs,
             "poses": m.poses.lost(),
         },
         "truth_error": truth,
@@ -845,9 +855,9 @@ fn summary_json(
         "pipeline_cpu_percent_without_render": pipeline_cpu - 100.0 * render_ns / elapsed_ns.max(1.0),
         "restarts": restarts,
         "rates_hz": {
-            "frames": rate_hz(ServiceKind::Camera),
-            "tilt": rate_hz(ServiceKind::Inclinometer),
-            "station": rate_hz(ServiceKind::Station),
+            "frames": rate_hz(topic::FRAMES),
+            "tilt": rate_hz(topic::TILT),
+            "station": rate_hz(topic::STATION),
         },
         "device_errors": device_errors,
     })

@@ -3,11 +3,11 @@
 //! always built so that a launch file naming the source parses (and says which feature is
 //! missing); the source itself exists only with the feature.
 //!
-//! Data path: Aravis's stream thread fills a pool of `buffers` Aravis buffers; a reader
-//! thread pops them, counts incomplete or failed ones (and frames lost for want of a free
-//! buffer) as errors and gives those straight back, and hands complete ones over an `rtrb`
-//! ring to the service loop, waking it. The loop copies the pixels once into the loaned
-//! shared-memory slice and gives the buffer back to the stream.
+//! Data path: Aravis's stream thread fills a pool of `buffers` Aravis buffers; the source
+//! runtime's device thread pops them, counts incomplete or failed ones (and frames lost for
+//! want of a free buffer) as errors and gives those straight back, and hands complete ones
+//! over its ring to the service loop, waking it. The loop copies the pixels once into the
+//! loaned shared-memory slice and gives the buffer back to the stream.
 //!
 //! Times: the buffer timestamp (the camera's clock, in ns: Aravis converts GigE Vision ticks
 //! with the device's tick frequency) goes into `FrameHeader::device_time_ns`, the instant the
@@ -105,18 +105,17 @@ pub use source::GenicamFrameSource;
 #[cfg(feature = "genicam")]
 mod source {
     use super::{GenicamConfig, Trigger};
-    use crate::{CameraError, FrameSource};
+    use crate::CameraError;
     use aravis::glib::prelude::Cast;
     use aravis::prelude::*;
     use aravis::{
         Buffer, BufferPayloadType, BufferStatus, Camera, GvStream, GvStreamOption, PixelFormat, Stream,
     };
     use std::sync::Arc;
-    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-    use std::thread::JoinHandle;
     use std::time::Duration;
     use tspose_ipc_types::{FrameHeader, Truth, pixel_format, stage};
-    use tspose_node::{Counters, WakerSpec, monotonic_ns};
+    use tspose_node::source::{Acquisition, Backoff, Connect, DeviceError, DeviceSession, DeviceThread, FrameSource};
+    use tspose_node::{FrameBuf, Runtime, WakeReceiver, monotonic_ns};
 
     /// The fixed receive socket buffer of a GigE Vision stream: with the default (auto-sized)
     /// buffer nearly every frame arrives with missing packets.
@@ -125,22 +124,13 @@ mod source {
     const POP_TIMEOUT_US: u64 = 100_000;
 
     fn arv(what: &str) -> impl FnOnce(aravis::glib::Error) -> CameraError + '_ {
-        move |e| CameraError::Config(format!("genicam: {what}: {e}"))
+        move |e| CameraError::Genicam(format!("{what}: {e}"))
     }
 
     /// A complete frame on its way from the reader to the loop.
     struct Pending {
         buffer: Buffer,
         acquired_ns: u64,
-    }
-
-    #[derive(Debug, Default)]
-    struct Shared {
-        stop: AtomicBool,
-        /// Incomplete or failed buffers, frames lost for want of a buffer, failed triggers.
-        errors: AtomicU64,
-        /// Complete frames handed to the loop.
-        produced: AtomicU64,
     }
 
     /// The geometry every buffer must have.
@@ -168,22 +158,19 @@ mod source {
     pub struct GenicamFrameSource {
         camera: Camera,
         stream: Stream,
-        consumer: rtrb::Consumer<Pending>,
-        shared: Arc<Shared>,
-        thread: Option<JoinHandle<()>>,
+        thread: DeviceThread<Pending>,
         geometry: Geometry,
         offset: (u32, u32),
         exposure_us: f32,
         gain_db: f32,
-        reported_errors: u64,
         model: String,
+        stopped: bool,
     }
 
     impl GenicamFrameSource {
         /// Opens the camera, configures it (Mono8, ROI, exposure, gain, trigger), starts the
-        /// acquisition and the reader thread; `waker` (from `Runtime::wake_channel`) wakes the
-        /// loop for each frame.
-        pub fn open(config: &GenicamConfig, waker: Option<WakerSpec>) -> Result<Self, CameraError> {
+        /// acquisition and the device thread, which wakes the loop of `rt` for each frame.
+        pub fn open(rt: &Runtime, config: &GenicamConfig) -> Result<Self, CameraError> {
             config.validate().map_err(CameraError::Config)?;
             let camera = Camera::new(config.device_id.as_deref()).map_err(arv(match &config.device_id {
                 Some(_) => "cannot open the camera",
@@ -214,8 +201,8 @@ mod source {
             let (x, y, w, h) = camera.region().map_err(arv("region"))?;
             let got = (x.max(0) as u32, y.max(0) as u32, w.max(0) as u32, h.max(0) as u32);
             if got != want {
-                return Err(CameraError::Config(format!(
-                    "genicam: the camera set the region (x, y, w, h) = {got:?}, not {want:?} (check \
+                return Err(CameraError::Genicam(format!(
+                    "the camera set the region (x, y, w, h) = {got:?}, not {want:?} (check \
                      its increments and bounds)"
                 )));
             }
@@ -266,8 +253,8 @@ mod source {
                 height: got.3,
             };
             if payload < geometry.width as usize * geometry.height as usize {
-                return Err(CameraError::Config(format!(
-                    "genicam: payload {payload} B is smaller than a {}×{} Mono8 frame",
+                return Err(CameraError::Genicam(format!(
+                    "payload {payload} B is smaller than a {}×{} Mono8 frame",
                     geometry.width, geometry.height
                 )));
             }
@@ -279,8 +266,6 @@ mod source {
             for _ in 0..config.buffers {
                 stream.push_buffer(Buffer::new_allocate(payload));
             }
-            let (producer, consumer) = rtrb::RingBuffer::new(config.buffers);
-            let shared = Arc::new(Shared::default());
             camera.start_acquisition().map_err(arv("start acquisition"))?;
             let period = match config.trigger {
                 Trigger::Software => config.fps.map(|f| Duration::from_secs_f64(1.0 / f)),
@@ -291,18 +276,17 @@ mod source {
                 stream: stream.clone(),
                 geometry,
                 period,
-                producer,
-                shared: shared.clone(),
+                next_trigger_ns: monotonic_ns(),
+                failed_triggers: 0,
+                underruns: stream.statistics().2,
+                errors: 0,
+                started: false,
             };
-            let thread = std::thread::Builder::new()
-                .name("genicam-reader".into())
-                .spawn(move || reader.run(waker))
-                .map_err(|e| CameraError::Config(format!("cannot start the reader thread: {e}")));
-            let thread = match thread {
+            let thread = match DeviceThread::spawn(rt, "genicam-reader", reader, config.buffers, Backoff::default()) {
                 Ok(t) => t,
                 Err(e) => {
                     let _ = camera.stop_acquisition();
-                    return Err(e);
+                    return Err(e.into());
                 }
             };
             tracing::info!(
@@ -321,15 +305,13 @@ mod source {
             Ok(Self {
                 camera,
                 stream,
-                consumer,
-                shared,
-                thread: Some(thread),
+                thread,
                 geometry,
                 offset: (got.0, got.1),
                 exposure_us,
                 gain_db,
-                reported_errors: 0,
                 model,
+                stopped: false,
             })
         }
 
@@ -338,42 +320,54 @@ mod source {
             &self.model
         }
 
-        /// Waits until the first complete frame arrived (or `limit` passed).
-        pub fn wait_first(&self, limit: Duration) -> bool {
-            let end = monotonic_ns() + limit.as_nanos() as u64;
-            while monotonic_ns() < end {
-                if self.shared.produced.load(Ordering::Relaxed) > 0 {
-                    return true;
-                }
-                std::thread::sleep(Duration::from_millis(5));
-            }
-            false
-        }
-
         /// Complete frames received so far.
         pub fn produced(&self) -> u64 {
-            self.shared.produced.load(Ordering::Relaxed)
+            self.thread.produced()
         }
 
-        /// Errors counted so far (see [`FrameSource::take_errors`]).
+        /// Errors counted so far (incomplete or failed buffers, underruns, failed triggers).
         pub fn errors(&self) -> u64 {
-            self.shared.errors.load(Ordering::Relaxed)
+            self.thread.errors()
         }
 
         /// Aravis's stream statistics: (completed buffers, failures, underruns).
         pub fn statistics(&self) -> (u64, u64, u64) {
             self.stream.statistics()
         }
+    }
 
-        /// Stops the reader and the acquisition (also on drop).
-        pub fn stop(&mut self) {
-            self.shared.stop.store(true, Ordering::Relaxed);
-            if let Some(t) = self.thread.take() {
-                let _ = t.join();
-                if let Err(e) = self.camera.stop_acquisition() {
-                    tracing::warn!("genicam: stop acquisition: {e}");
-                }
+    impl Acquisition for GenicamFrameSource {
+        fn next_due_ns(&mut self) -> Option<u64> {
+            self.thread.next_due_ns()
+        }
+        fn wake(&self) -> Option<Arc<WakeReceiver>> {
+            self.thread.wake()
+        }
+        fn take_errors(&mut self) -> u64 {
+            self.thread.take_errors()
+        }
+        fn wait_first(&self, limit: Duration) -> bool {
+            self.thread.wait_first(limit)
+        }
+        /// Stops the device thread and the acquisition (also on drop).
+        fn stop(&mut self) {
+            if std::mem::replace(&mut self.stopped, true) {
+                return;
             }
+            self.thread.stop();
+            if let Err(e) = self.camera.stop_acquisition() {
+                tracing::warn!("genicam: stop acquisition: {e}");
+            }
+            let (completed, failures, underruns) = self.statistics();
+            tracing::info!(
+                camera = %self.model,
+                frames = self.produced(),
+                errors = self.errors(),
+                completed,
+                failures,
+                underruns,
+                "genicam source stopped"
+            );
         }
     }
 
@@ -388,27 +382,13 @@ mod source {
             (self.geometry.width, self.geometry.height)
         }
 
-        fn next_due_ns(&mut self) -> Option<u64> {
-            if self.consumer.is_empty() {
-                // The reader wakes the loop; this only bounds a missed wake-up.
-                Some(monotonic_ns() + 250_000_000)
-            } else {
-                Some(0)
-            }
-        }
-
         fn ready(&mut self) -> bool {
-            !self.consumer.is_empty()
+            !self.thread.is_empty()
         }
 
-        fn fill(
-            &mut self,
-            header: &mut FrameHeader,
-            pixels: &mut [u8],
-            _counters: &Counters,
-        ) -> Option<Truth> {
-            let Ok(Pending { buffer, acquired_ns }) = self.consumer.pop() else {
-                // `ready()` said there is one; never leave the slice unwritten.
+        fn fill(&mut self, header: &mut FrameHeader, pixels: &mut FrameBuf<'_>) -> Option<Truth> {
+            let Some(Pending { buffer, acquired_ns }) = self.thread.pop() else {
+                // `ready()` said there is one; never send unwritten memory.
                 pixels.fill(0);
                 return None;
             };
@@ -425,7 +405,7 @@ mod source {
                 tracing::warn!(size, len, "genicam: image data shorter than the frame");
             } else {
                 // SAFETY: `data` points to `size >= len` readable bytes (see above).
-                pixels.copy_from_slice(unsafe { std::slice::from_raw_parts(data, len) });
+                pixels.write_from(unsafe { std::slice::from_raw_parts(data, len) });
             }
             let (w, h) = self.size();
             *header = FrameHeader {
@@ -444,87 +424,91 @@ mod source {
             self.stream.push_buffer(buffer);
             None
         }
-
-        fn take_errors(&mut self) -> u64 {
-            let e = self.shared.errors.load(Ordering::Relaxed);
-            let d = e.saturating_sub(self.reported_errors);
-            self.reported_errors = e;
-            d
-        }
     }
 
+    /// The device thread's end: pops buffers (and sends software triggers).
     struct Reader {
         camera: Camera,
         stream: Stream,
         geometry: Geometry,
         /// Software trigger period.
         period: Option<Duration>,
-        producer: rtrb::Producer<Pending>,
-        shared: Arc<Shared>,
+        next_trigger_ns: u64,
+        failed_triggers: u64,
+        underruns: u64,
+        /// Incomplete or failed buffers, frames lost for want of a buffer, failed triggers.
+        errors: u64,
+        started: bool,
     }
 
-    impl Reader {
-        fn run(mut self, waker: Option<WakerSpec>) {
-            let waker = waker.and_then(|spec| match spec.connect() {
-                Ok(w) => Some(w),
-                Err(e) => {
-                    tracing::warn!("genicam: no waker ({e}); the loop polls");
-                    None
-                }
-            });
-            let wake = || {
-                if let Some(w) = &waker {
-                    w.wake();
-                }
-            };
-            let mut underruns = self.stream.statistics().2;
-            let mut next_trigger = monotonic_ns();
-            let mut failed_triggers = 0u64;
-            while !self.shared.stop.load(Ordering::Relaxed) {
-                let mut timeout_us = POP_TIMEOUT_US;
-                if let Some(period) = self.period {
-                    let now = monotonic_ns();
-                    if now >= next_trigger {
-                        if let Err(e) = self.camera.software_trigger() {
-                            failed_triggers += 1;
-                            if failed_triggers.is_power_of_two() {
-                                tracing::warn!(failed_triggers, "genicam: software trigger: {e}");
-                            }
-                            self.shared.errors.fetch_add(1, Ordering::Relaxed);
-                            wake();
-                        }
-                        next_trigger += period.as_nanos() as u64;
-                        if next_trigger < now {
-                            next_trigger = now + period.as_nanos() as u64;
-                        }
-                    }
-                    timeout_us = timeout_us.min((next_trigger.saturating_sub(monotonic_ns()) / 1000).max(1));
-                }
-                let popped = self.stream.timeout_pop_buffer(timeout_us);
-                // Frames the camera sent while every buffer was taken.
-                let u = self.stream.statistics().2;
-                if u > underruns {
-                    self.shared.errors.fetch_add(u - underruns, Ordering::Relaxed);
-                    underruns = u;
-                    wake();
-                }
-                let Some(buffer) = popped else { continue };
-                let acquired_ns = monotonic_ns();
-                if !self.geometry.accepts(&buffer) {
-                    self.shared.errors.fetch_add(1, Ordering::Relaxed);
-                    tracing::debug!(status = ?buffer.status(), "genicam: buffer dropped");
-                    self.stream.push_buffer(buffer);
-                    wake();
-                    continue;
-                }
-                // The ring holds as many entries as there are buffers: it cannot be full.
-                if let Err(rtrb::PushError::Full(p)) = self.producer.push(Pending { buffer, acquired_ns }) {
-                    self.shared.errors.fetch_add(1, Ordering::Relaxed);
-                    self.stream.push_buffer(p.buffer);
-                }
-                self.shared.produced.fetch_add(1, Ordering::Relaxed);
-                wake();
+    #[derive(Debug, thiserror::Error)]
+    #[error("the camera stream ended (the service restarts to reopen the camera)")]
+    struct StreamEnded;
+
+    /// The camera is opened and configured by [`GenicamFrameSource::open`]; the thread's one
+    /// session is its stream.
+    struct ReaderSession(Reader);
+
+    impl Connect<Pending> for Reader {
+        fn connect(&mut self) -> Result<Box<dyn DeviceSession<Pending>>, DeviceError> {
+            if std::mem::replace(&mut self.started, true) {
+                return Err(DeviceError::new("genicam", StreamEnded));
             }
+            Ok(Box::new(ReaderSession(Reader {
+                camera: self.camera.clone(),
+                stream: self.stream.clone(),
+                geometry: self.geometry,
+                period: self.period,
+                next_trigger_ns: self.next_trigger_ns,
+                failed_triggers: 0,
+                underruns: self.underruns,
+                errors: 0,
+                started: true,
+            })))
+        }
+    }
+
+    impl DeviceSession<Pending> for ReaderSession {
+        fn next_sample(&mut self) -> Result<Option<Pending>, DeviceError> {
+            let r = &mut self.0;
+            let mut timeout_us = POP_TIMEOUT_US;
+            if let Some(period) = r.period {
+                let now = monotonic_ns();
+                if now >= r.next_trigger_ns {
+                    if let Err(e) = r.camera.software_trigger() {
+                        r.failed_triggers += 1;
+                        if r.failed_triggers.is_power_of_two() {
+                            tracing::warn!(failed_triggers = r.failed_triggers, "genicam: software trigger: {e}");
+                        }
+                        r.errors += 1;
+                    }
+                    r.next_trigger_ns += period.as_nanos() as u64;
+                    if r.next_trigger_ns < now {
+                        r.next_trigger_ns = now + period.as_nanos() as u64;
+                    }
+                }
+                timeout_us = timeout_us.min((r.next_trigger_ns.saturating_sub(monotonic_ns()) / 1000).max(1));
+            }
+            let popped = r.stream.timeout_pop_buffer(timeout_us);
+            // Frames the camera sent while every buffer was taken.
+            let u = r.stream.statistics().2;
+            if u > r.underruns {
+                r.errors += u - r.underruns;
+                r.underruns = u;
+            }
+            let Some(buffer) = popped else { return Ok(None) };
+            let acquired_ns = monotonic_ns();
+            if !r.geometry.accepts(&buffer) {
+                r.errors += 1;
+                tracing::debug!(status = ?buffer.status(), "genicam: buffer dropped");
+                r.stream.push_buffer(buffer);
+                return Ok(None);
+            }
+            Ok(Some(Pending { buffer, acquired_ns }))
+        }
+
+        fn errors(&self) -> u64 {
+            self.0.errors
         }
     }
 }

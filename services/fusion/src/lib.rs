@@ -58,12 +58,35 @@ fn default_max_age_ms() -> f64 {
 
 #[derive(Debug, thiserror::Error)]
 pub enum FusionError {
-    #[error("{0}")]
+    #[error("fusion config: {0}")]
     Config(String),
     #[error(transparent)]
     Calibration(#[from] tspose_model::CalibrationError),
     #[error(transparent)]
     Node(#[from] NodeError),
+}
+
+impl FusionConfig {
+    /// Checks the settings and loads the calibration (relative to `ctx`'s directory).
+    pub fn validate(&self, ctx: &ServiceContext) -> Result<Calibration, FusionError> {
+        let positive = |name: &str, v: f64| {
+            if v > 0.0 && v.is_finite() {
+                Ok(())
+            } else {
+                Err(FusionError::Config(format!("{name} must be a positive number, not {v}")))
+            }
+        };
+        positive("max_input_age_ms", self.max_input_age_ms)?;
+        positive("align.timeout_ms", self.align.timeout_ms)?;
+        positive("align.horizon_ms", self.align.horizon_ms)?;
+        positive("align.acceleration_half_window_s", self.align.acceleration_half_window_s)?;
+        positive("tilt_degraded_acceleration_m_s2", self.tilt_degraded_acceleration_m_s2)?;
+        positive("tilt_degraded_mismatch_deg", self.tilt_degraded_mismatch_deg)?;
+        if self.align.station_fit_samples < 2 || self.align.tilt_fit_samples < 2 {
+            return Err(FusionError::Config("align: a rate fit needs at least 2 samples".into()));
+        }
+        load_calibration(ctx, &self.calibration)
+    }
 }
 
 pub fn load_calibration(ctx: &ServiceContext, name: &str) -> Result<Calibration, FusionError> {
@@ -133,9 +156,8 @@ impl EventHandler for FusionLoop<'_> {
     }
 }
 
-pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), FusionError> {
-    let config: FusionConfig = ctx.config().map_err(FusionError::Config)?;
-    let calibration = load_calibration(ctx, &config.calibration)?;
+pub fn run(rt: &Runtime, ctx: &ServiceContext, config: FusionConfig) -> Result<(), FusionError> {
+    let calibration = config.validate(ctx)?;
     let spots = rt.subscriber::<SpotCentroid>(topic::SPOT)?;
     let tilts = rt.subscriber::<TiltSample>(topic::TILT)?;
     let stations = rt.subscriber::<StationObservation>(topic::STATION)?;

@@ -1,22 +1,23 @@
-//! The inclinometer service: publishes (η, θ) samples on `tilt`. Sources: `sim` (the scene's
-//! model), `hca` (the binary `0x68` family of ±15°-class sensors) and `nivel` (Leica
-//! Nivel210/220, near-level set-ups), each over a serial port or emulated (`emulate = true`).
-
-pub mod device_source;
-
-pub use device_source::{DeviceTiltSource, DriverSpec, HcaSourceConfig, NivelSourceConfig};
+//! The inclinometer service: publishes (η, θ) samples on `tilt`. Its source is injected: a
+//! serial sensor through a [`TiltDriver`] (`hca`: the binary `0x68` family of ±15°-class
+//! sensors; `nivel`: Leica Nivel210/220, near-level set-ups), or any other [`SampleSource`]
+//! the launcher provides (the simulated scene). These sensors have no clock: the `clock`
+//! table gives the time (receive time − `min_delay_ms`), mapped once by the source runtime.
 
 use serde::{Deserialize, Serialize};
+use std::time::Duration;
+use tspose_devices::hca::{HcaConfig, HcaDriver, OutputMode, Resolution};
+use tspose_devices::nivel::{NivelConfig, NivelDriver};
+use tspose_devices::{AxisMapping, LinkConfig, TiltDriver, TiltReading};
 use tspose_ipc_types::{TiltSample, stage, tilt_flags, topic};
-use tspose_node::{
-    Counters, EventHandler, Flow, NodeError, Publisher, Runtime, ServiceContext, monotonic_ns,
-};
-use tspose_sim::{Scene, Schedule};
-use tspose_time::{ClockConfig, ClockMapper};
+use tspose_node::source::{Backoff, Connect, DeviceError, DeviceSession, DeviceThread, SampleSource, run_sample_source};
+use tspose_node::{NodeError, Runtime};
+use tspose_time::ClockConfig;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TiltSourceKind {
+    /// Simulated from the launch file's scene (provided by the launcher).
     Sim,
     Hca,
     Nivel,
@@ -42,340 +43,335 @@ pub struct InclinometerConfig {
 
 #[derive(Debug, thiserror::Error)]
 pub enum InclinometerError {
-    #[error("{0}")]
+    #[error("inclinometer config: {0}")]
     Config(String),
     #[error(transparent)]
     Node(#[from] NodeError),
-    #[error(transparent)]
-    Scene(#[from] tspose_sim::SceneError),
 }
 
-/// A source of tilt samples.
-pub trait TiltSource {
-    fn next_due_ns(&mut self) -> Option<u64>;
-    /// The samples available at `now_ns`, oldest first.
-    fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(TiltSample));
-    /// Device errors since the last call (counted in the service's stats).
-    fn take_errors(&mut self) -> u64 {
-        0
-    }
-    /// Samples lost inside the source (a full ring) since the last call.
-    fn take_lost(&mut self) -> u64 {
-        0
-    }
-}
-
-pub struct SimTiltSource {
-    scene: Scene,
-    schedule: Schedule,
-    next_k: u64,
-}
-
-impl SimTiltSource {
-    pub fn new(scene: Scene, epoch_ns: u64, now_ns: u64) -> Self {
-        let schedule = Schedule::new(
-            epoch_ns,
-            scene.inclinometer.rate_hz,
-            scene.inclinometer.latency_ms * 1e-3,
-        );
-        let next_k = schedule.next_after(now_ns);
-        Self {
-            scene,
-            schedule,
-            next_k,
+impl InclinometerConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.filter_delay_ms >= 0.0 && self.filter_delay_ms.is_finite()) {
+            return Err(format!("filter_delay_ms must be ≥ 0, not {}", self.filter_delay_ms));
+        }
+        if self.clock.device_clock && self.source != TiltSourceKind::Sim {
+            return Err("clock.device_clock: HCA and Nivel sensors have no clock (use min_delay_ms)".into());
+        }
+        match (self.source, &self.hca, &self.nivel) {
+            (TiltSourceKind::Sim, None, None) => Ok(()),
+            (TiltSourceKind::Hca, Some(h), None) => h.validate().map(|_| ()),
+            (TiltSourceKind::Nivel, None, Some(n)) => n.validate(),
+            (s, _, _) => Err(format!(
+                "source `{}` takes {}",
+                format!("{s:?}").to_lowercase(),
+                match s {
+                    TiltSourceKind::Sim => "neither an `hca` nor a `nivel` table",
+                    TiltSourceKind::Hca => "an `hca` table (only)",
+                    TiltSourceKind::Nivel => "a `nivel` table (only)",
+                }
+            )),
         }
     }
-}
 
-impl SimTiltSource {
-    fn arrival_ns(&self, k: u64) -> u64 {
-        self.schedule.due_ns(k) + self.scene.inclinometer.transport.delay_ns(self.scene.seed, 2, k)
+    fn filter_delay_ns(&self) -> u64 {
+        (self.filter_delay_ms.max(0.0) * 1e6) as u64
     }
 }
 
-impl TiltSource for SimTiltSource {
-    fn next_due_ns(&mut self) -> Option<u64> {
-        Some(self.arrival_ns(self.next_k))
-    }
+/// Opens the serial link and builds the configured driver on it.
+struct TiltConnect {
+    link: LinkConfig,
+    driver: DriverConfig,
+}
 
-    fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(TiltSample)) {
-        while self.arrival_ns(self.next_k) <= now_ns {
-            let k = self.next_k;
-            self.next_k += 1;
-            let t_s = self.schedule.scene_time_s(k);
-            let s = self.scene.tilt_sample(k, t_s);
-            let mut msg = TiltSample {
-                sequence: k + 1,
-                device_time_ns: self.scene.inclinometer.clock.device_ns(t_s),
-                receive_time_ns: now_ns,
-                eta_rad: s.reading.eta_rad,
-                theta_rad: s.reading.theta_rad,
-                temperature_c: f64::NAN,
-                flags: if s.out_of_range {
-                    tilt_flags::OUT_OF_RANGE
-                } else {
-                    tilt_flags::VALID
-                },
-                ..TiltSample::default()
-            };
-            msg.trail.stamp(stage::ACQUIRED, now_ns);
-            emit(msg);
+enum DriverConfig {
+    Hca(HcaConfig),
+    Nivel(NivelConfig),
+}
+
+impl Connect<TiltSample> for TiltConnect {
+    fn connect(&mut self) -> Result<Box<dyn DeviceSession<TiltSample>>, DeviceError> {
+        let transport = self
+            .link
+            .open(Duration::from_secs(2))
+            .map_err(|e| DeviceError::new("cannot open the port", e))?;
+        let mut driver: Box<dyn TiltDriver> = match &self.driver {
+            DriverConfig::Hca(c) => Box::new(HcaDriver::new(transport, *c)),
+            DriverConfig::Nivel(c) => Box::new(NivelDriver::new(transport, c.clone())),
+        };
+        if let Err(e) = driver.start() {
+            return Err(DeviceError::new("set-up failed", e).with_errors(driver.errors()));
+        }
+        Ok(Box::new(TiltSession(driver)))
+    }
+}
+
+struct TiltSession(Box<dyn TiltDriver>);
+
+impl DeviceSession<TiltSample> for TiltSession {
+    fn next_sample(&mut self) -> Result<Option<TiltSample>, DeviceError> {
+        match self.0.next_reading() {
+            Ok(r) => Ok(r.map(|r| to_message(&r))),
+            Err(e) => Err(DeviceError::new("link", e)),
         }
     }
-}
-
-struct TiltLoop<'a, S: TiltSource> {
-    rt: &'a Runtime,
-    source: S,
-    tilt: Publisher<TiltSample>,
-    clock: ClockMapper,
-    filter_delay_ns: u64,
-}
-
-impl<S: TiltSource> EventHandler for TiltLoop<'_, S> {
-    fn next_deadline_ns(&mut self) -> Option<u64> {
-        self.source.next_due_ns()
-    }
-    fn on_input(&mut self, _input: &str) -> Flow {
-        self.on_deadline(monotonic_ns())
-    }
-    fn on_deadline(&mut self, now_ns: u64) -> Flow {
-        let (counters, tilt, clock, delay) = (
-            self.rt.counters(),
-            &self.tilt,
-            &mut self.clock,
-            self.filter_delay_ns,
-        );
-        self.source.poll(now_ns, &mut |mut msg| {
-            let mapped = clock.map(msg.device_time_ns, msg.receive_time_ns);
-            msg.time_ns = mapped.host_ns.saturating_sub(delay);
-            if mapped.relocking {
-                msg.flags |= tilt_flags::CLOCK_RELOCKED;
-            }
-            Counters::add(&counters.processed, 1);
-            if let Err(e) = tilt.publish(counters, stage::SOURCE_PUBLISHED, msg) {
-                Counters::add(&counters.errors, 1);
-                tracing::warn!("{e}");
-            }
-        });
-        Counters::add(&counters.errors, self.source.take_errors());
-        Counters::add(&counters.lost_inputs, self.source.take_lost());
-        Flow::Continue
+    fn errors(&self) -> u64 {
+        self.0.errors()
     }
 }
 
-pub fn run(rt: &Runtime, ctx: &ServiceContext) -> Result<(), InclinometerError> {
-    let config: InclinometerConfig = ctx.config().map_err(InclinometerError::Config)?;
-    let tilt = rt.publisher::<TiltSample>(topic::TILT)?;
-    match config.source {
-        TiltSourceKind::Sim => {
-            let path = ctx
-                .scene_path
-                .as_ref()
-                .ok_or_else(|| InclinometerError::Config("source `sim` needs a scene".into()))?;
-            let source = SimTiltSource::new(Scene::load(path)?, ctx.epoch_ns, monotonic_ns());
-            rt.signal_ready();
-            let clock = ClockMapper::new(config.clock);
-            let filter_delay_ns = (config.filter_delay_ms.max(0.0) * 1e6) as u64;
-            rt.run(
-                &[],
-                &mut TiltLoop {
-                    rt,
-                    source,
-                    tilt,
-                    clock,
-                    filter_delay_ns,
-                },
-            )?;
-        }
-        TiltSourceKind::Hca | TiltSourceKind::Nivel => run_device(rt, ctx, &config, tilt)?,
-    }
-    Ok(())
+/// The message of one reading (the publisher numbers it, the source runtime times it).
+pub fn to_message(r: &TiltReading) -> TiltSample {
+    let mut m = TiltSample {
+        receive_time_ns: r.receive_ns,
+        eta_rad: r.eta_rad,
+        theta_rad: r.theta_rad,
+        temperature_c: r.temperature_c,
+        flags: if r.out_of_range {
+            tilt_flags::OUT_OF_RANGE
+        } else {
+            tilt_flags::VALID
+        },
+        ..TiltSample::default()
+    };
+    m.trail.stamp(stage::ACQUIRED, r.receive_ns);
+    m
 }
 
-fn emulator_scene(ctx: &ServiceContext) -> Result<Scene, InclinometerError> {
-    let path = ctx
-        .scene_path
-        .as_ref()
-        .ok_or_else(|| InclinometerError::Config("`emulate` needs a scene".into()))?;
-    Ok(Scene::load(path)?)
-}
-
-/// `hca` and `nivel`: the link (or the emulator), the reader thread, the loop.
-fn run_device(
-    rt: &Runtime,
-    ctx: &ServiceContext,
-    config: &InclinometerConfig,
-    tilt: Publisher<TiltSample>,
-) -> Result<(), InclinometerError> {
-    use tspose_sim::emulators::{hca as hca_emu, nivel as nivel_emu};
-    let io = |e: std::io::Error| InclinometerError::Config(format!("cannot start the emulator: {e}"));
-    let missing = |t: &str| InclinometerError::Config(format!("source `{t}` needs a [config.{t}] table"));
-    let (spec, port, baud, ring, emulator) = match config.source {
-        TiltSourceKind::Hca => {
-            let h = config.hca.clone().ok_or_else(|| missing("hca"))?;
+/// The device source of `config` (`hca` or `nivel`): a device thread reading the sensor,
+/// reopening the port with backoff.
+pub fn device_source(rt: &Runtime, config: &InclinometerConfig) -> Result<DeviceThread<TiltSample>, InclinometerError> {
+    config.validate().map_err(InclinometerError::Config)?;
+    let (connect, ring) = match (&config.hca, &config.nivel) {
+        (Some(h), _) if config.source == TiltSourceKind::Hca => {
             let resolution = h.validate().map_err(InclinometerError::Config)?;
-            tracing::info!(
-                resolution_deg = resolution.deg(),
-                angle_bytes = resolution.bytes,
-                mode = ?h.mode,
-                "hca inclinometer"
-            );
-            let emulator = if h.emulate {
-                let mapping = h.mapping;
-                let options = hca_emu::HcaOptions {
+            tracing::info!(resolution_deg = resolution.deg(), angle_bytes = resolution.bytes, mode = ?h.mode, port = %h.port, "hca inclinometer");
+            let connect = TiltConnect {
+                link: LinkConfig::Serial {
+                    path: h.port.clone(),
                     baud: h.baud,
-                    address: h.address,
-                    angle_bytes: resolution.bytes,
-                    decimals: resolution.decimals,
-                    to_device: Box::new(move |eta, theta| mapping.invert(eta, theta)),
-                    auto_at_start: false,
-                };
-                Some(hca_emu::spawn_pty(emulator_scene(ctx)?, ctx.epoch_ns, options).map_err(io)?)
-            } else {
-                None
+                },
+                driver: DriverConfig::Hca(h.driver_config(resolution)),
             };
-            let port = h.port.clone();
-            (
-                DriverSpec::Hca(h.driver_config(resolution)),
-                port,
-                h.baud,
-                h.ring_capacity,
-                emulator,
-            )
+            (connect, h.ring_capacity)
         }
-        TiltSourceKind::Nivel | TiltSourceKind::Sim => {
-            let n = config.nivel.clone().ok_or_else(|| missing("nivel"))?;
-            n.validate().map_err(InclinometerError::Config)?;
-            let emulator = if n.emulate {
-                let mapping = n.mapping;
-                let options = nivel_emu::NivelOptions {
+        (_, Some(n)) if config.source == TiltSourceKind::Nivel => {
+            tracing::info!(port = %n.port, sensor = %n.sensor_address, "nivel inclinometer");
+            let connect = TiltConnect {
+                link: LinkConfig::Serial {
+                    path: n.port.clone(),
                     baud: n.baud,
-                    address: n.sensor_address.clone(),
-                    range_mrad: n.range_mrad,
-                    to_device: Box::new(move |eta, theta| mapping.invert(eta, theta)),
-                };
-                Some(nivel_emu::spawn_pty(emulator_scene(ctx)?, ctx.epoch_ns, options).map_err(io)?)
-            } else {
-                None
+                },
+                driver: DriverConfig::Nivel(n.driver_config()),
             };
-            let port = n.port.clone();
-            (
-                DriverSpec::Nivel(n.driver_config()),
-                port,
-                n.baud,
-                n.ring_capacity,
-                emulator,
-            )
+            (connect, n.ring_capacity)
         }
+        _ => return Err(InclinometerError::Config("not a device source".into())),
     };
-    let path = match (&emulator, port) {
-        (Some(e), _) => e.path().to_string(),
-        (None, Some(p)) => p,
-        (None, None) => return Err(InclinometerError::Config("no port".into())),
-    };
-    let link = tspose_devices::LinkConfig::Serial { path, baud };
-    tracing::info!(?link, "inclinometer source");
-    let (listener, waker) = rt.wake_channel("tilt")?;
-    let source = DeviceTiltSource::spawn(spec, link, ring, Some(waker), emulator)?;
-    if !source.wait_first(std::time::Duration::from_secs(3)) {
-        tracing::warn!("inclinometer: no sample yet; ready anyway (the reader keeps trying)");
+    Ok(DeviceThread::spawn(rt, "tilt-reader", connect, ring, Backoff::default())?)
+}
+
+/// Publishes `source` on `tilt` until the runtime stops.
+pub fn run(
+    rt: &Runtime,
+    config: &InclinometerConfig,
+    source: &mut dyn SampleSource<TiltSample>,
+) -> Result<(), InclinometerError> {
+    Ok(run_sample_source(rt, topic::TILT, source, config.clock, config.filter_delay_ns())?)
+}
+
+/// The `[config.hca]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HcaSourceConfig {
+    /// The serial device (e.g. `/dev/ttyUSB0`).
+    pub port: String,
+    pub baud: u32,
+    pub address: u8,
+    /// The model's angle resolution: 0.0001 (4-byte ±XXX.XXXX°), 0.001 (3-byte ±XX.XXX°)
+    /// or 0.01 (3-byte ±XXX.XX°).
+    pub resolution_deg: f64,
+    pub mode: OutputMode,
+    /// Polled mode: requests a second.
+    pub poll_rate_hz: f64,
+    /// Automatic mode: the byte sent with command 0x0C (the model's rate code).
+    pub auto_code: u8,
+    pub timeout_ms: u64,
+    /// Readings beyond this are flagged out of range.
+    pub range_deg: f64,
+    pub mapping: AxisMapping,
+    pub ring_capacity: usize,
+}
+
+impl Default for HcaSourceConfig {
+    fn default() -> Self {
+        Self {
+            port: String::new(),
+            baud: 9600,
+            address: 0,
+            resolution_deg: 0.0001,
+            mode: OutputMode::Polled,
+            poll_rate_hz: 50.0,
+            auto_code: 0x05,
+            timeout_ms: 100,
+            range_deg: 15.0,
+            mapping: AxisMapping::default(),
+            ring_capacity: 512,
+        }
     }
-    rt.signal_ready();
-    let clock = ClockMapper::new(config.clock);
-    let filter_delay_ns = (config.filter_delay_ms.max(0.0) * 1e6) as u64;
-    let mut handler = TiltLoop {
-        rt,
-        source,
-        tilt,
-        clock,
-        filter_delay_ns,
-    };
-    let result = rt.run(
-        &[tspose_node::Input {
-            name: "device",
-            listener: &listener,
-        }],
-        &mut handler,
-    );
-    let faults = handler.source.stop();
-    // Errors the reader counted after the loop's last wake-up, in a last report.
-    Counters::add(&rt.counters().errors, handler.source.take_errors());
-    rt.publish_stats();
-    let errors = handler.source.errors();
-    if let Some(f) = faults {
-        tracing::info!(
-            total = f.total(),
-            garbage = f.garbage,
-            bad_checksum = f.bad_checksum,
-            truncated = f.truncated,
-            late = f.late,
-            timeout = f.timeout,
-            replies = f.replies,
-            device_errors = errors,
-            "inclinometer emulator: faults injected"
-        );
+}
+
+/// The `[config.nivel]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NivelSourceConfig {
+    /// The serial device.
+    pub port: String,
+    pub baud: u32,
+    /// The sensor's address (`N1` … `NZ`) and the host's (`C1`).
+    pub sensor_address: String,
+    pub host_address: String,
+    pub poll_period_ms: u64,
+    pub timeout_ms: u64,
+    /// The model's range: A 1.51, B 2.51, C 3.00 mrad.
+    pub range_mrad: f64,
+    /// Ask for the status every this many polls (0: never).
+    pub status_every: u32,
+    pub mapping: AxisMapping,
+    pub ring_capacity: usize,
+}
+
+impl Default for NivelSourceConfig {
+    fn default() -> Self {
+        Self {
+            port: String::new(),
+            baud: 9600,
+            sensor_address: "N1".into(),
+            host_address: "C1".into(),
+            poll_period_ms: 1000,
+            timeout_ms: 500,
+            range_mrad: 1.51,
+            status_every: 10,
+            mapping: AxisMapping::default(),
+            ring_capacity: 64,
+        }
     }
-    result?;
+}
+
+fn check_link(port: &str, baud: u32, what: &str) -> Result<(), String> {
+    if !tspose_devices::STANDARD_BAUDS.contains(&baud) {
+        return Err(format!(
+            "{what}.baud {baud} is not one of {:?}",
+            tspose_devices::STANDARD_BAUDS
+        ));
+    }
+    if port.is_empty() {
+        return Err(format!("{what}: `port` is missing"));
+    }
     Ok(())
 }
+
+impl HcaSourceConfig {
+    pub fn validate(&self) -> Result<Resolution, String> {
+        check_link(&self.port, self.baud, "hca")?;
+        self.mapping.validate()?;
+        if !(self.poll_rate_hz > 0.0 && self.poll_rate_hz.is_finite()) {
+            return Err("hca.poll_rate_hz must be positive".into());
+        }
+        if !(self.range_deg > 0.0) || self.timeout_ms == 0 || self.ring_capacity == 0 {
+            return Err("hca: range_deg, timeout_ms and ring_capacity must be positive".into());
+        }
+        if self.mode == OutputMode::Auto && self.auto_code == 0 {
+            return Err("hca: auto_code 0 is the answer (polled) mode".into());
+        }
+        Resolution::from_deg(self.resolution_deg)
+    }
+
+    pub fn driver_config(&self, resolution: Resolution) -> HcaConfig {
+        HcaConfig {
+            address: self.address,
+            resolution,
+            mode: self.mode,
+            poll_rate_hz: self.poll_rate_hz,
+            auto_code: self.auto_code,
+            timeout: Duration::from_millis(self.timeout_ms),
+            mapping: self.mapping,
+            range_deg: self.range_deg,
+        }
+    }
+}
+
+impl NivelSourceConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        check_link(&self.port, self.baud, "nivel")?;
+        self.mapping.validate()?;
+        let addr_ok = |a: &str, first: char| {
+            a.len() == 2
+                && a.starts_with(first)
+                && a.chars().nth(1).is_some_and(|c| c.is_ascii_alphanumeric())
+        };
+        if !addr_ok(&self.sensor_address, 'N') || !addr_ok(&self.host_address, 'C') {
+            return Err("nivel: sensor_address is `N` + one character, host_address `C` + one".into());
+        }
+        if !(self.range_mrad > 0.0)
+            || self.poll_period_ms == 0
+            || self.timeout_ms == 0
+            || self.ring_capacity == 0
+        {
+            return Err("nivel: range, period, timeout and ring_capacity must be positive".into());
+        }
+        Ok(())
+    }
+
+    pub fn driver_config(&self) -> NivelConfig {
+        NivelConfig {
+            sensor_address: self.sensor_address.clone(),
+            host_address: self.host_address.clone(),
+            poll_period: Duration::from_millis(self.poll_period_ms),
+            timeout: Duration::from_millis(self.timeout_ms),
+            range_mrad: self.range_mrad,
+            status_every: self.status_every,
+            mapping: self.mapping,
+        }
+    }
+}
+
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// The inclinometer configs of the shipped launch files parse and validate.
     #[test]
-    fn shipped_device_configs_are_valid() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../launch");
-        let mut n = 0;
-        for file in ["emulated.toml", "hardware.example.toml"] {
-            let text = std::fs::read_to_string(dir.join(file)).unwrap();
-            let doc: toml::Table = toml::from_str(&text).unwrap();
-            for svc in doc["service"].as_array().unwrap() {
-                if svc["kind"].as_str() != Some("inclinometer") {
-                    continue;
-                }
-                let config: InclinometerConfig = svc["config"].clone().try_into().unwrap();
-                let res = config.hca.unwrap().validate().unwrap();
-                assert_eq!(res.bytes, 4);
-                n += 1;
-            }
-        }
-        assert_eq!(n, 2);
+    fn configs_are_checked() {
+        let hca: InclinometerConfig = toml::from_str("source = \"hca\"\n[hca]\nport = \"/dev/x\"\n").unwrap();
+        hca.validate().unwrap();
         let nivel: InclinometerConfig =
-            toml::from_str("source = \"nivel\"\n[nivel]\nport = \"/dev/x\"\nsensor_address = \"N3\"\n")
-                .unwrap();
-        nivel.nivel.unwrap().validate().unwrap();
-        let bad: InclinometerConfig =
-            toml::from_str("source = \"hca\"\n[hca]\nport = \"/dev/x\"\nresolution_deg = 0.5\n").unwrap();
-        assert!(bad.hca.unwrap().validate().is_err());
-        let bad: InclinometerConfig = toml::from_str(
+            toml::from_str("source = \"nivel\"\n[nivel]\nport = \"/dev/x\"\nsensor_address = \"N3\"\n").unwrap();
+        nivel.validate().unwrap();
+        for bad in [
+            "source = \"hca\"\n[hca]\nport = \"/dev/x\"\nresolution_deg = 0.5\n",
             "source = \"hca\"\n[hca]\nport = \"/dev/x\"\nmapping = { eta = \"+x\", theta = \"-x\" }\n",
-        )
-        .unwrap();
-        assert!(bad.hca.unwrap().validate().is_err());
+            "source = \"hca\"\n[hca]\nbaud = 9600\n",
+            "source = \"hca\"\n[nivel]\nport = \"/dev/x\"\n",
+            "source = \"sim\"\n[hca]\nport = \"/dev/x\"\n",
+            "source = \"hca\"\nclock = { device_clock = true }\n[hca]\nport = \"/dev/x\"\n",
+            "source = \"sim\"\nfilter_delay_ms = -1.0\n",
+        ] {
+            let c: InclinometerConfig = toml::from_str(bad).unwrap();
+            assert!(c.validate().is_err(), "{bad}");
+        }
+        assert!(toml::from_str::<InclinometerConfig>("source = \"hca\"\n[hca]\nemulate = true\n").is_err());
     }
-    use std::path::Path;
 
     #[test]
-    fn sim_samples_arrive_after_their_latency() {
-        let scene = Scene::from_toml_str(
-            "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[inclinometer]\nrate_hz = 10\nlatency_ms = 20\n",
-            "t",
-            Path::new("."),
-        )
-        .unwrap();
-        let mut src = SimTiltSource::new(scene, 0, 0);
-        let mut got = Vec::new();
-        src.poll(19_999_999, &mut |m| got.push(m));
-        assert!(got.is_empty());
-        src.poll(120_000_000, &mut |m| got.push(m));
-        assert_eq!(got.len(), 2);
-        assert_eq!(
-            (got[0].sequence, got[0].device_time_ns, got[1].device_time_ns),
-            (1, 0, 100_000_000)
-        );
-        assert_eq!(got[0].flags, tilt_flags::VALID);
+    fn readings_become_messages() {
+        let m = to_message(&TiltReading {
+            receive_ns: 7,
+            eta_rad: 0.1,
+            theta_rad: -0.2,
+            temperature_c: f64::NAN,
+            out_of_range: true,
+        });
+        assert_eq!((m.receive_time_ns, m.flags, m.trail.stamps_ns[stage::ACQUIRED]), (7, tilt_flags::OUT_OF_RANGE, 7));
     }
 }

@@ -59,6 +59,33 @@ impl Default for DetectorConfig {
     }
 }
 
+impl DetectorConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = |name: &str, v: f64| {
+            if v > 0.0 && v.is_finite() {
+                Ok(())
+            } else {
+                Err(format!("detector.{name} must be positive, not {v}"))
+            }
+        };
+        positive("threshold_sigma", self.threshold_sigma)?;
+        positive("max_elongation", self.max_elongation)?;
+        if !(self.min_threshold_dn >= 0.0 && self.min_threshold_dn.is_finite()) {
+            return Err(format!("detector.min_threshold_dn must be ≥ 0, not {}", self.min_threshold_dn));
+        }
+        if self.min_area_px == 0 || self.min_area_px > self.max_area_px {
+            return Err("detector: need 0 < min_area_px ≤ max_area_px".into());
+        }
+        if self.background_step == 0 {
+            return Err("detector.background_step must be at least 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.secondary_fraction) {
+            return Err("detector.secondary_fraction must be within 0…1".into());
+        }
+        Ok(())
+    }
+}
+
 /// What one frame gave.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Detection {

@@ -2,62 +2,42 @@
 //! iceoryx2 node, opens topics with the instance's sizes (each paired with an event service so
 //! that subscribers wake through a WaitSet), stamps and counts messages, publishes the
 //! service's [`ServiceStats`] once a second, and stops cleanly on SIGINT/SIGTERM.
+//! [`source`] is the lifecycle every acquisition service shares (device thread → ring →
+//! wake-up → clock mapping → publish).
 
 pub mod context;
+pub mod error;
+pub mod ports;
+pub mod source;
 pub mod topics;
+pub mod wake;
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher as IoxPublisher;
-use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use std::cell::Cell;
 use std::fmt::Debug;
 use std::time::Duration;
-use tspose_ipc_types::{FrameHeader, ServiceStats, Stamped, service_name, stage, topic};
+use tspose_ipc_types::{ServiceStats, service_name, topic};
 
 pub use context::ServiceContext;
+pub use error::{NodeError, SendError};
+pub use ports::{FrameBuf, FramePublisher, FrameSubscriber, Publisher, Sequenced, SetSequence, Subscriber};
 pub use topics::{TopicSettings, TopicsConfig};
 pub use tspose_time::monotonic_ns;
+pub use wake::{WakeReceiver, Waker};
 
-#[derive(Debug, thiserror::Error)]
-pub enum NodeError {
-    #[error("iceoryx2: {what}: {detail}")]
-    Ipc { what: String, detail: String },
-}
-
-type PubSubFactory<T, H> =
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, H>;
-
-/// The instance's queue sizes on a publish-subscribe service builder.
-macro_rules! with_sizes {
-    ($builder:expr, $s:expr, $overflow:expr) => {{
-        let s: TopicSettings = $s;
-        $builder
-            .max_publishers(s.max_publishers)
-            .max_subscribers(s.max_subscribers)
-            .subscriber_max_buffer_size(s.buffer)
-            .history_size(s.history)
-            .enable_safe_overflow($overflow)
-    }};
-}
-
-fn ipc<E: Debug>(what: impl Into<String>) -> impl FnOnce(E) -> NodeError {
-    let what = what.into();
-    move |e| NodeError::Ipc {
-        what,
-        detail: format!("{e:?}"),
-    }
-}
-
-/// Logs to stderr with `RUST_LOG` (default `info`), iceoryx2's own chatter kept at warnings.
+/// Logs to stderr with `RUST_LOG` (default `info`), iceoryx2's own chatter kept at warnings;
+/// colour codes only on a terminal.
 pub fn init_tracing() {
+    use std::io::IsTerminal;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=error"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .try_init();
     iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn);
 }
@@ -69,6 +49,7 @@ pub struct Counters {
     pub published: Cell<u64>,
     pub lost_inputs: Cell<u64>,
     pub errors: Cell<u64>,
+    /// CPU a simulated source spent simulating (rendering), reported apart from the service's own.
     pub sim_cpu_ns: Cell<u64>,
 }
 
@@ -83,6 +64,18 @@ impl Counters {
 pub enum Flow {
     Continue,
     Stop,
+}
+
+/// How a port finds its topic: created with the instance's sizes, or an existing one opened
+/// whatever its sizes (tools attaching to a running pipeline).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sizing {
+    Instance,
+    Existing,
+}
+
+fn invalid_name<E>(name: &str) -> impl FnOnce(E) -> NodeError + '_ {
+    move |_| NodeError::InvalidName { name: name.into() }
 }
 
 /// The per-process runtime.
@@ -108,14 +101,14 @@ impl Runtime {
     /// A runtime for tools (launcher, echo, monitor, recorder): no stats of its own.
     pub fn new_tool(instance: &str, service: &str, topics: TopicsConfig) -> Result<Self, NodeError> {
         let name = format!("tspose-{instance}-{service}");
-        let node_name: NodeName = name
-            .as_str()
-            .try_into()
-            .map_err(ipc(format!("node name {name}")))?;
+        let node_name: NodeName = name.as_str().try_into().map_err(invalid_name(&name))?;
         let node = NodeBuilder::new()
             .name(&node_name)
             .create::<ipc::Service>()
-            .map_err(ipc(format!("create node {name}")))?;
+            .map_err(|source| NodeError::CreateNode {
+                name: name.clone(),
+                source,
+            })?;
         let cleanup = node.try_cleanup_dead_nodes();
         tracing::debug!(?cleanup, "dead nodes cleaned");
         Ok(Self {
@@ -145,117 +138,24 @@ impl Runtime {
         &self.topics
     }
 
-    fn event_port(
-        &self,
-        topic: &str,
-    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, NodeError> {
-        let name = service_name(&self.instance, topic);
-        let sn: ServiceName = name
-            .as_str()
-            .try_into()
-            .map_err(ipc(format!("service name {name}")))?;
-        self.node
-            .service_builder(&sn)
-            .event()
-            .max_notifiers(16)
-            .max_listeners(16)
-            .open_or_create()
-            .map_err(ipc(format!("event service {name}")))
-    }
-
-    fn pubsub_name(&self, topic: &str) -> Result<ServiceName, NodeError> {
-        let name = service_name(&self.instance, topic);
-        name.as_str()
-            .try_into()
-            .map_err(ipc(format!("service name {name}")))
-    }
-
-    /// The publish-subscribe service of a topic: opened or created with the instance's sizes
-    /// (`sized`), or opened whatever its sizes (tools attaching to a running pipeline).
-    fn typed_service<T: ZeroCopySend + Debug + Copy + 'static>(
-        &self,
-        topic: &str,
-        sized: bool,
-    ) -> Result<PubSubFactory<T, ()>, NodeError> {
-        let b = self
-            .node
-            .service_builder(&self.pubsub_name(topic)?)
-            .publish_subscribe::<T>();
-        if sized {
-            with_sizes!(b, self.topics.get(topic), self.topics.safe_overflow)
-                .open_or_create()
-                .map_err(ipc(format!("topic {topic}")))
-        } else {
-            b.open().map_err(ipc(format!(
-                "topic {topic} (is the pipeline of instance `{}` running?)",
-                self.instance
-            )))
-        }
-    }
-
-    fn frame_service(&self, sized: bool) -> Result<PubSubFactory<[u8], FrameHeader>, NodeError> {
-        let b = self
-            .node
-            .service_builder(&self.pubsub_name(topic::FRAMES)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FrameHeader>();
-        if sized {
-            with_sizes!(b, self.topics.frames, self.topics.safe_overflow)
-                .open_or_create()
-                .map_err(ipc("topic frames"))
-        } else {
-            b.open().map_err(ipc(format!(
-                "topic frames (is the pipeline of instance `{}` running?)",
-                self.instance
-            )))
-        }
-    }
-
     fn listener(&self, topic: &str) -> Result<Listener<ipc::Service>, NodeError> {
-        self.event_port(topic)?
+        ports::event_service(self, topic)?
             .listener_builder()
             .create()
-            .map_err(ipc("listener"))
+            .map_err(|source| NodeError::Listener {
+                topic: topic.into(),
+                source,
+            })
     }
 
     fn notifier(&self, topic: &str) -> Result<Notifier<ipc::Service>, NodeError> {
-        self.event_port(topic)?
+        ports::event_service(self, topic)?
             .notifier_builder()
             .create()
-            .map_err(ipc("notifier"))
-    }
-
-    fn typed_subscriber<T: ZeroCopySend + Debug + Copy + 'static>(
-        &self,
-        topic: &str,
-        sized: bool,
-    ) -> Result<Subscriber<T>, NodeError> {
-        let subscriber = self
-            .typed_service::<T>(topic, sized)?
-            .subscriber_builder()
-            .create()
-            .map_err(ipc(format!("subscriber {topic}")))?;
-        Ok(Subscriber {
-            topic: topic.to_string(),
-            subscriber,
-            listener: self.listener(topic)?,
-            last_sequence: Cell::new(None),
-            lost: Cell::new(0),
-        })
-    }
-
-    fn frame_subscriber_of(&self, sized: bool) -> Result<FrameSubscriber, NodeError> {
-        let subscriber = self
-            .frame_service(sized)?
-            .subscriber_builder()
-            .create()
-            .map_err(ipc("frame subscriber"))?;
-        Ok(FrameSubscriber {
-            subscriber,
-            listener: self.listener(topic::FRAMES)?,
-            last_sequence: Cell::new(None),
-            lost: Cell::new(0),
-        })
+            .map_err(|source| NodeError::Notifier {
+                topic: topic.into(),
+                source,
+            })
     }
 
     /// A publisher of fixed-size messages on `tspose/<instance>/<topic>`.
@@ -263,58 +163,45 @@ impl Runtime {
         &self,
         topic: &str,
     ) -> Result<Publisher<T>, NodeError> {
-        let publisher = self
-            .typed_service::<T>(topic, true)?
-            .publisher_builder()
-            .create()
-            .map_err(ipc(format!("publisher {topic}")))?;
-        Ok(Publisher {
-            publisher,
-            notifier: self.notifier(topic)?,
-            sequence: Cell::new(0),
-        })
+        Publisher::create(self, topic)
     }
 
     /// A subscriber of fixed-size messages with its wake-up listener.
-    pub fn subscriber<T: ZeroCopySend + Debug + Copy + 'static>(
+    pub fn subscriber<T: ZeroCopySend + Debug + Copy + Sequenced + 'static>(
         &self,
         topic: &str,
     ) -> Result<Subscriber<T>, NodeError> {
-        self.typed_subscriber(topic, true)
+        Subscriber::create(self, topic, Sizing::Instance)
     }
 
     /// A subscriber of an existing topic, whatever its sizes (for tools attaching to a running
     /// pipeline).
-    pub fn attach_subscriber<T: ZeroCopySend + Debug + Copy + 'static>(
+    pub fn attach_subscriber<T: ZeroCopySend + Debug + Copy + Sequenced + 'static>(
         &self,
         topic: &str,
     ) -> Result<Subscriber<T>, NodeError> {
-        self.typed_subscriber(topic, false)
+        Subscriber::create(self, topic, Sizing::Existing)
     }
 
     /// The frame topic's publisher: `[u8]` slices of up to `max_frame_bytes` with a [`FrameHeader`].
     pub fn frame_publisher(&self, max_frame_bytes: usize) -> Result<FramePublisher, NodeError> {
-        let publisher = self
-            .frame_service(true)?
-            .publisher_builder()
-            .initial_max_slice_len(max_frame_bytes)
-            .create()
-            .map_err(ipc("frame publisher"))?;
-        Ok(FramePublisher {
-            publisher,
-            notifier: self.notifier(topic::FRAMES)?,
-            sequence: Cell::new(0),
-            max_frame_bytes,
-        })
+        FramePublisher::create(self, max_frame_bytes)
+    }
+
+    pub fn frame_subscriber(&self) -> Result<FrameSubscriber, NodeError> {
+        FrameSubscriber::create(self, Sizing::Instance)
     }
 
     /// The frame subscriber of a running pipeline, whatever its sizes (recorder, tools).
     pub fn attach_frame_subscriber(&self) -> Result<FrameSubscriber, NodeError> {
-        self.frame_subscriber_of(false)
+        FrameSubscriber::create(self, Sizing::Existing)
     }
 
-    pub fn frame_subscriber(&self) -> Result<FrameSubscriber, NodeError> {
-        self.frame_subscriber_of(true)
+    /// A wake-up channel for another thread of this process (a device reader handing samples
+    /// over an `rtrb` ring): the [`Waker`] goes to the thread, the [`WakeReceiver`] into
+    /// [`Runtime::run`] as an input named `label`. No second iceoryx2 node, no event service.
+    pub fn wake_channel(&self, label: &str) -> Result<(WakeReceiver, Waker), NodeError> {
+        wake::channel(label)
     }
 
     /// Tells the launcher that every port is open (a line on stdout it waits for).
@@ -347,24 +234,25 @@ impl Runtime {
         }
     }
 
-    /// The event loop: waits on the listeners and the handler's next deadline without
-    /// polling, drains each woken listener, and calls the handler. Stats go out once a
-    /// second. Returns on SIGINT/SIGTERM or when the handler says [`Flow::Stop`].
+    /// The event loop: waits on the inputs and the handler's next deadline without polling,
+    /// drains each woken input's notifications, and calls the handler with the input's name.
+    /// Stats go out once a second. Returns on SIGINT/SIGTERM or when the handler says
+    /// [`Flow::Stop`].
     pub fn run(&self, inputs: &[Input<'_>], handler: &mut dyn EventHandler) -> Result<(), NodeError> {
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
-            .map_err(ipc("waitset"))?;
+            .map_err(NodeError::WaitSetCreate)?;
         let mut guards = Vec::with_capacity(inputs.len());
         for input in inputs {
-            guards.push(
-                waitset
-                    .attach_notification(input.listener)
-                    .map_err(ipc("attach listener"))?,
-            );
+            let guard = match input.wake {
+                InputWake::Listener(l) => waitset.attach_notification(l),
+                InputWake::Thread(w) => waitset.attach_notification(w.socket()),
+            };
+            guards.push(guard.map_err(NodeError::WaitSetAttach)?);
         }
         let stats_guard = waitset
             .attach_interval(Duration::from_secs(1))
-            .map_err(ipc("attach stats"))?;
+            .map_err(NodeError::WaitSetAttach)?;
         self.publish_stats();
         let mut stop = false;
         while !stop {
@@ -380,12 +268,10 @@ impl Runtime {
             let result = waitset
                 .wait_and_process_once_with_timeout(
                     |id: WaitSetAttachmentId<ipc::Service>| {
-                        for (i, g) in guards.iter().enumerate() {
+                        for (input, g) in inputs.iter().zip(&guards) {
                             if id.has_event_from(g) {
-                                if let Err(e) = inputs[i].listener.try_wait(|_| {}) {
-                                    tracing::warn!("listener: {e:?}");
-                                }
-                                if handler.on_input(inputs[i].name) == Flow::Stop {
+                                input.wake.drain();
+                                if handler.on_input(input.name) == Flow::Stop {
                                     stop = true;
                                     return CallbackProgression::Stop;
                                 }
@@ -398,7 +284,7 @@ impl Runtime {
                     },
                     timeout.max(Duration::from_micros(1)),
                 )
-                .map_err(ipc("wait"))?;
+                .map_err(NodeError::WaitSetRun)?;
             if matches!(
                 result,
                 WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest
@@ -445,259 +331,40 @@ impl<F: FnMut(&str) -> Flow> EventHandler for OnInput<F> {
     }
 }
 
-/// A named input of the event loop: a topic's wake-up listener, or a wake channel.
-#[derive(Clone, Copy)]
-pub struct Input<'a> {
-    pub name: &'a str,
-    pub listener: &'a NodeListener,
-}
-
 /// The wake-up listener type every port pairs with.
 pub type NodeListener = Listener<ipc::Service>;
 
+/// What wakes the loop for an input.
+#[derive(Clone, Copy)]
+pub enum InputWake<'a> {
+    /// A topic's event listener.
+    Listener(&'a NodeListener),
+    /// A thread of this process.
+    Thread(&'a WakeReceiver),
+}
+
+impl InputWake<'_> {
+    fn drain(&self) {
+        match self {
+            Self::Listener(l) => {
+                if let Err(e) = l.try_wait(|_| {}) {
+                    tracing::warn!("listener: {e:?}");
+                }
+            }
+            Self::Thread(w) => w.drain(),
+        }
+    }
+}
+
+/// A named input of the event loop.
+#[derive(Clone, Copy)]
+pub struct Input<'a> {
+    pub name: &'a str,
+    pub wake: InputWake<'a>,
+}
+
 /// The line a service prints on stdout when its ports are open.
 pub const READY_LINE: &str = "tspose-service-ready";
-
-/// Messages with a sequence number (for loss counting).
-pub trait Sequenced {
-    fn sequence(&self) -> u64;
-}
-
-macro_rules! sequenced {
-    ($($t:ty),*) => {$(impl Sequenced for $t { fn sequence(&self) -> u64 { self.sequence } })*};
-}
-use tspose_ipc_types::{Pose, SpotCentroid, StationObservation, TiltSample, Truth};
-sequenced!(FrameHeader, SpotCentroid, TiltSample, StationObservation, Pose);
-impl Sequenced for Truth {
-    fn sequence(&self) -> u64 {
-        self.frame_sequence
-    }
-}
-impl Sequenced for ServiceStats {
-    fn sequence(&self) -> u64 {
-        0
-    }
-}
-
-/// Sequence-gap counting on the receiving side; a restart of the publisher (sequence going
-/// back) starts a new count.
-fn count_gap(last: &Cell<Option<u64>>, lost: &Cell<u64>, seq: u64) -> u64 {
-    let gap = match last.get() {
-        Some(prev) if seq > prev + 1 => seq - prev - 1,
-        _ => 0,
-    };
-    lost.set(lost.get() + gap);
-    last.set(Some(seq));
-    gap
-}
-
-/// A publisher paired with its notifier; numbers its messages.
-pub struct Publisher<T: ZeroCopySend + Debug + Copy + 'static> {
-    publisher: IoxPublisher<ipc::Service, T, ()>,
-    notifier: Notifier<ipc::Service>,
-    sequence: Cell<u64>,
-}
-
-#[derive(Debug, thiserror::Error)]
-#[error("send failed: {0}")]
-pub struct SendError(String);
-
-impl<T: ZeroCopySend + Debug + Copy + 'static> Publisher<T> {
-    /// The next sequence number (1-based), consumed by [`Self::publish`].
-    pub fn next_sequence(&self) -> u64 {
-        self.sequence.get() + 1
-    }
-
-    /// Sends `msg` as is and wakes the subscribers.
-    pub fn send(&self, msg: T) -> Result<usize, SendError> {
-        let sample = self
-            .publisher
-            .loan_uninit()
-            .map_err(|e| SendError(format!("{e:?}")))?;
-        let n = sample
-            .write_payload(msg)
-            .send()
-            .map_err(|e| SendError(format!("{e:?}")))?;
-        self.notifier.notify().map_err(|e| SendError(format!("{e:?}")))?;
-        Ok(n)
-    }
-
-    /// Stamps `stage`, numbers (unless the message carries its own non-zero sequence, as
-    /// simulated and replayed sources do) and sends `msg`, counting it in `counters`.
-    pub fn publish(&self, counters: &Counters, stage_index: usize, mut msg: T) -> Result<u64, SendError>
-    where
-        T: Stamped + SetSequence + Sequenced,
-    {
-        let seq = if msg.sequence() != 0 {
-            msg.sequence()
-        } else {
-            self.sequence.get() + 1
-        };
-        self.sequence.set(seq);
-        msg.set_sequence(seq);
-        msg.trail_mut().stamp(stage_index, monotonic_ns());
-        self.send(msg)?;
-        Counters::add(&counters.published, 1);
-        Ok(seq)
-    }
-}
-
-/// Messages whose sequence number the publisher assigns.
-pub trait SetSequence {
-    fn set_sequence(&mut self, seq: u64);
-}
-macro_rules! set_sequence {
-    ($($t:ty),*) => {$(impl SetSequence for $t { fn set_sequence(&mut self, s: u64) { self.sequence = s; } })*};
-}
-set_sequence!(SpotCentroid, TiltSample, StationObservation, Pose);
-
-/// A subscriber with its listener and loss counter.
-pub struct Subscriber<T: ZeroCopySend + Debug + Copy + 'static> {
-    topic: String,
-    subscriber: IoxSubscriber<ipc::Service, T, ()>,
-    listener: Listener<ipc::Service>,
-    last_sequence: Cell<Option<u64>>,
-    lost: Cell<u64>,
-}
-
-impl<T: ZeroCopySend + Debug + Copy + Sequenced + 'static> Subscriber<T> {
-    pub fn listener(&self) -> &Listener<ipc::Service> {
-        &self.listener
-    }
-
-    pub fn topic(&self) -> &str {
-        &self.topic
-    }
-
-    /// This subscriber as an input of [`Runtime::run`], named by its topic.
-    pub fn input(&self) -> Input<'_> {
-        Input {
-            name: &self.topic,
-            listener: &self.listener,
-        }
-    }
-
-    /// Calls `f` with every queued message, oldest first; returns how many were lost before them.
-    pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<u64, NodeError> {
-        let mut lost = 0;
-        while let Some(sample) = self.subscriber.receive().map_err(ipc("receive"))? {
-            lost += count_gap(&self.last_sequence, &self.lost, sample.payload().sequence());
-            f(sample.payload());
-        }
-        Ok(lost)
-    }
-
-    /// Messages lost so far (sequence gaps).
-    pub fn lost(&self) -> u64 {
-        self.lost.get()
-    }
-}
-
-/// The frame publisher: loans a slice in shared memory, lets the caller write the pixels in
-/// place, sends it without a copy.
-pub struct FramePublisher {
-    publisher: IoxPublisher<ipc::Service, [u8], FrameHeader>,
-    notifier: Notifier<ipc::Service>,
-    sequence: Cell<u64>,
-    max_frame_bytes: usize,
-}
-
-impl FramePublisher {
-    pub fn max_frame_bytes(&self) -> usize {
-        self.max_frame_bytes
-    }
-
-    /// Loans `len` bytes, calls `fill(header, pixels)` to write every byte and the header,
-    /// stamps, numbers (unless `fill` set a non-zero sequence) and sends. `fill` returns false to drop the frame unsent.
-    pub fn publish(
-        &self,
-        counters: &Counters,
-        len: usize,
-        fill: impl FnOnce(&mut FrameHeader, &mut [u8]) -> bool,
-    ) -> Result<Option<u64>, SendError> {
-        let mut sample = self
-            .publisher
-            .loan_slice_uninit(len)
-            .map_err(|e| SendError(format!("{e:?}")))?;
-        let payload = sample.payload_mut();
-        // SAFETY: u8 has no invalid bit patterns; `fill` must write every byte it wants read
-        // (the renderer and device copies write the whole frame before the sample is sent).
-        let pixels: &mut [u8] = unsafe { &mut *(payload as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
-        let mut header = FrameHeader::default();
-        if !fill(&mut header, pixels) {
-            return Ok(None);
-        }
-        let seq = if header.sequence != 0 {
-            header.sequence
-        } else {
-            self.sequence.get() + 1
-        };
-        self.sequence.set(seq);
-        header.sequence = seq;
-        header.trail.stamp(stage::SOURCE_PUBLISHED, monotonic_ns());
-        *sample.user_header_mut() = header;
-        // SAFETY: every byte was written by `fill` (see above).
-        let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(|e| SendError(format!("{e:?}")))?;
-        self.notifier.notify().map_err(|e| SendError(format!("{e:?}")))?;
-        Counters::add(&counters.published, 1);
-        Ok(Some(seq))
-    }
-}
-
-/// The frame subscriber.
-pub struct FrameSubscriber {
-    subscriber: IoxSubscriber<ipc::Service, [u8], FrameHeader>,
-    listener: Listener<ipc::Service>,
-    last_sequence: Cell<Option<u64>>,
-    lost: Cell<u64>,
-}
-
-impl FrameSubscriber {
-    pub fn listener(&self) -> &Listener<ipc::Service> {
-        &self.listener
-    }
-
-    /// This subscriber as an input of [`Runtime::run`] (named `frames`).
-    pub fn input(&self) -> Input<'_> {
-        Input {
-            name: topic::FRAMES,
-            listener: &self.listener,
-        }
-    }
-
-    /// Calls `f(header, pixels)` for every queued frame (zero-copy views into shared memory).
-    pub fn drain(&self, mut f: impl FnMut(&FrameHeader, &[u8])) -> Result<u64, NodeError> {
-        let mut lost = 0;
-        while let Some(sample) = self.subscriber.receive().map_err(ipc("receive frame"))? {
-            lost += count_gap(&self.last_sequence, &self.lost, sample.user_header().sequence);
-            f(sample.user_header(), sample.payload());
-        }
-        Ok(lost)
-    }
-
-    /// Only the newest queued frame is handed to `f`; older ones are released and counted as
-    /// skipped (returned), so a slow consumer never works on stale frames.
-    pub fn drain_latest(&self, f: impl FnOnce(&FrameHeader, &[u8])) -> Result<(u64, u64), NodeError> {
-        let mut newest = None;
-        let mut skipped = 0;
-        let mut lost = 0;
-        while let Some(sample) = self.subscriber.receive().map_err(ipc("receive frame"))? {
-            lost += count_gap(&self.last_sequence, &self.lost, sample.user_header().sequence);
-            if newest.replace(sample).is_some() {
-                skipped += 1;
-            }
-        }
-        if let Some(s) = newest {
-            f(s.user_header(), s.payload());
-        }
-        Ok((lost, skipped))
-    }
-
-    pub fn lost(&self) -> u64 {
-        self.lost.get()
-    }
-}
 
 /// State of an iceoryx2 node as seen by [`list_nodes`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -735,134 +402,13 @@ pub fn list_nodes(instance: &str, cleanup: bool) -> Result<Vec<(String, NodeLive
         }
         CallbackProgression::Continue
     })
-    .map_err(ipc("list nodes"))?;
+    .map_err(NodeError::ListNodes)?;
     Ok(found)
 }
 
-/// Wakes a service's event loop from another thread of the same process (a device reader
-/// that hands samples over an `rtrb` ring). Create it with [`Runtime::wake_channel`], move
-/// the [`WakerSpec`] into the thread and call [`WakerSpec::connect`] there.
-#[derive(Debug, Clone)]
-pub struct WakerSpec {
-    instance: String,
-    service: String,
-    event_name: String,
+/// The iceoryx2 service name of a topic of this runtime's instance.
+fn topic_service_name(rt: &Runtime, topic: &str) -> Result<ServiceName, NodeError> {
+    let name = service_name(&rt.instance, topic);
+    name.as_str().try_into().map_err(invalid_name(&name))
 }
 
-/// The thread side: `wake()` after pushing into the ring.
-pub struct Waker {
-    _node: Node<ipc::Service>,
-    notifier: Notifier<ipc::Service>,
-}
-
-impl WakerSpec {
-    /// Opens the notifier (call inside the thread that will use it).
-    pub fn connect(self) -> Result<Waker, NodeError> {
-        let name = format!("tspose-{}-{}-waker", self.instance, self.service);
-        let node_name: NodeName = name
-            .as_str()
-            .try_into()
-            .map_err(ipc(format!("node name {name}")))?;
-        let node = NodeBuilder::new()
-            .name(&node_name)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(ipc("create waker node"))?;
-        let sn: ServiceName = self.event_name.as_str().try_into().map_err(ipc("service name"))?;
-        let notifier = node
-            .service_builder(&sn)
-            .event()
-            .open_or_create()
-            .map_err(ipc("waker event service"))?
-            .notifier_builder()
-            .create()
-            .map_err(ipc("waker notifier"))?;
-        Ok(Waker {
-            _node: node,
-            notifier,
-        })
-    }
-}
-
-impl Waker {
-    pub fn wake(&self) {
-        if let Err(e) = self.notifier.notify() {
-            tracing::debug!("wake: {e:?}");
-        }
-    }
-}
-
-impl Runtime {
-    /// A listener for the event loop and the spec of a [`Waker`] for another thread.
-    pub fn wake_channel(&self, label: &str) -> Result<(Listener<ipc::Service>, WakerSpec), NodeError> {
-        let event_name = format!("tspose/{}/{}/{label}-wake", self.instance, self.service);
-        let sn: ServiceName = event_name.as_str().try_into().map_err(ipc("service name"))?;
-        let listener = self
-            .node
-            .service_builder(&sn)
-            .event()
-            .open_or_create()
-            .map_err(ipc("wake event service"))?
-            .listener_builder()
-            .create()
-            .map_err(ipc("wake listener"))?;
-        Ok((
-            listener,
-            WakerSpec {
-                instance: self.instance.clone(),
-                service: self.service.clone(),
-                event_name,
-            },
-        ))
-    }
-}
-
-#[cfg(test)]
-mod wake_tests {
-    use super::*;
-
-    #[test]
-    fn a_thread_wakes_the_loop() {
-        let instance = format!("waketest{}", std::process::id());
-        let rt = Runtime::new_tool(&instance, "svc", TopicsConfig::default()).unwrap();
-        let (listener, spec) = rt.wake_channel("dev").unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        let t = std::thread::spawn(move || {
-            let waker = spec.connect().unwrap();
-            for _ in 0..3 {
-                rx.recv().unwrap();
-                waker.wake();
-            }
-        });
-        let mut woken = 0;
-        struct H<'a> {
-            woken: &'a mut u32,
-            tx: std::sync::mpsc::Sender<()>,
-        }
-        impl EventHandler for H<'_> {
-            fn on_input(&mut self, _: &str) -> Flow {
-                *self.woken += 1;
-                if *self.woken == 3 {
-                    return Flow::Stop;
-                }
-                let _ = self.tx.send(());
-                Flow::Continue
-            }
-        }
-        tx.send(()).unwrap();
-        rt.run(
-            &[Input {
-                name: "dev",
-                listener: &listener,
-            }],
-            &mut H {
-                woken: &mut woken,
-                tx: tx.clone(),
-            },
-        )
-        .unwrap();
-        let _ = tx.send(());
-        t.join().unwrap();
-        assert_eq!(woken, 3);
-    }
-}

@@ -7,6 +7,7 @@ pub mod emulators;
 pub mod render;
 pub mod scene;
 pub mod sensors;
+pub mod sources;
 pub mod trajectory;
 
 pub use render::{FrameRenderer, RenderedSpot};
@@ -15,4 +16,5 @@ pub use scene::{
     TransportSim,
 };
 pub use sensors::{Schedule, SimStationSample, SimTiltSample, sample_rng};
+pub use sources::{SimFrameSource, SimStationSource, SimTiltSource};
 pub use trajectory::{Oscillation, Trajectory, TruthState};

@@ -2,6 +2,7 @@
 //! loaned shared-memory slice). Background and read noise come from a precomputed noise tile
 //! copied at a random offset; shot noise and the spot are drawn only near the spot.
 
+use tspose_node::FrameBuf;
 use crate::scene::{CameraSim, StrayLight};
 use crate::sensors::{STREAM_CAMERA, STREAM_TILES, sample_rng};
 use rand::Rng;
@@ -53,14 +54,40 @@ impl FrameRenderer {
 
     /// Renders frame `k` with the spot centred at `spot` (pixel coordinates, `None`: no spot on
     /// the sensor) into `out` (`width·height` bytes, every byte written).
+    /// Renders frame `k` into the loaned frame memory of a frame publisher (every byte is
+    /// written: the noise tile first); a frame of another size is sent blank.
+    pub fn render_into(&self, k: u64, spot: Option<(f64, f64)>, frame: &mut FrameBuf<'_>) -> RenderedSpot {
+        let (tile, mut rng) = self.tile_of(k);
+        match frame.write_from(tile) {
+            Some(out) => self.draw(spot, out, &mut rng),
+            None => {
+                frame.fill(0);
+                RenderedSpot {
+                    saturated_px: 0,
+                    peak_dn: 0,
+                }
+            }
+        }
+    }
+
     pub fn render(&self, k: u64, spot: Option<(f64, f64)>, out: &mut [u8]) -> RenderedSpot {
+        let (tile, mut rng) = self.tile_of(k);
+        let out = &mut out[..tile.len()];
+        out.copy_from_slice(tile);
+        self.draw(spot, out, &mut rng)
+    }
+
+    /// The noise of frame `k`: a window of the precomputed tile at a random offset.
+    fn tile_of(&self, k: u64) -> (&[u8], rand_chacha::ChaCha8Rng) {
         let n = self.frame_bytes();
-        let out = &mut out[..n];
         let mut rng = sample_rng(self.seed, STREAM_CAMERA, k);
         let row = rng.random_range(0..TILE_EXTRA_ROWS) * self.width;
         let col = rng.random_range(0..self.width.min(64));
         let start = row + col;
-        out.copy_from_slice(&self.tile[start..start + n]);
+        (&self.tile[start..start + n], rng)
+    }
+
+    fn draw(&self, spot: Option<(f64, f64)>, out: &mut [u8], rng: &mut rand_chacha::ChaCha8Rng) -> RenderedSpot {
         let mut drawn = RenderedSpot {
             saturated_px: 0,
             peak_dn: 0,
@@ -75,7 +102,7 @@ impl FrameRenderer {
             .into_iter()
             .chain(self.config.stray_light.iter().copied());
         for blob in blobs {
-            self.draw_gaussian(&blob, out, &mut rng, &mut drawn);
+            self.draw_gaussian(&blob, out, rng, &mut drawn);
         }
         drawn
     }

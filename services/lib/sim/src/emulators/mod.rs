@@ -8,6 +8,7 @@
 pub mod geocom;
 pub mod hca;
 pub mod nivel;
+pub mod service;
 
 use crate::scene::DeviceFaults;
 use serialport::{SerialPort, TTYPort};

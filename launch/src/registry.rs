@@ -1,0 +1,217 @@
+//! The service registry: every kind of service a launch file can name, with its typed
+//! config, its validation, the topics it publishes and subscribes, its start order and its
+//! entry point. `tspose run` checks every service's config here before any process starts;
+//! `tspose service` runs one. Simulated sources are chosen here and injected into the
+//! production services (which never depend on the simulator).
+
+use anyhow::{Context, Result, anyhow};
+use serde::de::DeserializeOwned;
+use tspose_ipc_types::topic;
+use tspose_node::{Runtime, ServiceContext};
+use tspose_sim::Scene;
+
+/// What a service reads and writes (the launcher's accounting and the graph check use it).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Ports {
+    pub publishes: Vec<String>,
+    pub subscribes: Vec<String>,
+}
+
+impl Ports {
+    fn new(publishes: &[&str], subscribes: &[&str]) -> Self {
+        Self {
+            publishes: publishes.iter().map(|t| t.to_string()).collect(),
+            subscribes: subscribes.iter().map(|t| t.to_string()).collect(),
+        }
+    }
+}
+
+/// One kind of service.
+pub struct Kind<C> {
+    pub name: &'static str,
+    /// Start order: lower starts first (emulators, then consumers before producers, so that
+    /// no early sample is lost); stopping goes the other way.
+    pub start_rank: u8,
+    /// Checks a parsed config against its context; the ports it will open.
+    pub check: fn(&C, &ServiceContext) -> Result<Ports>,
+    pub run: fn(&Runtime, &ServiceContext, C) -> Result<()>,
+}
+
+/// The type-erased registry entry.
+pub trait ServiceKind: Sync {
+    fn name(&self) -> &'static str;
+    fn start_rank(&self) -> u8;
+    /// Parses (unknown keys are errors) and checks the service's config.
+    fn check(&self, ctx: &ServiceContext) -> Result<Ports>;
+    fn run(&self, rt: &Runtime, ctx: &ServiceContext) -> Result<()>;
+}
+
+fn parse<C: DeserializeOwned>(ctx: &ServiceContext) -> Result<C> {
+    ctx.config::<C>().map_err(anyhow::Error::msg)
+}
+
+impl<C: DeserializeOwned + Sync> ServiceKind for Kind<C> {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn start_rank(&self) -> u8 {
+        self.start_rank
+    }
+    fn check(&self, ctx: &ServiceContext) -> Result<Ports> {
+        let config = parse::<C>(ctx)?;
+        (self.check)(&config, ctx)
+    }
+    fn run(&self, rt: &Runtime, ctx: &ServiceContext) -> Result<()> {
+        let config = parse::<C>(ctx)?;
+        (self.check)(&config, ctx)?;
+        (self.run)(rt, ctx, config)
+    }
+}
+
+fn scene(ctx: &ServiceContext) -> Result<Scene> {
+    let path = ctx
+        .scene_path
+        .as_ref()
+        .ok_or_else(|| anyhow!("a simulated source needs the launch file's [scene]"))?;
+    Ok(Scene::load(path)?)
+}
+
+fn needs_scene(ctx: &ServiceContext) -> Result<()> {
+    if ctx.scene_path.is_none() {
+        return Err(anyhow!("a simulated source needs the launch file's [scene]"));
+    }
+    Ok(())
+}
+
+use tspose_camera::{CameraConfig, CameraSourceKind};
+use tspose_fusion::FusionConfig;
+use tspose_inclinometer::{InclinometerConfig, TiltSourceKind};
+use tspose_sim::emulators::service::EmulatorConfig;
+use tspose_spot::SpotServiceConfig;
+use tspose_station::{StationConfig, StationSourceKind};
+
+static CAMERA: Kind<CameraConfig> = Kind {
+    name: "camera",
+    start_rank: 4,
+    check: |c, ctx| {
+        c.validate().map_err(anyhow::Error::msg)?;
+        Ok(match c.source {
+            CameraSourceKind::Sim => {
+                needs_scene(ctx)?;
+                Ports::new(&[topic::FRAMES, topic::TRUTH], &[])
+            }
+            CameraSourceKind::Genicam => Ports::new(&[topic::FRAMES], &[]),
+        })
+    },
+    run: |rt, ctx, c| {
+        match c.source {
+            CameraSourceKind::Sim => {
+                let mut source = tspose_sim::SimFrameSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns())?;
+                tspose_camera::run(rt, &c, &mut source)?;
+            }
+            CameraSourceKind::Genicam => {
+                let mut source = tspose_camera::device_source(rt, &c)?;
+                tspose_camera::run(rt, &c, source.as_mut())?;
+            }
+        }
+        Ok(())
+    },
+};
+
+static SPOT: Kind<SpotServiceConfig> = Kind {
+    name: "spot",
+    start_rank: 2,
+    check: |c, _| {
+        c.detector.validate().map_err(anyhow::Error::msg)?;
+        Ok(Ports::new(&[topic::SPOT], &[topic::FRAMES]))
+    },
+    run: |rt, _, c| Ok(tspose_spot::run(rt, &c)?),
+};
+
+static INCLINOMETER: Kind<InclinometerConfig> = Kind {
+    name: "inclinometer",
+    start_rank: 3,
+    check: |c, ctx| {
+        c.validate().map_err(anyhow::Error::msg)?;
+        if c.source == TiltSourceKind::Sim {
+            needs_scene(ctx)?;
+        }
+        Ok(Ports::new(&[topic::TILT], &[]))
+    },
+    run: |rt, ctx, c| {
+        match c.source {
+            TiltSourceKind::Sim => {
+                let mut source = tspose_sim::SimTiltSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns());
+                tspose_inclinometer::run(rt, &c, &mut source)?;
+            }
+            TiltSourceKind::Hca | TiltSourceKind::Nivel => {
+                let mut source = tspose_inclinometer::device_source(rt, &c)?;
+                tspose_inclinometer::run(rt, &c, &mut source)?;
+            }
+        }
+        Ok(())
+    },
+};
+
+static STATION: Kind<StationConfig> = Kind {
+    name: "station",
+    start_rank: 3,
+    check: |c, ctx| {
+        c.validate().map_err(anyhow::Error::msg)?;
+        if c.source == StationSourceKind::Sim {
+            needs_scene(ctx)?;
+        }
+        Ok(Ports::new(&[topic::STATION], &[]))
+    },
+    run: |rt, ctx, c| {
+        match c.source {
+            StationSourceKind::Sim => {
+                let mut source = tspose_sim::SimStationSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns());
+                tspose_station::run(rt, &c, &mut source)?;
+            }
+            StationSourceKind::Geocom => {
+                let mut source = tspose_station::device_source(rt, &c)?;
+                tspose_station::run(rt, &c, &mut source)?;
+            }
+        }
+        Ok(())
+    },
+};
+
+static FUSION: Kind<FusionConfig> = Kind {
+    name: "fusion",
+    start_rank: 1,
+    check: |c, ctx| {
+        c.validate(ctx)?;
+        ctx.topics.get(&c.output_topic)?;
+        Ok(Ports {
+            publishes: vec![c.output_topic.clone()],
+            subscribes: [topic::SPOT, topic::TILT, topic::STATION].map(String::from).to_vec(),
+        })
+    },
+    run: |rt, ctx, c| Ok(tspose_fusion::run(rt, ctx, c)?),
+};
+
+static EMULATOR: Kind<EmulatorConfig> = Kind {
+    name: "emulator",
+    start_rank: 0,
+    check: |c, ctx| {
+        c.validate().map_err(anyhow::Error::msg)?;
+        needs_scene(ctx)?;
+        Ok(Ports::default())
+    },
+    run: |rt, ctx, c| Ok(tspose_sim::emulators::service::run(rt, ctx, &c)?),
+};
+
+/// Every kind of service.
+pub static KINDS: [&dyn ServiceKind; 6] = [&CAMERA, &SPOT, &INCLINOMETER, &STATION, &FUSION, &EMULATOR];
+
+/// The kind of this name.
+pub fn kind(name: &str) -> Result<&'static dyn ServiceKind> {
+    KINDS.iter().copied().find(|k| k.name() == name).with_context(|| {
+        format!(
+            "unknown service kind `{name}` (known: {})",
+            KINDS.iter().map(|k| k.name()).collect::<Vec<_>>().join(", ")
+        )
+    })
+}

@@ -1,0 +1,470 @@
+//! Publishers and subscribers: each topic is a publish-subscribe service paired with an event
+//! service (subscribers wake through a WaitSet, never poll). One generic builder serves every
+//! payload (fixed-size messages and `[u8]` frames with a [`FrameHeader`]).
+
+use crate::{Counters, Input, InputWake, NodeError, NodeListener, Runtime, SendError, Sizing, topic_service_name};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use std::cell::Cell;
+use std::fmt::Debug;
+use std::mem::MaybeUninit;
+use tspose_ipc_types::{FrameHeader, Pose, ServiceStats, SpotCentroid, Stamped, StationObservation, TiltSample, Truth, stage, topic};
+
+pub(crate) fn event_service(rt: &Runtime, topic: &str) -> Result<EventFactory<ipc::Service>, NodeError> {
+    rt.node()
+        .service_builder(&topic_service_name(rt, topic)?)
+        .event()
+        .max_notifiers(16)
+        .max_listeners(16)
+        .open_or_create()
+        .map_err(|source| NodeError::Event {
+            topic: topic.into(),
+            source,
+        })
+}
+
+/// Opens (or creates with the instance's sizes) the publish-subscribe service of a builder:
+/// one path for every payload (iceoryx2 types sized and slice builders apart).
+macro_rules! open_pubsub {
+    ($builder:expr, $rt:expr, $topic:expr, $sizing:expr) => {{
+        let (b, rt, topic): (_, &Runtime, &str) = ($builder, $rt, $topic);
+        match $sizing {
+            Sizing::Instance => {
+                let s = rt.topics().get(topic)?;
+                b.max_publishers(s.max_publishers)
+                    .max_subscribers(s.max_subscribers)
+                    .subscriber_max_buffer_size(s.buffer)
+                    .history_size(s.history)
+                    .enable_safe_overflow(rt.topics().safe_overflow)
+                    .open_or_create()
+                    .map_err(|source| NodeError::OpenOrCreateTopic {
+                        topic: topic.into(),
+                        source,
+                    })
+            }
+            Sizing::Existing => b.open().map_err(|source| NodeError::OpenTopic {
+                topic: topic.into(),
+                instance: rt.instance().into(),
+                source,
+            }),
+        }
+    }};
+}
+
+fn message_service<T: ZeroCopySend + Debug + Copy + 'static>(
+    rt: &Runtime,
+    topic: &str,
+    sizing: Sizing,
+) -> Result<PortFactory<ipc::Service, T, ()>, NodeError> {
+    let b = rt
+        .node()
+        .service_builder(&topic_service_name(rt, topic)?)
+        .publish_subscribe::<T>();
+    open_pubsub!(b, rt, topic, sizing)
+}
+
+fn frame_service(rt: &Runtime, sizing: Sizing) -> Result<PortFactory<ipc::Service, [u8], FrameHeader>, NodeError> {
+    let b = rt
+        .node()
+        .service_builder(&topic_service_name(rt, topic::FRAMES)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<FrameHeader>();
+    open_pubsub!(b, rt, topic::FRAMES, sizing)
+}
+
+/// A subscriber of a service and the listener it wakes through.
+fn subscriber_port<P, H>(
+    rt: &Runtime,
+    topic: &str,
+    factory: PortFactory<ipc::Service, P, H>,
+) -> Result<(IoxSubscriber<ipc::Service, P, H>, NodeListener), NodeError>
+where
+    P: IceoryxSend + Debug + ?Sized + 'static,
+    H: ZeroCopySend + Debug + 'static,
+{
+    let subscriber = factory
+        .subscriber_builder()
+        .create()
+        .map_err(|source| NodeError::Subscriber {
+            topic: topic.into(),
+            source,
+        })?;
+    Ok((subscriber, rt.listener(topic)?))
+}
+
+/// Messages with a sequence number (for loss counting).
+pub trait Sequenced {
+    fn sequence(&self) -> u64;
+}
+
+macro_rules! sequenced {
+    ($($t:ty),*) => {$(impl Sequenced for $t { fn sequence(&self) -> u64 { self.sequence } })*};
+}
+sequenced!(FrameHeader, SpotCentroid, TiltSample, StationObservation, Pose);
+impl Sequenced for Truth {
+    fn sequence(&self) -> u64 {
+        self.frame_sequence
+    }
+}
+impl Sequenced for ServiceStats {
+    fn sequence(&self) -> u64 {
+        0
+    }
+}
+
+/// Messages whose sequence number the publisher assigns.
+pub trait SetSequence {
+    fn set_sequence(&mut self, seq: u64);
+}
+macro_rules! set_sequence {
+    ($($t:ty),*) => {$(impl SetSequence for $t { fn set_sequence(&mut self, s: u64) { self.sequence = s; } })*};
+}
+set_sequence!(SpotCentroid, TiltSample, StationObservation, Pose, FrameHeader);
+
+/// Sequence-gap counting on the receiving side; a restart of the publisher (sequence going
+/// back) starts a new count.
+#[derive(Debug, Default)]
+struct GapCounter {
+    last: Cell<Option<u64>>,
+    lost: Cell<u64>,
+}
+
+impl GapCounter {
+    fn count(&self, seq: u64) -> u64 {
+        let gap = match self.last.get() {
+            Some(prev) if seq > prev + 1 => seq - prev - 1,
+            _ => 0,
+        };
+        self.lost.set(self.lost.get() + gap);
+        self.last.set(Some(seq));
+        gap
+    }
+}
+
+/// Numbering on the sending side: a message's own non-zero sequence (simulated and replayed
+/// sources) is kept, others get the next one.
+#[derive(Debug, Default)]
+struct Numbering(Cell<u64>);
+
+impl Numbering {
+    fn next(&self) -> u64 {
+        self.0.get() + 1
+    }
+    fn assign(&self, own: u64) -> u64 {
+        let seq = if own != 0 { own } else { self.next() };
+        self.0.set(seq);
+        seq
+    }
+}
+
+/// A publisher paired with its notifier; numbers its messages.
+pub struct Publisher<T: ZeroCopySend + Debug + Copy + 'static> {
+    publisher: IoxPublisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    numbering: Numbering,
+}
+
+impl<T: ZeroCopySend + Debug + Copy + 'static> Publisher<T> {
+    pub(crate) fn create(rt: &Runtime, topic: &str) -> Result<Self, NodeError> {
+        let publisher = message_service::<T>(rt, topic, Sizing::Instance)?
+            .publisher_builder()
+            .create()
+            .map_err(|source| NodeError::Publisher {
+                topic: topic.into(),
+                source,
+            })?;
+        Ok(Self {
+            publisher,
+            notifier: rt.notifier(topic)?,
+            numbering: Numbering::default(),
+        })
+    }
+
+    /// The next sequence number (1-based), consumed by [`Self::publish`].
+    pub fn next_sequence(&self) -> u64 {
+        self.numbering.next()
+    }
+
+    /// Sends `msg` as is and wakes the subscribers.
+    pub fn send(&self, msg: T) -> Result<usize, SendError> {
+        let sample = self.publisher.loan_uninit().map_err(SendError::Loan)?;
+        let n = sample.write_payload(msg).send().map_err(SendError::Send)?;
+        self.notifier.notify().map_err(SendError::Notify)?;
+        Ok(n)
+    }
+
+    /// Stamps `stage`, numbers and sends `msg`, counting it in `counters`.
+    pub fn publish(&self, counters: &Counters, stage_index: usize, mut msg: T) -> Result<u64, SendError>
+    where
+        T: Stamped + SetSequence + Sequenced,
+    {
+        let seq = self.numbering.assign(msg.sequence());
+        msg.set_sequence(seq);
+        msg.trail_mut().stamp(stage_index, crate::monotonic_ns());
+        self.send(msg)?;
+        Counters::add(&counters.published, 1);
+        Ok(seq)
+    }
+}
+
+/// A subscriber with its listener and loss counter.
+pub struct Subscriber<T: ZeroCopySend + Debug + Copy + 'static> {
+    topic: String,
+    subscriber: IoxSubscriber<ipc::Service, T, ()>,
+    listener: NodeListener,
+    gaps: GapCounter,
+}
+
+impl<T: ZeroCopySend + Debug + Copy + Sequenced + 'static> Subscriber<T> {
+    pub(crate) fn create(rt: &Runtime, topic: &str, sizing: Sizing) -> Result<Self, NodeError> {
+        let (subscriber, listener) = subscriber_port(rt, topic, message_service::<T>(rt, topic, sizing)?)?;
+        Ok(Self {
+            topic: topic.to_string(),
+            subscriber,
+            listener,
+            gaps: GapCounter::default(),
+        })
+    }
+
+    pub fn listener(&self) -> &NodeListener {
+        &self.listener
+    }
+
+    pub fn topic(&self) -> &str {
+        &self.topic
+    }
+
+    /// This subscriber as an input of [`Runtime::run`], named by its topic.
+    pub fn input(&self) -> Input<'_> {
+        Input {
+            name: &self.topic,
+            wake: InputWake::Listener(&self.listener),
+        }
+    }
+
+    /// Calls `f` with every queued message, oldest first; returns how many were lost before them.
+    pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<u64, NodeError> {
+        let mut lost = 0;
+        while let Some(sample) = self.subscriber.receive().map_err(|source| NodeError::Receive {
+            topic: self.topic.clone(),
+            source,
+        })? {
+            lost += self.gaps.count(sample.payload().sequence());
+            f(sample.payload());
+        }
+        Ok(lost)
+    }
+
+    /// Messages lost so far (sequence gaps).
+    pub fn lost(&self) -> u64 {
+        self.gaps.lost.get()
+    }
+}
+
+/// The loaned shared memory of one frame: uninitialised until written whole. Safe code can
+/// only read pixels it wrote, and a frame is sent only once every byte was written.
+pub struct FrameBuf<'a> {
+    memory: &'a mut [MaybeUninit<u8>],
+    written: bool,
+}
+
+impl<'a> FrameBuf<'a> {
+    pub fn len(&self) -> usize {
+        self.memory.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.memory.is_empty()
+    }
+
+    /// Writes every byte from `src` (of the frame's length) and gives the pixels for edits in
+    /// place. `None` when the lengths differ (nothing is written).
+    pub fn write_from(&mut self, src: &[u8]) -> Option<&mut [u8]> {
+        if src.len() != self.memory.len() {
+            return None;
+        }
+        // SAFETY: `MaybeUninit<u8>` has the layout of `u8`; the two slices have the same
+        // length and cannot overlap (`src` is borrowed shared, `memory` exclusively).
+        unsafe {
+            std::ptr::copy_nonoverlapping(src.as_ptr(), self.memory.as_mut_ptr().cast::<u8>(), src.len());
+        }
+        self.written = true;
+        self.pixels_mut()
+    }
+
+    /// Sets every byte to `value` and gives the pixels.
+    pub fn fill(&mut self, value: u8) -> &mut [u8] {
+        for b in self.memory.iter_mut() {
+            b.write(value);
+        }
+        self.written = true;
+        self.pixels_mut().unwrap_or_default()
+    }
+
+    /// The pixels, once every byte was written.
+    pub fn pixels_mut(&mut self) -> Option<&mut [u8]> {
+        if !self.written {
+            return None;
+        }
+        // SAFETY: every byte was initialised by `write_from` or `fill` (`written`), and
+        // `MaybeUninit<u8>` has the layout of `u8`.
+        Some(unsafe { &mut *(std::ptr::from_mut::<[MaybeUninit<u8>]>(self.memory) as *mut [u8]) })
+    }
+}
+
+/// The frame publisher: loans a slice in shared memory, lets the caller write the pixels in
+/// place, sends it without a copy.
+pub struct FramePublisher {
+    publisher: IoxPublisher<ipc::Service, [u8], FrameHeader>,
+    notifier: Notifier<ipc::Service>,
+    numbering: Numbering,
+    max_frame_bytes: usize,
+}
+
+impl FramePublisher {
+    pub(crate) fn create(rt: &Runtime, max_frame_bytes: usize) -> Result<Self, NodeError> {
+        let publisher = frame_service(rt, Sizing::Instance)?
+            .publisher_builder()
+            .initial_max_slice_len(max_frame_bytes)
+            .create()
+            .map_err(|source| NodeError::Publisher {
+                topic: topic::FRAMES.into(),
+                source,
+            })?;
+        Ok(Self {
+            publisher,
+            notifier: rt.notifier(topic::FRAMES)?,
+            numbering: Numbering::default(),
+            max_frame_bytes,
+        })
+    }
+
+    pub fn max_frame_bytes(&self) -> usize {
+        self.max_frame_bytes
+    }
+
+    /// Loans `len` bytes, calls `fill(header, pixels)` to write every byte and the header,
+    /// stamps, numbers (unless `fill` set a non-zero sequence) and sends. `fill` returns false
+    /// to drop the frame unsent; a frame whose pixels `fill` did not write is not sent either
+    /// ([`SendError::Unwritten`]).
+    pub fn publish(
+        &self,
+        counters: &Counters,
+        len: usize,
+        fill: impl FnOnce(&mut FrameHeader, &mut FrameBuf<'_>) -> bool,
+    ) -> Result<Option<u64>, SendError> {
+        let mut sample = self.publisher.loan_slice_uninit(len).map_err(SendError::Loan)?;
+        let mut header = FrameHeader::default();
+        let mut buf = FrameBuf {
+            memory: sample.payload_mut(),
+            written: false,
+        };
+        if !fill(&mut header, &mut buf) {
+            return Ok(None);
+        }
+        if !buf.written {
+            return Err(SendError::Unwritten { len });
+        }
+        let seq = self.numbering.assign(header.sequence);
+        header.sequence = seq;
+        header.trail.stamp(stage::SOURCE_PUBLISHED, crate::monotonic_ns());
+        *sample.user_header_mut() = header;
+        // SAFETY: `buf.written` says every byte of the payload was written.
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(SendError::Send)?;
+        self.notifier.notify().map_err(SendError::Notify)?;
+        Counters::add(&counters.published, 1);
+        Ok(Some(seq))
+    }
+}
+
+/// The frame subscriber.
+pub struct FrameSubscriber {
+    subscriber: IoxSubscriber<ipc::Service, [u8], FrameHeader>,
+    listener: NodeListener,
+    gaps: GapCounter,
+}
+
+impl FrameSubscriber {
+    pub(crate) fn create(rt: &Runtime, sizing: Sizing) -> Result<Self, NodeError> {
+        let (subscriber, listener) = subscriber_port(rt, topic::FRAMES, frame_service(rt, sizing)?)?;
+        Ok(Self {
+            subscriber,
+            listener,
+            gaps: GapCounter::default(),
+        })
+    }
+
+    pub fn listener(&self) -> &NodeListener {
+        &self.listener
+    }
+
+    /// This subscriber as an input of [`Runtime::run`] (named `frames`).
+    pub fn input(&self) -> Input<'_> {
+        Input {
+            name: topic::FRAMES,
+            wake: InputWake::Listener(&self.listener),
+        }
+    }
+
+    fn receive(&self) -> Result<Option<iceoryx2::sample::Sample<ipc::Service, [u8], FrameHeader>>, NodeError> {
+        self.subscriber.receive().map_err(|source| NodeError::Receive {
+            topic: topic::FRAMES.into(),
+            source,
+        })
+    }
+
+    /// Calls `f(header, pixels)` for every queued frame (zero-copy views into shared memory).
+    pub fn drain(&self, mut f: impl FnMut(&FrameHeader, &[u8])) -> Result<u64, NodeError> {
+        let mut lost = 0;
+        while let Some(sample) = self.receive()? {
+            lost += self.gaps.count(sample.user_header().sequence);
+            f(sample.user_header(), sample.payload());
+        }
+        Ok(lost)
+    }
+
+    /// Only the newest queued frame is handed to `f`; older ones are released and counted as
+    /// skipped (returned), so a slow consumer never works on stale frames.
+    pub fn drain_latest(&self, f: impl FnOnce(&FrameHeader, &[u8])) -> Result<(u64, u64), NodeError> {
+        let mut newest = None;
+        let mut skipped = 0;
+        let mut lost = 0;
+        while let Some(sample) = self.receive()? {
+            lost += self.gaps.count(sample.user_header().sequence);
+            if newest.replace(sample).is_some() {
+                skipped += 1;
+            }
+        }
+        if let Some(s) = newest {
+            f(s.user_header(), s.payload());
+        }
+        Ok((lost, skipped))
+    }
+
+    pub fn lost(&self) -> u64 {
+        self.gaps.lost.get()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaps_are_counted_and_restarts_forgiven() {
+        let g = GapCounter::default();
+        assert_eq!([1, 2, 5, 6, 1, 3].map(|s| g.count(s)), [0, 0, 2, 0, 0, 1]);
+        assert_eq!(g.lost.get(), 3);
+    }
+
+    #[test]
+    fn own_sequences_are_kept() {
+        let n = Numbering::default();
+        assert_eq!((n.assign(0), n.assign(0), n.assign(10), n.assign(0)), (1, 2, 10, 11));
+    }
+}

@@ -1,0 +1,295 @@
+//! The emulator service (`kind = "emulator"`): one emulated instrument in a process of its
+//! own, answering from the scene (faults from `[scene.faults.*]`). Its serial port appears at
+//! `link` (a symbolic link to its pseudo-terminal) or, for GeoCOM, on a TCP address; the
+//! device service opens that exactly as it opens a real port.
+
+use super::{EmulatorHandle, FaultSummary, geocom, hca, nivel};
+use crate::{Scene, SceneError};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use tspose_node::{EventHandler, NodeError, Runtime, ServiceContext};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EmulatedDevice {
+    Geocom,
+    Hca,
+    Nivel,
+}
+
+/// How the emulated sensor is mounted: which of its axes shows η and θ, with which sign and
+/// zero offset (the mounting the device service's `mapping` has to undo).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Mounting {
+    pub eta: AxisName,
+    pub theta: AxisName,
+    pub zero_eta_deg: f64,
+    pub zero_theta_deg: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum AxisName {
+    #[serde(rename = "+x")]
+    PlusX,
+    #[serde(rename = "-x")]
+    MinusX,
+    #[serde(rename = "+y")]
+    PlusY,
+    #[serde(rename = "-y")]
+    MinusY,
+}
+
+impl Default for Mounting {
+    fn default() -> Self {
+        Self {
+            eta: AxisName::PlusX,
+            theta: AxisName::PlusY,
+            zero_eta_deg: 0.0,
+            zero_theta_deg: 0.0,
+        }
+    }
+}
+
+impl Mounting {
+    /// (η, θ) in radians to the sensor's (x, y): the reading a driver maps back with
+    /// `η = s·axis − zero_η`.
+    fn to_device(self) -> hca::ToDeviceAxes {
+        Box::new(move |eta_rad, theta_rad| {
+            let sign = |a: AxisName| match a {
+                AxisName::PlusX | AxisName::PlusY => 1.0,
+                AxisName::MinusX | AxisName::MinusY => -1.0,
+            };
+            let a = (eta_rad + self.zero_eta_deg.to_radians()) * sign(self.eta);
+            let b = (theta_rad + self.zero_theta_deg.to_radians()) * sign(self.theta);
+            if matches!(self.eta, AxisName::PlusX | AxisName::MinusX) {
+                (a, b)
+            } else {
+                (b, a)
+            }
+        })
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        let is_x = |a: AxisName| matches!(a, AxisName::PlusX | AxisName::MinusX);
+        if is_x(self.eta) == is_x(self.theta) {
+            return Err("mounting: eta and theta must come from different axes".into());
+        }
+        if !(self.zero_eta_deg.is_finite() && self.zero_theta_deg.is_finite()) {
+            return Err("mounting: zero offsets must be finite".into());
+        }
+        Ok(())
+    }
+}
+
+/// The emulator service's config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EmulatorConfig {
+    pub device: EmulatedDevice,
+    /// Where the emulated serial port appears (a symbolic link to its pseudo-terminal), e.g.
+    /// `"${run_dir}/station.tty"`.
+    #[serde(default)]
+    pub link: Option<String>,
+    /// GeoCOM only: listen on this TCP address instead (no pacing).
+    #[serde(default)]
+    pub tcp: Option<String>,
+    /// Serial rate the replies are paced at.
+    #[serde(default = "default_baud")]
+    pub baud: u32,
+    /// HCA: the sensor's address and angle resolution (0.0001, 0.001 or 0.01°).
+    #[serde(default)]
+    pub address: u8,
+    #[serde(default = "default_resolution")]
+    pub resolution_deg: f64,
+    /// Nivel: the sensor's address (`N1` …) and range (mrad).
+    #[serde(default = "default_nivel_address")]
+    pub sensor_address: String,
+    #[serde(default = "default_range")]
+    pub range_mrad: f64,
+    /// Inclinometers: how the sensor is mounted.
+    #[serde(default)]
+    pub mounting: Mounting,
+}
+
+fn default_baud() -> u32 {
+    115_200
+}
+fn default_resolution() -> f64 {
+    0.0001
+}
+fn default_nivel_address() -> String {
+    "N1".into()
+}
+fn default_range() -> f64 {
+    1.51
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EmulatorServiceError {
+    #[error("emulator config: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Scene(#[from] SceneError),
+    #[error("cannot start the emulator: {0}")]
+    Start(std::io::Error),
+    #[error("cannot link {link} to the emulated port: {source}")]
+    Link {
+        link: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Node(#[from] NodeError),
+}
+
+impl EmulatorConfig {
+    /// HCA angle format: (bytes an angle, decimals).
+    fn hca_format(&self) -> Option<(usize, u32)> {
+        [(0.0001, (4, 4)), (0.001, (3, 3)), (0.01, (3, 2))]
+            .into_iter()
+            .find(|(r, _)| (self.resolution_deg - r).abs() < 1e-12)
+            .map(|(_, f)| f)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.baud == 0 {
+            return Err("baud must be positive".into());
+        }
+        match (self.device, &self.link, &self.tcp) {
+            (EmulatedDevice::Geocom, None, None) => return Err("give `link` or `tcp`".into()),
+            (EmulatedDevice::Geocom, Some(_), Some(_)) => return Err("give `link` or `tcp`, not both".into()),
+            (EmulatedDevice::Hca | EmulatedDevice::Nivel, None, _) => {
+                return Err("an inclinometer emulator needs `link`".into());
+            }
+            (EmulatedDevice::Hca | EmulatedDevice::Nivel, _, Some(_)) => {
+                return Err("`tcp` is for GeoCOM only".into());
+            }
+            _ => {}
+        }
+        if self.device == EmulatedDevice::Hca && self.hca_format().is_none() {
+            return Err(format!("resolution_deg {} is not 0.0001, 0.001 or 0.01", self.resolution_deg));
+        }
+        if self.device == EmulatedDevice::Nivel && !(self.range_mrad > 0.0) {
+            return Err("range_mrad must be positive".into());
+        }
+        self.mounting.validate()
+    }
+
+    fn spawn(&self, scene: Scene, epoch_ns: u64) -> Result<EmulatorHandle, EmulatorServiceError> {
+        let io = EmulatorServiceError::Start;
+        match self.device {
+            EmulatedDevice::Geocom => match &self.tcp {
+                Some(addr) => geocom::spawn_tcp(scene, epoch_ns, addr, geocom::GeocomOptions { baud: 0 }),
+                None => geocom::spawn_pty(scene, epoch_ns, geocom::GeocomOptions { baud: self.baud }),
+            }
+            .map_err(io),
+            EmulatedDevice::Hca => {
+                let (angle_bytes, decimals) = self
+                    .hca_format()
+                    .ok_or_else(|| EmulatorServiceError::Config("resolution_deg".into()))?;
+                let options = hca::HcaOptions {
+                    baud: self.baud,
+                    address: self.address,
+                    angle_bytes,
+                    decimals,
+                    to_device: self.mounting.to_device(),
+                    auto_at_start: false,
+                };
+                hca::spawn_pty(scene, epoch_ns, options).map_err(io)
+            }
+            EmulatedDevice::Nivel => {
+                let options = nivel::NivelOptions {
+                    baud: self.baud,
+                    address: self.sensor_address.clone(),
+                    range_mrad: self.range_mrad,
+                    to_device: self.mounting.to_device(),
+                };
+                nivel::spawn_pty(scene, epoch_ns, options).map_err(io)
+            }
+        }
+    }
+}
+
+/// A symbolic link that is removed again when dropped.
+struct PortLink(PathBuf);
+
+impl PortLink {
+    fn create(link: &Path, target: &str) -> Result<Self, EmulatorServiceError> {
+        let err = |source| EmulatorServiceError::Link {
+            link: link.to_path_buf(),
+            source,
+        };
+        match std::fs::remove_file(link) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(err(e)),
+        }
+        std::os::unix::fs::symlink(target, link).map_err(err)?;
+        Ok(Self(link.to_path_buf()))
+    }
+}
+
+impl Drop for PortLink {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+struct Idle;
+impl EventHandler for Idle {}
+
+/// Runs the emulator until SIGTERM, then logs what it injected.
+pub fn run(rt: &Runtime, ctx: &ServiceContext, config: &EmulatorConfig) -> Result<(), EmulatorServiceError> {
+    config.validate().map_err(EmulatorServiceError::Config)?;
+    let scene_path = ctx
+        .scene_path
+        .as_ref()
+        .ok_or_else(|| EmulatorServiceError::Config("an emulator needs the launch file's [scene]".into()))?;
+    let handle = config.spawn(Scene::load(scene_path)?, ctx.epoch_ns)?;
+    let _link = match &config.link {
+        Some(link) => Some(PortLink::create(&ctx.resolve(link), handle.path())?),
+        None => None,
+    };
+    tracing::info!(device = ?config.device, port = handle.path(), link = ?config.link, "emulator");
+    rt.signal_ready();
+    let result = rt.run(&[], &mut Idle);
+    log_faults(config.device, &handle.stop());
+    Ok(result?)
+}
+
+fn log_faults(device: EmulatedDevice, f: &FaultSummary) {
+    tracing::info!(
+        total = f.total(),
+        garbage = f.garbage,
+        bad_checksum = f.bad_checksum,
+        truncated = f.truncated,
+        late = f.late,
+        timeout = f.timeout,
+        lock_loss = f.lock_loss,
+        replies = f.replies,
+        "{device:?} emulator: faults injected"
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn configs_are_checked() {
+        let ok: EmulatorConfig = toml::from_str("device = \"hca\"\nlink = \"x\"\nmounting = { eta = \"-y\", theta = \"+x\" }\n").unwrap();
+        ok.validate().unwrap();
+        let (x, y) = ok.mounting.to_device()(0.1, 0.2);
+        assert_eq!((x, y), (0.2, -0.1));
+        for bad in [
+            "device = \"geocom\"\n",
+            "device = \"hca\"\ntcp = \"127.0.0.1:1\"\nlink = \"x\"\n",
+            "device = \"hca\"\nlink = \"x\"\nresolution_deg = 0.5\n",
+            "device = \"nivel\"\nlink = \"x\"\nmounting = { eta = \"+x\", theta = \"-x\" }\n",
+        ] {
+            let c: EmulatorConfig = toml::from_str(bad).unwrap();
+            assert!(c.validate().is_err(), "{bad}");
+        }
+        assert!(toml::from_str::<EmulatorConfig>("device = \"geocom\"\nlnk = \"x\"\n").is_err());
+    }
+}
