@@ -7,13 +7,14 @@
 //! the sign (1 = negative), then the digits; 4-byte models give ±XXX.XXXX°, 3-byte models
 //! ±XXX.XX° or ±XX.XXX° depending on the model: the resolution is part of the config.
 
-use crate::clock::monotonic_ns;
 use crate::mapping::AxisMapping;
 use crate::ratelog::RateLimitedLog;
 use crate::sync::SyncCounter;
+use crate::tilt::{TiltDriver, TiltReading};
 use crate::transport::{Transport, TransportError};
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
+use tspose_time::monotonic_ns;
 
 pub const SYNC: u8 = 0x68;
 /// Data bytes of the longest frame accepted.
@@ -302,23 +303,9 @@ pub struct HcaConfig {
     /// Byte sent with command 0x0C for automatic output.
     pub auto_code: u8,
     pub timeout: Duration,
-    /// From the measurement to the first byte on the wire (the sensor has no clock).
-    pub latency: Duration,
     pub mapping: AxisMapping,
+    /// Readings with |η| or |θ| beyond this are flagged out of range.
     pub range_deg: f64,
-}
-
-/// One reading mapped onto (η, θ).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct HcaSample {
-    pub eta_rad: f64,
-    pub theta_rad: f64,
-    pub x_deg: f64,
-    pub y_deg: f64,
-    /// Estimated measurement time: receive time − wire time − latency.
-    pub time_ns: u64,
-    pub receive_ns: u64,
-    pub out_of_range: bool,
 }
 
 enum ReadOutcome {
@@ -363,10 +350,6 @@ impl HcaDriver {
 
     pub fn describe(&self) -> String {
         self.transport.describe()
-    }
-
-    pub fn errors(&self) -> u64 {
-        self.framer.sync.errors + self.timeouts + self.bad_frames + self.io_errors
     }
 
     /// Warnings actually written (the log is rate-limited).
@@ -438,7 +421,7 @@ impl HcaDriver {
     }
 
     /// No complete frame in time: one error (a partial frame left behind was that reply).
-    fn timed_out(&mut self) -> Result<Option<HcaSample>, TransportError> {
+    fn timed_out(&mut self) -> Result<Option<TiltReading>, TransportError> {
         self.timeouts += 1;
         let partial = self.framer.pending();
         self.framer.clear();
@@ -504,10 +487,12 @@ impl HcaDriver {
             self.transport.describe()
         )))
     }
+}
 
+impl TiltDriver for HcaDriver {
     /// Puts the sensor in the configured output mode (command 0x0C); polled mode sends
     /// the answer-mode code.
-    pub fn start(&mut self) -> Result<(), TransportError> {
+    fn start(&mut self) -> Result<(), TransportError> {
         let code = match self.config.mode {
             OutputMode::Polled => MODE_ANSWER,
             OutputMode::Auto => self.config.auto_code,
@@ -515,9 +500,8 @@ impl HcaDriver {
         self.set_output_mode(code)
     }
 
-    /// The next sample: in polled mode sends the request when due; `None` on a timeout or a
-    /// bad frame (counted).
-    pub fn next_sample(&mut self) -> Result<Option<HcaSample>, TransportError> {
+    /// In polled mode sends the request when due, then waits for the frame.
+    fn next_reading(&mut self) -> Result<Option<TiltReading>, TransportError> {
         let timeout_ns = self.config.timeout.as_nanos() as u64;
         let deadline = if self.config.mode == OutputMode::Polled {
             let now = monotonic_ns();
@@ -563,24 +547,19 @@ impl HcaDriver {
                 return Ok(None);
             }
         };
-        let frame_bytes = frame.data.len() + 5;
-        let time_ns = receive_ns
-            .saturating_sub(self.transport.wire_time_ns(frame_bytes))
-            .saturating_sub(self.config.latency.as_nanos() as u64);
-        let (eta_rad, theta_rad) = self
-            .config
-            .mapping
-            .apply(angles.x_deg.to_radians(), angles.y_deg.to_radians());
-        let range = self.config.range_deg.to_radians();
-        Ok(Some(HcaSample {
-            eta_rad,
-            theta_rad,
-            x_deg: angles.x_deg,
-            y_deg: angles.y_deg,
-            time_ns,
+        let mut r = TiltReading::mapped(
+            &self.config.mapping,
+            angles.x_deg.to_radians(),
+            angles.y_deg.to_radians(),
             receive_ns,
-            out_of_range: eta_rad.abs() > range || theta_rad.abs() > range,
-        }))
+        );
+        let range = self.config.range_deg.to_radians();
+        r.out_of_range = r.eta_rad.abs() > range || r.theta_rad.abs() > range;
+        Ok(Some(r))
+    }
+
+    fn errors(&self) -> u64 {
+        self.framer.sync.errors + self.timeouts + self.bad_frames + self.io_errors
     }
 }
 

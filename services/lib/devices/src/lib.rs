@@ -1,6 +1,7 @@
 //! Device protocols of tspose, free of IPC: the Leica GeoCOM client and tracking session,
 //! the binary `0x68` family of two-axis inclinometers (Rion HCA726-class), the Leica
 //! Nivel210/220 ASCII protocol, the axis mapping of a tilt sensor onto the paper's (η, θ),
+//! the [`TiltDriver`] trait both inclinometer drivers implement,
 //! byte-stream framers that resynchronise after garbage, serial and TCP transports, and the
 //! mapping of a device clock onto the host clock.
 //!
@@ -13,12 +14,14 @@ pub mod mapping;
 pub mod nivel;
 pub mod ratelog;
 pub mod sync;
+pub mod tilt;
 pub mod transport;
 
 pub use clock::{ClockMap, MinDelayOffset, monotonic_ns};
 pub use mapping::{AxisMapping, AxisSource};
 pub use ratelog::RateLimitedLog;
 pub use sync::SyncCounter;
+pub use tilt::{TiltDriver, TiltReading};
 pub use transport::{LinkConfig, SerialTransport, TcpTransport, Transport, TransportError};
 
 /// Serial rates a link may be configured with (8N1).

@@ -6,12 +6,13 @@
 //! checksum. `G P` answers the status `OK` or `F`. Ranges: A ±1.51, B ±2.51, C ±3.00 mrad;
 //! it measures about once a second.
 
-use crate::clock::monotonic_ns;
 use crate::mapping::AxisMapping;
 use crate::ratelog::RateLimitedLog;
 use crate::sync::SyncCounter;
+use crate::tilt::{TiltDriver, TiltReading};
 use crate::transport::{Transport, TransportError};
 use std::time::Duration;
+use tspose_time::monotonic_ns;
 
 pub const SYN: u8 = 0x16;
 pub const STX: u8 = 0x02;
@@ -229,22 +230,7 @@ pub struct NivelConfig {
     pub range_mrad: f64,
     /// Ask `G P` every this many polls (0: never).
     pub status_every: u32,
-    pub latency: Duration,
     pub mapping: AxisMapping,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct NivelSample {
-    pub eta_rad: f64,
-    pub theta_rad: f64,
-    pub x_mrad: f64,
-    pub y_mrad: f64,
-    pub temperature_c: f64,
-    pub time_ns: u64,
-    pub receive_ns: u64,
-    pub out_of_range: bool,
-    /// The last status answer was `F`.
-    pub status_failed: bool,
 }
 
 pub struct NivelDriver {
@@ -285,8 +271,9 @@ impl NivelDriver {
         self.transport.describe()
     }
 
-    pub fn errors(&self) -> u64 {
-        self.framer.sync.errors + self.timeouts + self.bad_answers + self.io_errors
+    /// The last status answer was `OK` (true before the first one).
+    pub fn status_ok(&self) -> bool {
+        self.status_ok
     }
 
     /// Warnings actually written (the log is rate-limited).
@@ -304,7 +291,7 @@ impl NivelDriver {
         &mut self,
         command: &str,
         expect: fn(&Answer) -> bool,
-    ) -> Result<Option<(Answer, u64, usize)>, TransportError> {
+    ) -> Result<Option<(Answer, u64)>, TransportError> {
         let req = encode_request(&self.config.sensor_address, &self.config.host_address, command);
         // No transaction ids: a late answer (or its tail) still arriving is stale.
         let quiet = Duration::from_nanos(self.transport.wire_time_ns(64)) + Duration::from_millis(2);
@@ -336,7 +323,7 @@ impl NivelDriver {
                     Some(Ok(text)) => {
                         let receive_ns = monotonic_ns();
                         match parse_answer(&text, &self.config.host_address, &self.config.sensor_address) {
-                            Ok(a) if expect(&a) => return Ok(Some((a, receive_ns, text.len() + 5))),
+                            Ok(a) if expect(&a) => return Ok(Some((a, receive_ns))),
                             // A late answer to the previous command: dropped.
                             Ok(a) => {
                                 self.stale_answers += 1;
@@ -401,9 +388,12 @@ impl NivelDriver {
             }
         }
     }
+}
 
-    /// Waits for the next poll instant, asks `G A` (and `G P` when due).
-    pub fn next_sample(&mut self) -> Result<Option<NivelSample>, TransportError> {
+impl TiltDriver for NivelDriver {
+    /// Waits for the next poll instant, asks `G A` (and `G P` when due). Out of range: a
+    /// device axis at the model's range, or the last status `F`.
+    fn next_reading(&mut self) -> Result<Option<TiltReading>, TransportError> {
         let now = monotonic_ns();
         if now < self.next_poll_ns {
             std::thread::sleep(Duration::from_nanos(self.next_poll_ns - now));
@@ -415,13 +405,13 @@ impl NivelDriver {
             && (self.polls - 1).is_multiple_of(u64::from(self.config.status_every))
         {
             match self.exchange("G P", |a| matches!(a, Answer::Status(_)))? {
-                Some((Answer::Status(ok), _, _)) => {
+                Some((Answer::Status(ok), _)) => {
                     if !ok && self.status_ok {
                         self.warn("sensor status F (out of its operating range)");
                     }
                     self.status_ok = ok;
                 }
-                Some((other, _, _)) => {
+                Some((other, _)) => {
                     self.bad_answers += 1;
                     self.warn(format_args!("unexpected answer to G P: {other:?}"));
                 }
@@ -438,7 +428,7 @@ impl NivelDriver {
                 }
             )
         };
-        let Some((answer, receive_ns, bytes)) = self.exchange("G A", is_all)? else {
+        let Some((answer, receive_ns)) = self.exchange("G A", is_all)? else {
             return Ok(None);
         };
         let Answer::Signals {
@@ -451,22 +441,15 @@ impl NivelDriver {
             self.warn(format_args!("unexpected answer to G A: {answer:?}"));
             return Ok(None);
         };
-        let (eta_rad, theta_rad) = self.config.mapping.apply(x * 1e-3, y * 1e-3);
-        let r = self.config.range_mrad;
-        let time_ns = receive_ns
-            .saturating_sub(self.transport.wire_time_ns(bytes))
-            .saturating_sub(self.config.latency.as_nanos() as u64);
-        Ok(Some(NivelSample {
-            eta_rad,
-            theta_rad,
-            x_mrad: x,
-            y_mrad: y,
-            temperature_c: temperature_c.unwrap_or(f64::NAN),
-            time_ns,
-            receive_ns,
-            out_of_range: x.abs() >= r || y.abs() >= r || !self.status_ok,
-            status_failed: !self.status_ok,
-        }))
+        let mut r = TiltReading::mapped(&self.config.mapping, x * 1e-3, y * 1e-3, receive_ns);
+        let range = self.config.range_mrad;
+        r.temperature_c = temperature_c.unwrap_or(f64::NAN);
+        r.out_of_range = x.abs() >= range || y.abs() >= range || !self.status_ok;
+        Ok(Some(r))
+    }
+
+    fn errors(&self) -> u64 {
+        self.framer.sync.errors + self.timeouts + self.bad_answers + self.io_errors
     }
 }
 

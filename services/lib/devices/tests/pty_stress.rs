@@ -1,6 +1,8 @@
 //! Stress: 10 000 malformed, truncated and random lines (or frames) through a pseudo-terminal,
 //! each followed by a good one, into the real drivers. No panic; every bad item is counted
 //! once; the warnings stay at about one a second; the stream recovers on the next good frame.
+//! A bad item and its good successor go out in one write, and timeouts are seconds: a driver
+//! cutting its wait short after a corrupt frame must not depend on the writer's scheduling.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -10,7 +12,7 @@ use std::time::{Duration, Instant};
 use tspose_devices::geocom::{Client, ClientConfig, crc16_arc};
 use tspose_devices::hca::{self, HcaConfig, HcaDriver, OutputMode, Resolution};
 use tspose_devices::nivel::{self, NivelConfig, NivelDriver};
-use tspose_devices::{AxisMapping, SerialTransport};
+use tspose_devices::{AxisMapping, SerialTransport, TiltDriver};
 
 const N: usize = 10_000;
 
@@ -57,7 +59,7 @@ fn read_request(master: &mut TTYPort, pending: &mut Vec<u8>, end: u8) -> Option<
 #[test]
 fn geocom_client_survives_ten_thousand_bad_lines() {
     let (mut master, _slave, path) = pty();
-    master.set_timeout(Duration::from_secs(2)).unwrap();
+    master.set_timeout(Duration::from_secs(10)).unwrap();
     let responder = std::thread::spawn(move || {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let mut pending = Vec::new();
@@ -92,8 +94,7 @@ fn geocom_client_survives_ten_thousand_bad_lines() {
                 .into_bytes(),
                 _ => noise(&mut rng, b"\n%", false).into_iter().chain(*b"\n").collect(),
             };
-            master.write_all(&bad).unwrap();
-            master.write_all(good.as_bytes()).unwrap();
+            master.write_all(&[bad, good.into_bytes()].concat()).unwrap();
         }
         master
     });
@@ -102,7 +103,7 @@ fn geocom_client_survives_ten_thousand_bad_lines() {
         Box::new(t),
         ClientConfig {
             crc: true,
-            timeout: Duration::from_secs(1),
+            timeout: Duration::from_secs(5),
             reconnect_after_timeouts: 0,
         },
     );
@@ -158,8 +159,7 @@ fn hca_driver_survives_ten_thousand_bad_frames() {
                 // A well-framed reply with impossible BCD digits.
                 _ => hca::encode_frame(0, hca::cmd::READ_ANGLES_REPLY, &[0x0A; 8]),
             };
-            master.write_all(&bad).unwrap();
-            master.write_all(&good).unwrap();
+            master.write_all(&[bad, good].concat()).unwrap();
         }
         master
     });
@@ -170,16 +170,16 @@ fn hca_driver_survives_ten_thousand_bad_frames() {
         mode: OutputMode::Auto,
         poll_rate_hz: 1.0,
         auto_code: 1,
-        timeout: Duration::from_millis(500),
-        latency: Duration::ZERO,
+        timeout: Duration::from_secs(3),
         mapping: AxisMapping::default(),
         range_deg: 15.0,
     };
     let mut d = HcaDriver::new(Box::new(t), config);
     let t0 = Instant::now();
     let mut good = 0;
-    while good < N && d.timeouts == 0 && t0.elapsed() < Duration::from_secs(30) {
-        if d.next_sample().unwrap().is_some() {
+    // Until the writer is done and the line has gone quiet (a timeout), or a generous deadline.
+    while good < N && d.timeouts == 0 && t0.elapsed() < Duration::from_secs(300) {
+        if d.next_reading().unwrap().is_some() {
             good += 1;
         }
     }
@@ -208,7 +208,7 @@ fn hca_driver_survives_ten_thousand_bad_frames() {
 #[test]
 fn nivel_driver_survives_ten_thousand_bad_answers() {
     let (mut master, _slave, path) = pty();
-    master.set_timeout(Duration::from_secs(2)).unwrap();
+    master.set_timeout(Duration::from_secs(10)).unwrap();
     let responder = std::thread::spawn(move || {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         let mut pending = Vec::new();
@@ -231,8 +231,7 @@ fn nivel_driver_survives_ten_thousand_bad_answers() {
                 }
                 _ => noise(&mut rng, &[nivel::STX, nivel::SYN], true),
             };
-            master.write_all(&bad).unwrap();
-            master.write_all(&good).unwrap();
+            master.write_all(&[bad, good].concat()).unwrap();
         }
         master
     });
@@ -241,18 +240,18 @@ fn nivel_driver_survives_ten_thousand_bad_answers() {
         sensor_address: "N1".into(),
         host_address: "C1".into(),
         poll_period: Duration::ZERO,
-        timeout: Duration::from_millis(500),
+        timeout: Duration::from_secs(5),
         range_mrad: 1.51,
         status_every: 0,
-        latency: Duration::ZERO,
         mapping: AxisMapping::default(),
     };
     let mut d = NivelDriver::new(Box::new(t), config);
     let t0 = Instant::now();
     let mut good = 0;
     for i in 0..N {
-        let s = d.next_sample().unwrap().unwrap_or_else(|| panic!("sample {i}"));
-        assert!((s.x_mrad - (i % 1000) as f64 * 0.001).abs() < 1e-9);
+        let s = d.next_reading().unwrap().unwrap_or_else(|| panic!("sample {i}"));
+        // The default mapping: η is the device's X.
+        assert!((s.eta_rad * 1e3 - (i % 1000) as f64 * 0.001).abs() < 1e-9);
         good += 1;
     }
     let _master = responder.join().unwrap();

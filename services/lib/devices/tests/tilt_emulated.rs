@@ -1,11 +1,14 @@
 //! The inclinometer drivers against the emulated sensors on pseudo-terminal pairs: values
-//! mapped back onto the scene's (η, θ), every injected fault counted once.
+//! mapped back onto the scene's (η, θ), every injected fault counted once, no frame lost.
+//! Assertions are on counts and values; timeouts are far from the emulators' reply times
+//! (and late replies halfway between a timeout and two) so that a busy machine passes too.
+//! Rates are in the `device_links` benchmark.
 
 use std::path::Path;
 use std::time::Duration;
 use tspose_devices::hca::{HcaConfig, HcaDriver, OutputMode, Resolution};
 use tspose_devices::nivel::{NivelConfig, NivelDriver};
-use tspose_devices::{AxisMapping, AxisSource, SerialTransport, monotonic_ns};
+use tspose_devices::{AxisMapping, AxisSource, SerialTransport, TiltDriver, monotonic_ns};
 use tspose_model::tilt_from_pitch_roll;
 use tspose_sim::Scene;
 use tspose_sim::emulators::{hca, nivel};
@@ -26,15 +29,14 @@ fn scene(pitch_deg: f64, roll_deg: f64, sigma_deg: f64, faults: &str) -> Scene {
     Scene::from_toml_str(&text, "test", Path::new(".")).unwrap()
 }
 
-fn hca_config(mode: OutputMode, res: Resolution) -> HcaConfig {
+fn hca_config(mode: OutputMode, res: Resolution, timeout_ms: u64) -> HcaConfig {
     HcaConfig {
         address: 0,
         resolution: res,
         mode,
         poll_rate_hz: 50.0,
         auto_code: 0x06,
-        timeout: Duration::from_millis(120),
-        latency: Duration::ZERO,
+        timeout: Duration::from_millis(timeout_ms),
         mapping: MAPPING,
         range_deg: 15.0,
     }
@@ -61,45 +63,57 @@ fn hca_automatic_output_maps_onto_eta_theta_and_counts_faults() {
     let res = Resolution::BCD4_DEG_0_0001;
     let emu = hca_emulator(&s, 115_200, res);
     let t = SerialTransport::open(emu.path(), 115_200).unwrap();
-    let mut d = HcaDriver::new(Box::new(t), hca_config(OutputMode::Auto, res));
+    // Auto mode: a timeout would mean the emulator stalled for a second.
+    let mut d = HcaDriver::new(Box::new(t), hca_config(OutputMode::Auto, res, 1000));
     d.start().unwrap();
-    let t0 = monotonic_ns();
+    // 200 frames (2 s at 100 Hz), or what came in a generous deadline.
+    let deadline = monotonic_ns() + 30_000_000_000;
     let mut n = 0;
-    while monotonic_ns() < t0 + 2_000_000_000 {
-        if let Some(x) = d.next_sample().unwrap() {
+    while n < 200 && monotonic_ns() < deadline {
+        if let Some(x) = d.next_reading().unwrap() {
             n += 1;
             assert!((x.eta_rad - expect.eta_rad).abs().to_degrees() < 6e-5, "{x:?}");
             assert!(
                 (x.theta_rad - expect.theta_rad).abs().to_degrees() < 6e-5,
                 "{x:?}"
             );
-            assert!(!x.out_of_range);
+            assert!(!x.out_of_range && x.temperature_c.is_nan());
         }
     }
     // Back to answer mode: once acknowledged, every frame the sensor sent has been read.
     d.set_output_mode(0).unwrap();
     let injected = emu.stop();
     let errors = d.errors();
-    let rate = n as f64 / 2.0;
-    println!("hca auto 115200 baud: {rate:.1} Hz, errors {errors}, injected {injected:?}");
-    assert!(rate > 85.0, "{rate}");
+    println!(
+        "hca auto 115200 baud: {n} readings, {} good frames, errors {errors}, injected {injected:?}",
+        d.framer.sync.good
+    );
+    assert_eq!(n, 200, "progress");
     assert!(injected.total() > 15, "{injected:?}");
     assert_eq!(errors, injected.total(), "{injected:?}");
+    // No frame lost: every frame sent whole was read (plus the two acknowledgements).
+    assert_eq!(
+        d.framer.sync.good,
+        injected.replies - injected.truncated - injected.bad_checksum + 2,
+        "{injected:?}"
+    );
 }
 
 #[test]
 fn hca_polled_with_timeouts_and_late_replies() {
+    // Late replies come after the 200 ms timeout and before the line has been quiet for
+    // another 200 ms: 100 ms of slack either side.
     let faults = "[faults.inclinometer]\ngarbage_every = 7\nbad_checksum_every = 9\ntruncated_every = 11\n\
-                  timeout_every = 13\nlate_reply_every = 17\nlate_reply_ms = 180\n";
+                  timeout_every = 13\nlate_reply_every = 17\nlate_reply_ms = 300\n";
     let s = scene(-10.0, 12.0, 0.005, faults);
     let res = Resolution::BCD3_DEG_0_001;
     let emu = hca_emulator(&s, 9600, res);
     let t = SerialTransport::open(emu.path(), 9600).unwrap();
-    let mut d = HcaDriver::new(Box::new(t), hca_config(OutputMode::Polled, res));
+    let mut d = HcaDriver::new(Box::new(t), hca_config(OutputMode::Polled, res, 200));
     d.start().unwrap();
     let mut n = 0;
     for _ in 0..120 {
-        if d.next_sample().unwrap().is_some() {
+        if d.next_reading().unwrap().is_some() {
             n += 1;
         }
     }
@@ -116,12 +130,14 @@ fn hca_polled_with_timeouts_and_late_replies() {
         injected.timeout > 3 && injected.late > 2 && injected.truncated > 3,
         "{injected:?}"
     );
+    // Each fault costs at most one reading.
+    assert!(n as u64 + injected.total() >= 120, "{n} {injected:?}");
 }
 
 #[test]
 fn nivel_maps_flags_saturation_and_counts_faults() {
     let faults = "[faults.inclinometer]\ngarbage_every = 5\nbad_checksum_every = 7\ntruncated_every = 9\n\
-                  timeout_every = 11\nlate_reply_every = 13\nlate_reply_ms = 250\n";
+                  timeout_every = 11\nlate_reply_every = 13\nlate_reply_ms = 375\n";
     // Near level: 0.03° = 0.52 mrad of pitch.
     let s = scene(0.03, -0.02, 0.0, faults);
     let truth = s.truth(0.0).pose;
@@ -138,16 +154,16 @@ fn nivel_maps_flags_saturation_and_counts_faults() {
         sensor_address: "N1".into(),
         host_address: "C1".into(),
         poll_period: Duration::from_millis(20),
-        timeout: Duration::from_millis(150),
+        // Late answers (375 ms) fall between the timeout and twice it.
+        timeout: Duration::from_millis(250),
         range_mrad: 1.51,
         status_every: 4,
-        latency: Duration::ZERO,
         mapping: MAPPING,
     };
     let mut d = NivelDriver::new(Box::new(t), config);
     let mut n = 0;
     for _ in 0..80 {
-        if let Some(x) = d.next_sample().unwrap() {
+        if let Some(x) = d.next_reading().unwrap() {
             n += 1;
             // Resolution 0.001 mrad.
             assert!((x.eta_rad - expect.eta_rad).abs() < 1.5e-6, "{x:?} {expect:?}");
@@ -176,15 +192,14 @@ fn nivel_maps_flags_saturation_and_counts_faults() {
         sensor_address: "N1".into(),
         host_address: "C1".into(),
         poll_period: Duration::from_millis(20),
-        timeout: Duration::from_millis(150),
+        timeout: Duration::from_millis(1000),
         range_mrad: 1.51,
         status_every: 1,
-        latency: Duration::ZERO,
         mapping: MAPPING,
     };
     let mut d = NivelDriver::new(Box::new(t), config);
-    let x = (0..5).find_map(|_| d.next_sample().unwrap()).unwrap();
-    assert!(x.out_of_range && x.status_failed, "{x:?}");
+    let x = (0..5).find_map(|_| d.next_reading().unwrap()).unwrap();
+    assert!(x.out_of_range && !d.status_ok(), "{x:?}");
     drop(d);
     emu.stop();
 }
