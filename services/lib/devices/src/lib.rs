@@ -1,13 +1,12 @@
 //! Device protocols of tspose, free of IPC: the Leica GeoCOM client and tracking session,
 //! the binary `0x68` family of two-axis inclinometers (Rion HCA726-class), the Leica
 //! Nivel210/220 ASCII protocol, the axis mapping of a tilt sensor onto the paper's (η, θ),
-//! the [`TiltDriver`] trait both inclinometer drivers implement,
-//! byte-stream framers that resynchronise after garbage, serial and TCP transports, and the
-//! mapping of a device clock onto the host clock.
+//! the [`TiltDriver`] trait both inclinometer drivers implement, byte-stream framers that
+//! resynchronise after garbage, and serial and TCP transports. Drivers report raw times (host
+//! receive time, device time where there is one); mapping them is the caller's job.
 //!
 //! Parsers never panic on any input: every field is checked, every error is a value.
 
-pub mod clock;
 pub mod geocom;
 pub mod hca;
 pub mod mapping;
@@ -17,12 +16,12 @@ pub mod sync;
 pub mod tilt;
 pub mod transport;
 
-pub use clock::{ClockMap, MinDelayOffset, monotonic_ns};
 pub use mapping::{AxisMapping, AxisSource};
 pub use ratelog::RateLimitedLog;
 pub use sync::SyncCounter;
 pub use tilt::{TiltDriver, TiltReading};
 pub use transport::{LinkConfig, SerialTransport, TcpTransport, Transport, TransportError};
+pub use tspose_time::monotonic_ns;
 
 /// Serial rates a link may be configured with (8N1).
 pub const STANDARD_BAUDS: [u32; 8] = [1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200];

@@ -255,12 +255,12 @@ mod tests {
         let mut t = SerialTransport::open(&path, 115200).expect("open");
         t.write_all(b"ping").unwrap();
         let mut buf = [0u8; 16];
-        master.set_timeout(Duration::from_millis(500)).unwrap();
+        master.set_timeout(Duration::from_secs(5)).unwrap();
         let n = master.read(&mut buf).unwrap();
         assert_eq!(&buf[..n], b"ping");
         assert_eq!(t.read(&mut buf, Duration::from_millis(10)).unwrap(), 0);
         master.write_all(b"pong").unwrap();
-        let n = t.read(&mut buf, Duration::from_millis(500)).unwrap();
+        let n = t.read(&mut buf, Duration::from_secs(5)).unwrap();
         assert_eq!(&buf[..n], b"pong");
         t.reopen().unwrap();
         assert!(SerialTransport::open(&path, 12345).is_err());

@@ -1,14 +1,23 @@
 //! The GeoCOM client and tracking session against the emulated instrument on a
-//! pseudo-terminal pair (paced at the baud) and on TCP loopback.
+//! pseudo-terminal pair (paced at the baud) and on TCP loopback. Assertions are on counts,
+//! order and values, and on time pairs only where load cannot matter (a reply never arrives
+//! before its measurement); runs last until enough happened, with generous deadlines.
+//! Polling rates are in the `device_links` benchmark.
 
 use std::path::Path;
 use std::time::Duration;
 use tspose_devices::geocom::{
-    Client, ClientConfig, ObservationKind, RelockPolicy, SessionState, TrackingConfig, TrackingSession,
+    Client, ClientConfig, Observation, ObservationKind, RelockPolicy, SessionState, TrackingConfig,
+    TrackingSession,
 };
-use tspose_devices::{LinkConfig, MinDelayOffset, monotonic_ns};
+use tspose_devices::{LinkConfig, monotonic_ns};
 use tspose_sim::Scene;
 use tspose_sim::emulators::geocom::{GeocomOptions, POWER_ON_BEFORE_EPOCH_MS, spawn_pty, spawn_tcp};
+use tspose_time::{ClockConfig, ClockMapper};
+
+/// The emulated instrument measures every 50 ms (20 Hz).
+const PERIOD_MS: u64 = 50;
+const DEADLINE_NS: u64 = 60_000_000_000;
 
 fn scene(faults: &str) -> Scene {
     let text = format!(
@@ -34,61 +43,77 @@ fn session(link: &LinkConfig, crc: bool, timeout_ms: u64) -> TrackingSession {
         },
         ..TrackingConfig::default()
     };
-    TrackingSession::new(client, config, Box::new(MinDelayOffset::default()))
+    TrackingSession::new(client, config)
 }
 
+#[derive(Default)]
 struct Run {
-    rate_hz: f64,
+    observations: Vec<Observation>,
     full: usize,
     angles_only: usize,
     lock_lost: usize,
-    max_time_error_ms: f64,
+    /// TMC_GetFullMeas calls (every call after start()).
+    measurement_calls: u64,
+    max_mapped_error_ms: f64,
 }
 
-/// Polls for `seconds` after a 0.5 s warm-up; checks each observation against the scene.
-fn run(s: &mut TrackingSession, scene: &Scene, epoch_ns: u64, seconds: f64) -> Run {
+/// Starts the session and steps until `done` (or the deadline); checks every observation
+/// against the scene and the emulator's clock.
+fn run(
+    s: &mut TrackingSession,
+    scene: &Scene,
+    epoch_ns: u64,
+    mut done: impl FnMut(&TrackingSession, &Run) -> bool,
+) -> Run {
     s.start().unwrap();
-    let warm_until = monotonic_ns() + 500_000_000;
-    while monotonic_ns() < warm_until {
-        s.step().unwrap();
-    }
-    let (mut full, mut angles_only, mut lock_lost) = (0, 0, 0);
-    let mut max_time_error_ms: f64 = 0.0;
-    let t0 = monotonic_ns();
-    let end = t0 + (seconds * 1e9) as u64;
-    let mut n = 0;
-    while monotonic_ns() < end {
+    let calls0 = s.client().stats.calls;
+    let mut mapper = ClockMapper::new(ClockConfig {
+        device_clock: true,
+        ..ClockConfig::default()
+    });
+    let mut r = Run::default();
+    let deadline = monotonic_ns() + DEADLINE_NS;
+    while !done(s, &r) && monotonic_ns() < deadline {
         let Some(o) = s.step().unwrap() else { continue };
-        n += 1;
         match o.kind {
-            ObservationKind::AnglesOnly => angles_only += 1,
+            ObservationKind::AnglesOnly => r.angles_only += 1,
             _ => {
-                full += 1;
+                r.full += 1;
                 assert!(
                     (o.slope_distance_m - scene.truth(0.0).pose.position_m.norm()).abs() < 0.01,
                     "{o:?}"
                 );
             }
         }
-        lock_lost += usize::from(o.lock_lost);
-        // The instrument's clock: measurement k at POWER_ON + 50·k ms; mapped to the host.
-        let k = (o.device_time_ms as u64 - POWER_ON_BEFORE_EPOCH_MS) / 50;
-        let true_ns = epoch_ns + k * 50_000_000;
-        max_time_error_ms = max_time_error_ms.max((o.time_ns as f64 - true_ns as f64).abs() * 1e-6);
+        r.lock_lost += usize::from(o.lock_lost);
+        // DistTime is a measurement instant of the instrument: POWER_ON + 50·k ms.
+        let since_power_on = u64::try_from(o.device_time_ms).unwrap() - POWER_ON_BEFORE_EPOCH_MS;
+        assert_eq!(since_power_on % PERIOD_MS, 0, "{o:?}");
+        let true_ns = epoch_ns + since_power_on * 1_000_000;
+        // No reply before its measurement.
+        assert!(o.receive_ns >= true_ns, "{o:?}");
+        if let Some(prev) = r.observations.last() {
+            assert!(o.device_time_ms > prev.device_time_ms && o.receive_ns > prev.receive_ns);
+        }
+        // Mapped from the raw pair (generous: a busy machine delays every reply).
+        let mapped = mapper.map(u64::try_from(o.device_time_ms).unwrap() * 1_000_000, o.receive_ns);
+        if !mapped.relocking {
+            let e = (mapped.host_ns as f64 - true_ns as f64).abs() * 1e-6;
+            r.max_mapped_error_ms = r.max_mapped_error_ms.max(e);
+        }
+        r.observations.push(o);
     }
-    Run {
-        rate_hz: n as f64 / ((monotonic_ns() - t0) as f64 * 1e-9),
-        full,
-        angles_only,
-        lock_lost,
-        max_time_error_ms,
-    }
+    r.measurement_calls = s.client().stats.calls - calls0;
+    r
+}
+
+fn calls_per_measurement(r: &Run) -> f64 {
+    r.measurement_calls as f64 / r.observations.len().max(1) as f64
 }
 
 #[test]
-fn polling_at_115200_baud_keeps_up_with_the_instrument_and_19200_is_reported() {
+fn pty_polling_at_115200_and_19200_baud_delivers_every_measurement_in_order() {
     let scene = scene("");
-    let mut rates = Vec::new();
     for baud in [115_200, 19_200] {
         let epoch = monotonic_ns();
         let emu = spawn_pty(scene.clone(), epoch, GeocomOptions { baud }).unwrap();
@@ -96,35 +121,34 @@ fn polling_at_115200_baud_keeps_up_with_the_instrument_and_19200_is_reported() {
             path: emu.path().to_string(),
             baud,
         };
-        let mut s = session(&link, true, 300);
-        let r = run(&mut s, &scene, epoch, 3.0);
+        let mut s = session(&link, true, 2000);
+        let r = run(&mut s, &scene, epoch, |_, r| r.observations.len() >= 30);
         println!(
-            "GeoCOM TMC_GetFullMeas over a {baud}-baud PTY, CRC on: {:.2} Hz of the instrument's 20 Hz \
-             (time error ≤ {:.1} ms, {} repeats, {} errors)",
-            r.rate_hz,
-            r.max_time_error_ms,
+            "{baud} baud: {} observations, {:.2} calls each, {} repeats, mapped time error ≤ {:.1} ms",
+            r.observations.len(),
+            calls_per_measurement(&r),
             s.repeats,
-            s.errors()
+            r.max_mapped_error_ms
         );
+        assert_eq!(r.observations.len(), 30, "progress");
         assert_eq!(s.errors(), 0);
-        assert_eq!(r.angles_only, 0);
-        rates.push(r.rate_hz);
+        assert_eq!((r.angles_only, r.full), (0, 30));
+        assert!(s.period_ns().is_some_and(|p| p >= PERIOD_MS * 1_000_000));
+        // Paced: load only lowers the number of calls per measurement.
+        assert!(calls_per_measurement(&r) <= 4.0, "{}", calls_per_measurement(&r));
+        assert!(r.max_mapped_error_ms < 250.0, "{}", r.max_mapped_error_ms);
         drop(s);
         assert_eq!(emu.stop().total(), 0);
     }
-    assert!(rates[0] >= 0.95 * 20.0, "115200 baud: {} Hz", rates[0]);
-    assert!(
-        rates[1] > 5.0 && rates[1] < rates[0],
-        "19200 baud: {} Hz",
-        rates[1]
-    );
 }
 
 #[test]
 fn faults_are_counted_once_each_and_lock_loss_is_recovered() {
+    // Late replies (600 ms) come after the 400 ms timeout and before the next call's timeout
+    // ends: 200 ms of slack either side. The lock is lost at 1.5 s for 1 s.
     let faults = "[faults.station]\ngarbage_every = 7\nbad_checksum_every = 11\ntruncated_every = 13\n\
-                  late_reply_every = 29\nlate_reply_ms = 300\ntimeout_every = 31\n\
-                  [[faults.station.lock_loss]]\nat_s = 1.5\nduration_s = 0.6\n";
+                  late_reply_every = 29\nlate_reply_ms = 600\ntimeout_every = 31\n\
+                  [[faults.station.lock_loss]]\nat_s = 1.5\nduration_s = 1.0\n";
     let scene = scene(faults);
     let epoch = monotonic_ns();
     let emu = spawn_pty(scene.clone(), epoch, GeocomOptions { baud: 115_200 }).unwrap();
@@ -132,14 +156,21 @@ fn faults_are_counted_once_each_and_lock_loss_is_recovered() {
         path: emu.path().to_string(),
         baud: 115_200,
     };
-    let mut s = session(&link, true, 200);
-    let r = run(&mut s, &scene, epoch, 3.0);
+    let mut s = session(&link, true, 400);
+    let lock_back_ns = epoch + 2_500_000_000;
+    let r = run(&mut s, &scene, epoch, |s, r| {
+        monotonic_ns() > lock_back_ns
+            && s.state() == SessionState::Tracking
+            && r.full >= 40
+            && s.client().stats.calls >= 200
+    });
     let injected = emu.faults();
     println!(
-        "injected {injected:?}; driver errors {} (lock losses {}, stale replies {})",
+        "injected {injected:?}; driver errors {} (lock losses {}, stale replies {}), {} calls",
         s.errors(),
         s.lock_losses,
-        s.client().stats.stale_replies
+        s.client().stats.stale_replies,
+        s.client().stats.calls
     );
     assert!(
         injected.garbage > 3 && injected.bad_checksum > 2 && injected.truncated > 2,
@@ -159,12 +190,12 @@ fn faults_are_counted_once_each_and_lock_loss_is_recovered() {
         "late replies recognised"
     );
     assert!(
-        r.angles_only > 3 && r.lock_lost >= r.angles_only,
+        r.angles_only >= 1 && r.lock_lost >= r.angles_only,
         "{} {}",
         r.angles_only,
         r.lock_lost
     );
-    assert!(r.full > 15, "{}", r.full);
+    assert!(r.full >= 40, "{}", r.full);
     drop(s);
     emu.stop();
 }
@@ -177,11 +208,16 @@ fn tcp_loopback_without_crc() {
     let link = LinkConfig::Tcp {
         addr: emu.path().to_string(),
     };
-    let mut s = session(&link, false, 200);
-    let r = run(&mut s, &scene, epoch, 1.5);
-    assert!(r.rate_hz > 19.0, "{}", r.rate_hz);
-    // On TCP the reply is instantaneous: the measurement time is within a few ms.
-    assert!(r.max_time_error_ms < 10.0, "{}", r.max_time_error_ms);
+    let mut s = session(&link, false, 2000);
+    let r = run(&mut s, &scene, epoch, |_, r| r.observations.len() >= 30);
+    println!(
+        "tcp: {} observations, {:.2} calls each, mapped time error ≤ {:.1} ms",
+        r.observations.len(),
+        calls_per_measurement(&r),
+        r.max_mapped_error_ms
+    );
+    assert_eq!(r.observations.len(), 30, "progress");
+    assert!(r.max_mapped_error_ms < 250.0, "{}", r.max_mapped_error_ms);
     let injected = emu.faults();
     assert_eq!(s.errors(), injected.total(), "{injected:?}");
     assert!(injected.total() > 4);

@@ -6,11 +6,11 @@
 use super::frame::{
     LineEvent, LineFramer, ParsedLine, Reply, ReplyError, encode_request, parse_line, peek_trid,
 };
-use crate::clock::monotonic_ns;
 use crate::ratelog::RateLimitedLog;
 use crate::sync::SyncCounter;
 use crate::transport::{Transport, TransportError};
 use std::time::Duration;
+use tspose_time::monotonic_ns;
 
 /// Transaction ids run 1..=32767 (the instrument handles a signed 16-bit id; 0 means "none").
 const MAX_TRID: u16 = 32767;
@@ -68,7 +68,8 @@ pub struct Received {
     pub reply: Reply,
     /// Host monotonic time the request was written.
     pub sent_ns: u64,
-    /// Host monotonic time the reply's terminator was read.
+    /// Host monotonic time the reply was complete in memory (the read that brought its
+    /// terminator returned).
     pub receive_ns: u64,
     /// Time the reply line took on the wire (0 on TCP).
     pub wire_ns: u64,
@@ -176,6 +177,9 @@ impl Client {
         let request_wire = self.transport.wire_time_ns(request.len());
         let mut deadline = sent_ns + request_wire + timeout.as_nanos() as u64;
         let mut corrupt: Option<ReplyError> = None;
+        // When the bytes now in the framer had all arrived (lines left from before the
+        // request cannot be its reply).
+        let mut read_ns = sent_ns;
         loop {
             while let Some(event) = self.framer.next_event() {
                 let line = match event {
@@ -186,7 +190,7 @@ impl Client {
                         continue;
                     }
                 };
-                let receive_ns = monotonic_ns();
+                let receive_ns = read_ns;
                 match parse_line(&line, self.config.crc) {
                     Ok(ParsedLine {
                         reply,
@@ -255,6 +259,7 @@ impl Client {
             match self.transport.read(&mut self.buf, wait) {
                 Ok(0) => {}
                 Ok(n) => {
+                    read_ns = monotonic_ns();
                     let chunk = self.buf.get(..n).unwrap_or(&[]);
                     self.framer.push(chunk);
                 }

@@ -2,10 +2,11 @@
 //! request `%R1Q,<RPC>,<TrId>[,<CRC>]:<P0>,<P1>…<CR><LF>`, reply
 //! `%R1P,<RC_COM>,<TrId>[,<CRC>]:<RC>,<P0>…<CR><LF>` (GeoCOM Reference Manual TPS1200/TS30/TM30
 //! v1.50, §2.2; the optional CRC field is CRC-16/ARC, decimal, computed over the message
-//! without that field). Synchronous: one request in flight, the next one right after the reply.
+//! without that field). Synchronous: one request in flight at a time.
 
 pub mod client;
 pub mod frame;
+pub mod pacing;
 pub mod rc;
 pub mod session;
 
@@ -15,8 +16,8 @@ pub use frame::{
 };
 pub use rc::{RcClass, ReturnCode};
 pub use session::{
-    FullMeasurement, Observation, ObservationKind, RelockPolicy, SessionError, SessionState, TrackingConfig,
-    TrackingSession,
+    FullMeasurement, MAX_STEP_WAIT, Observation, ObservationKind, RelockPolicy, SessionError, SessionState,
+    TrackingConfig, TrackingSession,
 };
 
 /// RPC numbers used here.

@@ -1,16 +1,23 @@
 //! A tracking session: ATR and LOCK on, fine adjust and lock-in, tracking EDM mode,
-//! continuous distance measurement, then TMC_GetFullMeas polled as fast as the link allows
-//! (the next request as soon as the previous reply is in). The instrument's time field
-//! (DistTime, ms of its own clock) gives the measurement time through a [`ClockMap`]. Lock
-//! loss is detected (MOT_ReadLockStatus after an angles-only or no-target result), reported
-//! on the observations, and re-lock is tried on a [`RelockPolicy`].
+//! continuous distance measurement, then TMC_GetFullMeas polled, paced by the instrument's
+//! measurement period (see [`super::pacing`]): a request is sent shortly before the next
+//! measurement is due, not again and again for the same one. Each observation carries the raw
+//! time pair (DistTime of the instrument's clock, host receive time); mapping it onto the
+//! host clock is the caller's job. Lock loss is detected (MOT_ReadLockStatus after an
+//! angles-only or no-target result), reported on the observations, and re-lock is tried on a
+//! [`RelockPolicy`].
 
 use super::client::{CallError, Client};
 use super::frame::{Reply, ReplyError};
+use super::pacing::{Freshness, Pacer};
 use super::rc::{RcClass, ReturnCode};
 use super::{lock_status, measure_prg, rpc};
-use crate::clock::{ClockMap, monotonic_ns};
 use std::time::Duration;
+use tspose_time::monotonic_ns;
+
+/// Longest pacing sleep of one [`TrackingSession::step`] (a caller's stop flag is checked
+/// between steps).
+pub const MAX_STEP_WAIT: Duration = Duration::from_millis(20);
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RelockPolicy {
@@ -126,14 +133,14 @@ pub struct Observation {
     pub zenith_rad: f64,
     /// NaN when the instrument gave no distance.
     pub slope_distance_m: f64,
+    /// DistTime: the measurement's time on the instrument's clock.
     pub device_time_ms: i64,
-    /// Measurement time on the host clock.
-    pub time_ns: u64,
+    /// Host CLOCK_MONOTONIC when the reply was complete in memory (after its wire time, not
+    /// the request's send time).
     pub receive_ns: u64,
     pub return_code: ReturnCode,
     pub kind: ObservationKind,
     pub lock_lost: bool,
-    pub clock_relocked: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -151,9 +158,8 @@ pub enum SessionState {
 pub struct TrackingSession {
     client: Client,
     config: TrackingConfig,
-    clock: Box<dyn ClockMap>,
     state: SessionState,
-    last_device_time_ms: Option<i64>,
+    pacer: Pacer,
     /// Lock losses detected (each one a device error).
     pub lock_losses: u64,
     pub relocks: u64,
@@ -166,13 +172,12 @@ pub struct TrackingSession {
 const MAX_SETUP_TRIES: u32 = 3;
 
 impl TrackingSession {
-    pub fn new(client: Client, config: TrackingConfig, clock: Box<dyn ClockMap>) -> Self {
+    pub fn new(client: Client, config: TrackingConfig) -> Self {
         Self {
             client,
             config,
-            clock,
             state: SessionState::Idle,
-            last_device_time_ms: None,
+            pacer: Pacer::default(),
             lock_losses: 0,
             relocks: 0,
             instrument_errors: 0,
@@ -190,6 +195,11 @@ impl TrackingSession {
 
     pub fn client_mut(&mut self) -> &mut Client {
         &mut self.client
+    }
+
+    /// The instrument's measurement period as estimated from DistTime, once known.
+    pub fn period_ns(&self) -> Option<u64> {
+        self.pacer.period_ns()
     }
 
     /// Device errors: the link's (corrupted stretches, timeouts, I/O) plus lock losses and
@@ -313,8 +323,9 @@ impl TrackingSession {
         Ok(())
     }
 
-    /// One step: a measurement poll (or a re-lock attempt when due). Returns a new
-    /// observation, or `None` (repeat, corrupt reply, timeout — counted — or a re-lock call).
+    /// One step: a measurement poll when due (or a re-lock attempt when due), after a
+    /// pacing sleep of at most [`MAX_STEP_WAIT`]. Returns a new observation, or `None`
+    /// (not due yet, repeat, corrupt reply, timeout — counted — or a re-lock call).
     pub fn step(&mut self) -> Result<Option<Observation>, SessionError> {
         if let SessionState::Lost {
             attempts,
@@ -324,6 +335,15 @@ impl TrackingSession {
         {
             self.relock_attempt(attempts + 1)?;
             return Ok(None);
+        }
+        let due_ns = self.pacer.next_request_at_ns();
+        let now = monotonic_ns();
+        if now < due_ns {
+            let wait = Duration::from_nanos(due_ns - now).min(MAX_STEP_WAIT);
+            std::thread::sleep(wait);
+            if monotonic_ns() < due_ns {
+                return Ok(None);
+            }
         }
         let params = format!("{},{}", self.config.wait_ms, self.config.incline_mode);
         let received = match self.client.call(rpc::TMC_GET_FULL_MEAS, &params) {
@@ -344,10 +364,11 @@ impl TrackingSession {
             }
             RcClass::Busy | RcClass::Timeout => {
                 // Do not hammer a busy instrument.
-                std::thread::sleep(Duration::from_millis(5));
+                self.pacer.no_measurement(monotonic_ns());
                 return Ok(None);
             }
             RcClass::Error => {
+                self.pacer.no_measurement(monotonic_ns());
                 self.instrument_errors += 1;
                 self.client
                     .warn(format_args!("measurement return code {}", rc.code()));
@@ -363,6 +384,7 @@ impl TrackingSession {
         let m = match FullMeasurement::from_reply(&received.reply) {
             Ok(m) => m,
             Err(_) if kind == ObservationKind::AnglesOnly && received.reply.values.is_empty() => {
+                self.pacer.no_measurement(monotonic_ns());
                 return Ok(None);
             }
             Err(e) => {
@@ -371,15 +393,12 @@ impl TrackingSession {
                 return Ok(None);
             }
         };
-        if self.last_device_time_ms == Some(m.dist_time_ms) {
+        // Paced from the request's send time: its phase in the instrument's cycle does not
+        // depend on the reply's length on the wire.
+        if self.pacer.reply(m.dist_time_ms, received.sent_ns, monotonic_ns()) == Freshness::Repeat {
             self.repeats += 1;
             return Ok(None);
         }
-        self.last_device_time_ms = Some(m.dist_time_ms);
-        let device_ns = m.dist_time_ms.saturating_mul(1_000_000);
-        let sent_at_ns = received.receive_ns.saturating_sub(received.wire_ns);
-        let clock_relocked = self.clock.observe(device_ns, sent_at_ns);
-        let time_ns = self.clock.to_host_ns(device_ns).unwrap_or(sent_at_ns);
         let lock_lost = self.state != SessionState::Tracking;
         Ok(Some(Observation {
             hz_rad: m.hz_rad,
@@ -390,12 +409,10 @@ impl TrackingSession {
                 m.slope_distance_m
             },
             device_time_ms: m.dist_time_ms,
-            time_ns,
             receive_ns: received.receive_ns,
             return_code: rc,
             kind,
             lock_lost,
-            clock_relocked,
         }))
     }
 }
