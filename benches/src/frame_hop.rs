@@ -26,8 +26,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use tspose_ipc_types::{pixel_format, stage};
 use tspose_node::{
-    Counters, EventHandler, Flow, FrameSubscriber, NodeError, Runtime, TopicsConfig, Waker,
-    monotonic_ns,
+    Counters, EventHandler, Flow, FrameSubscriber, NodeError, Runtime, TopicsConfig, Waker, monotonic_ns,
 };
 
 /// What to run.

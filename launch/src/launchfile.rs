@@ -130,7 +130,13 @@ impl LaunchFile {
 
     /// Every service's context as its process will see it: `${run_dir}` and `${instance}` in
     /// the config's strings expanded.
-    pub fn contexts(&self, instance: &str, run_dir: &Path, epoch_ns: u64, scene: Option<PathBuf>) -> Vec<ServiceContext> {
+    pub fn contexts(
+        &self,
+        instance: &str,
+        run_dir: &Path,
+        epoch_ns: u64,
+        scene: Option<PathBuf>,
+    ) -> Vec<ServiceContext> {
         let base_dir = std::fs::canonicalize(&self.base_dir).unwrap_or_else(|_| self.base_dir.clone());
         self.services
             .iter()
@@ -173,7 +179,9 @@ fn expand(table: &toml::Table, instance: &str, run_dir: &Path) -> toml::Table {
             toml::Value::String(s) => {
                 toml::Value::String(s.replace("${run_dir}", run_dir).replace("${instance}", instance))
             }
-            toml::Value::Array(a) => toml::Value::Array(a.iter().map(|x| value(x, instance, run_dir)).collect()),
+            toml::Value::Array(a) => {
+                toml::Value::Array(a.iter().map(|x| value(x, instance, run_dir)).collect())
+            }
             toml::Value::Table(t) => toml::Value::Table(
                 t.iter()
                     .map(|(k, x)| (k.clone(), value(x, instance, run_dir)))

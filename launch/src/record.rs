@@ -453,7 +453,9 @@ impl Player<'_> {
                 h.exposure_mid_time_ns += dt;
                 let r = self.frames.publish(counters, px.len(), |header, pixels| {
                     *header = h;
-                    pixels.copy_from_slice(px);
+                    if pixels.write_from(px).is_none() {
+                        return false;
+                    }
                     // Complete in (shared) host memory now, as a camera frame would be.
                     header.trail = Default::default();
                     header.trail.stamp(stage::ACQUIRED, monotonic_ns());

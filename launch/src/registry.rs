@@ -106,7 +106,8 @@ static CAMERA: Kind<CameraConfig> = Kind {
     run: |rt, ctx, c| {
         match c.source {
             CameraSourceKind::Sim => {
-                let mut source = tspose_sim::SimFrameSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns())?;
+                let mut source =
+                    tspose_sim::SimFrameSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns())?;
                 tspose_camera::run(rt, &c, &mut source)?;
             }
             CameraSourceKind::Genicam => {
@@ -141,7 +142,8 @@ static INCLINOMETER: Kind<InclinometerConfig> = Kind {
     run: |rt, ctx, c| {
         match c.source {
             TiltSourceKind::Sim => {
-                let mut source = tspose_sim::SimTiltSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns());
+                let mut source =
+                    tspose_sim::SimTiltSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns());
                 tspose_inclinometer::run(rt, &c, &mut source)?;
             }
             TiltSourceKind::Hca | TiltSourceKind::Nivel => {
@@ -166,7 +168,8 @@ static STATION: Kind<StationConfig> = Kind {
     run: |rt, ctx, c| {
         match c.source {
             StationSourceKind::Sim => {
-                let mut source = tspose_sim::SimStationSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns());
+                let mut source =
+                    tspose_sim::SimStationSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns());
                 tspose_station::run(rt, &c, &mut source)?;
             }
             StationSourceKind::Geocom => {
@@ -186,7 +189,9 @@ static FUSION: Kind<FusionConfig> = Kind {
         ctx.topics.get(&c.output_topic)?;
         Ok(Ports {
             publishes: vec![c.output_topic.clone()],
-            subscribes: [topic::SPOT, topic::TILT, topic::STATION].map(String::from).to_vec(),
+            subscribes: [topic::SPOT, topic::TILT, topic::STATION]
+                .map(String::from)
+                .to_vec(),
         })
     },
     run: |rt, ctx, c| Ok(tspose_fusion::run(rt, ctx, c)?),

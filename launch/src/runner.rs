@@ -554,7 +554,11 @@ fn run_in(
     let epoch_ns = monotonic_ns();
     let contexts = lf.contexts(instance, run_dir, epoch_ns, scene_path.clone());
     let ports = lf.check_services(&contexts)?;
-    let rt = Runtime::new_tool(instance, &format!("launcher-{}", std::process::id()), lf.topics.clone())?;
+    let rt = Runtime::new_tool(
+        instance,
+        &format!("launcher-{}", std::process::id()),
+        lf.topics.clone(),
+    )?;
     let poses = rt.subscriber::<Pose>(topic::POSE)?;
     let truths = rt.subscriber::<Truth>(topic::TRUTH)?;
     let spots = rt.subscriber::<SpotCentroid>(topic::SPOT)?;
@@ -816,7 +820,9 @@ fn summary_json(
             json!({"count": s.restarts, "ready_ms": s.restart_ms}),
         );
     }
-    let render_ns = m.service_totals_where(services, |m| m.publishes(topic::FRAMES)).sim_cpu_ns as f64;
+    let render_ns = m
+        .service_totals_where(services, |m| m.publishes(topic::FRAMES))
+        .sim_cpu_ns as f64;
     let (spot_u, spot_v) = m.truth_error.spot.rms_px();
     let mut truth = serde_json::Map::new();
     for (k, v) in m.truth_error.rms() {

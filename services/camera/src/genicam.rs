@@ -114,7 +114,9 @@ mod source {
     use std::sync::Arc;
     use std::time::Duration;
     use tspose_ipc_types::{FrameHeader, Truth, pixel_format, stage};
-    use tspose_node::source::{Acquisition, Backoff, Connect, DeviceError, DeviceSession, DeviceThread, FrameSource};
+    use tspose_node::source::{
+        Acquisition, Backoff, Connect, DeviceError, DeviceSession, DeviceThread, FrameSource,
+    };
     use tspose_node::{FrameBuf, Runtime, WakeReceiver, monotonic_ns};
 
     /// The fixed receive socket buffer of a GigE Vision stream: with the default (auto-sized)
@@ -282,13 +284,14 @@ mod source {
                 errors: 0,
                 started: false,
             };
-            let thread = match DeviceThread::spawn(rt, "genicam-reader", reader, config.buffers, Backoff::default()) {
-                Ok(t) => t,
-                Err(e) => {
-                    let _ = camera.stop_acquisition();
-                    return Err(e.into());
-                }
-            };
+            let thread =
+                match DeviceThread::spawn(rt, "genicam-reader", reader, config.buffers, Backoff::default()) {
+                    Ok(t) => t,
+                    Err(e) => {
+                        let _ = camera.stop_acquisition();
+                        return Err(e.into());
+                    }
+                };
             tracing::info!(
                 camera = %model,
                 width = geometry.width,
@@ -478,7 +481,10 @@ mod source {
                     if let Err(e) = r.camera.software_trigger() {
                         r.failed_triggers += 1;
                         if r.failed_triggers.is_power_of_two() {
-                            tracing::warn!(failed_triggers = r.failed_triggers, "genicam: software trigger: {e}");
+                            tracing::warn!(
+                                failed_triggers = r.failed_triggers,
+                                "genicam: software trigger: {e}"
+                            );
                         }
                         r.errors += 1;
                     }

@@ -73,17 +73,27 @@ impl FusionConfig {
             if v > 0.0 && v.is_finite() {
                 Ok(())
             } else {
-                Err(FusionError::Config(format!("{name} must be a positive number, not {v}")))
+                Err(FusionError::Config(format!(
+                    "{name} must be a positive number, not {v}"
+                )))
             }
         };
         positive("max_input_age_ms", self.max_input_age_ms)?;
         positive("align.timeout_ms", self.align.timeout_ms)?;
         positive("align.horizon_ms", self.align.horizon_ms)?;
-        positive("align.acceleration_half_window_s", self.align.acceleration_half_window_s)?;
-        positive("tilt_degraded_acceleration_m_s2", self.tilt_degraded_acceleration_m_s2)?;
+        positive(
+            "align.acceleration_half_window_s",
+            self.align.acceleration_half_window_s,
+        )?;
+        positive(
+            "tilt_degraded_acceleration_m_s2",
+            self.tilt_degraded_acceleration_m_s2,
+        )?;
         positive("tilt_degraded_mismatch_deg", self.tilt_degraded_mismatch_deg)?;
         if self.align.station_fit_samples < 2 || self.align.tilt_fit_samples < 2 {
-            return Err(FusionError::Config("align: a rate fit needs at least 2 samples".into()));
+            return Err(FusionError::Config(
+                "align: a rate fit needs at least 2 samples".into(),
+            ));
         }
         load_calibration(ctx, &self.calibration)
     }

@@ -10,7 +10,9 @@ use tspose_devices::hca::{HcaConfig, HcaDriver, OutputMode, Resolution};
 use tspose_devices::nivel::{NivelConfig, NivelDriver};
 use tspose_devices::{AxisMapping, LinkConfig, TiltDriver, TiltReading};
 use tspose_ipc_types::{TiltSample, stage, tilt_flags, topic};
-use tspose_node::source::{Backoff, Connect, DeviceError, DeviceSession, DeviceThread, SampleSource, run_sample_source};
+use tspose_node::source::{
+    Backoff, Connect, DeviceError, DeviceSession, DeviceThread, SampleSource, run_sample_source,
+};
 use tspose_node::{NodeError, Runtime};
 use tspose_time::ClockConfig;
 
@@ -52,7 +54,10 @@ pub enum InclinometerError {
 impl InclinometerConfig {
     pub fn validate(&self) -> Result<(), String> {
         if !(self.filter_delay_ms >= 0.0 && self.filter_delay_ms.is_finite()) {
-            return Err(format!("filter_delay_ms must be ≥ 0, not {}", self.filter_delay_ms));
+            return Err(format!(
+                "filter_delay_ms must be ≥ 0, not {}",
+                self.filter_delay_ms
+            ));
         }
         if self.clock.device_clock && self.source != TiltSourceKind::Sim {
             return Err("clock.device_clock: HCA and Nivel sensors have no clock (use min_delay_ms)".into());
@@ -140,7 +145,10 @@ pub fn to_message(r: &TiltReading) -> TiltSample {
 
 /// The device source of `config` (`hca` or `nivel`): a device thread reading the sensor,
 /// reopening the port with backoff.
-pub fn device_source(rt: &Runtime, config: &InclinometerConfig) -> Result<DeviceThread<TiltSample>, InclinometerError> {
+pub fn device_source(
+    rt: &Runtime,
+    config: &InclinometerConfig,
+) -> Result<DeviceThread<TiltSample>, InclinometerError> {
     config.validate().map_err(InclinometerError::Config)?;
     let (connect, ring) = match (&config.hca, &config.nivel) {
         (Some(h), _) if config.source == TiltSourceKind::Hca => {
@@ -168,7 +176,13 @@ pub fn device_source(rt: &Runtime, config: &InclinometerConfig) -> Result<Device
         }
         _ => return Err(InclinometerError::Config("not a device source".into())),
     };
-    Ok(DeviceThread::spawn(rt, "tilt-reader", connect, ring, Backoff::default())?)
+    Ok(DeviceThread::spawn(
+        rt,
+        "tilt-reader",
+        connect,
+        ring,
+        Backoff::default(),
+    )?)
 }
 
 /// Publishes `source` on `tilt` until the runtime stops.
@@ -177,7 +191,13 @@ pub fn run(
     config: &InclinometerConfig,
     source: &mut dyn SampleSource<TiltSample>,
 ) -> Result<(), InclinometerError> {
-    Ok(run_sample_source(rt, topic::TILT, source, config.clock, config.filter_delay_ns())?)
+    Ok(run_sample_source(
+        rt,
+        topic::TILT,
+        source,
+        config.clock,
+        config.filter_delay_ns(),
+    )?)
 }
 
 /// The `[config.hca]` table.
@@ -336,7 +356,6 @@ impl NivelSourceConfig {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -346,7 +365,8 @@ mod tests {
         let hca: InclinometerConfig = toml::from_str("source = \"hca\"\n[hca]\nport = \"/dev/x\"\n").unwrap();
         hca.validate().unwrap();
         let nivel: InclinometerConfig =
-            toml::from_str("source = \"nivel\"\n[nivel]\nport = \"/dev/x\"\nsensor_address = \"N3\"\n").unwrap();
+            toml::from_str("source = \"nivel\"\n[nivel]\nport = \"/dev/x\"\nsensor_address = \"N3\"\n")
+                .unwrap();
         nivel.validate().unwrap();
         for bad in [
             "source = \"hca\"\n[hca]\nport = \"/dev/x\"\nresolution_deg = 0.5\n",
@@ -372,6 +392,9 @@ mod tests {
             temperature_c: f64::NAN,
             out_of_range: true,
         });
-        assert_eq!((m.receive_time_ns, m.flags, m.trail.stamps_ns[stage::ACQUIRED]), (7, tilt_flags::OUT_OF_RANGE, 7));
+        assert_eq!(
+            (m.receive_time_ns, m.flags, m.trail.stamps_ns[stage::ACQUIRED]),
+            (7, tilt_flags::OUT_OF_RANGE, 7)
+        );
     }
 }

@@ -71,7 +71,10 @@ impl DetectorConfig {
         positive("threshold_sigma", self.threshold_sigma)?;
         positive("max_elongation", self.max_elongation)?;
         if !(self.min_threshold_dn >= 0.0 && self.min_threshold_dn.is_finite()) {
-            return Err(format!("detector.min_threshold_dn must be ≥ 0, not {}", self.min_threshold_dn));
+            return Err(format!(
+                "detector.min_threshold_dn must be ≥ 0, not {}",
+                self.min_threshold_dn
+            ));
         }
         if self.min_area_px == 0 || self.min_area_px > self.max_area_px {
             return Err("detector: need 0 < min_area_px ≤ max_area_px".into());

@@ -74,10 +74,7 @@ pub enum NodeError {
     #[error("list nodes: {0:?}")]
     ListNodes(NodeListFailure),
     #[error("cannot start thread {name}: {source}")]
-    Thread {
-        name: String,
-        source: std::io::Error,
-    },
+    Thread { name: String, source: std::io::Error },
 }
 
 /// Why a message was not sent.

@@ -411,4 +411,3 @@ fn topic_service_name(rt: &Runtime, topic: &str) -> Result<ServiceName, NodeErro
     let name = service_name(&rt.instance, topic);
     name.as_str().try_into().map_err(invalid_name(&name))
 }
-

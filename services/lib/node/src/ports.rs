@@ -2,7 +2,9 @@
 //! service (subscribers wake through a WaitSet, never poll). One generic builder serves every
 //! payload (fixed-size messages and `[u8]` frames with a [`FrameHeader`]).
 
-use crate::{Counters, Input, InputWake, NodeError, NodeListener, Runtime, SendError, Sizing, topic_service_name};
+use crate::{
+    Counters, Input, InputWake, NodeError, NodeListener, Runtime, SendError, Sizing, topic_service_name,
+};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as IoxPublisher;
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
@@ -12,7 +14,10 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use std::cell::Cell;
 use std::fmt::Debug;
 use std::mem::MaybeUninit;
-use tspose_ipc_types::{FrameHeader, Pose, ServiceStats, SpotCentroid, Stamped, StationObservation, TiltSample, Truth, stage, topic};
+use tspose_ipc_types::{
+    FrameHeader, Pose, ServiceStats, SpotCentroid, Stamped, StationObservation, TiltSample, Truth, stage,
+    topic,
+};
 
 pub(crate) fn event_service(rt: &Runtime, topic: &str) -> Result<EventFactory<ipc::Service>, NodeError> {
     rt.node()
@@ -67,7 +72,10 @@ fn message_service<T: ZeroCopySend + Debug + Copy + 'static>(
     open_pubsub!(b, rt, topic, sizing)
 }
 
-fn frame_service(rt: &Runtime, sizing: Sizing) -> Result<PortFactory<ipc::Service, [u8], FrameHeader>, NodeError> {
+fn frame_service(
+    rt: &Runtime,
+    sizing: Sizing,
+) -> Result<PortFactory<ipc::Service, [u8], FrameHeader>, NodeError> {
     let b = rt
         .node()
         .service_builder(&topic_service_name(rt, topic::FRAMES)?)
@@ -273,6 +281,14 @@ pub struct FrameBuf<'a> {
 }
 
 impl<'a> FrameBuf<'a> {
+    /// Frame memory not yet written (a loaned sample's, or a buffer of one's own).
+    pub fn new(memory: &'a mut [MaybeUninit<u8>]) -> Self {
+        Self {
+            memory,
+            written: false,
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.memory.len()
     }
@@ -359,10 +375,7 @@ impl FramePublisher {
     ) -> Result<Option<u64>, SendError> {
         let mut sample = self.publisher.loan_slice_uninit(len).map_err(SendError::Loan)?;
         let mut header = FrameHeader::default();
-        let mut buf = FrameBuf {
-            memory: sample.payload_mut(),
-            written: false,
-        };
+        let mut buf = FrameBuf::new(sample.payload_mut());
         if !fill(&mut header, &mut buf) {
             return Ok(None);
         }
@@ -411,7 +424,9 @@ impl FrameSubscriber {
         }
     }
 
-    fn receive(&self) -> Result<Option<iceoryx2::sample::Sample<ipc::Service, [u8], FrameHeader>>, NodeError> {
+    fn receive(
+        &self,
+    ) -> Result<Option<iceoryx2::sample::Sample<ipc::Service, [u8], FrameHeader>>, NodeError> {
         self.subscriber.receive().map_err(|source| NodeError::Receive {
             topic: topic::FRAMES.into(),
             source,
@@ -465,6 +480,9 @@ mod tests {
     #[test]
     fn own_sequences_are_kept() {
         let n = Numbering::default();
-        assert_eq!((n.assign(0), n.assign(0), n.assign(10), n.assign(0)), (1, 2, 10, 11));
+        assert_eq!(
+            (n.assign(0), n.assign(0), n.assign(10), n.assign(0)),
+            (1, 2, 10, 11)
+        );
     }
 }

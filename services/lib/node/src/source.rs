@@ -5,7 +5,10 @@
 //! is its config plus a [`Connect`] (its driver); simulated sources implement the same
 //! traits from outside the service and are injected by the launcher.
 
-use crate::{Counters, EventHandler, Flow, Input, NodeError, Runtime, SetSequence, Sequenced, WakeReceiver, Waker, monotonic_ns};
+use crate::{
+    Counters, EventHandler, Flow, Input, NodeError, Runtime, Sequenced, SetSequence, WakeReceiver, Waker,
+    monotonic_ns,
+};
 use iceoryx2::prelude::ZeroCopySend;
 use std::fmt::Debug;
 use std::sync::Arc;
@@ -47,6 +50,23 @@ pub trait Acquisition {
 pub trait SampleSource<M>: Acquisition {
     /// The samples available at `now_ns`, oldest first.
     fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(M));
+}
+
+/// A source of camera frames.
+pub trait FrameSource: Acquisition {
+    /// Frame size in pixels.
+    fn size(&self) -> (u32, u32);
+    /// Whether a frame is there to [`Self::fill`] (a device thread may wake for errors only).
+    fn ready(&mut self) -> bool {
+        true
+    }
+    /// Writes the next frame's pixels (every byte) and its header; returns the ground truth
+    /// when the source knows it (simulated sources).
+    fn fill(
+        &mut self,
+        header: &mut tspose_ipc_types::FrameHeader,
+        pixels: &mut crate::FrameBuf<'_>,
+    ) -> Option<tspose_ipc_types::Truth>;
 }
 
 /// A message whose measurement time the source runtime maps from its (device, receive) pair.
@@ -529,21 +549,4 @@ mod tests {
         assert!(t.take_errors() >= 5);
         assert_eq!(t.take_errors(), 0, "taken once");
     }
-}
-
-/// A source of camera frames.
-pub trait FrameSource: Acquisition {
-    /// Frame size in pixels.
-    fn size(&self) -> (u32, u32);
-    /// Whether a frame is there to [`Self::fill`] (a device thread may wake for errors only).
-    fn ready(&mut self) -> bool {
-        true
-    }
-    /// Writes the next frame's pixels (every byte) and its header; returns the ground truth
-    /// when the source knows it (simulated sources).
-    fn fill(
-        &mut self,
-        header: &mut tspose_ipc_types::FrameHeader,
-        pixels: &mut crate::FrameBuf<'_>,
-    ) -> Option<tspose_ipc_types::Truth>;
 }

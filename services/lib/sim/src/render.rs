@@ -2,11 +2,11 @@
 //! loaned shared-memory slice). Background and read noise come from a precomputed noise tile
 //! copied at a random offset; shot noise and the spot are drawn only near the spot.
 
-use tspose_node::FrameBuf;
 use crate::scene::{CameraSim, StrayLight};
 use crate::sensors::{STREAM_CAMERA, STREAM_TILES, sample_rng};
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
+use tspose_node::FrameBuf;
 
 /// Extra noise rows beyond one frame, so that random offsets give different noise.
 const TILE_EXTRA_ROWS: usize = 61;
@@ -87,7 +87,12 @@ impl FrameRenderer {
         (&self.tile[start..start + n], rng)
     }
 
-    fn draw(&self, spot: Option<(f64, f64)>, out: &mut [u8], rng: &mut rand_chacha::ChaCha8Rng) -> RenderedSpot {
+    fn draw(
+        &self,
+        spot: Option<(f64, f64)>,
+        out: &mut [u8],
+        rng: &mut rand_chacha::ChaCha8Rng,
+    ) -> RenderedSpot {
         let mut drawn = RenderedSpot {
             saturated_px: 0,
             peak_dn: 0,

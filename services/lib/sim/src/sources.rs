@@ -3,7 +3,9 @@
 //! services in place of devices (which never know the simulator).
 
 use crate::{FrameRenderer, Scene, SceneError, Schedule};
-use tspose_ipc_types::{FrameHeader, StationObservation, TiltSample, Truth, pixel_format, stage, station_flags, tilt_flags};
+use tspose_ipc_types::{
+    FrameHeader, StationObservation, TiltSample, Truth, pixel_format, stage, station_flags, tilt_flags,
+};
 use tspose_model::{Calibration, observe};
 use tspose_node::FrameBuf;
 use tspose_node::source::{Acquisition, FrameSource, SampleSource};
@@ -141,7 +143,12 @@ impl SimFrameSource {
     pub fn new(scene: Scene, epoch_ns: u64, now_ns: u64) -> Result<Self, SceneError> {
         let calibration = scene.true_calibration()?;
         let c = calibration.camera();
-        let renderer = FrameRenderer::new(c.width_px as usize, c.height_px as usize, &scene.camera, scene.seed);
+        let renderer = FrameRenderer::new(
+            c.width_px as usize,
+            c.height_px as usize,
+            &scene.camera,
+            scene.seed,
+        );
         let latency_s = scene.camera.exposure_us * 0.5e-6 + scene.camera.readout_latency_ms * 1e-3;
         let schedule = Schedule::new(epoch_ns, scene.camera.fps, latency_s);
         let next_k = schedule.next_after(now_ns);
@@ -158,7 +165,14 @@ impl SimFrameSource {
 
 impl Acquisition for SimFrameSource {
     fn next_due_ns(&mut self) -> Option<u64> {
-        Some(self.schedule.due_ns(self.next_k) + self.scene.camera.transport.delay_ns(self.scene.seed, 1, self.next_k))
+        Some(
+            self.schedule.due_ns(self.next_k)
+                + self
+                    .scene
+                    .camera
+                    .transport
+                    .delay_ns(self.scene.seed, 1, self.next_k),
+        )
     }
 
     fn take_simulation_cpu_ns(&mut self) -> u64 {
@@ -250,6 +264,29 @@ mod tests {
         let m = got[3];
         assert!((m.hz_rad - std::f64::consts::FRAC_PI_2).abs() < 3e-5);
         assert!((m.slope_distance_m - 20.0).abs() < 0.006);
-        assert_eq!(m.device_time_ns, 150_000_000, "device clock = scene time by default");
+        assert_eq!(
+            m.device_time_ns, 150_000_000,
+            "device clock = scene time by default"
+        );
+    }
+
+    #[test]
+    fn frames_show_the_spot_where_the_model_puts_it() {
+        let s = scene("[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n");
+        let mut src = SimFrameSource::new(s, 1_000_000_000, 1_000_000_000).unwrap();
+        assert_eq!(src.next_due_ns(), Some(1_000_000_000 + 2_000_000));
+        let mut header = FrameHeader::default();
+        let mut memory = vec![std::mem::MaybeUninit::<u8>::uninit(); 1280 * 1024];
+        let mut frame = FrameBuf::new(&mut memory);
+        let truth = src.fill(&mut header, &mut frame).unwrap();
+        assert_eq!(
+            (header.sequence, header.width_px, header.stride_bytes),
+            (1, 1280, 1280)
+        );
+        let pixels = frame.pixels_mut().expect("every byte written");
+        let (u, v) = (truth.spot_u_px.round() as usize, truth.spot_v_px.round() as usize);
+        assert!(pixels[v * 1280 + u] > 80, "spot drawn at the truth pixel");
+        assert_eq!(src.next_due_ns(), Some(1_000_000_000 + 12_000_000));
+        assert!(src.take_simulation_cpu_ns() > 0 || cfg!(miri));
     }
 }

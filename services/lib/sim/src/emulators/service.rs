@@ -134,10 +134,7 @@ pub enum EmulatorServiceError {
     #[error("cannot start the emulator: {0}")]
     Start(std::io::Error),
     #[error("cannot link {link} to the emulated port: {source}")]
-    Link {
-        link: PathBuf,
-        source: std::io::Error,
-    },
+    Link { link: PathBuf, source: std::io::Error },
     #[error(transparent)]
     Node(#[from] NodeError),
 }
@@ -167,7 +164,10 @@ impl EmulatorConfig {
             _ => {}
         }
         if self.device == EmulatedDevice::Hca && self.hca_format().is_none() {
-            return Err(format!("resolution_deg {} is not 0.0001, 0.001 or 0.01", self.resolution_deg));
+            return Err(format!(
+                "resolution_deg {} is not 0.0001, 0.001 or 0.01",
+                self.resolution_deg
+            ));
         }
         if self.device == EmulatedDevice::Nivel && !(self.range_mrad > 0.0) {
             return Err("range_mrad must be positive".into());
@@ -277,7 +277,9 @@ mod tests {
 
     #[test]
     fn configs_are_checked() {
-        let ok: EmulatorConfig = toml::from_str("device = \"hca\"\nlink = \"x\"\nmounting = { eta = \"-y\", theta = \"+x\" }\n").unwrap();
+        let ok: EmulatorConfig =
+            toml::from_str("device = \"hca\"\nlink = \"x\"\nmounting = { eta = \"-y\", theta = \"+x\" }\n")
+                .unwrap();
         ok.validate().unwrap();
         let (x, y) = ok.mounting.to_device()(0.1, 0.2);
         assert_eq!((x, y), (0.2, -0.1));
