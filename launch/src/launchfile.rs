@@ -225,6 +225,15 @@ mod tests {
                 && path.file_name().is_some_and(|f| f != "Cargo.toml")
             {
                 let lf = LaunchFile::load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                // Every service's config passes the registry's check, as `tspose run` does it.
+                let contexts = lf.contexts(
+                    "check",
+                    Path::new("/tmp/run"),
+                    0,
+                    Some(PathBuf::from("scene.toml")),
+                );
+                lf.check_services(&contexts)
+                    .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
                 if let Some(scene) = &lf.scene {
                     let text = toml::to_string(scene).unwrap();
                     tspose_sim::Scene::from_toml_str(&text, "scene", dir).unwrap();
@@ -237,8 +246,14 @@ mod tests {
 
     #[test]
     fn errors_name_the_problem() {
-        let e = toml::from_str::<LaunchFile>("[[service]]\nname = \"a\"\nkind = \"laser\"\n").unwrap_err();
-        assert!(e.to_string().contains("laser"), "{e}");
+        let path = std::env::temp_dir().join(format!("tspose-kind-{}.toml", std::process::id()));
+        std::fs::write(&path, "[[service]]\nname = \"a\"\nkind = \"laser\"\n").unwrap();
+        let e = format!("{:#}", LaunchFile::load(&path).unwrap_err());
+        let _ = std::fs::remove_file(&path);
+        assert!(
+            e.contains("laser") && e.contains("emulator") && e.contains("service `a`"),
+            "{e}"
+        );
         let e =
             toml::from_str::<LaunchFile>("[[service]]\nname = \"a\"\nkind = \"spot\"\nrestrt = \"never\"\n")
                 .unwrap_err();

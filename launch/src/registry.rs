@@ -7,6 +7,7 @@
 use anyhow::{Context, Result, anyhow};
 use serde::de::DeserializeOwned;
 use tspose_ipc_types::topic;
+use tspose_node::source::run_service;
 use tspose_node::{Runtime, ServiceContext};
 use tspose_sim::Scene;
 
@@ -144,11 +145,11 @@ static INCLINOMETER: Kind<InclinometerConfig> = Kind {
             TiltSourceKind::Sim => {
                 let mut source =
                     tspose_sim::SimTiltSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns());
-                tspose_inclinometer::run(rt, &c, &mut source)?;
+                run_service(rt, &c, &mut source)?;
             }
             TiltSourceKind::Hca | TiltSourceKind::Nivel => {
                 let mut source = tspose_inclinometer::device_source(rt, &c)?;
-                tspose_inclinometer::run(rt, &c, &mut source)?;
+                run_service(rt, &c, &mut source)?;
             }
         }
         Ok(())
@@ -170,11 +171,11 @@ static STATION: Kind<StationConfig> = Kind {
             StationSourceKind::Sim => {
                 let mut source =
                     tspose_sim::SimStationSource::new(scene(ctx)?, ctx.epoch_ns, tspose_node::monotonic_ns());
-                tspose_station::run(rt, &c, &mut source)?;
+                run_service(rt, &c, &mut source)?;
             }
             StationSourceKind::Geocom => {
                 let mut source = tspose_station::device_source(rt, &c)?;
-                tspose_station::run(rt, &c, &mut source)?;
+                run_service(rt, &c, &mut source)?;
             }
         }
         Ok(())

@@ -8,7 +8,7 @@ pub mod genicam;
 
 use serde::{Deserialize, Serialize};
 use tspose_ipc_types::{Truth, stage, topic};
-use tspose_node::source::{FrameSource, run_acquisition};
+use tspose_node::source::{FrameSource, check_device_table, run_acquisition};
 use tspose_node::{Counters, NodeError, Runtime};
 use tspose_time::{ClockConfig, ClockMapper};
 
@@ -46,12 +46,13 @@ pub enum CameraError {
 
 impl CameraConfig {
     pub fn validate(&self) -> Result<(), String> {
-        match (self.source, &self.genicam) {
-            (CameraSourceKind::Genicam, Some(g)) => g.validate(),
-            (CameraSourceKind::Genicam, None) => Err("source `genicam` needs a `genicam` table".into()),
-            (CameraSourceKind::Sim, Some(_)) => Err("a `genicam` table with source `sim`".into()),
-            (CameraSourceKind::Sim, None) => Ok(()),
-        }
+        let sim = self.source == CameraSourceKind::Sim;
+        check_device_table(
+            sim,
+            "genicam",
+            self.genicam.as_ref(),
+            genicam::GenicamConfig::validate,
+        )
     }
 }
 

@@ -10,9 +10,7 @@ use tspose_devices::hca::{HcaConfig, HcaDriver, OutputMode, Resolution};
 use tspose_devices::nivel::{NivelConfig, NivelDriver};
 use tspose_devices::{AxisMapping, LinkConfig, TiltDriver, TiltReading};
 use tspose_ipc_types::{TiltSample, stage, tilt_flags, topic};
-use tspose_node::source::{
-    Backoff, Connect, DeviceError, DeviceSession, DeviceThread, SampleSource, run_sample_source,
-};
+use tspose_node::source::{Backoff, Connect, DeviceError, DeviceSession, DeviceThread, SampleService};
 use tspose_node::{NodeError, Runtime};
 use tspose_time::ClockConfig;
 
@@ -77,8 +75,15 @@ impl InclinometerConfig {
             )),
         }
     }
+}
 
-    fn filter_delay_ns(&self) -> u64 {
+impl SampleService for InclinometerConfig {
+    type Sample = TiltSample;
+    const TOPIC: &'static str = topic::TILT;
+    fn clock(&self) -> ClockConfig {
+        self.clock
+    }
+    fn delay_ns(&self) -> u64 {
         (self.filter_delay_ms.max(0.0) * 1e6) as u64
     }
 }
@@ -182,21 +187,6 @@ pub fn device_source(
         connect,
         ring,
         Backoff::default(),
-    )?)
-}
-
-/// Publishes `source` on `tilt` until the runtime stops.
-pub fn run(
-    rt: &Runtime,
-    config: &InclinometerConfig,
-    source: &mut dyn SampleSource<TiltSample>,
-) -> Result<(), InclinometerError> {
-    Ok(run_sample_source(
-        rt,
-        topic::TILT,
-        source,
-        config.clock,
-        config.filter_delay_ns(),
     )?)
 }
 

@@ -9,7 +9,7 @@ pub use geocom_source::GeocomSourceConfig;
 
 use serde::{Deserialize, Serialize};
 use tspose_ipc_types::{StationObservation, topic};
-use tspose_node::source::{Backoff, DeviceThread, SampleSource, run_sample_source};
+use tspose_node::source::{Backoff, DeviceThread, SampleService, check_device_table};
 use tspose_node::{NodeError, Runtime};
 use tspose_time::ClockConfig;
 
@@ -44,12 +44,16 @@ pub enum StationError {
 
 impl StationConfig {
     pub fn validate(&self) -> Result<(), String> {
-        match (self.source, &self.geocom) {
-            (StationSourceKind::Geocom, Some(g)) => g.validate(),
-            (StationSourceKind::Geocom, None) => Err("source `geocom` needs a `geocom` table".into()),
-            (StationSourceKind::Sim, Some(_)) => Err("a `geocom` table with source `sim`".into()),
-            (StationSourceKind::Sim, None) => Ok(()),
-        }
+        let sim = self.source == StationSourceKind::Sim;
+        check_device_table(sim, "geocom", self.geocom.as_ref(), GeocomSourceConfig::validate)
+    }
+}
+
+impl SampleService for StationConfig {
+    type Sample = StationObservation;
+    const TOPIC: &'static str = topic::STATION;
+    fn clock(&self) -> ClockConfig {
+        self.clock
     }
 }
 
@@ -66,22 +70,14 @@ pub fn device_source(
     g.validate().map_err(StationError::Config)?;
     let ring = g.ring_capacity;
     tracing::info!(link = ?g.link(), crc = g.crc, "geocom source");
+    let connect = geocom_source::GeocomConnect::new(g);
     Ok(DeviceThread::spawn(
         rt,
         "geocom",
-        geocom_source::GeocomConnect::new(g),
+        connect,
         ring,
         Backoff::default(),
     )?)
-}
-
-/// Publishes `source` on `station` until the runtime stops.
-pub fn run(
-    rt: &Runtime,
-    config: &StationConfig,
-    source: &mut dyn SampleSource<StationObservation>,
-) -> Result<(), StationError> {
-    Ok(run_sample_source(rt, topic::STATION, source, config.clock, 0)?)
 }
 
 #[cfg(test)]

@@ -101,6 +101,44 @@ impl TimedSample for StationObservation {
     }
 }
 
+/// The config rule every acquisition service shares: a simulated source takes no device
+/// table, a device source needs its own (`name`) and that table must be valid.
+pub fn check_device_table<T>(
+    simulated: bool,
+    name: &str,
+    table: Option<&T>,
+    validate: impl FnOnce(&T) -> Result<(), String>,
+) -> Result<(), String> {
+    match (simulated, table) {
+        (false, Some(t)) => validate(t),
+        (false, None) => Err(format!("source `{name}` needs a `{name}` table")),
+        (true, Some(_)) => Err(format!("a `{name}` table with source `sim`")),
+        (true, None) => Ok(()),
+    }
+}
+
+/// An acquisition service that publishes one stream of timed samples.
+pub trait SampleService {
+    type Sample: TimedSample;
+    /// The topic it publishes.
+    const TOPIC: &'static str;
+    /// How its samples' times are obtained.
+    fn clock(&self) -> ClockConfig;
+    /// Subtracted from the mapped time (a sensor's filter delay).
+    fn delay_ns(&self) -> u64 {
+        0
+    }
+}
+
+/// Runs a sample service on `source` (device or simulated) until the runtime stops.
+pub fn run_service<C: SampleService>(
+    rt: &Runtime,
+    config: &C,
+    source: &mut dyn SampleSource<C::Sample>,
+) -> Result<(), NodeError> {
+    run_sample_source(rt, C::TOPIC, source, config.clock(), config.delay_ns())
+}
+
 /// How long an acquisition service waits for its device before saying ready anyway.
 pub const FIRST_SAMPLE_WAIT: Duration = Duration::from_secs(3);
 

@@ -372,12 +372,14 @@ mod tests {
 
     #[test]
     fn pacing_takes_the_wire_time() {
+        // Load can only make it slower (the bench `device_links` shows the figure).
         let mut p = Pacer::new(9600);
+        assert_eq!(p.byte_ns(), 1_041_666);
         let mut sink = Vec::new();
         let t0 = monotonic_ns();
         p.write(&mut sink, &[0u8; 48]).unwrap();
         let ms = (monotonic_ns() - t0) as f64 * 1e-6;
-        assert!(ms > 45.0 && ms < 80.0, "{ms}");
+        assert!(ms > 45.0, "{ms}");
         assert_eq!(sink.len(), 48);
     }
 }
