@@ -2,6 +2,7 @@
 //! benchmarks themselves as library functions (each returns a result struct with a table and
 //! a JSON form), so that `tspose bench` can run them too.
 
+pub mod device_links;
 pub mod frame_hop;
 pub mod spot;
 
