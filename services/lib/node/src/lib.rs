@@ -51,13 +51,16 @@ fn ipc<E: Debug>(what: impl Into<String>) -> impl FnOnce(E) -> NodeError {
     }
 }
 
-/// Logs to stderr with `RUST_LOG` (default `info`), iceoryx2's own chatter kept at warnings.
+/// Logs to stderr with `RUST_LOG` (default `info`), iceoryx2's own chatter kept at warnings;
+/// colours only when stderr is a terminal (log files and the launcher's pipes get plain text).
 pub fn init_tracing() {
+    use std::io::IsTerminal;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=error"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .try_init();
     iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn);
 }
