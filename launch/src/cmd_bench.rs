@@ -18,20 +18,33 @@ pub struct BenchArgs {
     /// A recording to replay (default: record a 10 s, 100 fps demo first).
     #[arg(long)]
     recording: Option<PathBuf>,
+    /// The directory of the launch files `demo.toml` and `replay.toml` (default: `launch/`
+    /// or `.`, whichever of the current directory holds them).
+    #[arg(long)]
+    launch_dir: Option<PathBuf>,
 }
 
 fn exe() -> Result<PathBuf> {
     std::env::current_exe().context("cannot find the tspose binary")
 }
 
-fn launch_dir() -> PathBuf {
-    // The launch files ship beside the workspace; fall back to the current directory.
-    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
-    if here.join("demo.toml").exists() {
-        here.to_path_buf()
-    } else {
-        PathBuf::from("launch")
+/// The launch files ship with the sources, not inside the binary: from `--launch-dir`, or
+/// found relative to the current directory.
+fn launch_dir(given: Option<&Path>) -> Result<PathBuf> {
+    let holds_them = |d: &Path| d.join("demo.toml").is_file() && d.join("replay.toml").is_file();
+    if let Some(d) = given {
+        if !holds_them(d) {
+            bail!("--launch-dir {}: no demo.toml and replay.toml there", d.display());
+        }
+        return Ok(d.to_path_buf());
     }
+    [Path::new("launch"), Path::new(".")]
+        .into_iter()
+        .find(|d| holds_them(d))
+        .map(Path::to_path_buf)
+        .context(
+            "cannot find demo.toml and replay.toml in ./launch or .: run from the workspace root or pass --launch-dir DIR",
+        )
 }
 
 fn spawn(args: &[&str]) -> Result<Child> {
@@ -104,10 +117,10 @@ fn wait_for_topics(instance: &str) -> Result<()> {
     Ok(())
 }
 
-fn record_demo(dir: &Path, seconds: f64) -> Result<PathBuf> {
+fn record_demo(launch_dir: &Path, dir: &Path, seconds: f64) -> Result<PathBuf> {
     let instance = format!("bench-rec-{}", std::process::id());
     let file = dir.join("demo.mcap");
-    let demo = launch_dir().join("demo.toml");
+    let demo = launch_dir.join("demo.toml");
     let mut run = spawn(&[
         "run",
         &demo.to_string_lossy(),
@@ -126,6 +139,7 @@ fn record_demo(dir: &Path, seconds: f64) -> Result<PathBuf> {
 
 /// The processing pipeline (spot + fusion, policy extrapolate) fed by a replay.
 fn replay_run(
+    launch_dir: &Path,
     recording: &Path,
     dir: &Path,
     tag: &str,
@@ -134,8 +148,9 @@ fn replay_run(
     seconds: f64,
 ) -> Result<(Value, Value)> {
     let instance = format!("bench-{tag}-{}", std::process::id());
-    let template = std::fs::read_to_string(launch_dir().join("replay.toml"))?;
-    let file = launch_dir().join(format!(".bench-{tag}-{}.toml", std::process::id()));
+    let template = std::fs::read_to_string(launch_dir.join("replay.toml"))?;
+    // Beside the original, so that its relative paths (calibration) still resolve.
+    let file = launch_dir.join(format!(".bench-{tag}-{}.toml", std::process::id()));
     std::fs::write(
         &file,
         template.replace("policy = \"interpolate\"", "policy = \"extrapolate\""),
@@ -172,8 +187,13 @@ fn replay_run(
         let a: Vec<&str> = args.iter().map(String::as_str).collect();
         run_ok(&a)
     })();
-    // SAFETY: SIGINT to our child launcher: it stops its services and writes the summary.
-    unsafe { libc::kill(run.id() as i32, libc::SIGINT) };
+    // SIGINT to our child launcher: it stops its services and writes the summary.
+    if let Some(pid) = i32::try_from(run.id())
+        .ok()
+        .and_then(rustix::process::Pid::from_raw)
+    {
+        let _ = rustix::process::kill_process(pid, rustix::process::Signal::INT);
+    }
     run.wait()?;
     let _ = std::fs::remove_file(&file);
     result?;
@@ -226,18 +246,35 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         "tspose bench on {machine}{}",
         if args.quick { " (quick)" } else { "" }
     );
+    let launch_dir = launch_dir(args.launch_dir.as_deref())?;
     let recording = match &args.recording {
         Some(r) => r.clone(),
-        None => record_demo(dir, if args.quick { 3.0 } else { 10.0 })?,
+        None => record_demo(&launch_dir, dir, if args.quick { 3.0 } else { 10.0 })?,
     };
     let rt_seconds = if args.quick { 4.0 } else { 12.0 };
-    let (rt, _) = replay_run(&recording, dir, "realtime", 1.0, None, rt_seconds + 10.0)?;
+    let (rt, _) = replay_run(
+        &launch_dir,
+        &recording,
+        dir,
+        "realtime",
+        1.0,
+        None,
+        rt_seconds + 10.0,
+    )?;
     latency_table(
         "pipeline, replay at recorded pace (100 fps), policy extrapolate",
         &rt,
     );
     let max_frames = if args.quick { 1000 } else { 5000 };
-    let (mx, rep) = replay_run(&recording, dir, "maxspeed", 0.0, Some(max_frames), 120.0)?;
+    let (mx, rep) = replay_run(
+        &launch_dir,
+        &recording,
+        dir,
+        "maxspeed",
+        0.0,
+        Some(max_frames),
+        120.0,
+    )?;
     let fps = f(&rep["frames_per_s"]);
     latency_table(
         "pipeline, replay as fast as possible, lossless, policy extrapolate",

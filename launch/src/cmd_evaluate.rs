@@ -1,13 +1,20 @@
 //! `tspose evaluate LAUNCH.toml`: one run of the scenario feeding one fusion service per
 //! alignment policy (the same inputs for all three), then the error against truth per DOF
 //! (all valid poses, and those without quality flags) and the latency each policy costs.
+//! The evaluation is an [`Observer`] of the run: one pose stream per policy, and the truth.
 
-use crate::launchfile::{LaunchFile, ServiceKind};
-use crate::runner::{RunArgs, run_launch};
+use crate::cmd_run::run_duration;
+use crate::launchfile::{LaunchFile, ServiceKind, check_instance};
+use crate::pipeline::Pipeline;
+use crate::stats::{ErrorLog, ErrorTable, Latencies, SpanLatency, TruthWindow, is_clean};
+use crate::supervisor::Observer;
 use anyhow::{Context, Result, bail};
-use serde_json::{Value, json};
+use serde::Serialize;
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use tspose_fusion::Policy;
+use tspose_ipc_types::{Pose, Truth, pose_flags, topic};
+use tspose_node::{Input, NodeError, Runtime, Subscriber};
 
 #[derive(clap::Args)]
 pub struct EvaluateArgs {
@@ -27,44 +34,189 @@ pub struct EvaluateArgs {
     json: Option<PathBuf>,
 }
 
-fn num(v: &Value) -> f64 {
-    v.as_f64().unwrap_or(f64::NAN)
+/// The pose topic of a policy's fusion service.
+fn pose_topic(policy: Policy) -> String {
+    format!("pose-{}", policy.name())
 }
 
-pub fn run(args: &EvaluateArgs) -> Result<()> {
-    let mut lf = LaunchFile::load(&args.file)?;
+/// The subscriptions of an evaluation: one pose topic per policy, and the truth.
+pub struct EvaluationTopics {
+    poses: Vec<(Policy, Subscriber<Pose>)>,
+    truths: Subscriber<Truth>,
+}
+
+impl EvaluationTopics {
+    pub fn open(rt: &Runtime, policies: &[Policy]) -> Result<Self, NodeError> {
+        Ok(Self {
+            poses: policies
+                .iter()
+                .map(|&p| Ok((p, rt.subscriber(&pose_topic(p))?)))
+                .collect::<Result<_, NodeError>>()?,
+            truths: rt.subscriber(topic::TRUTH)?,
+        })
+    }
+}
+
+/// What one policy's pose stream gave since the warm-up ended.
+#[derive(Default)]
+struct PolicyStream {
+    latencies: Latencies,
+    errors: ErrorLog,
+    poses: u64,
+    flagged: u64,
+    flag_counts: [u64; 32],
+}
+
+/// The per-policy pose streams of a run, compared with the truth.
+pub struct Evaluation<'s> {
+    topics: &'s EvaluationTopics,
+    warmup_ns: u64,
+    /// Poses of frames before this instant are not counted (clock mappings settling).
+    count_from_ns: u64,
+    truths: TruthWindow,
+    streams: Vec<PolicyStream>,
+}
+
+impl<'s> Evaluation<'s> {
+    pub fn new(topics: &'s EvaluationTopics, warmup_s: f64) -> Self {
+        Self {
+            topics,
+            warmup_ns: (warmup_s.max(0.0) * 1e9) as u64,
+            count_from_ns: u64::MAX,
+            truths: TruthWindow::default(),
+            streams: topics.poses.iter().map(|_| PolicyStream::default()).collect(),
+        }
+    }
+
+    /// The report of each policy, in the order of the topics.
+    pub fn reports(&self) -> Vec<(Policy, PolicyReport)> {
+        self.topics
+            .poses
+            .iter()
+            .zip(&self.streams)
+            .map(|((policy, _), s)| (*policy, PolicyReport::of(s)))
+            .collect()
+    }
+}
+
+impl<'s> Observer<'s> for Evaluation<'s> {
+    fn inputs(&self) -> Vec<Input<'s>> {
+        let t = self.topics;
+        let mut inputs: Vec<Input<'s>> = t.poses.iter().map(|(_, s)| s.input()).collect();
+        inputs.push(t.truths.input());
+        inputs
+    }
+
+    fn on_input(&mut self, input: &str) {
+        let t = self.topics;
+        let r = if input == topic::TRUTH {
+            t.truths.drain(|truth| {
+                for s in &mut self.streams {
+                    s.errors.truth_arrived(truth);
+                }
+                self.truths.insert(*truth);
+            })
+        } else if let Some(i) = t.poses.iter().position(|(_, s)| s.topic() == input) {
+            let (s, truths, from_ns) = (&mut self.streams[i], &self.truths, self.count_from_ns);
+            t.poses[i].1.drain(|p| {
+                if p.time_ns < from_ns {
+                    return;
+                }
+                s.poses += 1;
+                if !is_clean(p) {
+                    s.flagged += 1;
+                }
+                for (bit, c) in s.flag_counts.iter_mut().enumerate() {
+                    *c += u64::from(p.flags >> bit & 1);
+                }
+                s.latencies.record(p);
+                s.errors.push(p, truths.get(p.frame_sequence));
+            })
+        } else {
+            Ok(0)
+        };
+        if let Err(e) = r {
+            tracing::warn!("{e}");
+        }
+    }
+
+    fn on_ready(&mut self, now_ns: u64) {
+        self.count_from_ns = now_ns.saturating_add(self.warmup_ns);
+        for s in &mut self.streams {
+            *s = PolicyStream::default();
+        }
+    }
+}
+
+/// One policy's results (the keys of `--json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct PolicyReport {
+    pub position_rms_mm: f64,
+    pub roll_rms_deg: f64,
+    pub pitch_rms_deg: f64,
+    pub yaw_rms_deg: f64,
+    pub end_to_end_p50_us: Option<f64>,
+    pub end_to_end_p99_us: Option<f64>,
+    pub poses: u64,
+    pub flagged: u64,
+    /// Poses carrying each flag bit, by name (bits never set left out).
+    pub flag_counts: BTreeMap<String, u64>,
+    /// Errors of the poses without quality flags.
+    pub unflagged: ErrorTable,
+    /// Errors of all valid poses.
+    pub all: ErrorTable,
+    pub latency_us: BTreeMap<String, SpanLatency>,
+}
+
+impl PolicyReport {
+    fn of(s: &PolicyStream) -> Self {
+        let unflagged = s.errors.table(true);
+        let latency_us = s.latencies.summary_us();
+        let end_to_end = latency_us.get("end_to_end");
+        Self {
+            position_rms_mm: unflagged.position_mm.rms,
+            roll_rms_deg: unflagged.roll_deg.rms,
+            pitch_rms_deg: unflagged.pitch_deg.rms,
+            yaw_rms_deg: unflagged.yaw_deg.rms,
+            end_to_end_p50_us: end_to_end.map(|l| l.p50),
+            end_to_end_p99_us: end_to_end.map(|l| l.p99),
+            poses: s.poses,
+            flagged: s.flagged,
+            flag_counts: pose_flags::NAMES
+                .iter()
+                .zip(s.flag_counts)
+                .filter(|(_, n)| *n > 0)
+                .map(|(name, n)| (name.to_string(), n))
+                .collect(),
+            unflagged,
+            all: s.errors.table(false),
+            latency_us,
+        }
+    }
+}
+
+/// The launch file with its fusion service replaced by one per policy, each publishing on
+/// its own pose topic.
+fn with_fusion_per_policy(mut lf: LaunchFile, file: &std::path::Path) -> Result<LaunchFile> {
     let Some(idx) = lf.services.iter().position(|s| s.kind == ServiceKind::Fusion) else {
-        bail!("{}: no fusion service to evaluate", args.file.display());
+        bail!("{}: no fusion service to evaluate", file.display());
     };
     let template = lf.services.remove(idx);
-    let mut topics = Vec::new();
     for policy in Policy::ALL {
         let mut entry = template.clone();
         entry.name = format!("fusion-{}", policy.name());
-        let topic = format!("pose-{}", policy.name());
         entry
             .config
             .insert("policy".into(), toml::Value::String(policy.name().into()));
         entry
             .config
-            .insert("output_topic".into(), toml::Value::String(topic.clone()));
+            .insert("output_topic".into(), toml::Value::String(pose_topic(policy)));
         lf.services.push(entry);
-        topics.push(topic);
     }
-    // The summary's own `pose` topic stays unused; the policies publish on their topics.
-    let run_args = RunArgs {
-        file: args.file.clone(),
-        instance: args
-            .instance
-            .clone()
-            .or_else(|| Some(format!("eval-{}", std::process::id()))),
-        duration: Some(args.duration + args.warmup),
-        summary_json: None,
-        quiet: true,
-        warmup_s: args.warmup,
-    };
-    let reports = run_launch(&run_args, &lf, &topics).context("evaluation run")?;
-    let mut out = serde_json::Map::new();
+    Ok(lf)
+}
+
+fn print_table(reports: &[(Policy, PolicyReport)]) {
     println!(
         "{:<12} {:>7} {:>7} | {:>9} {:>9} {:>9} | {:>9} {:>9} {:>9} {:>9} | {:>9} {:>9}",
         "policy",
@@ -84,57 +236,76 @@ pub fn run(args: &EvaluateArgs) -> Result<()> {
         "{:<12} {:>7} {:>7} | {:>9} {:>9} {:>9} | {:>9} {:>9} {:>9} {:>9} | {:>9} {:>9}",
         "", "", "", "mm", "mm", "mm", "deg", "deg", "deg", "deg", "µs", "µs"
     );
-    for (policy, r) in Policy::ALL.iter().zip(&reports) {
-        for (label, e) in [("unflagged", &r.errors_clean), ("all", &r.errors_all)] {
+    for (policy, r) in reports {
+        for (label, e) in [("", &r.unflagged), ("*", &r.all)] {
             println!(
                 "{:<12} {:>7} {:>7} | {:>9.3} {:>9.3} {:>9.3} | {:>9.5} {:>9.5} {:>9.5} {:>9.5} | {:>9.0} {:>9.0}",
-                format!("{}{}", policy.name(), if label == "all" { "*" } else { "" }),
-                e["n"],
+                format!("{}{label}", policy.name()),
+                e.n,
                 r.flagged,
-                num(&e["position_mm"]["rms"]),
-                num(&e["position_mm"]["p95"]),
-                num(&e["position_mm"]["max"]),
-                num(&e["roll_deg"]["rms"]),
-                num(&e["pitch_deg"]["rms"]),
-                num(&e["yaw_deg"]["rms"]),
-                num(&e["yaw_deg"]["max"]),
-                num(&r.latency_us["end_to_end"]["p50"]),
-                num(&r.latency_us["end_to_end"]["p99"]),
+                e.position_mm.rms,
+                e.position_mm.p95,
+                e.position_mm.max,
+                e.roll_deg.rms,
+                e.pitch_deg.rms,
+                e.yaw_deg.rms,
+                e.yaw_deg.max,
+                r.end_to_end_p50_us.unwrap_or(f64::NAN),
+                r.end_to_end_p99_us.unwrap_or(f64::NAN),
             );
         }
-        let c = &r.errors_clean;
-        out.insert(
-            policy.name().into(),
-            json!({
-                "position_rms_mm": c["position_mm"]["rms"],
-                "roll_rms_deg": c["roll_deg"]["rms"],
-                "pitch_rms_deg": c["pitch_deg"]["rms"],
-                "yaw_rms_deg": c["yaw_deg"]["rms"],
-                "end_to_end_p50_us": r.latency_us["end_to_end"]["p50"],
-                "end_to_end_p99_us": r.latency_us["end_to_end"]["p99"],
-                "poses": r.poses,
-                "flagged": r.flagged,
-                "flag_counts": r.flag_counts,
-                "unflagged": c,
-                "all": r.errors_all,
-                "latency_us": r.latency_us,
-            }),
-        );
     }
     println!("(* = all valid poses, flagged ones included; errors are against the simulator's truth)");
-    for (policy, r) in Policy::ALL.iter().zip(&reports) {
-        println!("{:<12} flags: {}", policy.name(), r.flag_counts);
+    for (policy, r) in reports {
+        let flags = serde_json::to_string(&r.flag_counts).unwrap_or_default();
+        println!("{:<12} flags: {flags}", policy.name());
     }
-    let (lat, interp) = (
-        &out["latest"]["position_rms_mm"],
-        &out["interpolate"]["position_rms_mm"],
-    );
-    let ratio = num(lat) / num(interp);
+}
+
+pub fn run(args: &EvaluateArgs) -> Result<()> {
+    let lf = with_fusion_per_policy(LaunchFile::load(&args.file)?, &args.file)?;
+    let instance = args
+        .instance
+        .clone()
+        .unwrap_or_else(|| format!("eval-{}", std::process::id()));
+    check_instance(&instance)?;
+    let duration = run_duration(Some(args.duration + args.warmup.max(0.0)))?;
+    let pipeline = Pipeline::prepare(&lf, &instance)?;
+    let rt = pipeline.runtime()?;
+    let topics = EvaluationTopics::open(&rt, &Policy::ALL)?;
+    let mut evaluation = Evaluation::new(&topics, args.warmup);
+    let mut supervisor = pipeline.supervisor();
+    let outcome = supervisor
+        .run(&rt, &mut [&mut evaluation], duration)
+        .context("evaluation run")?;
+    if let Some(e) = outcome.failure {
+        return Err(anyhow::Error::from(e).context("evaluation run"));
+    }
+    let reports = evaluation.reports();
+    print_table(&reports);
+    let rms_of = |name: &str| {
+        reports
+            .iter()
+            .find(|(p, _)| p.name() == name)
+            .map_or(f64::NAN, |(_, r)| r.position_rms_mm)
+    };
+    let ratio = rms_of("latest") / rms_of("interpolate");
     println!("position RMS ratio latest / interpolate: {ratio:.1}");
-    out.insert("position_ratio_latest_over_interpolate".into(), json!(ratio));
     if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&Value::Object(out))?)
+        let out = EvaluationJson {
+            policies: reports.iter().map(|(p, r)| (p.name().to_string(), r)).collect(),
+            position_ratio_latest_over_interpolate: ratio,
+        };
+        std::fs::write(path, serde_json::to_string_pretty(&out)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())
+}
+
+/// `--json`: one object per policy by name, and the latest / interpolate position ratio.
+#[derive(Serialize)]
+struct EvaluationJson<'a> {
+    #[serde(flatten)]
+    policies: BTreeMap<String, &'a PolicyReport>,
+    position_ratio_latest_over_interpolate: f64,
 }

@@ -26,6 +26,22 @@ impl ServiceKind {
             Self::Camera => 3,
         }
     }
+
+    /// The topics a service of this kind publishes and subscribes (besides `stats`, which
+    /// every service publishes): the launcher's plan reads them. The seam the service
+    /// registry replaces.
+    pub fn ports(self) -> (Vec<String>, Vec<String>) {
+        use tspose_ipc_types::topic::{FRAMES, POSE, SPOT, STATION, TILT, TRUTH};
+        let (publishes, subscribes): (&[&str], &[&str]) = match self {
+            Self::Camera => (&[FRAMES, TRUTH], &[]),
+            Self::Spot => (&[SPOT], &[FRAMES]),
+            Self::Inclinometer => (&[TILT], &[]),
+            Self::Station => (&[STATION], &[]),
+            Self::Fusion => (&[POSE], &[SPOT, TILT, STATION]),
+        };
+        let owned = |topics: &[&str]| topics.iter().map(|t| t.to_string()).collect();
+        (owned(publishes), owned(subscribes))
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

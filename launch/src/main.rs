@@ -1,20 +1,9 @@
-//! The `tspose` command.
-
-mod bench_micro;
-mod cmd_bench;
-mod cmd_calibrate;
-mod cmd_echo;
-mod cmd_evaluate;
-mod cmd_montecarlo;
-mod cmd_pose;
-mod cmd_service;
-mod csv_io;
-mod launchfile;
-mod record;
-mod runner;
-mod stats;
+//! The `tspose` command: parses the command line and dispatches to the library.
 
 use clap::{Parser, Subcommand};
+use tspose::{
+    cmd_bench, cmd_calibrate, cmd_echo, cmd_evaluate, cmd_montecarlo, cmd_pose, cmd_run, cmd_service, record,
+};
 
 #[derive(Parser)]
 #[command(
@@ -41,7 +30,7 @@ enum Command {
     #[command(subcommand)]
     Sim(cmd_calibrate::SimCommand),
     /// Run a pipeline: every service of a launch file in its own process.
-    Run(runner::RunArgs),
+    Run(cmd_run::RunArgs),
     /// Run a scenario once with every alignment policy and compare them against truth.
     Evaluate(cmd_evaluate::EvaluateArgs),
     /// Print the messages of a topic of a running pipeline.
@@ -67,7 +56,7 @@ fn main() -> std::process::ExitCode {
         Command::Montecarlo(cmd) => cmd_montecarlo::run(cmd),
         Command::Calibrate(cmd) => cmd_calibrate::run(cmd),
         Command::Sim(cmd) => cmd_calibrate::run_sim(cmd),
-        Command::Run(args) => runner::run(args),
+        Command::Run(args) => cmd_run::run(args),
         Command::Evaluate(args) => cmd_evaluate::run(args),
         Command::Echo(args) => cmd_echo::echo(args),
         Command::Monitor(args) => cmd_echo::monitor(args),

@@ -2,7 +2,7 @@
 //! histograms (hdrhistogram), rates, the error against the simulator's truth.
 
 use hdrhistogram::Histogram;
-use serde_json::{Value, json};
+use serde::Serialize;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use tspose_ipc_types::{Pose, SpotCentroid, Truth, pose_flags, stage};
 
@@ -49,20 +49,24 @@ impl Latencies {
             .position(|(n, _, _)| *n == name)
             .map(|i| &self.hist[i])
     }
-    /// `{"spot": {"p50": µs, "p99": …, "p999": …, "max": …}, …}`
-    pub fn to_json(&self) -> Value {
-        let mut m = serde_json::Map::new();
-        for (h, (name, _, _)) in self.hist.iter().zip(SPANS) {
-            if h.is_empty() {
-                continue;
-            }
-            let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
-            m.insert(
-                name.to_string(),
-                json!({"p50": us(0.5), "p99": us(0.99), "p999": us(0.999), "max": h.max() as f64 / 1e3, "count": h.len()}),
-            );
-        }
-        Value::Object(m)
+    /// Per span (non-empty ones only): quantiles and maximum in µs, and the count.
+    pub fn summary_us(&self) -> BTreeMap<String, SpanLatency> {
+        self.hist
+            .iter()
+            .zip(SPANS)
+            .filter(|(h, _)| !h.is_empty())
+            .map(|(h, (name, _, _))| {
+                let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
+                let span = SpanLatency {
+                    p50: us(0.5),
+                    p99: us(0.99),
+                    p999: us(0.999),
+                    max: h.max() as f64 / 1e3,
+                    count: h.len(),
+                };
+                (name.to_string(), span)
+            })
+            .collect()
     }
     /// Rows of `name p50 p99 p99.9 max` in µs.
     pub fn table(&self) -> String {
@@ -88,6 +92,16 @@ impl Latencies {
     }
 }
 
+/// One latency span over a run: quantiles and maximum in µs, number of poses measured.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SpanLatency {
+    pub p50: f64,
+    pub p99: f64,
+    pub p999: f64,
+    pub max: f64,
+    pub count: u64,
+}
+
 /// Whether a pose counts in accuracy statistics (valid, no quality flag).
 pub fn is_clean(p: &Pose) -> bool {
     p.flags & pose_flags::VALID != 0 && p.flags & pose_flags::QUALITY_MASK == 0
@@ -97,11 +111,32 @@ fn angle_error(a: f64, b: f64) -> f64 {
     tspose_model::wrap_pi(a - b)
 }
 
+/// The truths of the newest frames, by frame sequence.
+#[derive(Default)]
+pub struct TruthWindow {
+    truths: HashMap<u64, Truth>,
+    order: VecDeque<u64>,
+}
+
+impl TruthWindow {
+    pub fn insert(&mut self, t: Truth) {
+        self.truths.insert(t.frame_sequence, t);
+        self.order.push_back(t.frame_sequence);
+        while self.order.len() > TRUTH_WINDOW {
+            if let Some(old) = self.order.pop_front() {
+                self.truths.remove(&old);
+            }
+        }
+    }
+    pub fn get(&self, frame_sequence: u64) -> Option<&Truth> {
+        self.truths.get(&frame_sequence)
+    }
+}
+
 /// Running error of clean poses against the truth of their frame.
 #[derive(Default)]
 pub struct TruthError {
-    truths: HashMap<u64, Truth>,
-    order: VecDeque<u64>,
+    truths: TruthWindow,
     waiting: HashMap<u64, Pose>,
     waiting_spots: HashMap<u64, SpotCentroid>,
     pub n: u64,
@@ -123,13 +158,7 @@ impl TruthError {
         if let Some(s) = self.waiting_spots.remove(&t.frame_sequence) {
             self.spot.push(s.u_px - t.spot_u_px, s.v_px - t.spot_v_px);
         }
-        self.truths.insert(t.frame_sequence, t);
-        self.order.push_back(t.frame_sequence);
-        while self.order.len() > TRUTH_WINDOW {
-            if let Some(old) = self.order.pop_front() {
-                self.truths.remove(&old);
-            }
-        }
+        self.truths.insert(t);
         if self.waiting.len() > TRUTH_WINDOW {
             self.unmatched += self.waiting.len() as u64;
             self.waiting.clear();
@@ -141,7 +170,7 @@ impl TruthError {
 
     /// A valid spot, compared with the rendered spot centre of its frame.
     pub fn push_spot(&mut self, s: &SpotCentroid) {
-        match self.truths.get(&s.frame_sequence) {
+        match self.truths.get(s.frame_sequence) {
             Some(t) => self.spot.push(s.u_px - t.spot_u_px, s.v_px - t.spot_v_px),
             None => {
                 self.waiting_spots.insert(s.frame_sequence, *s);
@@ -151,7 +180,7 @@ impl TruthError {
 
     /// A clean pose (the caller filters), matched with its frame's truth now or when it comes.
     pub fn push_pose(&mut self, p: &Pose) {
-        match self.truths.get(&p.frame_sequence) {
+        match self.truths.get(p.frame_sequence) {
             Some(t) => {
                 let t = *t;
                 self.accumulate(p, &t)
@@ -176,15 +205,25 @@ impl TruthError {
         self.sum_yaw2 += angle_error(p.yaw_rad, t.yaw_rad).powi(2);
     }
 
-    pub fn rms(&self) -> BTreeMap<&'static str, f64> {
+    /// RMS errors over the poses compared.
+    pub fn rms(&self) -> PoseRms {
         let n = self.n.max(1) as f64;
-        let mut m = BTreeMap::new();
-        m.insert("position_rms_mm", (self.sum_pos2 / n).sqrt() * 1e3);
-        m.insert("roll_rms_deg", (self.sum_roll2 / n).sqrt().to_degrees());
-        m.insert("pitch_rms_deg", (self.sum_pitch2 / n).sqrt().to_degrees());
-        m.insert("yaw_rms_deg", (self.sum_yaw2 / n).sqrt().to_degrees());
-        m
+        PoseRms {
+            position_mm: (self.sum_pos2 / n).sqrt() * 1e3,
+            roll_deg: (self.sum_roll2 / n).sqrt().to_degrees(),
+            pitch_deg: (self.sum_pitch2 / n).sqrt().to_degrees(),
+            yaw_deg: (self.sum_yaw2 / n).sqrt().to_degrees(),
+        }
     }
+}
+
+/// RMS pose errors against truth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseRms {
+    pub position_mm: f64,
+    pub roll_deg: f64,
+    pub pitch_deg: f64,
+    pub yaw_deg: f64,
 }
 
 /// Centroid error of the spot service against the rendered spot centre (per axis, px).
@@ -238,7 +277,7 @@ mod tests {
         };
         e.push_pose(&p2);
         assert_eq!(e.n, 2);
-        assert!((e.rms()["position_rms_mm"] - 1.0).abs() < 1e-9);
+        assert!((e.rms().position_mm - 1.0).abs() < 1e-9);
     }
 
     #[test]
@@ -248,9 +287,9 @@ mod tests {
         p.trail.stamp(stage::ACQUIRED, 1_000);
         p.trail.stamp(stage::POSE_PUBLISHED, 301_000);
         l.record(&p);
-        let j = l.to_json();
-        assert!((j["end_to_end"]["p50"].as_f64().unwrap() - 300.0).abs() < 1.0);
-        assert!(j.get("spot").is_none());
+        let j = l.summary_us();
+        assert!((j["end_to_end"].p50 - 300.0).abs() < 1.0);
+        assert!(!j.contains_key("spot"));
     }
 }
 
@@ -294,43 +333,62 @@ impl ErrorLog {
             ],
         ));
     }
-    /// `{"position_mm": {"rms", "p95", "max"}, "roll_deg": …, …, "n": …}` over all valid poses
-    /// or the clean ones.
-    pub fn table(&self, clean_only: bool) -> Value {
-        let names = ["position_mm", "roll_deg", "pitch_deg", "yaw_deg"];
+    /// RMS, p95 and maximum per DOF over all valid poses or the clean ones.
+    pub fn table(&self, clean_only: bool) -> ErrorTable {
         let rows: Vec<&[f64; 4]> = self
             .rows
             .iter()
             .filter(|r| !clean_only || r.0)
             .map(|r| &r.1)
             .collect();
-        let mut m = serde_json::Map::new();
-        for (i, name) in names.iter().enumerate() {
+        let column = |i: usize| {
             let mut v: Vec<f64> = rows.iter().map(|r| r[i]).collect();
             v.sort_by(f64::total_cmp);
-            let n = v.len();
-            let rms = if n == 0 {
-                f64::NAN
-            } else {
-                (v.iter().map(|x| x * x).sum::<f64>() / n as f64).sqrt()
-            };
-            let p95 = if n == 0 {
-                f64::NAN
-            } else {
-                v[((n - 1) as f64 * 0.95).round() as usize]
-            };
-            m.insert(
-                name.to_string(),
-                json!({"rms": rms, "p95": p95, "max": v.last().copied().unwrap_or(f64::NAN)}),
-            );
+            DofError::of_sorted(&v)
+        };
+        ErrorTable {
+            n: rows.len(),
+            position_mm: column(0),
+            roll_deg: column(1),
+            pitch_deg: column(2),
+            yaw_deg: column(3),
         }
-        m.insert("n".into(), json!(rows.len()));
-        Value::Object(m)
     }
 }
 
-impl TruthError {
-    pub fn truth_of(&self, frame_sequence: u64) -> Option<&Truth> {
-        self.truths.get(&frame_sequence)
+/// Errors of a pose stream against truth per DOF (position in mm, angles in degrees).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ErrorTable {
+    /// Poses compared.
+    pub n: usize,
+    pub position_mm: DofError,
+    pub roll_deg: DofError,
+    pub pitch_deg: DofError,
+    pub yaw_deg: DofError,
+}
+
+/// RMS, 95th percentile and maximum of absolute errors (NaN when there are none).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct DofError {
+    pub rms: f64,
+    pub p95: f64,
+    pub max: f64,
+}
+
+impl DofError {
+    fn of_sorted(v: &[f64]) -> Self {
+        let n = v.len();
+        if n == 0 {
+            return Self {
+                rms: f64::NAN,
+                p95: f64::NAN,
+                max: f64::NAN,
+            };
+        }
+        Self {
+            rms: (v.iter().map(|x| x * x).sum::<f64>() / n as f64).sqrt(),
+            p95: v[((n - 1) as f64 * 0.95).round() as usize],
+            max: v[n - 1],
+        }
     }
 }

@@ -1,0 +1,163 @@
+//! A launch file made ready to run: a run directory with the scene and one spec file per
+//! service, the [`ServicePlan`]s the supervisor starts, the launcher's own node, and the
+//! real-time settings held while the run lasts. The run directory goes when this does.
+
+use crate::launchfile::{LaunchFile, RestartBackoff, ServiceSpec};
+use crate::supervisor::{ServicePlan, Supervisor};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use tspose_node::{NodeError, Runtime, TopicsConfig, monotonic_ns};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("cannot write {path}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the launch file's {what} cannot be written as TOML")]
+    Toml {
+        what: String,
+        #[source]
+        source: toml::ser::Error,
+    },
+    #[error(transparent)]
+    Scene(#[from] tspose_sim::SceneError),
+}
+
+/// A prepared run of a launch file under an instance name.
+pub struct Pipeline {
+    instance: String,
+    run_dir: PathBuf,
+    plans: Vec<ServicePlan>,
+    topics: TopicsConfig,
+    backoff: RestartBackoff,
+    _cpu_latency: Option<CpuLatencyRequest>,
+}
+
+impl Pipeline {
+    /// Writes the scene and the service specs to a fresh run directory (the scene is
+    /// validated now: a bad scene is the launch file's error, not a crash loop).
+    pub fn prepare(lf: &LaunchFile, instance: &str) -> Result<Self, PipelineError> {
+        let run_dir = std::env::temp_dir().join(format!("tspose-{instance}-{}", std::process::id()));
+        std::fs::create_dir_all(&run_dir).map_err(write_error(&run_dir))?;
+        let mut pipeline = Self {
+            instance: instance.to_string(),
+            run_dir,
+            plans: Vec::new(),
+            topics: lf.topics,
+            backoff: lf.restart,
+            _cpu_latency: None,
+        };
+        pipeline.write_specs(lf)?;
+        pipeline._cpu_latency = lf.realtime.cpu_dma_latency_us.and_then(cpu_latency_request);
+        Ok(pipeline)
+    }
+
+    fn write_specs(&mut self, lf: &LaunchFile) -> Result<(), PipelineError> {
+        let base_dir = std::fs::canonicalize(&lf.base_dir).unwrap_or_else(|_| lf.base_dir.clone());
+        let scene = match &lf.scene {
+            Some(scene) => {
+                let path = self.run_dir.join("scene.toml");
+                let text = to_toml("[scene]", scene)?;
+                tspose_sim::Scene::from_toml_str(&text, "[scene]", &base_dir)?;
+                std::fs::write(&path, text).map_err(write_error(&path))?;
+                Some(path)
+            }
+            None => None,
+        };
+        let epoch_ns = monotonic_ns();
+        for entry in &lf.services {
+            let spec = ServiceSpec {
+                instance: self.instance.clone(),
+                name: entry.name.clone(),
+                kind: entry.kind,
+                epoch_ns,
+                scene: scene.clone(),
+                base_dir: base_dir.clone(),
+                topics: lf.topics,
+                config: entry.config.clone(),
+            };
+            let spec_path = self.run_dir.join(format!("{}.spec.toml", entry.name));
+            let text = to_toml(&format!("spec of service {}", entry.name), &spec)?;
+            std::fs::write(&spec_path, text).map_err(write_error(&spec_path))?;
+            let (publishes, subscribes) = entry.kind.ports();
+            self.plans.push(ServicePlan {
+                name: entry.name.clone(),
+                spec_path,
+                restart: entry.restart,
+                start_rank: entry.kind.start_rank(),
+                publishes,
+                subscribes,
+            });
+        }
+        Ok(())
+    }
+
+    pub fn instance(&self) -> &str {
+        &self.instance
+    }
+
+    pub fn plans(&self) -> &[ServicePlan] {
+        &self.plans
+    }
+
+    /// The launcher's own node in the instance (no stats of its own).
+    pub fn runtime(&self) -> Result<Runtime, NodeError> {
+        Runtime::new_tool(
+            &self.instance,
+            &format!("launcher-{}", std::process::id()),
+            self.topics,
+        )
+    }
+
+    /// The supervisor of this pipeline's services (none started yet).
+    pub fn supervisor(&self) -> Supervisor {
+        Supervisor::new(&self.instance, self.plans.clone(), self.backoff)
+    }
+}
+
+impl Drop for Pipeline {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.run_dir);
+    }
+}
+
+fn write_error(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError {
+    let path = path.to_path_buf();
+    move |source| PipelineError::Write { path, source }
+}
+
+fn to_toml(what: &str, value: &impl serde::Serialize) -> Result<String, PipelineError> {
+    toml::to_string(value).map_err(|source| PipelineError::Toml {
+        what: what.to_string(),
+        source,
+    })
+}
+
+/// Holds a PM QoS CPU wake-latency request while alive (the kernel drops it on close).
+struct CpuLatencyRequest(#[allow(dead_code)] std::fs::File);
+
+fn cpu_latency_request(us: i32) -> Option<CpuLatencyRequest> {
+    let mut f = match std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+    {
+        Ok(f) => f,
+        Err(e) => {
+            tracing::warn!("cpu_dma_latency_us ignored: cannot open /dev/cpu_dma_latency: {e}");
+            return None;
+        }
+    };
+    match f.write_all(&us.to_ne_bytes()) {
+        Ok(()) => {
+            tracing::info!("holding a {us} µs CPU wake-latency request");
+            Some(CpuLatencyRequest(f))
+        }
+        Err(e) => {
+            tracing::warn!("cpu_dma_latency_us ignored: {e}");
+            None
+        }
+    }
+}
