@@ -2,7 +2,7 @@
 //! Run: `cargo bench -p tspose-benches --bench frame_hop [-- --quick --gap-us N --cpu-latency-zero]`.
 
 use tspose_benches::frame_hop::{FrameHopConfig, run};
-use tspose_benches::{machine_description, results_path};
+use tspose_benches::machine_description;
 
 fn main() {
     if std::env::args().any(|a| a == "--list") {
@@ -34,7 +34,7 @@ fn main() {
     println!("frame_hop on {}", machine_description());
     print!("{}", result.table());
     let json = serde_json::json!({"machine": machine_description(), "frame_hop": result.to_json()});
-    let path = results_path("frame_hop");
+    let path = tspose_benches::results_path!("frame_hop");
     match std::fs::write(&path, serde_json::to_string_pretty(&json).unwrap_or_default()) {
         Ok(()) => println!("results: {}", path.display()),
         Err(e) => eprintln!("cannot write {}: {e}", path.display()),

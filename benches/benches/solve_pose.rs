@@ -2,7 +2,7 @@
 //! Run: `cargo bench -p tspose-benches --bench solve_pose`.
 
 use std::hint::black_box;
-use tspose_benches::{machine_description, results_path, time_per_item};
+use tspose_benches::{machine_description, time_per_item};
 use tspose_model::nalgebra::Vector3;
 use tspose_model::{Calibration, Pose, RawObservation, observe, solve_pose};
 
@@ -58,7 +58,7 @@ fn main() {
             "median_ns_per_pose": t.median_ns, "p10_ns": t.p10_ns, "p90_ns": t.p90_ns, "batches": t.batches,
         }))).collect::<serde_json::Map<_, _>>(),
     });
-    let path = results_path("solve_pose");
+    let path = tspose_benches::results_path!("solve_pose");
     match std::fs::write(&path, serde_json::to_string_pretty(&json).unwrap_or_default()) {
         Ok(()) => println!("results: {}", path.display()),
         Err(e) => eprintln!("cannot write {}: {e}", path.display()),

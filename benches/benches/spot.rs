@@ -1,8 +1,8 @@
 //! Spot detection per 1280×1024 frame against a plain read of the same frames.
 //! Run: `cargo bench -p tspose-benches --bench spot [-- --quick] [-- --frames N]`.
 
+use tspose_benches::machine_description;
 use tspose_benches::spot::{SpotBenchConfig, run};
-use tspose_benches::{machine_description, results_path};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -27,7 +27,7 @@ fn main() {
     println!("spot on {}", machine_description());
     print!("{}", result.table());
     let json = serde_json::json!({"machine": machine_description(), "spot": result.to_json()});
-    let path = results_path("spot");
+    let path = tspose_benches::results_path!("spot");
     match std::fs::write(&path, serde_json::to_string_pretty(&json).unwrap_or_default()) {
         Ok(()) => println!("results: {}", path.display()),
         Err(e) => eprintln!("cannot write {}: {e}", path.display()),

@@ -5,7 +5,7 @@
 pub mod frame_hop;
 pub mod spot;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Median and spread of repeated timings, nanoseconds per item.
@@ -37,13 +37,25 @@ pub fn time_per_item(batches: usize, items: usize, mut batch: impl FnMut()) -> T
     }
 }
 
-/// Where benchmark JSON goes: `$TSPOSE_BENCH_DIR` or `target/bench-results`.
-pub fn results_path(name: &str) -> PathBuf {
+/// Where benchmark JSON goes: `$TSPOSE_BENCH_DIR` or `default_dir`. The library bakes in
+/// no source path (it ships inside `tspose`); bench targets use [`results_path!`].
+pub fn results_path_in(name: &str, default_dir: &Path) -> PathBuf {
     let dir = std::env::var_os("TSPOSE_BENCH_DIR")
         .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/bench-results"));
+        .unwrap_or_else(|| default_dir.to_path_buf());
     let _ = std::fs::create_dir_all(&dir);
     dir.join(format!("{name}.json"))
+}
+
+/// In a bench target: [`results_path_in`] with the workspace's `target/bench-results`.
+#[macro_export]
+macro_rules! results_path {
+    ($name:expr) => {
+        $crate::results_path_in(
+            $name,
+            ::std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../target/bench-results")),
+        )
+    };
 }
 
 /// The 1-minute load average (`/proc/loadavg`): latency figures from a shared machine need it.
