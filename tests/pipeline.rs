@@ -127,7 +127,10 @@ fn demo_graph_gives_accurate_poses_and_stops_clean() {
     let rate = s["pose_rate_hz"].as_f64().unwrap();
     let duration = s["duration_s"].as_f64().unwrap();
     assert!(duration >= 4.0, "{s}");
-    assert!((rate * duration - poses).abs() < 1.0, "pose_rate_hz is poses / duration_s: {s}");
+    assert!(
+        (rate * duration - poses).abs() < 1.0,
+        "pose_rate_hz is poses / duration_s: {s}"
+    );
     let e = &s["truth_error"];
     assert!(e["yaw_rms_deg"].as_f64().unwrap() < 0.01, "{e}");
     assert!(e["position_rms_mm"].as_f64().unwrap() < 3.0, "{e}");
