@@ -3,7 +3,7 @@
 //! Run: `cargo bench -p tspose-benches --bench device_links [-- --quick]`.
 
 use tspose_benches::device_links::{DeviceLinksConfig, run};
-use tspose_benches::{machine_description, results_path};
+use tspose_benches::machine_description;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -26,7 +26,7 @@ fn main() {
     println!("device_links on {}", machine_description());
     print!("{}", result.table());
     let json = serde_json::json!({"machine": machine_description(), "device_links": result.to_json()});
-    let path = results_path("device_links");
+    let path = tspose_benches::results_path!("device_links");
     match std::fs::write(&path, serde_json::to_string_pretty(&json).unwrap_or_default()) {
         Ok(()) => println!("results: {}", path.display()),
         Err(e) => eprintln!("cannot write {}: {e}", path.display()),
