@@ -108,23 +108,71 @@ pub struct FrameHeader {
     pub trail: StageTrail,
 }
 
-/// Flags of [`SpotCentroid::flags`].
-pub mod spot_flags {
-    /// One spot was found and its centroid is usable.
-    pub const VALID: u32 = 1 << 0;
-    pub const NO_SPOT: u32 = 1 << 1;
-    /// More than one spot survived the stray-light rejection; the centroid is not trusted.
-    pub const SEVERAL_SPOTS: u32 = 1 << 2;
-    /// Pixels at full scale: the centroid is biased.
-    pub const SATURATED: u32 = 1 << 3;
-    /// Some components were rejected as stray light (size/shape).
-    pub const STRAY_REJECTED: u32 = 1 << 4;
-    /// The spot touches the image border.
-    pub const AT_EDGE: u32 = 1 << 5;
-    /// Found in a region of interest around the predicted spot (else: full frame).
-    pub const FROM_ROI: u32 = 1 << 6;
-    /// The frame was malformed (size or format); nothing was searched.
-    pub const BAD_FRAME: u32 = 1 << 7;
+/// Defines a flag set once: the `bitflags` type, a module of `u32` constants for the repr(C)
+/// `flags` fields (the layout is a plain `u32`), and the flags' names, derived from the
+/// constants (snake_case), so that nothing is kept in sync by hand.
+macro_rules! flag_set {
+    (
+        $(#[$type_meta:meta])* $Type:ident,
+        $(#[$module_meta:meta])* $module:ident {
+            $($(#[$($doc:tt)*])* $name:ident = $bit:expr;)*
+        }
+        $($extra:item)*
+    ) => {
+        bitflags::bitflags! {
+            $(#[$type_meta])*
+            #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+            pub struct $Type: u32 {
+                $($(#[$($doc)*])* const $name = 1 << $bit;)*
+            }
+        }
+
+        $(#[$module_meta])*
+        pub mod $module {
+            $($(#[$($doc)*])* pub const $name: u32 = super::$Type::$name.bits();)*
+
+            /// Every flag, lowest bit first: (snake_case name, bit value).
+            pub fn all() -> Vec<(String, u32)> {
+                super::$Type::all()
+                    .iter_names()
+                    .map(|(n, f)| (n.to_ascii_lowercase(), f.bits()))
+                    .collect()
+            }
+
+            /// The names of the flags set in `bits`, lowest bit first.
+            pub fn names(bits: u32) -> Vec<String> {
+                super::$Type::from_bits_truncate(bits)
+                    .iter_names()
+                    .map(|(n, _)| n.to_ascii_lowercase())
+                    .collect()
+            }
+
+            $($extra)*
+        }
+    };
+}
+
+flag_set! {
+    /// Flags of [`SpotCentroid::flags`].
+    SpotFlags,
+    /// Flags of [`SpotCentroid::flags`].
+    spot_flags {
+        /// One spot was found and its centroid is usable.
+        VALID = 0;
+        NO_SPOT = 1;
+        /// More than one spot survived the stray-light rejection; the centroid is not trusted.
+        SEVERAL_SPOTS = 2;
+        /// Pixels at full scale: the centroid is biased.
+        SATURATED = 3;
+        /// Some components were rejected as stray light (size/shape).
+        STRAY_REJECTED = 4;
+        /// The spot touches the image border.
+        AT_EDGE = 5;
+        /// Found in a region of interest around the predicted spot (else: full frame).
+        FROM_ROI = 6;
+        /// The frame was malformed (size or format); nothing was searched.
+        BAD_FRAME = 7;
+    }
 }
 
 /// The spot found in one frame (centre of gravity, pixel coordinates of the full sensor).
@@ -153,13 +201,17 @@ pub struct SpotCentroid {
     pub trail: StageTrail,
 }
 
-/// Flags of [`TiltSample::flags`].
-pub mod tilt_flags {
-    pub const VALID: u32 = 1 << 0;
-    /// A reading beyond the sensor's configured range (value kept, not to be used).
-    pub const OUT_OF_RANGE: u32 = 1 << 1;
-    /// The device clock was reset or the time mapping re-locked.
-    pub const CLOCK_RELOCKED: u32 = 1 << 2;
+flag_set! {
+    /// Flags of [`TiltSample::flags`].
+    TiltFlags,
+    /// Flags of [`TiltSample::flags`].
+    tilt_flags {
+        VALID = 0;
+        /// A reading beyond the sensor's configured range (value kept, not to be used).
+        OUT_OF_RANGE = 1;
+        /// The device clock was reset or the time mapping re-locked.
+        CLOCK_RELOCKED = 2;
+    }
 }
 
 /// One inclinometer reading mapped onto the paper's (η, θ).
@@ -181,16 +233,20 @@ pub struct TiltSample {
     pub trail: StageTrail,
 }
 
-/// Flags of [`StationObservation::flags`].
-pub mod station_flags {
-    pub const VALID: u32 = 1 << 0;
-    /// Angles only, no distance (GeoCOM 1285 and kin): not usable for a pose.
-    pub const ANGLES_ONLY: u32 = 1 << 1;
-    /// The instrument warned but the data are usable (GeoCOM 1283/1284).
-    pub const WARNING: u32 = 1 << 2;
-    /// The instrument lost its lock on the prism.
-    pub const LOCK_LOST: u32 = 1 << 3;
-    pub const CLOCK_RELOCKED: u32 = 1 << 4;
+flag_set! {
+    /// Flags of [`StationObservation::flags`].
+    StationFlags,
+    /// Flags of [`StationObservation::flags`].
+    station_flags {
+        VALID = 0;
+        /// Angles only, no distance (GeoCOM 1285 and kin): not usable for a pose.
+        ANGLES_ONLY = 1;
+        /// The instrument warned but the data are usable (GeoCOM 1283/1284).
+        WARNING = 2;
+        /// The instrument lost its lock on the prism.
+        LOCK_LOST = 3;
+        CLOCK_RELOCKED = 4;
+    }
 }
 
 /// One polar measurement of the sensor's prism.
@@ -212,41 +268,32 @@ pub struct StationObservation {
     pub trail: StageTrail,
 }
 
-/// Flags of [`Pose::flags`].
-pub mod pose_flags {
-    /// The pose was computed; quality flags below may still exclude it from use.
-    pub const VALID: u32 = 1 << 0;
-    /// Inputs were predicted beyond their latest sample (policy marker, not a fault).
-    pub const EXTRAPOLATED: u32 = 1 << 1;
-    /// The trajectory accelerates enough to corrupt the inclinometer's tilt.
-    pub const TILT_DEGRADED: u32 = 1 << 2;
-    pub const MISSING_SPOT: u32 = 1 << 3;
-    pub const MISSING_TILT: u32 = 1 << 4;
-    pub const MISSING_STATION: u32 = 1 << 5;
-    /// Interpolation timed out waiting for bracketing samples and fell back.
-    pub const TIMEOUT_FALLBACK: u32 = 1 << 6;
-    /// Extrapolated further than the configured horizon.
-    pub const BEYOND_HORIZON: u32 = 1 << 7;
-    /// The spot was flagged (several spots, saturated, at the edge).
-    pub const SPOT_SUSPECT: u32 = 1 << 8;
-    /// The measurement model rejected the inputs (see `model_status`).
-    pub const MODEL_ERROR: u32 = 1 << 9;
-    /// An input is older than the configured staleness limit.
-    pub const STALE_INPUT: u32 = 1 << 10;
-    /// Names of the bits, lowest first.
-    pub const NAMES: [&str; 11] = [
-        "valid",
-        "extrapolated",
-        "tilt_degraded",
-        "missing_spot",
-        "missing_tilt",
-        "missing_station",
-        "timeout_fallback",
-        "beyond_horizon",
-        "spot_suspect",
-        "model_error",
-        "stale_input",
-    ];
+flag_set! {
+    /// Flags of [`Pose::flags`].
+    PoseFlags,
+    /// Flags of [`Pose::flags`].
+    pose_flags {
+        /// The pose was computed; quality flags below may still exclude it from use.
+        VALID = 0;
+        /// Inputs were predicted beyond their latest sample (policy marker, not a fault).
+        EXTRAPOLATED = 1;
+        /// The trajectory accelerates enough to corrupt the inclinometer's tilt.
+        TILT_DEGRADED = 2;
+        MISSING_SPOT = 3;
+        MISSING_TILT = 4;
+        MISSING_STATION = 5;
+        /// Interpolation timed out waiting for bracketing samples and fell back.
+        TIMEOUT_FALLBACK = 6;
+        /// Extrapolated further than the configured horizon.
+        BEYOND_HORIZON = 7;
+        /// The spot was flagged (several spots, saturated, at the edge).
+        SPOT_SUSPECT = 8;
+        /// The measurement model rejected the inputs (see `model_status`).
+        MODEL_ERROR = 9;
+        /// An input is older than the configured staleness limit.
+        STALE_INPUT = 10;
+    }
+
     /// Flags that make a pose unfit for use and for error statistics.
     pub const QUALITY_MASK: u32 = TILT_DEGRADED
         | MISSING_SPOT
@@ -541,5 +588,33 @@ mod layout_print {
         table!(Pose: sequence, time_ns, frame_sequence, position_m, roll_rad, pitch_rad, yaw_rad, quaternion_wxyz, sigma, input_age_ns, input_sequence, beam_elevation_mismatch_rad, flags, policy, model_status, _pad, trail);
         table!(Truth: frame_sequence, time_ns, position_m, roll_rad, pitch_rad, yaw_rad, spot_u_px, spot_v_px);
         table!(ServiceStats: time_ns, processed, published, lost_inputs, errors, process_cpu_ns, sim_cpu_ns, pid, _pad, service);
+    }
+}
+
+#[cfg(test)]
+mod flag_tests {
+    use super::*;
+
+    #[test]
+    fn flags_keep_their_bits_and_names() {
+        assert_eq!((pose_flags::VALID, pose_flags::STALE_INPUT), (1, 1 << 10));
+        assert_eq!(PoseFlags::TILT_DEGRADED.bits(), pose_flags::TILT_DEGRADED);
+        let names: Vec<String> = pose_flags::all().into_iter().map(|(n, _)| n).collect();
+        assert_eq!(names[0], "valid");
+        assert_eq!(names[2], "tilt_degraded");
+        assert_eq!(names.len(), 11);
+        assert_eq!(
+            pose_flags::names(pose_flags::VALID | pose_flags::EXTRAPOLATED),
+            ["valid", "extrapolated"]
+        );
+        assert_eq!(
+            station_flags::names(station_flags::CLOCK_RELOCKED),
+            ["clock_relocked"]
+        );
+        assert_eq!(
+            spot_flags::all().last().map(|(_, b)| *b),
+            Some(spot_flags::BAD_FRAME)
+        );
+        assert_eq!(tilt_flags::names(1 << 31), Vec::<String>::new());
     }
 }

@@ -182,11 +182,10 @@ impl PolicyReport {
             end_to_end_p99_us: end_to_end.map(|l| l.p99),
             poses: s.poses,
             flagged: s.flagged,
-            flag_counts: pose_flags::NAMES
-                .iter()
-                .zip(s.flag_counts)
+            flag_counts: pose_flags::all()
+                .into_iter()
+                .map(|(name, bit)| (name, s.flag_counts[bit.trailing_zeros() as usize]))
                 .filter(|(_, n)| *n > 0)
-                .map(|(name, n)| (name.to_string(), n))
                 .collect(),
             unflagged,
             all: s.errors.table(false),
