@@ -8,10 +8,16 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
-use tspose_camera::FrameSource;
 use tspose_camera::genicam::{GenicamConfig, GenicamFrameSource, Trigger};
 use tspose_ipc_types::{FrameHeader, pixel_format, stage};
-use tspose_node::{Counters, monotonic_ns};
+use tspose_node::source::{Acquisition, FrameSource};
+use tspose_node::{FrameBuf, Runtime, TopicsConfig, monotonic_ns};
+
+/// The runtime a source wakes (each test its own instance).
+fn runtime(name: &str) -> Runtime {
+    let instance = format!("t-genicam-{name}-{}", std::process::id());
+    Runtime::new_tool(&instance, "camera", TopicsConfig::default()).unwrap()
+}
 
 const FAKE: &str = "arv-fake-gv-camera-0.8";
 
@@ -52,10 +58,10 @@ impl Drop for FakeCamera {
 }
 
 /// Opens the source, retrying while the fake camera starts up.
-fn open(config: &GenicamConfig) -> GenicamFrameSource {
+fn open(rt: &Runtime, config: &GenicamConfig) -> GenicamFrameSource {
     let t0 = Instant::now();
     loop {
-        match GenicamFrameSource::open(config, None) {
+        match GenicamFrameSource::open(rt, config) {
             Ok(s) => return s,
             Err(e) if t0.elapsed() < Duration::from_secs(10) => {
                 eprintln!("not yet: {e}");
@@ -77,8 +83,7 @@ struct Received {
 /// Takes `n` frames the way the camera loop does (poll `ready`, `fill` a slice).
 fn receive(source: &mut GenicamFrameSource, n: usize, limit: Duration) -> Received {
     let (w, h) = source.size();
-    let mut pixels = vec![0u8; w as usize * h as usize];
-    let counters = Counters::default();
+    let mut memory = vec![std::mem::MaybeUninit::<u8>::uninit(); w as usize * h as usize];
     let mut headers = Vec::new();
     let mut first_levels = 0;
     let mut errors = 0;
@@ -90,13 +95,12 @@ fn receive(source: &mut GenicamFrameSource, n: usize, limit: Duration) -> Receiv
             continue;
         }
         let mut header = FrameHeader::default();
-        assert!(
-            source.fill(&mut header, &mut pixels, &counters).is_none(),
-            "no truth"
-        );
+        let mut frame = FrameBuf::new(&mut memory);
+        assert!(source.fill(&mut header, &mut frame).is_none(), "no truth");
+        let pixels = frame.pixels_mut().expect("every byte written");
         if headers.is_empty() {
             let mut seen = [false; 256];
-            for &p in &pixels {
+            for &p in pixels.iter() {
                 seen[p as usize] = true;
             }
             first_levels = seen.iter().filter(|&&s| s).count();
@@ -177,7 +181,8 @@ fn free_run_frames_arrive_with_plausible_headers() {
         buffers: 8,
         ..GenicamConfig::default()
     };
-    let mut source = open(&config);
+    let rt = runtime("t");
+    let mut source = open(&rt, &config);
     assert_eq!(source.size(), (640, 480));
     assert!(
         source.wait_first(Duration::from_secs(5)),
@@ -214,7 +219,8 @@ fn software_trigger_and_roi() {
         buffers: 4,
         ..GenicamConfig::default()
     };
-    let mut source = open(&config);
+    let rt = runtime("t");
+    let mut source = open(&rt, &config);
     assert_eq!(source.size(), (320, 240));
     assert!(
         source.wait_first(Duration::from_secs(5)),
@@ -233,7 +239,8 @@ fn a_missing_camera_is_a_clear_error() {
         device_id: Some("tspose-no-such-camera".into()),
         ..GenicamConfig::default()
     };
-    let e = GenicamFrameSource::open(&config, None)
+    let rt = runtime("missing");
+    let e = GenicamFrameSource::open(&rt, &config)
         .err()
         .expect("no such camera");
     assert!(e.to_string().contains("cannot open the camera"), "{e}");
