@@ -105,7 +105,14 @@ pub use source::GenicamFrameSource;
 #[cfg(feature = "genicam")]
 mod source {
     use super::{GenicamConfig, Trigger};
-    use crate::CameraError;
+    use tspose_node::source::SourceError;
+
+    fn genicam_error(message: String) -> SourceError {
+        SourceError::Device {
+            device: "genicam",
+            message,
+        }
+    }
     use aravis::glib::prelude::Cast;
     use aravis::prelude::*;
     use aravis::{
@@ -125,8 +132,21 @@ mod source {
     /// How long the reader blocks in one pop (bounds the reaction to `stop`).
     const POP_TIMEOUT_US: u64 = 100_000;
 
-    fn arv(what: &str) -> impl FnOnce(aravis::glib::Error) -> CameraError + '_ {
-        move |e| CameraError::Genicam(format!("{what}: {e}"))
+    fn arv(what: &str) -> impl FnOnce(aravis::glib::Error) -> SourceError + '_ {
+        move |e| genicam_error(format!("{what}: {e}"))
+    }
+
+    /// Switches a control's automatic mode off (where the camera has one), then sets it.
+    fn set_fixed(
+        what: &str,
+        auto_available: Result<bool, aravis::glib::Error>,
+        auto_off: impl FnOnce() -> Result<(), aravis::glib::Error>,
+        set: impl FnOnce() -> Result<(), aravis::glib::Error>,
+    ) -> Result<(), SourceError> {
+        if auto_available.unwrap_or(false) {
+            auto_off().map_err(arv(&format!("{what} auto off")))?;
+        }
+        set().map_err(arv(what))
     }
 
     /// A complete frame on its way from the reader to the loop.
@@ -172,8 +192,8 @@ mod source {
     impl GenicamFrameSource {
         /// Opens the camera, configures it (Mono8, ROI, exposure, gain, trigger), starts the
         /// acquisition and the device thread, which wakes the loop of `rt` for each frame.
-        pub fn open(rt: &Runtime, config: &GenicamConfig) -> Result<Self, CameraError> {
-            config.validate().map_err(CameraError::Config)?;
+        pub fn open(rt: &Runtime, config: &GenicamConfig) -> Result<Self, SourceError> {
+            config.validate().map_err(SourceError::config("camera"))?;
             let camera = Camera::new(config.device_id.as_deref()).map_err(arv(match &config.device_id {
                 Some(_) => "cannot open the camera",
                 None => "no camera found",
@@ -196,33 +216,29 @@ mod source {
                 config.width_px.unwrap_or(cur_w.max(0) as u32),
                 config.height_px.unwrap_or(cur_h.max(0) as u32),
             );
-            let int = |v: u32| i32::try_from(v).map_err(|_| CameraError::Config(format!("genicam: {v} px")));
+            let int = |v: u32| {
+                i32::try_from(v).map_err(|_| SourceError::config("camera")(format!("genicam: {v} px")))
+            };
             camera
                 .set_region(int(want.0)?, int(want.1)?, int(want.2)?, int(want.3)?)
                 .map_err(arv("region"))?;
             let (x, y, w, h) = camera.region().map_err(arv("region"))?;
             let got = (x.max(0) as u32, y.max(0) as u32, w.max(0) as u32, h.max(0) as u32);
             if got != want {
-                return Err(CameraError::Genicam(format!(
+                return Err(genicam_error(format!(
                     "the camera set the region (x, y, w, h) = {got:?}, not {want:?} (check \
                      its increments and bounds)"
                 )));
             }
             if let Some(us) = config.exposure_us {
-                if camera.is_exposure_auto_available().unwrap_or(false) {
-                    camera
-                        .set_exposure_time_auto(aravis::Auto::Off)
-                        .map_err(arv("exposure auto off"))?;
-                }
-                camera.set_exposure_time(us).map_err(arv("exposure"))?;
+                let auto = camera.is_exposure_auto_available();
+                let off = || camera.set_exposure_time_auto(aravis::Auto::Off);
+                set_fixed("exposure", auto, off, || camera.set_exposure_time(us))?;
             }
             if let Some(db) = config.gain_db {
-                if camera.is_gain_auto_available().unwrap_or(false) {
-                    camera
-                        .set_gain_auto(aravis::Auto::Off)
-                        .map_err(arv("gain auto off"))?;
-                }
-                camera.set_gain(db).map_err(arv("gain"))?;
+                let auto = camera.is_gain_auto_available();
+                let off = || camera.set_gain_auto(aravis::Auto::Off);
+                set_fixed("gain", auto, off, || camera.set_gain(db))?;
             }
             let exposure_us = camera.exposure_time().unwrap_or(f64::NAN) as f32;
             let gain_db = camera.gain().unwrap_or(f64::NAN) as f32;
@@ -255,7 +271,7 @@ mod source {
                 height: got.3,
             };
             if payload < geometry.width as usize * geometry.height as usize {
-                return Err(CameraError::Genicam(format!(
+                return Err(genicam_error(format!(
                     "payload {payload} B is smaller than a {}×{} Mono8 frame",
                     geometry.width, geometry.height
                 )));

@@ -8,8 +8,8 @@ pub mod genicam;
 
 use serde::{Deserialize, Serialize};
 use tspose_ipc_types::{Truth, stage, topic};
-use tspose_node::source::{FrameSource, check_device_table, run_acquisition};
-use tspose_node::{Counters, NodeError, Runtime};
+use tspose_node::source::{FrameSource, SourceError, check_device_table, run_acquisition};
+use tspose_node::{Counters, Runtime};
 use tspose_time::{ClockConfig, ClockMapper};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -34,16 +34,6 @@ pub struct CameraConfig {
     pub genicam: Option<genicam::GenicamConfig>,
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum CameraError {
-    #[error("camera config: {0}")]
-    Config(String),
-    #[error("genicam: {0}")]
-    Genicam(String),
-    #[error(transparent)]
-    Node(#[from] NodeError),
-}
-
 impl CameraConfig {
     pub fn validate(&self) -> Result<(), String> {
         let sim = self.source == CameraSourceKind::Sim;
@@ -58,7 +48,7 @@ impl CameraConfig {
 
 /// Publishes the frames of `source` until the runtime stops: each frame's device time mapped
 /// to the host clock (the exposure's middle), the ground truth alongside when the source knows it.
-pub fn run(rt: &Runtime, config: &CameraConfig, source: &mut dyn FrameSource) -> Result<(), CameraError> {
+pub fn run(rt: &Runtime, config: &CameraConfig, source: &mut dyn FrameSource) -> Result<(), SourceError> {
     let (w, h) = source.size();
     let len = w as usize * h as usize;
     let frames = rt.frame_publisher(len)?;
@@ -111,18 +101,18 @@ fn publish_truth(rt: &Runtime, publisher: &mut Option<tspose_node::Publisher<Tru
 
 /// The GenICam source of `config` (needs the cargo feature `genicam`).
 #[cfg(feature = "genicam")]
-pub fn device_source(rt: &Runtime, config: &CameraConfig) -> Result<Box<dyn FrameSource>, CameraError> {
+pub fn device_source(rt: &Runtime, config: &CameraConfig) -> Result<Box<dyn FrameSource>, SourceError> {
     let g = config
         .genicam
         .as_ref()
-        .ok_or_else(|| CameraError::Config("source `genicam` needs a `genicam` table".into()))?;
+        .ok_or_else(|| SourceError::config("camera")("source `genicam` needs a `genicam` table".into()))?;
     Ok(Box::new(genicam::GenicamFrameSource::open(rt, g)?))
 }
 
 /// Without the `genicam` feature there is no device source: the error says how to build one.
 #[cfg(not(feature = "genicam"))]
-pub fn device_source(_rt: &Runtime, _config: &CameraConfig) -> Result<Box<dyn FrameSource>, CameraError> {
-    Err(CameraError::Config(
+pub fn device_source(_rt: &Runtime, _config: &CameraConfig) -> Result<Box<dyn FrameSource>, SourceError> {
+    Err(SourceError::config("camera")(
         "source `genicam` needs tspose built with the cargo feature `genicam` \
          (`cargo build -p tspose --features genicam`; Debian libaravis-dev, libusb-1.0-0-dev)"
             .into(),

@@ -166,6 +166,19 @@ fn check_headers(r: &Received, w: u32, h: u32, offset: (u32, u32)) -> f64 {
     fps
 }
 
+/// Opens the camera of `config` and takes `n` frames (the first within 5 s, all within 10 s).
+fn frames_of(rt: &Runtime, config: &GenicamConfig, n: usize) -> (GenicamFrameSource, Received) {
+    let mut source = open(rt, config);
+    assert_eq!(Some(source.size()), config.width_px.zip(config.height_px));
+    assert!(
+        source.wait_first(Duration::from_secs(5)),
+        "a first frame within 5 s"
+    );
+    let r = receive(&mut source, n, Duration::from_secs(10));
+    assert_eq!(r.headers.len(), n, "{n} frames within 10 s ({} errors)", r.errors);
+    (source, r)
+}
+
 #[test]
 fn free_run_frames_arrive_with_plausible_headers() {
     let _port = FAKE_CAMERA_PORT.lock().unwrap_or_else(|e| e.into_inner());
@@ -181,15 +194,8 @@ fn free_run_frames_arrive_with_plausible_headers() {
         buffers: 8,
         ..GenicamConfig::default()
     };
-    let rt = runtime("t");
-    let mut source = open(&rt, &config);
-    assert_eq!(source.size(), (640, 480));
-    assert!(
-        source.wait_first(Duration::from_secs(5)),
-        "a first frame within 5 s"
-    );
-    let r = receive(&mut source, 40, Duration::from_secs(10));
-    assert_eq!(r.headers.len(), 40, "40 frames within 10 s ({} errors)", r.errors);
+    let rt = runtime("free-run");
+    let (mut source, r) = frames_of(&rt, &config, 40);
     let fps = check_headers(&r, 640, 480, (0, 0));
     assert!((fps - 20.0).abs() < 2.0, "{fps} fps, 20 asked");
     assert!(r.first_levels > 8, "a test pattern, not a flat frame");
@@ -219,15 +225,8 @@ fn software_trigger_and_roi() {
         buffers: 4,
         ..GenicamConfig::default()
     };
-    let rt = runtime("t");
-    let mut source = open(&rt, &config);
-    assert_eq!(source.size(), (320, 240));
-    assert!(
-        source.wait_first(Duration::from_secs(5)),
-        "a first triggered frame within 5 s"
-    );
-    let r = receive(&mut source, 15, Duration::from_secs(10));
-    assert_eq!(r.headers.len(), 15, "15 frames within 10 s ({} errors)", r.errors);
+    let rt = runtime("software");
+    let (_source, r) = frames_of(&rt, &config, 15);
     let fps = check_headers(&r, 320, 240, (64, 32));
     assert!((fps - 10.0).abs() < 1.5, "{fps} fps, triggered at 10");
     assert!(r.errors <= 2, "{} errors", r.errors);

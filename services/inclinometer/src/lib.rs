@@ -10,8 +10,10 @@ use tspose_devices::hca::{HcaConfig, HcaDriver, OutputMode, Resolution};
 use tspose_devices::nivel::{NivelConfig, NivelDriver};
 use tspose_devices::{AxisMapping, LinkConfig, TiltDriver, TiltReading};
 use tspose_ipc_types::{TiltSample, stage, tilt_flags, topic};
-use tspose_node::source::{Backoff, Connect, DeviceError, DeviceSession, DeviceThread, SampleService};
-use tspose_node::{NodeError, Runtime};
+use tspose_node::Runtime;
+use tspose_node::source::{
+    Backoff, Connect, DeviceError, DeviceSession, DeviceThread, SampleService, SourceError,
+};
 use tspose_time::ClockConfig;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -39,14 +41,6 @@ pub struct InclinometerConfig {
     /// `source = "nivel"`.
     #[serde(default)]
     pub nivel: Option<NivelSourceConfig>,
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum InclinometerError {
-    #[error("inclinometer config: {0}")]
-    Config(String),
-    #[error(transparent)]
-    Node(#[from] NodeError),
 }
 
 impl InclinometerConfig {
@@ -153,11 +147,11 @@ pub fn to_message(r: &TiltReading) -> TiltSample {
 pub fn device_source(
     rt: &Runtime,
     config: &InclinometerConfig,
-) -> Result<DeviceThread<TiltSample>, InclinometerError> {
-    config.validate().map_err(InclinometerError::Config)?;
+) -> Result<DeviceThread<TiltSample>, SourceError> {
+    config.validate().map_err(SourceError::config("inclinometer"))?;
     let (connect, ring) = match (&config.hca, &config.nivel) {
         (Some(h), _) if config.source == TiltSourceKind::Hca => {
-            let resolution = h.validate().map_err(InclinometerError::Config)?;
+            let resolution = h.validate().map_err(SourceError::config("inclinometer"))?;
             tracing::info!(resolution_deg = resolution.deg(), angle_bytes = resolution.bytes, mode = ?h.mode, port = %h.port, "hca inclinometer");
             let connect = TiltConnect {
                 link: LinkConfig::Serial {
@@ -179,7 +173,7 @@ pub fn device_source(
             };
             (connect, n.ring_capacity)
         }
-        _ => return Err(InclinometerError::Config("not a device source".into())),
+        _ => return Err(SourceError::config("inclinometer")("not a device source".into())),
     };
     Ok(DeviceThread::spawn(
         rt,
@@ -352,12 +346,14 @@ mod tests {
 
     #[test]
     fn configs_are_checked() {
-        let hca: InclinometerConfig = toml::from_str("source = \"hca\"\n[hca]\nport = \"/dev/x\"\n").unwrap();
-        hca.validate().unwrap();
-        let nivel: InclinometerConfig =
-            toml::from_str("source = \"nivel\"\n[nivel]\nport = \"/dev/x\"\nsensor_address = \"N3\"\n")
-                .unwrap();
-        nivel.validate().unwrap();
+        for good in [
+            "source = \"hca\"\n[hca]\nport = \"/dev/x\"\n",
+            "source = \"nivel\"\n[nivel]\nport = \"/dev/x\"\nsensor_address = \"N3\"\n",
+            "source = \"sim\"\nfilter_delay_ms = 2.5\n",
+        ] {
+            let c: InclinometerConfig = toml::from_str(good).unwrap();
+            assert_eq!(c.validate(), Ok(()), "{good}");
+        }
         for bad in [
             "source = \"hca\"\n[hca]\nport = \"/dev/x\"\nresolution_deg = 0.5\n",
             "source = \"hca\"\n[hca]\nport = \"/dev/x\"\nmapping = { eta = \"+x\", theta = \"-x\" }\n",
@@ -366,11 +362,11 @@ mod tests {
             "source = \"sim\"\n[hca]\nport = \"/dev/x\"\n",
             "source = \"hca\"\nclock = { device_clock = true }\n[hca]\nport = \"/dev/x\"\n",
             "source = \"sim\"\nfilter_delay_ms = -1.0\n",
+            "source = \"hca\"\n[hca]\nemulate = true\n",
         ] {
-            let c: InclinometerConfig = toml::from_str(bad).unwrap();
-            assert!(c.validate().is_err(), "{bad}");
+            let rejected = toml::from_str::<InclinometerConfig>(bad).map_or(true, |c| c.validate().is_err());
+            assert!(rejected, "{bad}");
         }
-        assert!(toml::from_str::<InclinometerConfig>("source = \"hca\"\n[hca]\nemulate = true\n").is_err());
     }
 
     #[test]

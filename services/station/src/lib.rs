@@ -9,8 +9,8 @@ pub use geocom_source::GeocomSourceConfig;
 
 use serde::{Deserialize, Serialize};
 use tspose_ipc_types::{StationObservation, topic};
-use tspose_node::source::{Backoff, DeviceThread, SampleService, check_device_table};
-use tspose_node::{NodeError, Runtime};
+use tspose_node::Runtime;
+use tspose_node::source::{Backoff, DeviceThread, SampleService, SourceError, check_device_table};
 use tspose_time::ClockConfig;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -34,14 +34,6 @@ pub struct StationConfig {
     pub geocom: Option<GeocomSourceConfig>,
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum StationError {
-    #[error("station config: {0}")]
-    Config(String),
-    #[error(transparent)]
-    Node(#[from] NodeError),
-}
-
 impl StationConfig {
     pub fn validate(&self) -> Result<(), String> {
         let sim = self.source == StationSourceKind::Sim;
@@ -62,12 +54,12 @@ impl SampleService for StationConfig {
 pub fn device_source(
     rt: &Runtime,
     config: &StationConfig,
-) -> Result<DeviceThread<StationObservation>, StationError> {
+) -> Result<DeviceThread<StationObservation>, SourceError> {
     let g = match (config.source, &config.geocom) {
         (StationSourceKind::Geocom, Some(g)) => g.clone(),
-        _ => return Err(StationError::Config("not a device source".into())),
+        _ => return Err(SourceError::config("station")("not a device source".into())),
     };
-    g.validate().map_err(StationError::Config)?;
+    g.validate().map_err(SourceError::config("station"))?;
     let ring = g.ring_capacity;
     tracing::info!(link = ?g.link(), crc = g.crc, "geocom source");
     let connect = geocom_source::GeocomConnect::new(g);
@@ -90,15 +82,28 @@ mod tests {
         ok.validate().unwrap();
         let sim: StationConfig = toml::from_str("source = \"sim\"\n").unwrap();
         sim.validate().unwrap();
-        for bad in [
-            "source = \"geocom\"\n[geocom]\nbaud = 1234\nport = \"/dev/x\"\n",
-            "source = \"geocom\"\n[geocom]\nport = \"/dev/x\"\ntcp = \"h:1\"\n",
-            "source = \"geocom\"\n",
-            "source = \"sim\"\n[geocom]\nport = \"/dev/x\"\n",
-        ] {
-            let c: StationConfig = toml::from_str(bad).unwrap();
-            assert!(c.validate().is_err(), "{bad}");
+        let rejected = [
+            (
+                "a non-standard baud",
+                "source = \"geocom\"\n[geocom]\nbaud = 1234\nport = \"/dev/x\"\n",
+            ),
+            (
+                "both links",
+                "source = \"geocom\"\n[geocom]\nport = \"/dev/x\"\ntcp = \"h:1\"\n",
+            ),
+            ("no geocom table", "source = \"geocom\"\n"),
+            (
+                "a device table on sim",
+                "source = \"sim\"\n[geocom]\nport = \"/dev/x\"\n",
+            ),
+            (
+                "the retired emulate key",
+                "source = \"geocom\"\n[geocom]\nemulate = true\n",
+            ),
+        ];
+        for (why, text) in rejected {
+            let ok = toml::from_str::<StationConfig>(text).is_ok_and(|c| c.validate().is_ok());
+            assert!(!ok, "{why} is accepted");
         }
-        assert!(toml::from_str::<StationConfig>("source = \"geocom\"\n[geocom]\nemulate = true\n").is_err());
     }
 }

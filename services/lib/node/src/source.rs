@@ -101,6 +101,24 @@ impl TimedSample for StationObservation {
     }
 }
 
+/// Why an acquisition service cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    #[error("{service} config: {message}")]
+    Config { service: &'static str, message: String },
+    #[error("{device}: {message}")]
+    Device { device: &'static str, message: String },
+    #[error(transparent)]
+    Node(#[from] NodeError),
+}
+
+impl SourceError {
+    /// A config error of `service` (for `map_err`).
+    pub fn config(service: &'static str) -> impl Fn(String) -> Self {
+        move |message| Self::Config { service, message }
+    }
+}
+
 /// The config rule every acquisition service shares: a simulated source takes no device
 /// table, a device source needs its own (`name`) and that table must be valid.
 pub fn check_device_table<T>(
