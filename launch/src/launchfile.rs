@@ -226,14 +226,23 @@ mod tests {
             {
                 let lf = LaunchFile::load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
                 // Every service's config passes the registry's check, as `tspose run` does it.
-                let contexts = lf.contexts(
-                    "check",
-                    Path::new("/tmp/run"),
-                    0,
-                    Some(PathBuf::from("scene.toml")),
-                );
-                lf.check_services(&contexts)
-                    .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                let scene_path =
+                    std::env::temp_dir().join(format!("tspose-check-{}.toml", std::process::id()));
+                let scene = lf.scene.as_ref().map(|s| {
+                    std::fs::write(&scene_path, toml::to_string(s).unwrap()).unwrap();
+                    scene_path.clone()
+                });
+                let contexts = lf.contexts("check", Path::new("/tmp/run"), 0, scene);
+                let checked = lf.check_services(&contexts);
+                let _ = std::fs::remove_file(&scene_path);
+                match checked {
+                    Ok(_) => {}
+                    // A file naming a source this build lacks says which feature is missing.
+                    Err(e)
+                        if !tspose_camera::GENICAM_BUILT
+                            && format!("{e:#}").contains("feature `genicam`") => {}
+                    Err(e) => panic!("{}: {e:#}", path.display()),
+                }
                 if let Some(scene) = &lf.scene {
                     let text = toml::to_string(scene).unwrap();
                     tspose_sim::Scene::from_toml_str(&text, "scene", dir).unwrap();
@@ -260,5 +269,34 @@ mod tests {
         assert!(e.to_string().contains("restrt"), "{e}");
         assert!(check_instance("a/b").is_err());
         assert!(check_instance("demo-1_x").is_ok());
+    }
+
+    #[test]
+    fn the_scene_calibration_is_found_next_to_the_launch_file() {
+        let dir = std::env::temp_dir().join(format!("tspose-scene-cal-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let cal = Path::new(env!("CARGO_MANIFEST_DIR")).join("calibration/paper.toml");
+        std::fs::copy(cal, dir.join("truth.toml")).unwrap();
+        let text = "[scene]\ncalibration = \"truth.toml\"\n[scene.trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n\n[[service]]\nname = \"camera\"\nkind = \"camera\"\nconfig = { source = \"sim\" }\n";
+        let check = |text: &str| {
+            let path = dir.join("l.toml");
+            std::fs::write(&path, text).unwrap();
+            let lf = LaunchFile::load(&path).unwrap();
+            let run_dir = dir.join("run");
+            std::fs::create_dir_all(&run_dir).unwrap();
+            let scene = run_dir.join("scene.toml");
+            std::fs::write(&scene, toml::to_string(lf.scene.as_ref().unwrap()).unwrap()).unwrap();
+            let contexts = lf.contexts("t", &run_dir, 0, Some(scene));
+            lf.check_services(&contexts).map(|_| ())
+        };
+        let found = check(text);
+        let missing = check(&text.replace("truth.toml", "nowhere.toml"));
+        let _ = std::fs::remove_dir_all(&dir);
+        found.unwrap();
+        let e = format!("{:#}", missing.unwrap_err());
+        assert!(
+            e.contains("nowhere.toml") && e.contains("service `camera`"),
+            "{e}"
+        );
     }
 }

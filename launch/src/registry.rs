@@ -69,19 +69,17 @@ impl<C: DeserializeOwned + Sync> ServiceKind for Kind<C> {
     }
 }
 
+/// The launch file's scene (its relative paths against the launch file's directory).
 fn scene(ctx: &ServiceContext) -> Result<Scene> {
     let path = ctx
         .scene_path
         .as_ref()
         .ok_or_else(|| anyhow!("a simulated source needs the launch file's [scene]"))?;
-    Ok(Scene::load(path)?)
+    Ok(Scene::load_relative_to(path, &ctx.base_dir)?)
 }
 
 fn needs_scene(ctx: &ServiceContext) -> Result<()> {
-    if ctx.scene_path.is_none() {
-        return Err(anyhow!("a simulated source needs the launch file's [scene]"));
-    }
-    Ok(())
+    scene(ctx).map(|_| ())
 }
 
 use tspose_camera::{CameraConfig, CameraSourceKind};
@@ -98,8 +96,11 @@ static CAMERA: Kind<CameraConfig> = Kind {
         c.validate().map_err(anyhow::Error::msg)?;
         Ok(match c.source {
             CameraSourceKind::Sim => {
-                needs_scene(ctx)?;
+                scene(ctx)?.true_calibration()?;
                 Ports::new(&[topic::FRAMES, topic::TRUTH], &[])
+            }
+            CameraSourceKind::Genicam if !tspose_camera::GENICAM_BUILT => {
+                return Err(anyhow!(tspose_camera::GENICAM_MISSING));
             }
             CameraSourceKind::Genicam => Ports::new(&[topic::FRAMES], &[]),
         })

@@ -300,6 +300,8 @@ mod source {
                 errors: 0,
                 started: false,
             };
+            // The ring holds as many frames as there are buffers, so a push never fails: a
+            // dropped `Pending` would take its buffer out of the pool for good.
             let thread =
                 match DeviceThread::spawn(rt, "genicam-reader", reader, config.buffers, Backoff::default()) {
                     Ok(t) => t,
@@ -364,6 +366,12 @@ mod source {
         }
         fn take_errors(&mut self) -> u64 {
             self.thread.take_errors()
+        }
+        fn take_lost(&mut self) -> u64 {
+            self.thread.take_lost()
+        }
+        fn failure(&self) -> Option<String> {
+            self.thread.failure()
         }
         fn wait_first(&self, limit: Duration) -> bool {
             self.thread.wait_first(limit)
@@ -461,7 +469,7 @@ mod source {
     }
 
     #[derive(Debug, thiserror::Error)]
-    #[error("the camera stream ended (the service restarts to reopen the camera)")]
+    #[error("the camera stream is opened once, by the service's start")]
     struct StreamEnded;
 
     /// The camera is opened and configured by [`GenicamFrameSource::open`]; the thread's one

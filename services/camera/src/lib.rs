@@ -109,14 +109,17 @@ pub fn device_source(rt: &Runtime, config: &CameraConfig) -> Result<Box<dyn Fram
     Ok(Box::new(genicam::GenicamFrameSource::open(rt, g)?))
 }
 
+/// Whether this build has the GenICam source (cargo feature `genicam`).
+pub const GENICAM_BUILT: bool = cfg!(feature = "genicam");
+
+/// What a launch file naming `genicam` is told by a build without it.
+pub const GENICAM_MISSING: &str = "source `genicam` needs tspose built with the cargo feature `genicam` \
+     (`cargo build -p tspose --features genicam`; Debian libaravis-dev, libusb-1.0-0-dev)";
+
 /// Without the `genicam` feature there is no device source: the error says how to build one.
 #[cfg(not(feature = "genicam"))]
 pub fn device_source(_rt: &Runtime, _config: &CameraConfig) -> Result<Box<dyn FrameSource>, SourceError> {
-    Err(SourceError::config("camera")(
-        "source `genicam` needs tspose built with the cargo feature `genicam` \
-         (`cargo build -p tspose --features genicam`; Debian libaravis-dev, libusb-1.0-0-dev)"
-            .into(),
-    ))
+    Err(SourceError::config("camera")(GENICAM_MISSING.into()))
 }
 
 #[cfg(test)]

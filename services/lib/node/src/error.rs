@@ -73,6 +73,8 @@ pub enum NodeError {
     WakeChannel(StreamingSocketPairCreationError),
     #[error("list nodes: {0:?}")]
     ListNodes(NodeListFailure),
+    #[error("the source ended: {0}")]
+    SourceEnded(String),
     #[error("cannot start thread {name}: {source}")]
     Thread { name: String, source: std::io::Error },
 }

@@ -375,18 +375,22 @@ impl FramePublisher {
     ) -> Result<Option<u64>, SendError> {
         let mut sample = self.publisher.loan_slice_uninit(len).map_err(SendError::Loan)?;
         let mut header = FrameHeader::default();
-        let mut buf = FrameBuf::new(sample.payload_mut());
+        let loaned = sample.payload_mut();
+        let loaned_ptr = loaned.as_ptr();
+        let mut buf = FrameBuf::new(loaned);
         if !fill(&mut header, &mut buf) {
             return Ok(None);
         }
-        if !buf.written {
+        // `fill` may have swapped in a `FrameBuf` of its own: only the loaned memory counts.
+        if !(buf.written && std::ptr::eq(buf.memory.as_ptr(), loaned_ptr) && buf.memory.len() == len) {
             return Err(SendError::Unwritten { len });
         }
         let seq = self.numbering.assign(header.sequence);
         header.sequence = seq;
         header.trail.stamp(stage::SOURCE_PUBLISHED, crate::monotonic_ns());
         *sample.user_header_mut() = header;
-        // SAFETY: `buf.written` says every byte of the payload was written.
+        // SAFETY: `buf` is still the loaned payload (same start, same length) and `written`
+        // says every byte of it was written.
         let sample = unsafe { sample.assume_init() };
         sample.send().map_err(SendError::Send)?;
         self.notifier.notify().map_err(SendError::Notify)?;
@@ -484,5 +488,28 @@ mod tests {
             (n.assign(0), n.assign(0), n.assign(10), n.assign(0)),
             (1, 2, 10, 11)
         );
+    }
+
+    #[test]
+    fn a_swapped_frame_buffer_is_not_sent() {
+        let instance = format!("framebuf{}", std::process::id());
+        let rt = Runtime::new_tool(&instance, "svc", crate::TopicsConfig::default()).unwrap();
+        let publisher = rt.frame_publisher(64).unwrap();
+        let counters = Counters::default();
+        let mine: &'static mut [MaybeUninit<u8>] =
+            Box::leak(vec![MaybeUninit::new(0); 64].into_boxed_slice());
+        let r = publisher.publish(&counters, 64, |_, buf| {
+            *buf = FrameBuf::new(mine);
+            buf.fill(7);
+            true
+        });
+        assert!(matches!(r, Err(SendError::Unwritten { len: 64 })), "{r:?}");
+        let unwritten = publisher.publish(&counters, 64, |_, _| true);
+        assert!(matches!(unwritten, Err(SendError::Unwritten { .. })));
+        assert!(matches!(
+            publisher.publish(&counters, 64, |_, b| b.fill(1).len() == 64),
+            Ok(Some(1))
+        ));
+        assert_eq!(counters.published.get(), 1);
     }
 }

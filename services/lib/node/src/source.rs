@@ -44,6 +44,11 @@ pub trait Acquisition {
     }
     /// Stops threads; called once when the loop ends.
     fn stop(&mut self) {}
+    /// Why the source cannot go on (its device thread ended): the service then exits so that
+    /// its restart policy applies.
+    fn failure(&self) -> Option<String> {
+        None
+    }
 }
 
 /// A source of fixed-size samples (tilt, station observations).
@@ -119,8 +124,8 @@ impl SourceError {
     }
 }
 
-/// The config rule every acquisition service shares: a simulated source takes no device
-/// table, a device source needs its own (`name`) and that table must be valid.
+/// The rule of a service with one device table: a simulated source takes no device table, a
+/// device source needs its own (`name`) and that table must be valid.
 pub fn check_device_table<T>(
     simulated: bool,
     name: &str,
@@ -164,6 +169,7 @@ struct AcquisitionLoop<'a, A: ?Sized, F> {
     rt: &'a Runtime,
     source: &'a mut A,
     step: F,
+    failure: Option<String>,
 }
 
 impl<A: Acquisition + ?Sized, F: FnMut(&Runtime, &mut A, u64)> AcquisitionLoop<'_, A, F> {
@@ -185,6 +191,10 @@ impl<A: Acquisition + ?Sized, F: FnMut(&Runtime, &mut A, u64)> EventHandler for 
     fn on_deadline(&mut self, now_ns: u64) -> Flow {
         (self.step)(self.rt, self.source, now_ns);
         self.account();
+        if let Some(why) = self.source.failure() {
+            self.failure = Some(why);
+            return Flow::Stop;
+        }
         Flow::Continue
     }
 }
@@ -206,12 +216,21 @@ pub fn run_acquisition<A: Acquisition + ?Sized>(
     rt.signal_ready();
     let wake = source.wake();
     let inputs: Vec<Input<'_>> = wake.as_deref().map(WakeReceiver::input).into_iter().collect();
-    let mut looped = AcquisitionLoop { rt, source, step };
+    let mut looped = AcquisitionLoop {
+        rt,
+        source,
+        step,
+        failure: None,
+    };
     let result = rt.run(&inputs, &mut looped);
     looped.source.stop();
     looped.account();
     rt.publish_stats();
-    result
+    result?;
+    match looped.failure {
+        Some(why) => Err(NodeError::SourceEnded(why)),
+        None => Ok(()),
+    }
 }
 
 /// Publishes a sample source on `topic`: each sample's time mapped once (one [`ClockMapper`]
@@ -430,6 +449,10 @@ impl<S: Send + 'static> Acquisition for DeviceThread<S> {
     fn stop(&mut self) {
         self.halt();
     }
+    fn failure(&self) -> Option<String> {
+        let ended = self.thread.as_ref().is_some_and(JoinHandle::is_finished);
+        (ended && self.consumer.is_empty()).then(|| format!("the device thread {} ended", self.name))
+    }
 }
 
 impl<S: Send + 'static> SampleSource<S> for DeviceThread<S> {
@@ -467,7 +490,8 @@ fn device_thread<S>(
         let mut session = match connect.connect() {
             Ok(s) => s,
             Err(e) => {
-                base_errors += e.errors + 1;
+                // At least one error: the failure itself, unless the driver counted it.
+                base_errors += e.errors.max(1);
                 report(base_errors);
                 log.warn(name, &e);
                 sleep_unless_stopped(shared, wait);
@@ -604,5 +628,27 @@ mod tests {
         // 2 + 1 for the failed connect, 1 per ended session.
         assert!(t.take_errors() >= 5);
         assert_eq!(t.take_errors(), 0, "taken once");
+    }
+
+    struct Crashing;
+    impl Connect<u64> for Crashing {
+        fn connect(&mut self) -> Result<Box<dyn DeviceSession<u64>>, DeviceError> {
+            panic!("driver bug (expected by the test)");
+        }
+    }
+
+    #[test]
+    fn a_dead_device_thread_ends_the_source() {
+        let instance = format!("srcdead{}", std::process::id());
+        let rt = Runtime::new_tool(&instance, "svc", TopicsConfig::default()).unwrap();
+        let mut t = DeviceThread::spawn(&rt, "crashing", Crashing, 4, Backoff::default()).unwrap();
+        let end = monotonic_ns() + 20_000_000_000;
+        while t.failure().is_none() && monotonic_ns() < end {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert_eq!(t.failure().as_deref(), Some("the device thread crashing ended"));
+        // The acquisition loop stops with it instead of spinning on the closed wake channel.
+        let r = run_acquisition(&rt, &mut t, |_, _, _| {});
+        assert!(matches!(r, Err(NodeError::SourceEnded(_))), "{r:?}");
     }
 }

@@ -56,6 +56,7 @@ impl WakeReceiver {
     }
 
     /// Blocks until a wake-up arrives or `timeout` passes; whether one came (and was read).
+    /// For a thread that waits on this channel alone (benchmarks), not for a WaitSet input.
     pub fn wait_timeout(&self, timeout: std::time::Duration) -> bool {
         let mut buf = [0u8; 64];
         matches!(self.socket.timed_receive(&mut buf, timeout), Ok(n) if n > 0)

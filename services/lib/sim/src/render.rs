@@ -52,8 +52,6 @@ impl FrameRenderer {
         self.width * self.height
     }
 
-    /// Renders frame `k` with the spot centred at `spot` (pixel coordinates, `None`: no spot on
-    /// the sensor) into `out` (`width·height` bytes, every byte written).
     /// Renders frame `k` into the loaned frame memory of a frame publisher (every byte is
     /// written: the noise tile first); a frame of another size is sent blank.
     pub fn render_into(&self, k: u64, spot: Option<(f64, f64)>, frame: &mut FrameBuf<'_>) -> RenderedSpot {
@@ -70,6 +68,8 @@ impl FrameRenderer {
         }
     }
 
+    /// Renders frame `k` with the spot centred at `spot` (pixel coordinates, `None`: no spot on
+    /// the sensor) into `out` (`width·height` bytes, every byte written).
     pub fn render(&self, k: u64, spot: Option<(f64, f64)>, out: &mut [u8]) -> RenderedSpot {
         let (tile, mut rng) = self.tile_of(k);
         let out = &mut out[..tile.len()];

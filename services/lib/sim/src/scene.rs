@@ -264,6 +264,16 @@ impl Scene {
         Ok(scene)
     }
 
+    /// A scene file whose relative paths (its calibration) are resolved against `base_dir`
+    /// (the launch file's directory, for a scene the launcher wrote to its run directory).
+    pub fn load_relative_to(path: &Path, base_dir: &Path) -> Result<Self, SceneError> {
+        let text = std::fs::read_to_string(path).map_err(|e| SceneError::Invalid {
+            origin: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string(), base_dir)
+    }
+
     pub fn load(path: &Path) -> Result<Self, SceneError> {
         let text = std::fs::read_to_string(path).map_err(|e| SceneError::Invalid {
             origin: path.display().to_string(),

@@ -163,6 +163,13 @@ impl EmulatorConfig {
             }
             _ => {}
         }
+        if let Some(link) = &self.link
+            && !Path::new(link).is_absolute()
+        {
+            return Err(format!(
+                "link `{link}` must be an absolute path (e.g. \"${{run_dir}}/station.tty\"): the device service opens it as its port"
+            ));
+        }
         if self.device == EmulatedDevice::Hca && self.hca_format().is_none() {
             return Err(format!(
                 "resolution_deg {} is not 0.0001, 0.001 or 0.01",
@@ -245,9 +252,9 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: &EmulatorConfig) -> Resul
         .scene_path
         .as_ref()
         .ok_or_else(|| EmulatorServiceError::Config("an emulator needs the launch file's [scene]".into()))?;
-    let handle = config.spawn(Scene::load(scene_path)?, ctx.epoch_ns)?;
+    let handle = config.spawn(Scene::load_relative_to(scene_path, &ctx.base_dir)?, ctx.epoch_ns)?;
     let _link = match &config.link {
-        Some(link) => Some(PortLink::create(&ctx.resolve(link), handle.path())?),
+        Some(link) => Some(PortLink::create(Path::new(link), handle.path())?),
         None => None,
     };
     tracing::info!(device = ?config.device, port = handle.path(), link = ?config.link, "emulator");
@@ -278,16 +285,17 @@ mod tests {
     #[test]
     fn configs_are_checked() {
         let ok: EmulatorConfig =
-            toml::from_str("device = \"hca\"\nlink = \"x\"\nmounting = { eta = \"-y\", theta = \"+x\" }\n")
+            toml::from_str("device = \"hca\"\nlink = \"/x\"\nmounting = { eta = \"-y\", theta = \"+x\" }\n")
                 .unwrap();
         ok.validate().unwrap();
         let (x, y) = ok.mounting.to_device()(0.1, 0.2);
         assert_eq!((x, y), (0.2, -0.1));
         for bad in [
             "device = \"geocom\"\n",
-            "device = \"hca\"\ntcp = \"127.0.0.1:1\"\nlink = \"x\"\n",
-            "device = \"hca\"\nlink = \"x\"\nresolution_deg = 0.5\n",
-            "device = \"nivel\"\nlink = \"x\"\nmounting = { eta = \"+x\", theta = \"-x\" }\n",
+            "device = \"hca\"\ntcp = \"127.0.0.1:1\"\nlink = \"/x\"\n",
+            "device = \"hca\"\nlink = \"/x\"\nresolution_deg = 0.5\n",
+            "device = \"hca\"\nlink = \"relative.tty\"\n",
+            "device = \"nivel\"\nlink = \"/x\"\nmounting = { eta = \"+x\", theta = \"-x\" }\n",
         ] {
             let c: EmulatorConfig = toml::from_str(bad).unwrap();
             assert!(c.validate().is_err(), "{bad}");
