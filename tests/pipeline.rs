@@ -3,6 +3,9 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+
+mod common;
+use common::service_pids;
 use std::time::{Duration, Instant};
 use tspose_ipc_types::{Pose, pose_flags, topic};
 use tspose_node::{NodeLiveness, Runtime, TopicsConfig, list_nodes};
@@ -50,39 +53,6 @@ fn start(instance: &str, duration_s: Option<f64>, summary: &Path) -> Guard {
             .spawn()
             .expect("tspose runs"),
     ))
-}
-
-/// PIDs of this instance's service processes, by service name (from /proc cmdlines).
-fn service_pids(instance: &str) -> Vec<(String, u32)> {
-    let mut found = Vec::new();
-    let Ok(dir) = std::fs::read_dir("/proc") else {
-        return found;
-    };
-    for entry in dir.flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
-            continue;
-        };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<String> = cmdline
-            .split(|&b| b == 0)
-            .map(|a| String::from_utf8_lossy(a).into_owned())
-            .collect();
-        if let Some(spec) = args
-            .iter()
-            .find(|a| a.contains(&format!("tspose-{instance}-")) && a.ends_with(".spec.toml"))
-        {
-            let name = Path::new(spec)
-                .file_name()
-                .unwrap()
-                .to_string_lossy()
-                .trim_end_matches(".spec.toml")
-                .to_string();
-            found.push((name, pid));
-        }
-    }
-    found
 }
 
 fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {

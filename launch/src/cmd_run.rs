@@ -7,10 +7,11 @@ use crate::pipeline::Pipeline;
 use crate::status::StatusLine;
 use crate::summary::summarize;
 use crate::supervisor::Observer;
+use crate::systemd;
 use anyhow::{Context, Result, bail};
 use std::path::PathBuf;
 use std::time::Duration;
-use tspose_ipc_types::{Pose, topic};
+use tspose_ipc_types::{Pose, ServiceStats, topic};
 
 #[derive(clap::Args)]
 pub struct RunArgs {
@@ -52,13 +53,28 @@ pub fn run(args: &RunArgs) -> Result<()> {
     } else {
         Some(rt.subscriber::<Pose>(topic::POSE)?)
     };
+    // Under systemd (`NOTIFY_SOCKET`): readiness, status, watchdog (subscriptions of its own).
+    let notify_topics = if systemd::enabled() {
+        Some((
+            rt.subscriber::<Pose>(topic::POSE)?,
+            rt.subscriber::<ServiceStats>(topic::STATS)?,
+        ))
+    } else {
+        None
+    };
     let mut monitor = Monitor::new(&topics);
     let mut status = status_poses.as_ref().map(StatusLine::new);
+    let mut notifier = notify_topics
+        .as_ref()
+        .map(|(poses, stats)| systemd::Systemd::new(pipeline.plans(), poses, stats));
     let mut supervisor = pipeline.supervisor();
     let outcome = {
         let mut observers: Vec<&mut dyn Observer<'_>> = vec![&mut monitor];
         if let Some(s) = &mut status {
             observers.push(s);
+        }
+        if let Some(n) = &mut notifier {
+            observers.push(n);
         }
         supervisor.run(&rt, &mut observers, duration)?
     };

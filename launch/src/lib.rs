@@ -21,3 +21,4 @@ pub mod stats;
 pub mod status;
 pub mod summary;
 pub mod supervisor;
+pub mod systemd;

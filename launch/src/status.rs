@@ -26,6 +26,14 @@ impl<'s> StatusLine<'s> {
         }
     }
 
+    /// The line for the window so far, and a new window.
+    pub fn take_line(&mut self, elapsed_s: f64, down: &[&str]) -> String {
+        let line = self.line(elapsed_s, down);
+        self.window_poses = 0;
+        self.latencies.reset();
+        line
+    }
+
     /// The line for the window so far, `elapsed_s` into the run.
     pub fn line(&self, elapsed_s: f64, down: &[&str]) -> String {
         let (p50, p99) = match self.latencies.get("end_to_end") {
@@ -88,10 +96,9 @@ impl<'s> Observer<'s> for StatusLine<'s> {
     }
 
     fn on_second(&mut self, elapsed_s: f64, down: &[&str]) {
+        let line = self.take_line(elapsed_s, down);
         let mut out = std::io::stdout().lock();
-        let _ = writeln!(out, "{}", self.line(elapsed_s, down));
+        let _ = writeln!(out, "{line}");
         let _ = out.flush();
-        self.window_poses = 0;
-        self.latencies.reset();
     }
 }

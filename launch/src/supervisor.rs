@@ -58,6 +58,13 @@ pub trait Observer<'s> {
     fn on_ready(&mut self, _now_ns: u64) {}
     /// Once a second while the run lasts: seconds since ready, services not ready now.
     fn on_second(&mut self, _elapsed_s: f64, _down: &[&str]) {}
+    /// At start-up: a service was started and is awaited for up to `ready_timeout`.
+    fn on_starting(&mut self, _service: &str, _ready_timeout: Duration) {}
+    /// Every supervision period (20 ms) while the run lasts, after exits and restarts were
+    /// handled: the services not ready now.
+    fn on_supervise(&mut self, _now: Instant, _down: &[&str]) {}
+    /// The run ends: the services are about to be stopped.
+    fn on_stopping(&mut self) {}
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -209,7 +216,10 @@ impl Supervisor {
         observers: &mut [&mut dyn Observer<'s>],
         duration: Option<Duration>,
     ) -> Result<RunOutcome, SupervisorError> {
-        if let Err(e) = self.start_all() {
+        if let Err(e) = self.start_all(observers) {
+            for o in observers.iter_mut() {
+                o.on_stopping();
+            }
             self.stop_all(observers);
             return Err(e);
         }
@@ -233,6 +243,9 @@ impl Supervisor {
         };
         let result = rt.run(&inputs, &mut run_loop);
         let elapsed_s = started.elapsed().as_secs_f64();
+        for o in observers.iter_mut() {
+            o.on_stopping();
+        }
         self.stop_all(observers);
         result?;
         Ok(RunOutcome {
@@ -253,6 +266,10 @@ impl Supervisor {
             .stderr(Stdio::piped());
         // Own process group: Ctrl-C reaches the launcher, which stops the services in order.
         cmd.process_group(0);
+        // The service manager talks to the launcher only (sd_notify).
+        for var in ["NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"] {
+            cmd.env_remove(var);
+        }
         // SAFETY: the closure only makes the prctl system call (async-signal-safe, no
         // allocation), so that the child gets SIGTERM when the launcher dies.
         unsafe {
@@ -284,11 +301,14 @@ impl Supervisor {
         Ok(())
     }
 
-    fn start_all(&mut self) -> Result<(), SupervisorError> {
+    fn start_all(&mut self, observers: &mut [&mut dyn Observer<'_>]) -> Result<(), SupervisorError> {
         let mut order: Vec<usize> = (0..self.services.len()).collect();
         order.sort_by_key(|&i| self.services[i].plan.start_rank);
         for i in order {
             self.spawn(i)?;
+            for o in observers.iter_mut() {
+                o.on_starting(&self.services[i].plan.name, READY_TIMEOUT);
+            }
             self.wait_ready(i)?;
         }
         Ok(())
@@ -478,6 +498,10 @@ impl EventHandler for RunLoop<'_, '_, '_> {
         if now >= self.next_supervise {
             self.supervisor.supervise();
             self.next_supervise = now + SUPERVISE_PERIOD;
+            let down = self.supervisor.down();
+            for o in self.observers.iter_mut() {
+                o.on_supervise(now, &down);
+            }
         }
         if now >= self.next_second {
             let elapsed_s = now.duration_since(self.started).as_secs_f64();
