@@ -380,7 +380,9 @@ pub fn calibrate_camera(
         iterations: problem.jacobian_calls.get(),
         converged,
         sigma0: s2.sqrt(),
+        pixel_sigma_px: Some(s2.sqrt()),
         weighting: "unit (px per image axis)".into(),
+        noise: None,
         fit_time_s: started.elapsed().as_secs_f64(),
         residuals: per_row,
     };

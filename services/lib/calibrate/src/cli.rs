@@ -32,7 +32,8 @@ fn parse_triple(text: &str) -> Result<[f64; 3], String> {
     }
 }
 
-/// The instrument noise: what level II weights by and what the rigid-body simulator adds.
+/// The instrument noise: what level II starts from (or, `--fixed-noise`, weights by) and
+/// what the rigid-body simulator adds.
 #[derive(Debug, Clone, clap::Args)]
 pub struct NoiseArgs {
     /// Station angle σ, each of Hz and V (″).
@@ -110,8 +111,12 @@ pub struct MountArgs {
     #[arg(long)]
     pub no_reject: bool,
     /// Plain eq 25 without the per-pose noise weighting (its σ are not honest).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "fixed_noise")]
     pub unweighted: bool,
+    /// Weight by the noise given (flags below) as it is, without estimating its variance
+    /// components from the residuals (the default estimates them, starting from it).
+    #[arg(long)]
+    pub fixed_noise: bool,
     #[command(flatten)]
     pub noise: NoiseArgs,
 }
@@ -206,6 +211,37 @@ fn log_report(level: &str, report: &Report) {
     if !report.converged {
         tracing::warn!("{level}: Levenberg–Marquardt did not report convergence");
     }
+    if let Some(px) = report.pixel_sigma_px {
+        eprintln!("{level}: estimated pixel σ {px:.4} px per image axis");
+    }
+    if let Some(noise) = &report.noise {
+        let what = if noise.estimated {
+            format!(
+                "estimated ({} iterations{})",
+                noise.iterations,
+                if noise.converged { "" } else { ", not converged" }
+            )
+        } else {
+            "assumed (fixed)".into()
+        };
+        eprintln!(
+            "{level}: instrument noise {what}; distance at the median {:.2} m",
+            noise.median_distance_m
+        );
+        for g in &noise.groups {
+            let sigma = match g.sigma_uncertainty {
+                Some(u) => format!("{:.4} ± {:.4}", g.sigma, u),
+                None => format!("{:.4} (assumed)", g.sigma),
+            };
+            eprintln!(
+                "  {:<17} σ {sigma} {} (assumed {:.4}, redundancy {:.1})",
+                g.group, g.unit, g.assumed_sigma, g.redundancy
+            );
+            if let Some(m) = &g.message {
+                tracing::warn!("{level}: noise group {}: {m}; kept its assumed σ", g.group);
+            }
+        }
+    }
     let rms = match (report.rms_px, report.rms_mm) {
         (Some(px), _) => format!("RMS {px:.4} px"),
         (_, Some(mm)) => format!("RMS {mm:.4} mm"),
@@ -261,8 +297,10 @@ pub fn run_mount(args: &MountArgs) -> Result<()> {
         reject_outliers: !args.no_reject,
         weighting: if args.unweighted {
             Weighting::Unit
-        } else {
+        } else if args.fixed_noise {
             Weighting::InstrumentNoise(args.noise.noise())
+        } else {
+            Weighting::Estimated(args.noise.noise())
         },
     };
     let (out, report) = calibrate_mount(&rows, &calibration, &options)
@@ -516,6 +554,9 @@ mod tests {
         let l2: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(p("L2.json")).unwrap()).unwrap();
         assert_eq!(l2["parameters"].as_object().unwrap().len(), 6);
+        assert!(l2["noise"]["estimated"].as_bool().unwrap(), "{l2}");
+        assert_eq!(l2["noise"]["groups"].as_array().unwrap().len(), 4);
+        assert!(l1["pixel_sigma_px"].as_f64().unwrap() > 0.1);
         let Cmd::Verify(a) = parse(&[
             "verify",
             "--input",

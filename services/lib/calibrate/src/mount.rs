@@ -25,10 +25,21 @@
 //! stated noise is right (mean s² 1.001 over 1000 runs, normalised-error RMS 0.98–1.06 for every
 //! parameter), and `s²(JᵀJ)⁻¹` stays honest if the noise is right only up to a common factor.
 //! The camera calibration is taken as exact: σ are conditional on level I.
+//!
+//! Variance components (the default, [`Weighting::Estimated`]). The stated noise is only a
+//! start: `Σ_i = Σ_k f_k Q_ik` with one factor per [`NoiseGroup`] (station angles, station
+//! distance, inclinometer, spot) and Q_ik the group's part of the propagation above. After each
+//! fit, `f_k ← f_k · q_k / r_k` (Förstner 1979; [`VceStatistics`]), then re-weight and refit,
+//! until every factor moves by < 1e-3 (at most [`MAX_VCE_ITERATIONS`]). `Cov(f/f) ≈ 2 H⁻¹`
+//! gives each σ its uncertainty and decides estimability: a group with σ(f)/f > 0.5, no
+//! redundancy, or still moving after the last iteration keeps its assumed σ, with a message.
+//! The spot is such a group in the simulated set-up: 0.17 px is ≈ 0.05 mm at the reference
+//! point against ≈ 1 mm from the station, a redundancy share of ≈ 0.2–0.5 of m − n ≈ 369 (its
+//! σ comes from level I, [`crate::report::Report::pixel_sigma_px`]).
 
 use crate::CalibrateError;
 use crate::data::RigidRow;
-use crate::report::{self, ParameterEstimate, Report};
+use crate::report::{self, NoiseGroupEstimate, NoiseReport, ParameterEstimate, Report};
 use indexmap::IndexMap;
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{DMatrix, DVector, Dyn, Matrix3, Owned, RowVector3, Vector3};
@@ -101,6 +112,74 @@ impl InstrumentNoise {
     }
 }
 
+/// The noise groups of level II's variance component estimation, in factor order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoiseGroup {
+    /// Hz and V of both prisms.
+    StationAngle,
+    /// Slope distance of both prisms (the mm and ppm parts scale together).
+    StationDistance,
+    /// η and θ.
+    Tilt,
+    /// u and v.
+    Spot,
+}
+
+impl NoiseGroup {
+    pub const ALL: [NoiseGroup; 4] = [
+        NoiseGroup::StationAngle,
+        NoiseGroup::StationDistance,
+        NoiseGroup::Tilt,
+        NoiseGroup::Spot,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            NoiseGroup::StationAngle => "station_angle",
+            NoiseGroup::StationDistance => "station_distance",
+            NoiseGroup::Tilt => "tilt",
+            NoiseGroup::Spot => "spot",
+        }
+    }
+
+    /// The unit of the group's σ in the report (distance: at the set's median distance).
+    pub fn unit(self) -> &'static str {
+        match self {
+            NoiseGroup::StationAngle => "arcsec",
+            NoiseGroup::StationDistance => "mm",
+            NoiseGroup::Tilt => "deg",
+            NoiseGroup::Spot => "px",
+        }
+    }
+}
+
+/// The group of each of the ten raw measurements of a row, in [`eq25_covariance_m2`] order.
+const MEASUREMENT_GROUP: [usize; 10] = [0, 0, 1, 0, 0, 1, 2, 2, 3, 3];
+
+impl InstrumentNoise {
+    /// Each group's σ multiplied by `sqrt(f_k)` (factors in [`NoiseGroup::ALL`] order).
+    pub fn scaled(&self, variance_factors: &[f64; 4]) -> Self {
+        let k: Vec<f64> = variance_factors.iter().map(|f| f.sqrt()).collect();
+        Self {
+            station_angle_arcsec: self.station_angle_arcsec * k[0],
+            distance_mm: self.distance_mm * k[1],
+            distance_ppm: self.distance_ppm * k[1],
+            tilt_deg: self.tilt_deg * k[2],
+            spot_px: self.spot_px * k[3],
+        }
+    }
+
+    /// A group's σ in its report unit ([`NoiseGroup::unit`]), distance at `distance_m`.
+    pub fn group_sigma(&self, group: NoiseGroup, distance_m: f64) -> f64 {
+        match group {
+            NoiseGroup::StationAngle => self.station_angle_arcsec,
+            NoiseGroup::StationDistance => 1e3 * self.distance_sigma_m(distance_m),
+            NoiseGroup::Tilt => self.tilt_deg,
+            NoiseGroup::Spot => self.spot_px,
+        }
+    }
+}
+
 impl Default for InstrumentNoise {
     fn default() -> Self {
         Self::paper()
@@ -110,7 +189,10 @@ impl Default for InstrumentNoise {
 /// How the eq 25 residuals are weighted.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Weighting {
-    /// Whitened by each pose's covariance propagated from this noise (the default).
+    /// Variance component estimation (the default): starts from this noise, estimates one
+    /// variance factor per [`NoiseGroup`] from the residuals and whitens by the result.
+    Estimated(InstrumentNoise),
+    /// Whitened by each pose's covariance propagated from this noise, kept fixed.
     InstrumentNoise(InstrumentNoise),
     /// Plain eq 25 (residuals in mm), as in the paper: for comparison only, its σ are not
     /// honest (module docs).
@@ -128,7 +210,16 @@ impl Default for MountOptions {
     fn default() -> Self {
         Self {
             reject_outliers: true,
-            weighting: Weighting::InstrumentNoise(InstrumentNoise::paper()),
+            weighting: Weighting::Estimated(InstrumentNoise::paper()),
+        }
+    }
+}
+
+impl Weighting {
+    fn noise(&self) -> Option<&InstrumentNoise> {
+        match self {
+            Weighting::Estimated(n) | Weighting::InstrumentNoise(n) => Some(n),
+            Weighting::Unit => None,
         }
     }
 }
@@ -240,6 +331,18 @@ pub fn eq25_covariance_m2(
     p_r: &Vector3<f64>,
     noise: &InstrumentNoise,
 ) -> Result<Matrix3<f64>, PoseError> {
+    Ok(eq25_group_covariances_m2(row, calibration, p_r, noise)?
+        .iter()
+        .sum())
+}
+
+/// [`eq25_covariance_m2`] split by [`NoiseGroup`]: `Σ_i = Σ_k Q_ik`.
+pub fn eq25_group_covariances_m2(
+    row: &RigidRow,
+    calibration: &Calibration,
+    p_r: &Vector3<f64>,
+    noise: &InstrumentNoise,
+) -> Result<[Matrix3<f64>; 4], PoseError> {
     let angle = noise.angle_sigma_rad();
     let tilt = noise.tilt_sigma_rad();
     let sigmas = [
@@ -271,7 +374,7 @@ pub fn eq25_covariance_m2(
         *value += h;
         r
     };
-    let mut cov = Matrix3::zeros();
+    let mut cov = [Matrix3::zeros(); 4];
     for (k, sigma) in sigmas.iter().enumerate() {
         if *sigma == 0.0 {
             continue;
@@ -279,10 +382,74 @@ pub fn eq25_covariance_m2(
         let plus = eq25_residual_m(&perturbed(k, *sigma), calibration, p_r)?;
         let minus = eq25_residual_m(&perturbed(k, -*sigma), calibration, p_r)?;
         let delta = (plus - minus) / 2.0;
-        cov += delta * delta.transpose();
+        cov[MEASUREMENT_GROUP[k]] += delta * delta.transpose();
     }
     Ok(cov)
 }
+
+/// The residual statistics of one variance component estimation step (Förstner 1979, Koch),
+/// on whitened residuals `w = L⁻¹e`, Jacobian `A = L⁻¹J` and `C_ik = L_i⁻¹ f_k Q_ik L_i⁻ᵀ`
+/// (Σ_k C_ik = I): with `P = I − A (AᵀA)⁻¹ Aᵀ`,
+/// `q_k = Σ_i w_iᵀ C_ik w_i` (= vᵀWΣ_kWv), `r_k = tr(C_k P)` (redundancy share, Σ r_k = m − n),
+/// `H_kl = tr(C_k P C_l P)`: E q = H·1, Cov q = 2H, so `f_k ← f_k q_k / r_k` and
+/// `Cov(f/f) ≈ 2 H⁻¹` at the fixed point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VceStatistics {
+    pub q: [f64; 4],
+    pub r: [f64; 4],
+    pub h: [[f64; 4]; 4],
+}
+
+pub fn vce_statistics(a: &DMatrix<f64>, w: &DVector<f64>, c: &[[Matrix3<f64>; 4]]) -> Option<VceStatistics> {
+    let m = a.nrows();
+    if m != w.len() || m != 3 * c.len() {
+        return None;
+    }
+    let n_inv = report::covariance(a, 1.0)?;
+    let p = DMatrix::<f64>::identity(m, m) - a * n_inv * a.transpose();
+    let mut q = [0.0; 4];
+    let mut cp: Vec<DMatrix<f64>> = vec![DMatrix::zeros(m, m); 4];
+    for (i, ci) in c.iter().enumerate() {
+        let wi = w.fixed_rows::<3>(3 * i);
+        let rows = p.rows(3 * i, 3);
+        for k in 0..4 {
+            q[k] += (wi.transpose() * ci[k] * wi)[0];
+            cp[k].rows_mut(3 * i, 3).copy_from(&(ci[k] * rows));
+        }
+    }
+    let mut r = [0.0; 4];
+    let mut h = [[0.0; 4]; 4];
+    for k in 0..4 {
+        r[k] = cp[k].trace();
+        for l in k..4 {
+            let v = cp[k].dot(&cp[l].transpose()); // tr(C_k P C_l P)
+            h[k][l] = v;
+            h[l][k] = v;
+        }
+    }
+    Some(VceStatistics { q, r, h })
+}
+
+/// `2 (H⁻¹)` restricted to the `active` groups: the variances of their relative factors.
+fn relative_factor_variances(h: &[[f64; 4]; 4], active: &[bool; 4]) -> Option<[f64; 4]> {
+    let idx: Vec<usize> = (0..4).filter(|&k| active[k]).collect();
+    let sub = DMatrix::from_fn(idx.len(), idx.len(), |a, b| h[idx[a]][idx[b]]);
+    let inv = sub.try_inverse()?;
+    let mut out = [f64::NAN; 4];
+    for (a, &k) in idx.iter().enumerate() {
+        out[k] = 2.0 * inv[(a, a)];
+    }
+    Some(out)
+}
+
+/// Least used poses to estimate variance factors at all.
+pub const MIN_VCE_POSES: usize = 20;
+/// Variance component iterations (each a re-weighted fit) at most.
+pub const MAX_VCE_ITERATIONS: usize = 20;
+/// Relative change of every factor below which the estimation has converged.
+const VCE_TOLERANCE: f64 = 1e-3;
+/// A group whose relative factor the data give with σ(f)/f above this keeps its assumed σ.
+pub const MAX_RELATIVE_FACTOR_SIGMA: f64 = 0.5;
 
 /// Parameters: θx, θy, θz (rad, eq 5 order), ˢp_r (m). Residuals: W_i·e_i per pose.
 struct MountProblem {
@@ -381,29 +548,117 @@ fn params_calibration(
     })?)
 }
 
-/// Each row's whitening matrix at the given parameters: `L⁻¹` with `Σ = L·Lᵀ` (residuals in
-/// units of their σ), or `1000·I` for unit weights (residuals in mm).
-fn whitening(
+/// Each row's eq 25 covariance split by group at the given parameters and assumed noise.
+fn group_covariances(
     rows: &[RigidRow],
     calibration: &Calibration,
     params: &DVector<f64>,
-    weighting: &Weighting,
-) -> Result<Vec<Matrix3<f64>>, CalibrateError> {
-    let Weighting::InstrumentNoise(noise) = weighting else {
-        return Ok(vec![Matrix3::identity() * 1e3; rows.len()]);
-    };
+    noise: &InstrumentNoise,
+) -> Result<Vec<[Matrix3<f64>; 4]>, CalibrateError> {
     let at = params_calibration(calibration, params)?;
     let p_r = Vector3::new(params[3], params[4], params[5]);
     rows.iter()
         .enumerate()
         .map(|(index, row)| {
-            let problem = |problem: String| CalibrateError::Row { index, problem };
-            let cov = eq25_covariance_m2(row, &at, &p_r, noise).map_err(|e| problem(e.to_string()))?;
-            cov.cholesky()
-                .and_then(|ch| ch.l().try_inverse())
-                .ok_or_else(|| problem("the propagated eq 25 covariance is singular".into()))
+            eq25_group_covariances_m2(row, &at, &p_r, noise).map_err(|e| CalibrateError::Row {
+                index,
+                problem: e.to_string(),
+            })
         })
         .collect()
+}
+
+/// Each row's whitening matrix `L⁻¹` with `Σ_i = Σ_k f_k Q_ik = L·Lᵀ` (residuals in units of
+/// their σ), or `1000·I` for unit weights (`groups` `None`: residuals in mm).
+fn whitening(
+    groups: Option<&[[Matrix3<f64>; 4]]>,
+    factors: &[f64; 4],
+    n_rows: usize,
+) -> Result<Vec<Matrix3<f64>>, CalibrateError> {
+    let Some(groups) = groups else {
+        return Ok(vec![Matrix3::identity() * 1e3; n_rows]);
+    };
+    groups
+        .iter()
+        .enumerate()
+        .map(|(index, q)| {
+            let cov: Matrix3<f64> = q.iter().zip(factors).map(|(q, f)| q * *f).sum();
+            cov.cholesky()
+                .and_then(|ch| ch.l().try_inverse())
+                .ok_or_else(|| CalibrateError::Row {
+                    index,
+                    problem: "the propagated eq 25 covariance is singular".into(),
+                })
+        })
+        .collect()
+}
+
+/// `C_ik = L_i⁻¹ f_k Q_ik L_i⁻ᵀ` of one row.
+fn whitened_groups(l_inv: &Matrix3<f64>, q: &[Matrix3<f64>; 4], factors: &[f64; 4]) -> [Matrix3<f64>; 4] {
+    std::array::from_fn(|k| l_inv * (q[k] * factors[k]) * l_inv.transpose())
+}
+
+/// Holds (one at a time, the worst first) the active groups the data cannot resolve: no
+/// redundancy share, or σ(f)/f from `2 H⁻¹` above [`MAX_RELATIVE_FACTOR_SIGMA`].
+fn hold_unresolved(stats: &VceStatistics, held: &mut [Option<String>; 4]) {
+    loop {
+        let active: [bool; 4] = std::array::from_fn(|k| held[k].is_none());
+        if !active.iter().any(|a| *a) {
+            return;
+        }
+        let variances = relative_factor_variances(&stats.h, &active).unwrap_or([f64::INFINITY; 4]);
+        let worst = (0..4)
+            .filter(|&k| active[k])
+            .map(|k| {
+                let rel = if stats.r[k] > 1e-9 {
+                    variances[k].sqrt()
+                } else {
+                    f64::INFINITY
+                };
+                (k, if rel.is_nan() { f64::INFINITY } else { rel })
+            })
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        match worst {
+            Some((k, rel)) if !(rel <= MAX_RELATIVE_FACTOR_SIGMA) => {
+                held[k] = Some(format!(
+                    "not estimable: the data give its variance factor only to σ(f)/f = {rel:.2} \
+                     (> {MAX_RELATIVE_FACTOR_SIGMA}; redundancy share {:.1})",
+                    stats.r[k]
+                ));
+            }
+            _ => return,
+        }
+    }
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    match n {
+        0 => f64::NAN,
+        _ if n % 2 == 1 => values[n / 2],
+        _ => 0.5 * (values[n / 2 - 1] + values[n / 2]),
+    }
+}
+
+fn fit(
+    data: &[PoseData],
+    used_idx: &[usize],
+    weights: &[Matrix3<f64>],
+    params: &DVector<f64>,
+) -> Result<(MountProblem, bool), CalibrateError> {
+    let problem = MountProblem {
+        data: used_idx.iter().map(|&i| data[i]).collect(),
+        whitening: used_idx.iter().map(|&i| weights[i]).collect(),
+        params: params.clone(),
+        jacobian_calls: Cell::new(0),
+    };
+    let (problem, lm) = LevenbergMarquardt::new().minimize(problem);
+    if lm.termination.was_usage_issue() || !lm.objective_function.is_finite() {
+        return Err(CalibrateError::Fit(format!("{:?}", lm.termination)));
+    }
+    let ok = lm.termination.was_successful();
+    Ok((problem, ok))
 }
 
 /// Level II: fits R_SC and ˢp_r to the rows with `calibration`'s camera (and tilt range);
@@ -415,7 +670,7 @@ pub fn calibrate_mount(
     options: &MountOptions,
 ) -> Result<(Calibration, Report), CalibrateError> {
     let started = Instant::now();
-    if let Weighting::InstrumentNoise(noise) = &options.weighting
+    if let Some(noise) = options.weighting.noise()
         && !noise.is_valid()
     {
         return Err(CalibrateError::Fit(
@@ -439,43 +694,116 @@ pub fn calibrate_mount(
         ref_m = ?p_r,
         "level II: linear start (eqs 17–24)"
     );
-    let weight_passes = match options.weighting {
-        Weighting::InstrumentNoise(_) => 2,
-        Weighting::Unit => 1,
-    };
+    let noise = options.weighting.noise().copied();
+    let estimate = matches!(options.weighting, Weighting::Estimated(_));
+    let undefined = || CalibrateError::Fit("yaw undefined for a pose".into());
+    let mut factors = [1.0f64; 4];
+    let mut held: [Option<String>; 4] = Default::default();
+    if let Some(noise) = &noise {
+        for (k, group) in NoiseGroup::ALL.iter().enumerate() {
+            if noise.group_sigma(*group, 1.0) == 0.0 {
+                held[k] = Some("its assumed σ is zero".into());
+            }
+        }
+    }
+    let mut vce_iterations = 0;
+    let mut vce_converged = !estimate;
+    let mut last_stats: Option<VceStatistics> = None;
     let mut used = vec![true; rows.len()];
     let (problem, converged) = loop {
         let used_idx: Vec<usize> = (0..rows.len()).filter(|&i| used[i]).collect();
-        let mut outcome = None;
-        for _ in 0..weight_passes {
-            let weights = whitening(rows, calibration, &params, &options.weighting)?;
-            let problem = MountProblem {
-                data: used_idx.iter().map(|&i| data[i]).collect(),
-                whitening: used_idx.iter().map(|&i| weights[i]).collect(),
-                params: params.clone(),
-                jacobian_calls: Cell::new(0),
-            };
-            let (problem, lm) = LevenbergMarquardt::new().minimize(problem);
-            if lm.termination.was_usage_issue() || !lm.objective_function.is_finite() {
-                return Err(CalibrateError::Fit(format!("{:?}", lm.termination)));
+        if estimate && used_idx.len() < MIN_VCE_POSES {
+            for h in held.iter_mut().filter(|h| h.is_none()) {
+                *h = Some(format!("too few poses ({} < {MIN_VCE_POSES})", used_idx.len()));
             }
-            params.copy_from(&problem.params);
-            outcome = Some((problem, lm.termination.was_successful()));
         }
-        let (problem, converged) = outcome.unwrap_or_else(|| unreachable!("at least one weighting pass"));
+        let mut groups = None;
+        let (mut pass, mut round_iterations, mut finish) = (0, 0, false);
+        let (problem, converged) = loop {
+            // Q_ik at the start and at the first solution; later passes move the parameters
+            // by noise-sized amounts only.
+            if pass < 2
+                && let Some(noise) = &noise
+            {
+                groups = Some(group_covariances(rows, calibration, &params, noise)?);
+            }
+            let weights = whitening(groups.as_deref(), &factors, rows.len())?;
+            let (problem, ok) = fit(&data, &used_idx, &weights, &params)?;
+            params.copy_from(&problem.params);
+            pass += 1;
+            let Some(g) = &groups else {
+                break (problem, ok); // unit weights: one pass
+            };
+            let c: Vec<_> = used_idx
+                .iter()
+                .map(|&i| whitened_groups(&weights[i], &g[i], &factors))
+                .collect();
+            let a = problem.jacobian().ok_or_else(undefined)?;
+            let w = problem.residuals().ok_or_else(undefined)?;
+            let stats = vce_statistics(&a, &w, &c).ok_or(CalibrateError::RankDeficient)?;
+            let estimating = estimate && !finish && held.iter().any(Option::is_none);
+            if !estimating {
+                last_stats = Some(stats);
+                if pass < 2 {
+                    continue;
+                }
+                break (problem, ok);
+            }
+            hold_unresolved(&stats, &mut held);
+            vce_iterations += 1;
+            round_iterations += 1;
+            let mut change = 0.0f64;
+            let mut lambda = [1.0; 4];
+            for k in 0..4 {
+                if held[k].is_some() {
+                    if factors[k] != 1.0 {
+                        factors[k] = 1.0; // newly held: back to the assumed σ
+                        change = f64::INFINITY;
+                    }
+                    continue;
+                }
+                lambda[k] = stats.q[k] / stats.r[k]; // f_k ← f_k q_k / r_k
+                if !(factors[k] * lambda[k] > 1e-6) {
+                    held[k] = Some("not estimable: its variance factor vanished".into());
+                    factors[k] = 1.0;
+                    change = f64::INFINITY;
+                    continue;
+                }
+                factors[k] *= lambda[k];
+                change = change.max((lambda[k] - 1.0).abs());
+            }
+            last_stats = Some(stats);
+            tracing::debug!(?factors, change, "level II: variance component iteration");
+            if change < VCE_TOLERANCE {
+                vce_converged = true;
+                break (problem, ok);
+            }
+            if round_iterations >= MAX_VCE_ITERATIONS {
+                vce_converged = false;
+                for k in 0..4 {
+                    if held[k].is_none() && (lambda[k] - 1.0).abs() > 10.0 * VCE_TOLERANCE {
+                        held[k] = Some(format!(
+                            "not estimable: its variance factor still moved by {:.1} % after \
+                             {MAX_VCE_ITERATIONS} iterations",
+                            100.0 * (lambda[k] - 1.0).abs()
+                        ));
+                        factors[k] = 1.0;
+                    }
+                }
+                finish = true; // one more fit at the final factors
+            }
+        };
         if !options.reject_outliers {
             break (problem, converged);
         }
-        let weights = whitening(rows, calibration, &params, &options.weighting)?;
+        let weights = whitening(groups.as_deref(), &factors, rows.len())?;
         let all = MountProblem {
             data: data.clone(),
             whitening: weights,
             params: params.clone(),
             jacobian_calls: Cell::new(0),
         };
-        let r = all
-            .residuals()
-            .ok_or_else(|| CalibrateError::Fit("yaw undefined for a pose".into()))?;
+        let r = all.residuals().ok_or_else(undefined)?;
         let norms: Vec<f64> = (0..rows.len()).map(|i| r.fixed_rows::<3>(3 * i).norm()).collect();
         if !report::reject_round(&norms, &mut used, min_used) {
             break (problem, converged);
@@ -485,6 +813,51 @@ pub fn calibrate_mount(
             "level II: rejected outliers, refitting"
         );
     };
+    let noise_report = noise.map(|noise| {
+        let median_distance_m = median(
+            rows.iter()
+                .zip(&used)
+                .filter(|(_, u)| **u)
+                .flat_map(|(r, _)| {
+                    [
+                        r.observation.station.slope_distance_m,
+                        r.reference.slope_distance_m,
+                    ]
+                })
+                .collect(),
+        );
+        let active: [bool; 4] = std::array::from_fn(|k| estimate && held[k].is_none());
+        let variances = last_stats
+            .as_ref()
+            .and_then(|s| relative_factor_variances(&s.h, &active))
+            .unwrap_or([f64::NAN; 4]);
+        let weighted = noise.scaled(&factors);
+        let groups = NoiseGroup::ALL
+            .iter()
+            .enumerate()
+            .map(|(k, group)| {
+                let sigma = weighted.group_sigma(*group, median_distance_m);
+                NoiseGroupEstimate {
+                    group: group.name().into(),
+                    unit: group.unit().into(),
+                    assumed_sigma: noise.group_sigma(*group, median_distance_m),
+                    sigma,
+                    sigma_uncertainty: active[k].then(|| 0.5 * sigma * variances[k].sqrt()),
+                    variance_factor: factors[k],
+                    redundancy: last_stats.as_ref().map_or(f64::NAN, |s| s.r[k]),
+                    estimated: active[k],
+                    message: if estimate { held[k].clone() } else { None },
+                }
+            })
+            .collect();
+        NoiseReport {
+            estimated: active.iter().any(|a| *a),
+            iterations: vce_iterations,
+            converged: vce_converged,
+            median_distance_m,
+            groups,
+        }
+    });
     let residuals = problem
         .residuals()
         .ok_or_else(|| CalibrateError::Fit("yaw undefined for a pose".into()))?;
@@ -541,10 +914,15 @@ pub fn calibrate_mount(
         iterations: problem.jacobian_calls.get(),
         converged,
         sigma0: s2.sqrt(),
+        pixel_sigma_px: None,
         weighting: match options.weighting {
+            Weighting::Estimated(_) => {
+                "estimated instrument noise (variance components, per-pose eq 25 covariance, whitened)".into()
+            }
             Weighting::InstrumentNoise(_) => "instrument noise (per-pose eq 25 covariance, whitened)".into(),
             Weighting::Unit => "unit (eq 25 in mm)".into(),
         },
+        noise: noise_report,
         fit_time_s: started.elapsed().as_secs_f64(),
         residuals: all_e
             .iter()
@@ -589,13 +967,8 @@ mod tests {
             v[4],
             v[5],
         ]);
-        let whitening = whitening(
-            rows,
-            &truth,
-            &params,
-            &Weighting::InstrumentNoise(InstrumentNoise::paper()),
-        )
-        .unwrap();
+        let groups = group_covariances(rows, &truth, &params, &InstrumentNoise::paper()).unwrap();
+        let whitening = whitening(Some(&groups), &[1.0; 4], rows.len()).unwrap();
         MountProblem {
             data: prepare(rows, &truth).unwrap(),
             whitening,
@@ -743,6 +1116,147 @@ mod tests {
             let e = report.parameter(name).unwrap();
             assert!((e.value - truth).abs() < 3.0 * e.sigma, "{name}");
         }
+    }
+
+    #[test]
+    fn group_covariances_add_up_to_the_covariance() {
+        let rows = rows(5, 12, &InstrumentNoise::paper());
+        let truth = default_rigid_truth();
+        let p_r = truth.reference_point().unwrap().vector();
+        let noise = InstrumentNoise::paper();
+        for row in &rows {
+            let groups = eq25_group_covariances_m2(row, &truth, &p_r, &noise).unwrap();
+            let total = eq25_covariance_m2(row, &truth, &p_r, &noise).unwrap();
+            assert!((groups.iter().sum::<Matrix3<f64>>() - total).norm() < 1e-15);
+            // Doubling one group's σ quadruples its part (first order).
+            let scaled = noise.scaled(&[1.0, 4.0, 1.0, 1.0]);
+            let g4 = eq25_group_covariances_m2(row, &truth, &p_r, &scaled).unwrap();
+            assert!((g4[1] - groups[1] * 4.0).norm() < 1e-6 * groups[1].norm());
+            assert!((g4[0] - groups[0]).norm() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn redundancy_shares_add_up_to_the_redundancy() {
+        let rows = rows(60, 13, &InstrumentNoise::paper());
+        let mut problem = problem_at_truth(&rows);
+        let truth = default_rigid_truth();
+        let groups = group_covariances(&rows, &truth, &problem.params, &InstrumentNoise::paper()).unwrap();
+        let c: Vec<_> = groups
+            .iter()
+            .zip(&problem.whitening)
+            .map(|(g, w)| whitened_groups(w, g, &[1.0; 4]))
+            .collect();
+        for ci in &c {
+            assert!((ci.iter().sum::<Matrix3<f64>>() - Matrix3::identity()).norm() < 1e-9);
+        }
+        let (fitted, _) =
+            LevenbergMarquardt::new().minimize(std::mem::replace(&mut problem, problem_at_truth(&rows)));
+        let stats = vce_statistics(&fitted.jacobian().unwrap(), &fitted.residuals().unwrap(), &c).unwrap();
+        let total: f64 = stats.r.iter().sum();
+        assert!((total - (3.0 * 60.0 - 6.0)).abs() < 1e-6, "{:?}", stats.r);
+        for k in 0..4 {
+            let row_sum: f64 = stats.h[k].iter().sum();
+            assert!(
+                (row_sum - stats.r[k]).abs() < 1e-6 * stats.r[k].max(1.0),
+                "H·1 = r"
+            );
+        }
+        // 0.17 px is ≈ 0.05 mm at the reference point: the spot has next to no share.
+        assert!(
+            stats.r[..3].iter().all(|r| *r > 10.0) && stats.r[3] < 1.0,
+            "{:?}",
+            stats.r
+        );
+    }
+
+    #[test]
+    fn estimates_a_noise_unlike_the_assumed_one() {
+        let true_noise = InstrumentNoise {
+            station_angle_arcsec: 2.0,
+            distance_mm: 0.3,
+            distance_ppm: 1.5,
+            tilt_deg: 0.01,
+            spot_px: 0.3,
+        };
+        let rows = rows(125, 14, &true_noise);
+        let (_, report) = calibrate_mount(&rows, &Calibration::paper(), &MountOptions::default()).unwrap();
+        let noise = report.noise.as_ref().unwrap();
+        assert!(noise.estimated && noise.converged, "{noise:?}");
+        assert!((0.9..1.1).contains(&report.sigma0), "s = {}", report.sigma0);
+        let spot = &noise.groups[3];
+        assert!(!spot.estimated && spot.message.as_deref().unwrap().contains("not estimable"));
+        for (g, group) in noise.groups.iter().zip(NoiseGroup::ALL).take(3) {
+            let t = true_noise.group_sigma(group, noise.median_distance_m);
+            let u = g.sigma_uncertainty.unwrap();
+            assert!(g.estimated && g.message.is_none(), "{g:?}");
+            assert!(
+                (g.sigma - t).abs() < 3.0 * u,
+                "{}: {} ± {u} vs {t}",
+                g.group,
+                g.sigma
+            );
+            assert!(u < 0.3 * t, "{}: σ {u} of {t}", g.group);
+        }
+    }
+
+    #[test]
+    fn groups_that_cannot_be_estimated_keep_the_assumed_noise() {
+        let few = rows(15, 15, &InstrumentNoise::paper());
+        let (_, report) = calibrate_mount(&few, &Calibration::paper(), &MountOptions::default()).unwrap();
+        let noise = report.noise.unwrap();
+        assert!(!noise.estimated);
+        for g in &noise.groups {
+            assert!(g.message.as_deref().unwrap().contains("too few poses"), "{g:?}");
+            assert_eq!(g.sigma, g.assumed_sigma);
+        }
+        let no_tilt = InstrumentNoise {
+            tilt_deg: 0.0,
+            ..InstrumentNoise::paper()
+        };
+        let options = MountOptions {
+            weighting: Weighting::Estimated(no_tilt),
+            ..MountOptions::default()
+        };
+        let many = rows(125, 16, &no_tilt);
+        let (_, report) = calibrate_mount(&many, &Calibration::paper(), &options).unwrap();
+        let noise = report.noise.unwrap();
+        assert!(noise.estimated);
+        let tilt = &noise.groups[2];
+        assert!(!tilt.estimated && tilt.message.as_deref() == Some("its assumed σ is zero"));
+        assert!(
+            noise.groups[0].estimated && noise.groups[1].estimated,
+            "{noise:?}"
+        );
+    }
+
+    #[test]
+    fn fixed_noise_is_not_estimated() {
+        let rows = rows(40, 17, &InstrumentNoise::paper());
+        let options = MountOptions {
+            weighting: Weighting::InstrumentNoise(InstrumentNoise::paper()),
+            ..MountOptions::default()
+        };
+        let (_, report) = calibrate_mount(&rows, &Calibration::paper(), &options).unwrap();
+        let noise = report.noise.unwrap();
+        assert!(!noise.estimated && noise.iterations == 0);
+        assert!(
+            noise
+                .groups
+                .iter()
+                .all(|g| g.variance_factor == 1.0 && g.message.is_none())
+        );
+        let unit = MountOptions {
+            weighting: Weighting::Unit,
+            ..MountOptions::default()
+        };
+        assert!(
+            calibrate_mount(&rows, &Calibration::paper(), &unit)
+                .unwrap()
+                .1
+                .noise
+                .is_none()
+        );
     }
 
     #[test]

@@ -38,14 +38,52 @@ pub struct Report {
     /// `s = sqrt(SSR / (m − n))`: px per image axis (level I), dimensionless for the
     /// noise-weighted level II (≈ 1 when the instrument noise model is right), mm unweighted.
     pub sigma0: f64,
+    /// Level I: the a-posteriori pixel σ per image axis (= `sigma0`, the data's own estimate
+    /// of the spot noise); `null` for level II.
+    pub pixel_sigma_px: Option<f64>,
     /// How the residuals were weighted.
     pub weighting: String,
+    /// Level II: the noise groups' σ as weighted (estimated by variance component estimation,
+    /// or assumed); `null` when unweighted and for level I.
+    pub noise: Option<NoiseReport>,
     /// Wall time of the fit, outlier rounds included.
     pub fit_time_s: f64,
     /// Per data row (rejected ones included), the residual at the solution: observed − model
     /// spot in px (level I) or the eq 25 vector in mm (level II). Not serialised.
     #[serde(skip)]
     pub residuals: Vec<Vec<f64>>,
+}
+
+/// One noise group's σ, in the unit its `unit` names.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NoiseGroupEstimate {
+    pub group: String,
+    pub unit: String,
+    /// The σ assumed at the start (the instrument noise given).
+    pub assumed_sigma: f64,
+    /// The σ the fit weighted by: estimated when `estimated`, else the assumed one.
+    pub sigma: f64,
+    /// Standard uncertainty of `sigma` (`null` when not estimated).
+    pub sigma_uncertainty: Option<f64>,
+    /// Variance factor f = (sigma / assumed_sigma)².
+    pub variance_factor: f64,
+    /// Redundancy share r_k of the group (Σ r_k = m − n).
+    pub redundancy: f64,
+    pub estimated: bool,
+    /// Why the group kept its assumed σ, if it did.
+    pub message: Option<String>,
+}
+
+/// Variance component estimation of level II.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NoiseReport {
+    /// `true`: factors estimated from the residuals; `false`: the assumed noise was kept.
+    pub estimated: bool,
+    pub iterations: usize,
+    pub converged: bool,
+    /// Median slope distance (m) of both prisms over the used poses: where `distance` is given.
+    pub median_distance_m: f64,
+    pub groups: Vec<NoiseGroupEstimate>,
 }
 
 impl Report {

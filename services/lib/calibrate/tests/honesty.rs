@@ -117,6 +117,7 @@ fn level_one_sigma_is_honest() {
         .unwrap();
         assert!(report.converged);
         rms_px += report.rms_px.unwrap() / seeds() as f64;
+        assert_eq!(report.pixel_sigma_px, Some(report.sigma0));
         tally.add(&report, &values);
     }
     tally.print("level I");
@@ -155,6 +156,15 @@ fn level_two(weighting: Weighting) -> Tally {
 fn level_two_sigma_is_honest() {
     let tally = level_two(Weighting::InstrumentNoise(InstrumentNoise::paper()));
     tally.print("level II, instrument-noise weighting");
+    tally.assert_honest();
+}
+
+/// The default: variance components estimated from the residuals (tests/vce.rs for noise
+/// levels other than the assumed one).
+#[test]
+fn level_two_estimated_noise_sigma_is_honest() {
+    let tally = level_two(Weighting::Estimated(InstrumentNoise::paper()));
+    tally.print("level II, estimated instrument noise");
     tally.assert_honest();
 }
 
