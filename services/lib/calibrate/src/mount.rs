@@ -29,7 +29,8 @@
 //! Variance components (the default, [`Weighting::Estimated`]). The stated noise is only a
 //! start: `Σ_i = Σ_k f_k Q_ik` with one factor per [`NoiseGroup`] (station angles, station
 //! distance, inclinometer, spot) and Q_ik the group's part of the propagation above. After each
-//! fit, `f_k ← f_k · q_k / r_k` (Förstner 1979; [`VceStatistics`]), then re-weight and refit,
+//! fit, `f_k ← f_k · λ_k` with Helmert's `H λ = q` (Förstner's `λ_k = q_k / r_k` if that gives
+//! a factor ≤ 0; [`VceStatistics`]), then re-weight and refit,
 //! until every factor moves by < 1e-3 (at most [`MAX_VCE_ITERATIONS`]). `Cov(f/f) ≈ 2 H⁻¹`
 //! gives each σ its uncertainty and decides estimability: a group with σ(f)/f > 0.5, no
 //! redundancy, or still moving after the last iteration keeps its assumed σ, with a message.
@@ -631,6 +632,28 @@ fn hold_unresolved(stats: &VceStatistics, held: &mut [Option<String>; 4]) {
     }
 }
 
+/// The relative factors λ of one step (1 for held groups): Helmert's `H λ = q` over the
+/// active groups (Newton-like), or Förstner's `λ_k = q_k / r_k` when that has a factor ≤ 0.
+/// Both stop at the same point, q = r.
+fn factor_step(stats: &VceStatistics, held: &[Option<String>; 4]) -> [f64; 4] {
+    let idx: Vec<usize> = (0..4).filter(|&k| held[k].is_none()).collect();
+    let mut lambda = [1.0; 4];
+    let h = DMatrix::from_fn(idx.len(), idx.len(), |a, b| stats.h[idx[a]][idx[b]]);
+    let q = DVector::from_fn(idx.len(), |a, _| stats.q[idx[a]]);
+    if let Some(l) = h.lu().solve(&q)
+        && l.iter().all(|v| *v > 0.0 && v.is_finite())
+    {
+        for (a, &k) in idx.iter().enumerate() {
+            lambda[k] = l[a];
+        }
+    } else {
+        for &k in &idx {
+            lambda[k] = stats.q[k] / stats.r[k]; // f_k ← f_k q_k / r_k
+        }
+    }
+    lambda
+}
+
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     let n = values.len();
@@ -753,7 +776,7 @@ pub fn calibrate_mount(
             vce_iterations += 1;
             round_iterations += 1;
             let mut change = 0.0f64;
-            let mut lambda = [1.0; 4];
+            let lambda = factor_step(&stats, &held);
             for k in 0..4 {
                 if held[k].is_some() {
                     if factors[k] != 1.0 {
@@ -762,7 +785,6 @@ pub fn calibrate_mount(
                     }
                     continue;
                 }
-                lambda[k] = stats.q[k] / stats.r[k]; // f_k ← f_k q_k / r_k
                 if !(factors[k] * lambda[k] > 1e-6) {
                     held[k] = Some("not estimable: its variance factor vanished".into());
                     factors[k] = 1.0;

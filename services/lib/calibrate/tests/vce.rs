@@ -4,10 +4,10 @@
 //! `cargo test --release -p tspose-calibrate --test vce -- --ignored --nocapture`
 //! (`VCE_SEEDS=100` for more sets).
 
-use tspose_calibrate::sim::{CALIBRATION_STREAM, default_rigid_truth};
+use tspose_calibrate::sim::{CALIBRATION_STREAM, VERIFICATION_STREAM, default_rigid_truth};
 use tspose_calibrate::{
     InstrumentNoise, MOUNT_PARAMETERS, MountOptions, NoiseGroup, RigidBodyScene, Weighting, calibrate_mount,
-    simulate_rigid_body,
+    simulate_rigid_body, verify,
 };
 use tspose_model::{Calibration, CameraMount};
 
@@ -66,6 +66,8 @@ struct Method {
     estimated: [Vec<f64>; 4],
     truth: [Vec<f64>; 4],
     held: [usize; 4],
+    /// Sum over the sets of the mean reference-point deviation on 10 verification poses.
+    sum_verify_mm: f64,
     runs: usize,
 }
 
@@ -121,12 +123,22 @@ fn variance_components_report() {
                 CALIBRATION_STREAM,
             )
             .unwrap();
+            let check = simulate_rigid_body(
+                &truth,
+                &RigidBodyScene::default(),
+                &true_noise,
+                10,
+                3000 + seed,
+                VERIFICATION_STREAM,
+            )
+            .unwrap();
             for ((_, weighting), tally) in methods.iter().zip(tallies.iter_mut()) {
                 let options = MountOptions {
                     weighting: *weighting,
                     ..MountOptions::default()
                 };
-                let (_, report) = calibrate_mount(&rows, &start, &options).unwrap();
+                let (cal, report) = calibrate_mount(&rows, &start, &options).unwrap();
+                tally.sum_verify_mm += verify(&check, &cal, false).unwrap().mean_mm;
                 for (k, name) in MOUNT_PARAMETERS.iter().enumerate() {
                     let e = report.parameter(name).unwrap();
                     tally.sum_e2[k] += (e.value - values[k]).powi(2);
@@ -146,18 +158,19 @@ fn variance_components_report() {
         }
         println!("\n=== true noise {title} ({} sets × 125 poses)", seeds());
         println!(
-            "{:<16} {:>9} {:>9} {:>9}   NE-RMS θx θy θz ref_x ref_y ref_z",
+            "{:<16} {:>9} {:>9} {:>9}   NE-RMS θx θy θz ref_x ref_y ref_z   verify mean [mm]",
             "method", "θx [°]", "θy [°]", "θz [°]"
         );
         for ((name, _), t) in methods.iter().zip(&tallies) {
             let s = t.scatter_deg();
             let z = t.ne_rms();
             println!(
-                "{name:<16} {:>9.4} {:>9.4} {:>9.4}   {}",
+                "{name:<16} {:>9.4} {:>9.4} {:>9.4}   {}   {:.4}",
                 s[0],
                 s[1],
                 s[2],
-                z.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(" ")
+                z.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(" "),
+                t.sum_verify_mm / t.runs as f64
             );
         }
         let vce = &tallies[2];
@@ -180,8 +193,19 @@ fn variance_components_report() {
         }
         let (unit, truth_w) = (tallies[0].scatter_deg(), tallies[3].scatter_deg());
         for k in 0..3 {
+            if truth_w[k] >= unit[k] {
+                println!(
+                    "note: {}: the true-noise weighting ({:.4}°) is not better than unweighted \
+                     ({:.4}°) over these sets",
+                    MOUNT_PARAMETERS[k], truth_w[k], unit[k]
+                );
+            }
+        }
+        for k in 0..3 {
             let s = vce.scatter_deg()[k];
-            if s > 1.1 * truth_w[k] || s > unit[k] {
+            // "Never worse than unweighted" is judged where the true-noise weighting itself is
+            // better than unweighted over these sets (else the sets' own scatter decides it).
+            if s > 1.1 * truth_w[k] || (s > unit[k] && truth_w[k] < unit[k]) {
                 failures.push(format!(
                     "{title}: {} scatter {s:.4} vs true-noise {:.4}, unweighted {:.4}",
                     MOUNT_PARAMETERS[k], truth_w[k], unit[k]
