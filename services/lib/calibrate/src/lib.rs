@@ -31,7 +31,7 @@ pub use mount::{
     eq25_covariance_m2, eq25_group_covariances_m2, eq25_residual_m, linear_mount_estimate, vce_statistics,
 };
 pub use plot::plot_residuals_svg;
-pub use report::{NoiseGroupEstimate, NoiseReport, ParameterEstimate, Report};
+pub use report::{NoiseGroupEstimate, NoiseKeys, NoiseReport, ParameterEstimate, Report};
 pub use sim::{
     RigidBodyScene, RotaryNoise, RotaryTableTruth, SimError, simulate_rigid_body, simulate_rotary_table,
 };

@@ -40,7 +40,7 @@
 
 use crate::CalibrateError;
 use crate::data::RigidRow;
-use crate::report::{self, NoiseGroupEstimate, NoiseReport, ParameterEstimate, Report};
+use crate::report::{self, NoiseGroupEstimate, NoiseKeys, NoiseReport, ParameterEstimate, Report};
 use indexmap::IndexMap;
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{DMatrix, DVector, Dyn, Matrix3, Owned, RowVector3, Vector3};
@@ -878,6 +878,13 @@ pub fn calibrate_mount(
             converged: vce_converged,
             median_distance_m,
             groups,
+            instrument: NoiseKeys {
+                station_angle_arcsec: weighted.station_angle_arcsec,
+                distance_mm: weighted.distance_mm,
+                distance_ppm: weighted.distance_ppm,
+                tilt_sigma_deg: weighted.tilt_deg,
+                spot_sigma_px: weighted.spot_px,
+            },
         }
     });
     let residuals = problem

@@ -84,6 +84,18 @@ pub struct NoiseReport {
     /// Median slope distance (m) of both prisms over the used poses: where `distance` is given.
     pub median_distance_m: f64,
     pub groups: Vec<NoiseGroupEstimate>,
+    /// The noise weighted by, under the fusion's key names (`tspose calibrate mount` flags).
+    pub instrument: NoiseKeys,
+}
+
+/// Instrument noise under the fusion's and the CLI's key names.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct NoiseKeys {
+    pub station_angle_arcsec: f64,
+    pub distance_mm: f64,
+    pub distance_ppm: f64,
+    pub tilt_sigma_deg: f64,
+    pub spot_sigma_px: f64,
 }
 
 impl Report {

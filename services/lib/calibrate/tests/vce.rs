@@ -66,6 +66,9 @@ struct Method {
     estimated: [Vec<f64>; 4],
     truth: [Vec<f64>; 4],
     held: [usize; 4],
+    /// Per estimated group, Σ ((σ̂ − σ_true) / u(σ̂))² and its count.
+    sum_sigma_z2: [f64; 4],
+    n_sigma_z: [usize; 4],
     /// Sum over the sets of the mean reference-point deviation on 10 verification poses.
     sum_verify_mm: f64,
     runs: usize,
@@ -151,6 +154,10 @@ fn variance_components_report() {
                         tally.estimated[k].push(g.sigma);
                         tally.truth[k].push(t);
                         tally.held[k] += usize::from(!g.estimated);
+                        if let Some(u) = g.sigma_uncertainty {
+                            tally.sum_sigma_z2[k] += ((g.sigma - t) / u).powi(2);
+                            tally.n_sigma_z[k] += 1;
+                        }
                     }
                 }
                 tally.runs += 1;
@@ -179,11 +186,12 @@ fn variance_components_report() {
         for (k, group) in NoiseGroup::ALL.iter().enumerate() {
             let ratio = median(&vce.ratios[k]);
             println!(
-                "  {:<17} {:>8.4} vs {:>8.4} {:<6} ratio {ratio:.3}   held in {} sets",
+                "  {:<17} {:>8.4} vs {:>8.4} {:<6} ratio {ratio:.3}   NE-RMS of σ̂ {:.2}   held in {} sets",
                 group.name(),
                 median(&vce.estimated[k]),
                 median(&vce.truth[k]),
                 group.unit(),
+                (vce.sum_sigma_z2[k] / vce.n_sigma_z[k] as f64).sqrt(),
                 vce.held[k]
             );
             // A group held (not estimable) in most sets keeps its assumed σ: reported, not judged.
