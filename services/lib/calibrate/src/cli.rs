@@ -238,7 +238,12 @@ fn log_report(level: &str, report: &Report) {
                 g.group, g.unit, g.assumed_sigma, g.redundancy
             );
             if let Some(m) = &g.message {
-                tracing::warn!("{level}: noise group {}: {m}; kept its assumed σ", g.group);
+                let hint = if g.group == "spot" {
+                    " (level I's pixel_sigma_px is the data's estimate of it: --spot-sigma-px)"
+                } else {
+                    ""
+                };
+                tracing::warn!("{level}: noise group {}: {m}; kept its assumed σ{hint}", g.group);
             }
         }
     }

@@ -875,7 +875,7 @@ pub fn calibrate_mount(
         NoiseReport {
             estimated: active.iter().any(|a| *a),
             iterations: vce_iterations,
-            converged: vce_converged,
+            converged: vce_converged || !active.iter().any(|a| *a), // nothing to iterate
             median_distance_m,
             groups,
             instrument: NoiseKeys {
