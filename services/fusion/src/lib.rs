@@ -26,8 +26,10 @@ pub struct FusionConfig {
     /// Inputs older than this (relative to the frame) flag the pose `stale_input`.
     #[serde(default = "default_max_age_ms")]
     pub max_input_age_ms: f64,
+    /// The instrument noise of the pose's σ, per key; unset keys come from the calibration
+    /// file's `[noise]`, then the defaults.
     #[serde(default)]
-    pub noise: NoiseModel,
+    pub noise: tspose_model::NoiseSection,
     #[serde(default)]
     pub align: AlignConfig,
     /// Horizontal acceleration above which the inclinometer's tilt is flagged degraded
@@ -90,6 +92,22 @@ impl FusionConfig {
             self.tilt_degraded_acceleration_m_s2,
         )?;
         positive("tilt_degraded_mismatch_deg", self.tilt_degraded_mismatch_deg)?;
+        let n = &self.noise;
+        for (key, v) in [
+            ("noise.station_angle_arcsec", n.station_angle_arcsec),
+            ("noise.distance_mm", n.distance_mm),
+            ("noise.distance_ppm", n.distance_ppm),
+            ("noise.tilt_sigma_deg", n.tilt_sigma_deg),
+            ("noise.spot_sigma_px", n.spot_sigma_px),
+        ] {
+            if let Some(v) = v
+                && !(v >= 0.0 && v.is_finite())
+            {
+                return Err(FusionError::Config(format!(
+                    "{key} must be a finite σ ≥ 0, not {v}"
+                )));
+            }
+        }
         if self.align.station_fit_samples < 2 || self.align.tilt_fit_samples < 2 {
             return Err(FusionError::Config(
                 "align: a rate fit needs at least 2 samples".into(),
@@ -116,13 +134,14 @@ struct FusionLoop<'a> {
     aligner: Box<dyn Aligner>,
     calibration: Calibration,
     config: FusionConfig,
+    noise: NoiseModel,
 }
 
 impl FusionLoop<'_> {
     fn emit_ready(&mut self, now_ns: u64) {
         let counters = self.rt.counters();
         while let Some(inputs) = self.aligner.pop_ready(now_ns) {
-            let mut pose = compute_pose(&inputs, &self.calibration, &self.config);
+            let mut pose = compute_pose(&inputs, &self.calibration, &self.config, &self.noise);
             pose.policy = self.aligner.policy().code();
             Counters::add(&counters.processed, 1);
             if let Err(e) = self.poses.publish(counters, stage::POSE_PUBLISHED, pose) {
@@ -181,10 +200,12 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: FusionConfig) -> Result<(
         tilts: &tilts,
         stations: &stations,
         poses,
+        noise: NoiseModel::resolve(&config.noise, calibration.noise()),
         aligner,
         calibration,
         config,
     };
+    tracing::info!(noise = ?handler.noise, "pose σ from this instrument noise");
     rt.run(&listeners, &mut handler)?;
     Ok(())
 }

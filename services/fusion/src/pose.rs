@@ -4,6 +4,7 @@ use crate::FusionConfig;
 use crate::align::AlignedInputs;
 use serde::{Deserialize, Serialize};
 use tspose_ipc_types::{Pose, input, model_status, pose_flags, spot_flags, station_flags, tilt_flags};
+use tspose_model::NoiseSection;
 use tspose_model::nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use tspose_model::{
     Calibration, PixelPoint, RawObservation, StationMeasurement, TiltReading, solve_pose_with,
@@ -33,6 +34,25 @@ impl Default for NoiseModel {
 }
 
 impl NoiseModel {
+    /// Per key: the launch file's `noise`, else the calibration file's `[noise]`, else the
+    /// default.
+    pub fn resolve(launch: &NoiseSection, calibration: Option<&NoiseSection>) -> Self {
+        let d = Self::default();
+        let c = calibration.copied().unwrap_or_default();
+        let pick = |l: Option<f64>, c: Option<f64>, d: f64| l.or(c).unwrap_or(d);
+        Self {
+            station_angle_arcsec: pick(
+                launch.station_angle_arcsec,
+                c.station_angle_arcsec,
+                d.station_angle_arcsec,
+            ),
+            distance_mm: pick(launch.distance_mm, c.distance_mm, d.distance_mm),
+            distance_ppm: pick(launch.distance_ppm, c.distance_ppm, d.distance_ppm),
+            tilt_sigma_deg: pick(launch.tilt_sigma_deg, c.tilt_sigma_deg, d.tilt_sigma_deg),
+            spot_sigma_px: pick(launch.spot_sigma_px, c.spot_sigma_px, d.spot_sigma_px),
+        }
+    }
+
     /// σ of x, y, z (m) and roll, pitch, yaw (rad), first-order propagation.
     pub fn pose_sigma(&self, m: &StationMeasurement, pitch_rad: f64, roll_rad: f64, ax_px: f64) -> [f64; 6] {
         let sa = (self.station_angle_arcsec / 3600.0).to_radians();
@@ -73,7 +93,12 @@ fn age_ns(pose_time: u64, input_time: u64) -> i64 {
 
 /// The pose message for one spot. Never silently wrong: anything missing or rejected leaves
 /// `VALID` unset, values NaN, and the reason in the flags and `model_status`.
-pub fn compute_pose(inputs: &AlignedInputs, cal: &Calibration, config: &FusionConfig) -> Pose {
+pub fn compute_pose(
+    inputs: &AlignedInputs,
+    cal: &Calibration,
+    config: &FusionConfig,
+    noise: &NoiseModel,
+) -> Pose {
     let spot = &inputs.spot;
     let mut pose = Pose {
         time_ns: spot.time_ns,
@@ -162,9 +187,7 @@ pub fn compute_pose(inputs: &AlignedInputs, cal: &Calibration, config: &FusionCo
             pose.yaw_rad = p.yaw_rad;
             let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(p.rotation()));
             pose.quaternion_wxyz = [q.w, q.i, q.j, q.k];
-            pose.sigma = config
-                .noise
-                .pose_sigma(&station_m, p.pitch_rad, p.roll_rad, cal.camera().ax_px);
+            pose.sigma = noise.pose_sigma(&station_m, p.pitch_rad, p.roll_rad, cal.camera().ax_px);
             pose.beam_elevation_mismatch_rad = sol.beam_elevation_mismatch_rad();
             pose.model_status = model_status::OK;
             pose.flags |= pose_flags::VALID;
@@ -197,7 +220,7 @@ mod tests {
             policy: Policy::Latest,
             calibration: "paper".into(),
             max_input_age_ms: 500.0,
-            noise: NoiseModel::default(),
+            noise: NoiseSection::default(),
             align: crate::AlignConfig::default(),
             tilt_degraded_acceleration_m_s2: 0.03,
             tilt_degraded_mismatch_deg: 0.03,
@@ -247,7 +270,12 @@ mod tests {
 
     #[test]
     fn valid_inputs_give_the_model_pose() {
-        let p = compute_pose(&inputs(), &Calibration::paper(), &config());
+        let p = compute_pose(
+            &inputs(),
+            &Calibration::paper(),
+            &config(),
+            &NoiseModel::default(),
+        );
         assert_eq!(p.flags, pose_flags::VALID);
         assert!((p.position_m[0] - 20.0).abs() < 1e-9 && (p.roll_rad - 0.02).abs() < 1e-12);
         assert_eq!(p.input_age_ns, [0, 10_000_000, 50_000_000]);
@@ -263,7 +291,7 @@ mod tests {
         let cal = Calibration::paper();
         let mut i = inputs();
         i.station = None;
-        let p = compute_pose(&i, &cal, &config());
+        let p = compute_pose(&i, &cal, &config(), &NoiseModel::default());
         assert_eq!(p.flags & pose_flags::VALID, 0);
         assert_ne!(p.flags & pose_flags::MISSING_STATION, 0);
         assert!(p.yaw_rad.is_nan());
@@ -271,32 +299,53 @@ mod tests {
         let mut i = inputs();
         i.spot.flags = spot_flags::NO_SPOT;
         assert_ne!(
-            compute_pose(&i, &cal, &config()).flags & pose_flags::MISSING_SPOT,
+            compute_pose(&i, &cal, &config(), &NoiseModel::default()).flags & pose_flags::MISSING_SPOT,
             0
         );
 
         let mut i = inputs();
         i.spot.flags = spot_flags::SEVERAL_SPOTS;
-        let p = compute_pose(&i, &cal, &config());
+        let p = compute_pose(&i, &cal, &config(), &NoiseModel::default());
         assert_ne!(p.flags & pose_flags::SPOT_SUSPECT, 0);
 
         let mut i = inputs();
         i.tilt.as_mut().unwrap().flags = tilt_flags::OUT_OF_RANGE;
-        let p = compute_pose(&i, &cal, &config());
+        let p = compute_pose(&i, &cal, &config(), &NoiseModel::default());
         assert_eq!(p.flags & pose_flags::VALID, 0);
         assert_eq!(p.model_status, model_status::TILT_OUT_OF_RANGE);
 
         let mut i = inputs();
         i.spot.u_px = 5000.0;
-        let p = compute_pose(&i, &cal, &config());
+        let p = compute_pose(&i, &cal, &config(), &NoiseModel::default());
         assert_eq!(p.model_status, model_status::BEAM_OUTSIDE_FOV);
         assert_ne!(p.flags & pose_flags::MODEL_ERROR, 0);
 
         let mut i = inputs();
         i.station.as_mut().unwrap().time_ns = 100;
         assert_ne!(
-            compute_pose(&i, &cal, &config()).flags & pose_flags::STALE_INPUT,
+            compute_pose(&i, &cal, &config(), &NoiseModel::default()).flags & pose_flags::STALE_INPUT,
             0
         );
+    }
+
+    #[test]
+    fn noise_comes_from_the_launch_file_then_the_calibration_then_defaults() {
+        let launch = NoiseSection {
+            distance_mm: Some(0.5),
+            ..NoiseSection::default()
+        };
+        let calibration = NoiseSection {
+            distance_mm: Some(0.8),
+            station_angle_arcsec: Some(0.7),
+            ..NoiseSection::default()
+        };
+        let n = NoiseModel::resolve(&launch, Some(&calibration));
+        let d = NoiseModel::default();
+        assert_eq!((n.distance_mm, n.station_angle_arcsec), (0.5, 0.7));
+        assert_eq!(
+            (n.distance_ppm, n.tilt_sigma_deg, n.spot_sigma_px),
+            (d.distance_ppm, d.tilt_sigma_deg, d.spot_sigma_px)
+        );
+        assert_eq!(NoiseModel::resolve(&NoiseSection::default(), None), d);
     }
 }

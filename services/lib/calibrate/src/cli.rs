@@ -561,6 +561,16 @@ mod tests {
         assert_eq!(l2["parameters"].as_object().unwrap().len(), 6);
         assert!(l2["noise"]["estimated"].as_bool().unwrap(), "{l2}");
         assert_eq!(l2["noise"]["groups"].as_array().unwrap().len(), 4);
+        // The file carries what the data found: the estimated groups' σ under the fusion's
+        // keys (the spot is not estimable from level II: left out), the parameters' σ.
+        let noise = cal2.noise().expect("[noise] written");
+        let used = &l2["noise"]["instrument"];
+        assert_eq!(noise.station_angle_arcsec, used["station_angle_arcsec"].as_f64());
+        assert_eq!(noise.distance_mm, used["distance_mm"].as_f64());
+        assert_eq!(noise.spot_sigma_px, None);
+        let u = cal2.uncertainty().expect("[uncertainty] written");
+        assert_eq!(u.theta_x_deg, l2["parameters"]["theta_x_deg"]["sigma"].as_f64());
+        assert_eq!(u.reference_z_m, l2["parameters"]["ref_z_m"]["sigma"].as_f64());
         assert!(l1["pixel_sigma_px"].as_f64().unwrap() > 0.1);
         let Cmd::Verify(a) = parse(&[
             "verify",

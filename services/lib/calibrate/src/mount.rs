@@ -47,9 +47,9 @@ use nalgebra::{DMatrix, DVector, Dyn, Matrix3, Owned, RowVector3, Vector3};
 use std::cell::Cell;
 use std::time::Instant;
 use tspose_model::{
-    Calibration, CameraChecks, CameraMount, ModelChecks, PoseError, ReferencePoint, pitch_roll_from_tilt,
-    pitch_roll_matrix, rot_z, rotation_from_rpy, rotation_from_rpy_partials, rpy_from_rotation,
-    solve_pose_with, yaw_from_beams,
+    Calibration, CameraChecks, CameraMount, ModelChecks, NoiseSection, PoseError, ReferencePoint,
+    UncertaintySection, pitch_roll_from_tilt, pitch_roll_matrix, rot_z, rotation_from_rpy,
+    rotation_from_rpy_partials, rpy_from_rotation, solve_pose_with, yaw_from_beams,
 };
 
 /// Report names of the level-II parameters, in fit order.
@@ -958,7 +958,44 @@ pub fn calibrate_mount(
             .map(|e| (e * 1e3).iter().copied().collect())
             .collect(),
     };
+    let out = out
+        .with_noise(report.noise.as_ref().and_then(noise_section))?
+        .with_uncertainty(Some(uncertainty_section(&report)))?;
     Ok((out, report))
+}
+
+/// The `[noise]` of the calibration file: the σ of the groups the data estimated (a group
+/// that kept its assumed σ is no finding and is left to the fusion's own setting).
+pub fn noise_section(noise: &NoiseReport) -> Option<NoiseSection> {
+    let estimated = |group: NoiseGroup| {
+        noise
+            .groups
+            .iter()
+            .any(|g| g.group == group.name() && g.estimated)
+    };
+    let n = &noise.instrument;
+    let when = |group: NoiseGroup, v: f64| estimated(group).then_some(v);
+    let section = NoiseSection {
+        station_angle_arcsec: when(NoiseGroup::StationAngle, n.station_angle_arcsec),
+        distance_mm: when(NoiseGroup::StationDistance, n.distance_mm),
+        distance_ppm: when(NoiseGroup::StationDistance, n.distance_ppm),
+        tilt_sigma_deg: when(NoiseGroup::Tilt, n.tilt_sigma_deg),
+        spot_sigma_px: when(NoiseGroup::Spot, n.spot_sigma_px),
+    };
+    (section != NoiseSection::default()).then_some(section)
+}
+
+/// The `[uncertainty]` of the calibration file: σ of the fitted mount angles and reference point.
+pub fn uncertainty_section(report: &Report) -> UncertaintySection {
+    let sigma = |name: &str| report.parameter(name).map(|p| p.sigma);
+    UncertaintySection {
+        theta_x_deg: sigma("theta_x_deg"),
+        theta_y_deg: sigma("theta_y_deg"),
+        theta_z_deg: sigma("theta_z_deg"),
+        reference_x_m: sigma("ref_x_m"),
+        reference_y_m: sigma("ref_y_m"),
+        reference_z_m: sigma("ref_z_m"),
+    }
 }
 
 #[cfg(test)]

@@ -24,7 +24,7 @@ fn scene(pitch_deg: f64, roll_deg: f64, sigma_deg: f64, faults: &str) -> Scene {
     let text = format!(
         "seed = 3\n[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n\
          [oscillation.pitch]\noffset_deg = {pitch_deg}\n[oscillation.roll]\noffset_deg = {roll_deg}\n\
-         [inclinometer]\nrate_hz = 100.0\nsigma_deg = {sigma_deg}\n{faults}"
+         [inclinometer]\nrate_hz = 100.0\ntilt_sigma_deg = {sigma_deg}\n{faults}"
     );
     Scene::from_toml_str(&text, "test", Path::new(".")).unwrap()
 }

@@ -78,6 +78,42 @@ impl ReferencePoint {
     }
 }
 
+/// `[noise]`: the instrument noise (σ) the calibration found (level II's variance component
+/// estimation), with the fusion's key names; each key optional.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoiseSection {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub station_angle_arcsec: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distance_mm: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distance_ppm: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tilt_sigma_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub spot_sigma_px: Option<f64>,
+}
+
+/// `[uncertainty]`: σ of the fitted parameters (level II): the mount angles and the reference
+/// point; each key optional.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UncertaintySection {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub theta_x_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub theta_y_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub theta_z_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_x_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_y_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_z_m: Option<f64>,
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CalibrationFile {
@@ -87,6 +123,10 @@ struct CalibrationFile {
     inclinometer: Option<InclinometerConfig>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     reference_point: Option<ReferencePoint>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    noise: Option<NoiseSection>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    uncertainty: Option<UncertaintySection>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -110,6 +150,8 @@ pub struct Calibration {
     mount: CameraMount,
     inclinometer: InclinometerConfig,
     reference_point: Option<ReferencePoint>,
+    noise: Option<NoiseSection>,
+    uncertainty: Option<UncertaintySection>,
     r_sc: Matrix3<f64>,
     range_rad: f64,
 }
@@ -127,7 +169,28 @@ impl Calibration {
             camera_to_sensor: mount,
             inclinometer: Some(inclinometer),
             reference_point,
+            noise: None,
+            uncertainty: None,
         };
+        validate(&file, "(in memory)")?;
+        Ok(Self::from_valid(file))
+    }
+
+    fn file(&self) -> CalibrationFile {
+        CalibrationFile {
+            camera: self.camera,
+            camera_to_sensor: self.mount,
+            inclinometer: Some(self.inclinometer),
+            reference_point: self.reference_point,
+            noise: self.noise,
+            uncertainty: self.uncertainty,
+        }
+    }
+
+    /// This calibration with one part changed, checked as a file would be.
+    fn rebuild(&self, change: impl FnOnce(&mut CalibrationFile)) -> Result<Self, CalibrationError> {
+        let mut file = self.file();
+        change(&mut file);
         validate(&file, "(in memory)")?;
         Ok(Self::from_valid(file))
     }
@@ -141,6 +204,8 @@ impl Calibration {
             range_rad: inclinometer.range_deg.to_radians(),
             inclinometer,
             reference_point: file.reference_point,
+            noise: file.noise,
+            uncertainty: file.uncertainty,
         }
     }
 
@@ -151,6 +216,8 @@ impl Calibration {
             camera_to_sensor: CameraMount::ideal(),
             inclinometer: None,
             reference_point: None,
+            noise: None,
+            uncertainty: None,
         })
     }
 
@@ -161,6 +228,8 @@ impl Calibration {
             camera_to_sensor: CameraMount::paper(),
             inclinometer: None,
             reference_point: None,
+            noise: None,
+            uncertainty: None,
         })
     }
 
@@ -176,6 +245,14 @@ impl Calibration {
     pub fn reference_point(&self) -> Option<&ReferencePoint> {
         self.reference_point.as_ref()
     }
+    /// The `[noise]` the calibration found, if written.
+    pub fn noise(&self) -> Option<&NoiseSection> {
+        self.noise.as_ref()
+    }
+    /// The `[uncertainty]` of the fitted parameters, if written.
+    pub fn uncertainty(&self) -> Option<&UncertaintySection> {
+        self.uncertainty.as_ref()
+    }
     /// `R_SC`, camera frame to sensor frame.
     pub fn r_sc(&self) -> &Matrix3<f64> {
         &self.r_sc
@@ -185,13 +262,19 @@ impl Calibration {
     }
 
     pub fn with_camera(&self, camera: CameraIntrinsics) -> Result<Self, CalibrationError> {
-        Self::new(camera, self.mount, self.inclinometer, self.reference_point)
+        self.rebuild(|f| f.camera = camera)
     }
     pub fn with_mount(&self, mount: CameraMount) -> Result<Self, CalibrationError> {
-        Self::new(self.camera, mount, self.inclinometer, self.reference_point)
+        self.rebuild(|f| f.camera_to_sensor = mount)
     }
     pub fn with_reference_point(&self, p: Option<ReferencePoint>) -> Result<Self, CalibrationError> {
-        Self::new(self.camera, self.mount, self.inclinometer, p)
+        self.rebuild(|f| f.reference_point = p)
+    }
+    pub fn with_noise(&self, noise: Option<NoiseSection>) -> Result<Self, CalibrationError> {
+        self.rebuild(|f| f.noise = noise)
+    }
+    pub fn with_uncertainty(&self, u: Option<UncertaintySection>) -> Result<Self, CalibrationError> {
+        self.rebuild(|f| f.uncertainty = u)
     }
 
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, CalibrationError> {
@@ -211,15 +294,10 @@ impl Calibration {
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
-    /// The file form; `[inclinometer]` is always written, `[reference_point]` when known.
+    /// The file form; `[inclinometer]` is always written, `[reference_point]`, `[noise]` and
+    /// `[uncertainty]` when known.
     pub fn to_toml_string(&self) -> String {
-        let file = CalibrationFile {
-            camera: self.camera,
-            camera_to_sensor: self.mount,
-            inclinometer: Some(self.inclinometer),
-            reference_point: self.reference_point,
-        };
-        toml::to_string(&file).unwrap_or_else(|e| unreachable!("plain tables serialise: {e}"))
+        toml::to_string(&self.file()).unwrap_or_else(|e| unreachable!("plain tables serialise: {e}"))
     }
 }
 
@@ -249,6 +327,34 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
     ];
     if let Some(i) = &file.inclinometer {
         finite.push(("inclinometer.range_deg", i.range_deg));
+    }
+    // σ: finite and not negative.
+    let mut sigmas: Vec<(&'static str, Option<f64>)> = Vec::new();
+    if let Some(n) = &file.noise {
+        sigmas.extend([
+            ("noise.station_angle_arcsec", n.station_angle_arcsec),
+            ("noise.distance_mm", n.distance_mm),
+            ("noise.distance_ppm", n.distance_ppm),
+            ("noise.tilt_sigma_deg", n.tilt_sigma_deg),
+            ("noise.spot_sigma_px", n.spot_sigma_px),
+        ]);
+    }
+    if let Some(u) = &file.uncertainty {
+        sigmas.extend([
+            ("uncertainty.theta_x_deg", u.theta_x_deg),
+            ("uncertainty.theta_y_deg", u.theta_y_deg),
+            ("uncertainty.theta_z_deg", u.theta_z_deg),
+            ("uncertainty.reference_x_m", u.reference_x_m),
+            ("uncertainty.reference_y_m", u.reference_y_m),
+            ("uncertainty.reference_z_m", u.reference_z_m),
+        ]);
+    }
+    for (key, sigma) in sigmas {
+        if let Some(v) = sigma
+            && !(v >= 0.0 && v.is_finite())
+        {
+            return Err(invalid(key, "must be a finite σ ≥ 0"));
+        }
     }
     if let Some(p) = &file.reference_point {
         finite.extend([
@@ -344,6 +450,31 @@ z_m = 0.043
         );
         let e = err(&text);
         assert!(e.contains("camera_to_sensor"), "{e}");
+    }
+
+    #[test]
+    fn noise_and_uncertainty_sections_round_trip() {
+        let text = format!(
+            "{PAPER}\n[noise]\nstation_angle_arcsec = 0.8\ndistance_mm = 0.4\n\n[uncertainty]\ntheta_x_deg = 0.02\nreference_z_m = 0.0001\n"
+        );
+        let c = Calibration::from_toml_str(&text, "t").unwrap();
+        let n = c.noise().unwrap();
+        assert_eq!(
+            (n.station_angle_arcsec, n.distance_mm, n.tilt_sigma_deg),
+            (Some(0.8), Some(0.4), None)
+        );
+        assert_eq!(c.uncertainty().unwrap().theta_x_deg, Some(0.02));
+        let again = Calibration::from_toml_str(&c.to_toml_string(), "again").unwrap();
+        assert_eq!(again, c);
+        assert_eq!(
+            c.with_mount(CameraMount::ideal()).unwrap().noise(),
+            c.noise(),
+            "kept by with_*"
+        );
+        let e = err(&format!("{PAPER}\n[noise]\ndistance_mm = -1.0\n"));
+        assert!(e.contains("noise.distance_mm") && e.contains("σ"), "{e}");
+        let e = err(&format!("{PAPER}\n[noise]\ndistance_sigma_mm = 1.0\n"));
+        assert!(e.contains("distance_sigma_mm"), "{e}");
     }
 
     #[test]

@@ -13,7 +13,10 @@ pub mod pose;
 pub mod rotation;
 pub mod station;
 
-pub use calibration::{Calibration, CalibrationError, CameraMount, InclinometerConfig, ReferencePoint};
+pub use calibration::{
+    Calibration, CalibrationError, CameraMount, InclinometerConfig, NoiseSection, ReferencePoint,
+    UncertaintySection,
+};
 pub use camera::{CameraChecks, CameraError, CameraIntrinsics, PixelPoint, ProjectionJacobian};
 pub use inclinometer::{TiltError, TiltReading, pitch_roll_from_tilt, tilt_from_pitch_roll};
 pub use nalgebra;

@@ -101,7 +101,7 @@ impl FrameRenderer {
             .map(|(u, v)| StrayLight {
                 u_px: u,
                 v_px: v,
-                sigma_px: self.config.spot_sigma_px,
+                sigma_px: self.config.spot_psf_sigma_px,
                 peak_dn: self.config.spot_peak_dn,
             })
             .into_iter()

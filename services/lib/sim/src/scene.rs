@@ -95,7 +95,7 @@ pub struct CameraSim {
     /// From the end of the exposure to the frame being complete in host memory.
     pub readout_latency_ms: f64,
     /// Gaussian spot: standard deviation and peak above background.
-    pub spot_sigma_px: f64,
+    pub spot_psf_sigma_px: f64,
     pub spot_peak_dn: f64,
     pub background_dn: f64,
     pub read_noise_dn: f64,
@@ -113,7 +113,7 @@ impl Default for CameraSim {
             fps: 100.0,
             exposure_us: 2000.0,
             readout_latency_ms: 1.0,
-            spot_sigma_px: 1.5,
+            spot_psf_sigma_px: 1.5,
             spot_peak_dn: 120.0,
             background_dn: 12.0,
             read_noise_dn: 3.0,
@@ -129,7 +129,7 @@ impl Default for CameraSim {
 #[serde(deny_unknown_fields, default)]
 pub struct InclinometerSim {
     pub rate_hz: f64,
-    pub sigma_deg: f64,
+    pub tilt_sigma_deg: f64,
     pub range_deg: f64,
     /// From the measurement instant to the sample being sent.
     pub latency_ms: f64,
@@ -143,7 +143,7 @@ impl Default for InclinometerSim {
     fn default() -> Self {
         Self {
             rate_hz: 100.0,
-            sigma_deg: 0.005,
+            tilt_sigma_deg: 0.005,
             range_deg: 15.0,
             latency_ms: 5.0,
             filter_delay_ms: 0.0,
@@ -158,9 +158,9 @@ impl Default for InclinometerSim {
 pub struct StationSim {
     pub rate_hz: f64,
     /// Standard deviation of each angle (Hz and V).
-    pub angle_sigma_arcsec: f64,
-    /// Distance σ = `distance_sigma_mm` + `distance_ppm`·d.
-    pub distance_sigma_mm: f64,
+    pub station_angle_arcsec: f64,
+    /// Distance σ = `distance_mm` + `distance_ppm`·d.
+    pub distance_mm: f64,
     pub distance_ppm: f64,
     /// From the measurement instant to the observation being sent (the instrument's own
     /// measurement latency).
@@ -173,8 +173,8 @@ impl Default for StationSim {
     fn default() -> Self {
         Self {
             rate_hz: 20.0,
-            angle_sigma_arcsec: 1.0,
-            distance_sigma_mm: 1.0,
+            station_angle_arcsec: 1.0,
+            distance_mm: 1.0,
             distance_ppm: 1.5,
             latency_ms: 30.0,
             clock: DeviceClockSim::default(),
@@ -292,7 +292,7 @@ impl Scene {
             .map_err(|e| format!("trajectory: {e}"))?;
         let positive = [
             ("camera.fps", self.camera.fps),
-            ("camera.spot_sigma_px", self.camera.spot_sigma_px),
+            ("camera.spot_psf_sigma_px", self.camera.spot_psf_sigma_px),
             ("inclinometer.rate_hz", self.inclinometer.rate_hz),
             ("inclinometer.range_deg", self.inclinometer.range_deg),
             ("station.rate_hz", self.station.rate_hz),
@@ -309,10 +309,10 @@ impl Scene {
             ("camera.background_dn", self.camera.background_dn),
             ("camera.read_noise_dn", self.camera.read_noise_dn),
             ("camera.gain_dn_per_e", self.camera.gain_dn_per_e),
-            ("inclinometer.sigma_deg", self.inclinometer.sigma_deg),
+            ("inclinometer.tilt_sigma_deg", self.inclinometer.tilt_sigma_deg),
             ("inclinometer.latency_ms", self.inclinometer.latency_ms),
-            ("station.angle_sigma_arcsec", self.station.angle_sigma_arcsec),
-            ("station.distance_sigma_mm", self.station.distance_sigma_mm),
+            ("station.station_angle_arcsec", self.station.station_angle_arcsec),
+            ("station.distance_mm", self.station.distance_mm),
             ("station.distance_ppm", self.station.distance_ppm),
             ("station.latency_ms", self.station.latency_ms),
             ("inclinometer.filter_delay_ms", self.inclinometer.filter_delay_ms),

@@ -115,7 +115,7 @@ impl Scene {
         let truth = self.truth(t_s - self.inclinometer.filter_delay_ms * 1e-3);
         let ideal = sensed_tilt(&truth);
         let mut rng = sample_rng(self.seed, STREAM_INCLINOMETER, k);
-        let n = normal(self.inclinometer.sigma_deg.to_radians());
+        let n = normal(self.inclinometer.tilt_sigma_deg.to_radians());
         let reading = TiltReading {
             eta_rad: ideal.eta_rad + n.sample(&mut rng),
             theta_rad: ideal.theta_rad + n.sample(&mut rng),
@@ -134,10 +134,9 @@ impl Scene {
         let truth = self.truth(t_s);
         let m = StationMeasurement::from_position_m(&truth.pose.position_m);
         let mut rng = sample_rng(self.seed, STREAM_STATION, k);
-        let angle = normal((self.station.angle_sigma_arcsec / 3600.0).to_radians());
-        let dist = normal(
-            self.station.distance_sigma_mm * 1e-3 + self.station.distance_ppm * 1e-6 * m.slope_distance_m,
-        );
+        let angle = normal((self.station.station_angle_arcsec / 3600.0).to_radians());
+        let dist =
+            normal(self.station.distance_mm * 1e-3 + self.station.distance_ppm * 1e-6 * m.slope_distance_m);
         SimStationSample {
             k,
             measurement: StationMeasurement {

@@ -154,7 +154,7 @@ impl Instrument {
         let (hz, v, d) = self.angles(k);
         let dist_time_ms =
             POWER_ON_BEFORE_EPOCH_MS + (self.schedule.time_ns(k).saturating_sub(self.epoch_ns)) / 1_000_000;
-        let angle_acc = (self.scene.station.angle_sigma_arcsec / 3600.0).to_radians();
+        let angle_acc = (self.scene.station.station_angle_arcsec / 3600.0).to_radians();
         if self.locked && self.edm_running {
             (
                 0,
