@@ -20,7 +20,8 @@ pub mod topic {
     pub const POSE: &str = "pose";
     pub const TRUTH: &str = "truth";
     pub const STATS: &str = "stats";
-    pub const ALL: [&str; 7] = [FRAMES, SPOT, TILT, STATION, POSE, TRUTH, STATS];
+    pub const HEALTH: &str = "health";
+    pub const ALL: [&str; 8] = [FRAMES, SPOT, TILT, STATION, POSE, TRUTH, STATS, HEALTH];
 }
 
 /// The iceoryx2 service name of a topic of an instance.
@@ -454,6 +455,117 @@ impl ServiceStats {
     }
 }
 
+/// Length of [`ServiceHealth::last_error`].
+pub const LAST_ERROR_LEN: usize = 96;
+
+/// [`ServiceHealth::state`].
+pub mod health_state {
+    /// Started, not ready yet (opening ports, waiting for its device's first sample).
+    pub const STARTING: u32 = 0;
+    pub const READY: u32 = 1;
+    /// Running, but errors or losses in the last 3 s, an acquisition service that published
+    /// nothing for 3 s, or its clock mapping is re-locking.
+    pub const DEGRADED: u32 = 2;
+    /// Stopped on an error (the last message of that life; `last_error` says why).
+    pub const FAILED: u32 = 3;
+    pub const NAMES: [&str; 4] = ["starting", "ready", "degraded", "failed"];
+}
+
+/// [`ServiceHealth::clock_state`]: how the service's device times are mapped.
+pub mod clock_state {
+    /// No time mapping in this service (it does not acquire).
+    pub const NONE: u32 = 0;
+    /// Receive time minus a configured latency (a device without a clock).
+    pub const RECEIVE_TIME: u32 = 1;
+    /// The device clock's mapping is settled.
+    pub const LOCKED: u32 = 2;
+    /// The device clock's mapping is (re-)locking: its times are not yet trusted.
+    pub const RELOCKING: u32 = 3;
+    pub const NAMES: [&str; 4] = ["none", "receive_time", "locked", "relocking"];
+}
+
+/// Once a second from every service (`tspose status` shows them): its state, rates over the
+/// last second against the expected one, the last error, its clock mapping, its life.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("tspose::ServiceHealth")]
+#[repr(C)]
+pub struct ServiceHealth {
+    pub time_ns: u64,
+    /// Input messages per second over the last second.
+    pub input_rate_hz: f64,
+    /// Published messages per second over the last second.
+    pub output_rate_hz: f64,
+    /// What the source is configured to produce (NaN: not known to the service).
+    pub expected_output_rate_hz: f64,
+    pub errors: u64,
+    pub lost_inputs: u64,
+    pub pid: u32,
+    /// Restarts of this service before this life (0: first start).
+    pub restarts: u32,
+    /// One of [`health_state`].
+    pub state: u32,
+    /// One of [`clock_state`].
+    pub clock_state: u32,
+    /// A code of the last error (0: none): 1 device, 2 publishing, 3 fatal.
+    pub last_error_code: u32,
+    pub _pad: u32,
+    /// Service name, NUL padded UTF-8.
+    pub service: [u8; SERVICE_NAME_LEN],
+    /// The last error's text, NUL padded UTF-8 (truncated).
+    pub last_error: [u8; LAST_ERROR_LEN],
+}
+
+impl Default for ServiceHealth {
+    fn default() -> Self {
+        Self {
+            time_ns: 0,
+            input_rate_hz: 0.0,
+            output_rate_hz: 0.0,
+            expected_output_rate_hz: f64::NAN,
+            errors: 0,
+            lost_inputs: 0,
+            pid: 0,
+            restarts: 0,
+            state: health_state::STARTING,
+            clock_state: clock_state::NONE,
+            last_error_code: 0,
+            _pad: 0,
+            service: [0; SERVICE_NAME_LEN],
+            last_error: [0; LAST_ERROR_LEN],
+        }
+    }
+}
+
+/// `name` into a NUL padded field (cut at a character boundary).
+fn put_str(field: &mut [u8], name: &str) {
+    field.fill(0);
+    let mut n = name.len().min(field.len());
+    while !name.is_char_boundary(n) {
+        n -= 1;
+    }
+    field[..n].copy_from_slice(&name.as_bytes()[..n]);
+}
+
+fn get_str(field: &[u8]) -> &str {
+    let end = field.iter().position(|&b| b == 0).unwrap_or(field.len());
+    std::str::from_utf8(&field[..end]).unwrap_or("?")
+}
+
+impl ServiceHealth {
+    pub fn set_service(&mut self, name: &str) {
+        put_str(&mut self.service, name);
+    }
+    pub fn service_name(&self) -> &str {
+        get_str(&self.service)
+    }
+    pub fn set_last_error(&mut self, text: &str) {
+        put_str(&mut self.last_error, text);
+    }
+    pub fn last_error_text(&self) -> &str {
+        get_str(&self.last_error)
+    }
+}
+
 /// The message types as bytes (for recordings): every type here is `repr(C)` with explicit
 /// padding fields, so all its bytes are initialised.
 pub trait Wire: Copy + Default {
@@ -502,6 +614,7 @@ const _: () = {
     assert!(size_of::<Pose>() == 288 && align_of::<Pose>() == 8);
     assert!(size_of::<Truth>() == 80 && align_of::<Truth>() == 8);
     assert!(size_of::<ServiceStats>() == 96 && align_of::<ServiceStats>() == 8);
+    assert!(size_of::<ServiceHealth>() == 200 && align_of::<ServiceHealth>() == 8);
 };
 
 #[cfg(test)]
@@ -588,6 +701,28 @@ mod layout_print {
         table!(Pose: sequence, time_ns, frame_sequence, position_m, roll_rad, pitch_rad, yaw_rad, quaternion_wxyz, sigma, input_age_ns, input_sequence, beam_elevation_mismatch_rad, flags, policy, model_status, _pad, trail);
         table!(Truth: frame_sequence, time_ns, position_m, roll_rad, pitch_rad, yaw_rad, spot_u_px, spot_v_px);
         table!(ServiceStats: time_ns, processed, published, lost_inputs, errors, process_cpu_ns, sim_cpu_ns, pid, _pad, service);
+    }
+}
+
+#[cfg(test)]
+mod health_layout {
+    use super::*;
+    use core::mem::offset_of;
+
+    #[test]
+    fn health_offsets_are_those_of_the_readme() {
+        assert_eq!(offset_of!(ServiceHealth, pid), 48);
+        assert_eq!(offset_of!(ServiceHealth, state), 56);
+        assert_eq!(offset_of!(ServiceHealth, last_error_code), 64);
+        assert_eq!(offset_of!(ServiceHealth, service), 72);
+        assert_eq!(offset_of!(ServiceHealth, last_error), 104);
+        let mut h = ServiceHealth::default();
+        h.set_last_error(&"é".repeat(100));
+        assert_eq!(
+            h.last_error_text().chars().count(),
+            48,
+            "cut at a character boundary"
+        );
     }
 }
 

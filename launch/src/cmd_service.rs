@@ -10,6 +10,9 @@ pub struct ServiceArgs {
     /// The service spec the launcher wrote.
     #[arg(long)]
     spec: PathBuf,
+    /// Restarts before this life (for the health message).
+    #[arg(long, default_value_t = 0)]
+    restarts: u32,
 }
 
 pub fn run(args: &ServiceArgs) -> Result<()> {
@@ -28,5 +31,10 @@ pub fn run(args: &ServiceArgs) -> Result<()> {
     };
     let kind = crate::registry::kind(&spec.kind)?;
     let rt = Runtime::new(&spec.instance, &spec.name, spec.topics.clone())?;
-    kind.run(&rt, &ctx)
+    rt.set_restarts(args.restarts);
+    let result = kind.run(&rt, &ctx);
+    if let Err(e) = &result {
+        rt.report_failure(&format!("{e:#}"));
+    }
+    result
 }

@@ -11,6 +11,7 @@ pub mod cmd_montecarlo;
 pub mod cmd_pose;
 pub mod cmd_run;
 pub mod cmd_service;
+pub mod cmd_status;
 pub mod csv_io;
 pub mod launchfile;
 pub mod monitor;

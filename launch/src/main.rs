@@ -2,7 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use tspose::{
-    cmd_bench, cmd_calibrate, cmd_echo, cmd_evaluate, cmd_montecarlo, cmd_pose, cmd_run, cmd_service, record,
+    cmd_bench, cmd_calibrate, cmd_echo, cmd_evaluate, cmd_montecarlo, cmd_pose, cmd_run, cmd_service,
+    cmd_status, record,
 };
 
 #[derive(Parser)]
@@ -37,6 +38,8 @@ enum Command {
     Echo(cmd_echo::EchoArgs),
     /// Per-stage latency, rates and losses of a running pipeline, refreshed each second.
     Monitor(cmd_echo::MonitorArgs),
+    /// The health of every service of a running pipeline (its `health` topic).
+    Status(cmd_status::StatusArgs),
     /// Record an instance's topics to MCAP.
     Record(record::RecordArgs),
     /// Replay a recording's acquisition streams (frames, tilt, station) into an instance.
@@ -60,6 +63,7 @@ fn main() -> std::process::ExitCode {
         Command::Evaluate(args) => cmd_evaluate::run(args),
         Command::Echo(args) => cmd_echo::echo(args),
         Command::Monitor(args) => cmd_echo::monitor(args),
+        Command::Status(args) => cmd_status::run(args),
         Command::Record(args) => record::record(args),
         Command::Replay(args) => record::replay(args),
         Command::Bench(args) => cmd_bench::run(args),

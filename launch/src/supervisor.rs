@@ -261,6 +261,8 @@ impl Supervisor {
         cmd.arg("service")
             .arg("--spec")
             .arg(&s.plan.spec_path)
+            .arg("--restarts")
+            .arg(s.restarts.count.to_string())
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());

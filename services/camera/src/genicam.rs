@@ -373,6 +373,9 @@ mod source {
         fn failure(&self) -> Option<String> {
             self.thread.failure()
         }
+        fn take_last_error(&mut self) -> Option<String> {
+            self.thread.take_last_error()
+        }
         fn wait_first(&self, limit: Duration) -> bool {
             self.thread.wait_first(limit)
         }

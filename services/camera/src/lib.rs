@@ -8,7 +8,7 @@ pub mod genicam;
 
 use serde::{Deserialize, Serialize};
 use tspose_ipc_types::{Truth, stage, topic};
-use tspose_node::source::{FrameSource, SourceError, check_device_table, run_acquisition};
+use tspose_node::source::{FrameSource, SourceError, check_device_table, clock_state_of, run_acquisition};
 use tspose_node::{Counters, Runtime};
 use tspose_time::{ClockConfig, ClockMapper};
 
@@ -60,10 +60,12 @@ pub fn run(rt: &Runtime, config: &CameraConfig, source: &mut dyn FrameSource) ->
             return;
         }
         let mut truth = None;
+        let mut relocking = None;
         let sent = frames.publish(counters, len, |header, pixels| {
             truth = source.fill(header, pixels);
             // The device stamps the exposure start; the frame measures its middle.
             let start = mapper.map(header.device_time_ns, header.trail.stamps_ns[stage::ACQUIRED]);
+            relocking = Some(start.relocking);
             header.exposure_mid_time_ns = start.host_ns + (f64::from(header.exposure_us) * 500.0) as u64;
             true
         });
@@ -73,6 +75,9 @@ pub fn run(rt: &Runtime, config: &CameraConfig, source: &mut dyn FrameSource) ->
                 Counters::add(&counters.errors, 1);
                 tracing::warn!("frame not sent: {e}");
             }
+        }
+        if let Some(r) = relocking {
+            rt.set_clock_state(clock_state_of(&config.clock, r));
         }
         if let Some(t) = truth {
             publish_truth(rt, &mut truth_publisher, t);

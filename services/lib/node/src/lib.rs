@@ -17,9 +17,10 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use std::cell::Cell;
+use std::cell::RefCell;
 use std::fmt::Debug;
 use std::time::Duration;
-use tspose_ipc_types::{ServiceStats, service_name, topic};
+use tspose_ipc_types::{ServiceHealth, ServiceStats, clock_state, health_state, service_name, topic};
 
 pub use context::ServiceContext;
 pub use error::{NodeError, SendError};
@@ -78,6 +79,33 @@ fn invalid_name<E>(name: &str) -> impl FnOnce(E) -> NodeError + '_ {
     move |_| NodeError::InvalidName { name: name.into() }
 }
 
+/// What the service's health message says besides its counters.
+#[derive(Debug)]
+struct HealthState {
+    state: u32,
+    restarts: u32,
+    clock_state: u32,
+    expected_output_rate_hz: f64,
+    last_error: Option<(u32, String)>,
+    /// (time, processed, published, errors, lost) at the last health message.
+    last: (u64, u64, u64, u64, u64),
+    /// When errors or losses last grew, and when the service last published.
+    trouble_ns: Option<u64>,
+    output_ns: u64,
+    /// An acquisition service: publishing nothing is a fault.
+    producer: bool,
+}
+
+/// How long errors, losses or a silent producer keep a service `degraded`.
+pub const DEGRADED_HOLD_NS: u64 = 3_000_000_000;
+
+/// Codes of [`ServiceHealth::last_error_code`].
+pub mod error_code {
+    pub const DEVICE: u32 = 1;
+    pub const PUBLISH: u32 = 2;
+    pub const FATAL: u32 = 3;
+}
+
 /// The per-process runtime.
 pub struct Runtime {
     node: Node<ipc::Service>,
@@ -86,6 +114,8 @@ pub struct Runtime {
     topics: TopicsConfig,
     counters: Counters,
     stats: Option<Publisher<ServiceStats>>,
+    health: Option<Publisher<ServiceHealth>>,
+    health_state: RefCell<HealthState>,
     started_ns: u64,
 }
 
@@ -95,6 +125,7 @@ impl Runtime {
     pub fn new(instance: &str, service: &str, topics: TopicsConfig) -> Result<Self, NodeError> {
         let mut rt = Self::new_tool(instance, service, topics)?;
         rt.stats = Some(rt.publisher::<ServiceStats>(topic::STATS)?);
+        rt.health = Some(rt.publisher::<ServiceHealth>(topic::HEALTH)?);
         Ok(rt)
     }
 
@@ -118,6 +149,18 @@ impl Runtime {
             topics,
             counters: Counters::default(),
             stats: None,
+            health: None,
+            health_state: RefCell::new(HealthState {
+                state: health_state::STARTING,
+                restarts: 0,
+                clock_state: clock_state::NONE,
+                expected_output_rate_hz: f64::NAN,
+                last_error: None,
+                last: (monotonic_ns(), 0, 0, 0, 0),
+                trouble_ns: None,
+                output_ns: monotonic_ns(),
+                producer: false,
+            }),
             started_ns: monotonic_ns(),
         })
     }
@@ -204,8 +247,97 @@ impl Runtime {
         wake::channel(label)
     }
 
+    /// How many times the launcher restarted this service before this life.
+    pub fn set_restarts(&self, restarts: u32) {
+        self.health_state.borrow_mut().restarts = restarts;
+    }
+
+    /// The service's device time mapping (one of [`clock_state`]).
+    pub fn set_clock_state(&self, state: u32) {
+        self.health_state.borrow_mut().clock_state = state;
+    }
+
+    /// An acquisition service: a second of publishing nothing makes it `degraded`.
+    pub fn set_producer(&self) {
+        self.health_state.borrow_mut().producer = true;
+    }
+
+    /// What the source is configured to produce, for the health message.
+    pub fn set_expected_output_rate_hz(&self, hz: f64) {
+        self.health_state.borrow_mut().expected_output_rate_hz = hz;
+    }
+
+    /// Remembers the last error for the health message (one of [`error_code`]).
+    pub fn set_last_error(&self, code: u32, text: &str) {
+        self.health_state.borrow_mut().last_error = Some((code, text.to_string()));
+    }
+
+    /// The service stops on `error`: a last health message says so.
+    pub fn report_failure(&self, error: &str) {
+        {
+            let mut h = self.health_state.borrow_mut();
+            h.state = health_state::FAILED;
+            h.last_error = Some((error_code::FATAL, error.to_string()));
+        }
+        self.publish_health(monotonic_ns());
+    }
+
+    fn publish_health(&self, now_ns: u64) {
+        let Some(p) = &self.health else { return };
+        let c = &self.counters;
+        let mut h = self.health_state.borrow_mut();
+        let (t0, processed0, published0, errors0, lost0) = h.last;
+        let span_s = now_ns.saturating_sub(t0) as f64 * 1e-9;
+        let rate = |now: u64, then: u64| now.saturating_sub(then) as f64 / span_s.max(1e-3);
+        let (errors, lost) = (c.errors.get(), c.lost_inputs.get());
+        if errors > errors0 || lost > lost0 {
+            h.trouble_ns = Some(now_ns);
+        }
+        if c.published.get() > published0 {
+            h.output_ns = now_ns;
+        }
+        let recent = |t: u64| now_ns.saturating_sub(t) <= DEGRADED_HOLD_NS;
+        let silent = h.producer && !recent(h.output_ns);
+        let troubled = h.trouble_ns.is_some_and(recent) || silent || h.clock_state == clock_state::RELOCKING;
+        let state = match h.state {
+            health_state::READY | health_state::DEGRADED if troubled => health_state::DEGRADED,
+            health_state::READY | health_state::DEGRADED => health_state::READY,
+            other => other,
+        };
+        let mut msg = ServiceHealth {
+            time_ns: now_ns,
+            input_rate_hz: rate(c.processed.get(), processed0),
+            output_rate_hz: rate(c.published.get(), published0),
+            expected_output_rate_hz: h.expected_output_rate_hz,
+            errors,
+            lost_inputs: lost,
+            pid: std::process::id(),
+            restarts: h.restarts,
+            state,
+            clock_state: h.clock_state,
+            last_error_code: h.last_error.as_ref().map_or(0, |e| e.0),
+            ..ServiceHealth::default()
+        };
+        msg.set_service(&self.service);
+        if let Some((_, text)) = &h.last_error {
+            msg.set_last_error(text);
+        }
+        h.last = (now_ns, c.processed.get(), c.published.get(), errors, lost);
+        drop(h);
+        if let Err(e) = p.send(msg) {
+            tracing::debug!("health not sent: {e}");
+        }
+    }
+
     /// Tells the launcher that every port is open (a line on stdout it waits for).
     pub fn signal_ready(&self) {
+        {
+            let mut h = self.health_state.borrow_mut();
+            if h.state == health_state::STARTING {
+                h.state = health_state::READY;
+                h.output_ns = monotonic_ns();
+            }
+        }
         use std::io::Write;
         let mut out = std::io::stdout().lock();
         let _ = writeln!(out, "{READY_LINE}");
@@ -232,6 +364,7 @@ impl Runtime {
         if let Err(e) = p.send(s) {
             tracing::debug!("stats not sent: {e}");
         }
+        self.publish_health(s.time_ns);
     }
 
     /// The event loop: waits on the inputs and the handler's next deadline without polling,

@@ -123,6 +123,11 @@ impl Sequenced for ServiceStats {
         0
     }
 }
+impl Sequenced for tspose_ipc_types::ServiceHealth {
+    fn sequence(&self) -> u64 {
+        0
+    }
+}
 
 /// Messages whose sequence number the publisher assigns.
 pub trait SetSequence {

@@ -49,6 +49,14 @@ pub trait Acquisition {
     fn failure(&self) -> Option<String> {
         None
     }
+    /// The device's last link or session error since the last call (for the health message).
+    fn take_last_error(&mut self) -> Option<String> {
+        None
+    }
+    /// The rate the source is configured to produce, when it knows it.
+    fn expected_rate_hz(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// A source of fixed-size samples (tilt, station observations).
@@ -178,6 +186,9 @@ impl<A: Acquisition + ?Sized, F: FnMut(&Runtime, &mut A, u64)> AcquisitionLoop<'
         Counters::add(&c.errors, self.source.take_errors());
         Counters::add(&c.lost_inputs, self.source.take_lost());
         Counters::add(&c.sim_cpu_ns, self.source.take_simulation_cpu_ns());
+        if let Some(e) = self.source.take_last_error() {
+            self.rt.set_last_error(crate::error_code::DEVICE, &e);
+        }
     }
 }
 
@@ -213,6 +224,10 @@ pub fn run_acquisition<A: Acquisition + ?Sized>(
             rt.service()
         );
     }
+    if let Some(hz) = source.expected_rate_hz() {
+        rt.set_expected_output_rate_hz(hz);
+    }
+    rt.set_producer();
     rt.signal_ready();
     let wake = source.wake();
     let inputs: Vec<Input<'_>> = wake.as_deref().map(WakeReceiver::input).into_iter().collect();
@@ -246,17 +261,33 @@ pub fn run_sample_source<M: TimedSample>(
     let mut mapper = ClockMapper::new(clock);
     run_acquisition(rt, source, |rt, source, now_ns| {
         let counters = rt.counters();
+        let mut relocking = None;
         source.poll(now_ns, &mut |mut msg: M| {
             let (device_ns, receive_ns) = msg.clock_pair();
             let mapped = mapper.map(device_ns, receive_ns);
+            relocking = Some(mapped.relocking);
             msg.set_host_time(mapped.host_ns.saturating_sub(delay_ns), mapped.relocking);
             Counters::add(&counters.processed, 1);
             if let Err(e) = publisher.publish(counters, stage::SOURCE_PUBLISHED, msg) {
                 Counters::add(&counters.errors, 1);
+                rt.set_last_error(crate::error_code::PUBLISH, &e.to_string());
                 tracing::warn!("{e}");
             }
         });
+        if let Some(relocking) = relocking {
+            rt.set_clock_state(clock_state_of(&clock, relocking));
+        }
     })
+}
+
+/// The health message's view of a stream's time mapping.
+pub fn clock_state_of(clock: &ClockConfig, relocking: bool) -> u32 {
+    use tspose_ipc_types::clock_state;
+    match (clock.device_clock, relocking) {
+        (false, _) => clock_state::RECEIVE_TIME,
+        (true, true) => clock_state::RELOCKING,
+        (true, false) => clock_state::LOCKED,
+    }
 }
 
 /// One connected device: yields samples until the link fails.
@@ -324,6 +355,16 @@ struct Shared {
     errors: AtomicU64,
     dropped: AtomicU64,
     produced: AtomicU64,
+    /// The last link or session error (held only to swap a string, never across a read).
+    last_error: std::sync::Mutex<Option<String>>,
+}
+
+impl Shared {
+    fn note_error(&self, e: &dyn std::fmt::Display) {
+        if let Ok(mut last) = self.last_error.lock() {
+            *last = Some(e.to_string());
+        }
+    }
 }
 
 /// Counts taken since the last look.
@@ -449,6 +490,9 @@ impl<S: Send + 'static> Acquisition for DeviceThread<S> {
     fn stop(&mut self) {
         self.halt();
     }
+    fn take_last_error(&mut self) -> Option<String> {
+        self.shared.last_error.lock().ok().and_then(|mut e| e.take())
+    }
     fn failure(&self) -> Option<String> {
         let ended = self.thread.as_ref().is_some_and(JoinHandle::is_finished);
         (ended && self.consumer.is_empty()).then(|| format!("the device thread {} ended", self.name))
@@ -492,6 +536,7 @@ fn device_thread<S>(
             Err(e) => {
                 // At least one error: the failure itself, unless the driver counted it.
                 base_errors += e.errors.max(1);
+                shared.note_error(&e);
                 report(base_errors);
                 log.warn(name, &e);
                 sleep_unless_stopped(shared, wait);
@@ -536,6 +581,7 @@ fn device_thread<S>(
             wait = backoff.initial;
         }
         if let Some(e) = ended {
+            shared.note_error(&e);
             log.warn(name, &e);
             sleep_unless_stopped(shared, wait);
             wait = (wait * 2).min(backoff.max);

@@ -42,6 +42,7 @@ pub struct TopicsConfig {
     pub pose: TopicSettings,
     pub truth: TopicSettings,
     pub stats: TopicSettings,
+    pub health: TopicSettings,
     /// Further topics by name (e.g. one pose topic per fusion process of `tspose evaluate`).
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub extra: BTreeMap<String, TopicSettings>,
@@ -69,6 +70,11 @@ impl Default for TopicsConfig {
                 buffer: 32,
                 ..small
             },
+            health: TopicSettings {
+                max_publishers: 16,
+                buffer: 32,
+                ..small
+            },
             extra: BTreeMap::new(),
         }
     }
@@ -87,6 +93,7 @@ impl TopicsConfig {
             POSE => self.pose,
             TRUTH => self.truth,
             STATS => self.stats,
+            HEALTH => self.health,
             other => *self.extra.get(other).ok_or_else(|| NodeError::UnknownTopic {
                 topic: other.to_string(),
                 known: self.names(),

@@ -49,6 +49,9 @@ impl Acquisition for SimTiltSource {
     fn next_due_ns(&mut self) -> Option<u64> {
         Some(self.arrival_ns(self.arrivals.next_k))
     }
+    fn expected_rate_hz(&self) -> Option<f64> {
+        Some(self.scene.inclinometer.rate_hz)
+    }
 }
 
 impl SampleSource<TiltSample> for SimTiltSource {
@@ -103,6 +106,9 @@ impl SimStationSource {
 impl Acquisition for SimStationSource {
     fn next_due_ns(&mut self) -> Option<u64> {
         Some(self.arrival_ns(self.arrivals.next_k))
+    }
+    fn expected_rate_hz(&self) -> Option<f64> {
+        Some(self.scene.station.rate_hz)
     }
 }
 
@@ -177,6 +183,10 @@ impl Acquisition for SimFrameSource {
 
     fn take_simulation_cpu_ns(&mut self) -> u64 {
         std::mem::take(&mut self.render_cpu_ns)
+    }
+
+    fn expected_rate_hz(&self) -> Option<f64> {
+        Some(self.scene.camera.fps)
     }
 }
 
