@@ -38,6 +38,24 @@ pub struct RecordArgs {
     /// Stop after this many seconds.
     #[arg(long)]
     duration: Option<f64>,
+    /// Start a new file once the current one passes this many MB (10⁶ bytes). Files are
+    /// named `<stem>-0001.mcap`, `<stem>-0002.mcap`, … (each a complete MCAP).
+    #[arg(long)]
+    rotate_mb: Option<f64>,
+    /// Start a new file once the current one spans this many seconds.
+    #[arg(long)]
+    rotate_s: Option<f64>,
+    /// Remove the oldest files of this recording once all of them pass this many MB
+    /// (needs --rotate-mb or --rotate-s; the current file is never removed).
+    #[arg(long)]
+    keep_total_mb: Option<f64>,
+    /// Record every Nth frame whole and, of the others, only a window around the spot
+    /// (its header gives the window's size and sensor offset).
+    #[arg(long)]
+    full_frame_every: Option<u64>,
+    /// Side of the window recorded around the spot with --full-frame-every (pixels).
+    #[arg(long, default_value_t = 64)]
+    window_px: u32,
 }
 
 fn schema_text(name: &str) -> String {
@@ -109,9 +127,212 @@ pub fn pose_enu_json(p: &Pose, wall_ns: u64) -> String {
     )
 }
 
-struct Recorder<'a, W: Write + Seek> {
-    writer: mcap::Writer<W>,
+/// A `Write + Seek` that counts the bytes of the file it writes (its largest position).
+struct Counting<W> {
+    inner: W,
+    pos: u64,
+    size: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl<W: Write> Write for Counting<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.pos += n as u64;
+        self.size
+            .fetch_max(self.pos, std::sync::atomic::Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl<W: Seek> Seek for Counting<W> {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.pos = self.inner.seek(pos)?;
+        Ok(self.pos)
+    }
+}
+
+type FileWriter = mcap::Writer<Counting<BufWriter<std::fs::File>>>;
+
+/// The files of one recording: one file, or a rotating sequence `<stem>-0001.mcap`, ….
+struct Output {
+    base: PathBuf,
+    rotating: bool,
+    compress: bool,
+    rotate_bytes: Option<u64>,
+    rotate_ns: Option<u64>,
+    keep_bytes: Option<u64>,
+    index: u32,
+    /// Finished files still on disk, oldest first, with their sizes.
+    finished: std::collections::VecDeque<(PathBuf, u64)>,
+    finished_bytes: u64,
+    current: PathBuf,
+    current_size: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    current_start_ns: u64,
+    /// Every file written: (path, messages), in order.
+    written: Vec<(PathBuf, u64)>,
+    removed: Vec<PathBuf>,
+}
+
+impl Output {
+    /// The path of file `index` (1-based) of a rotating recording: `<stem>-0001.mcap`.
+    fn rotated_path(base: &std::path::Path, index: u32) -> PathBuf {
+        let stem = base
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let ext = base
+            .extension()
+            .map_or_else(|| "mcap".to_string(), |e| e.to_string_lossy().into_owned());
+        base.with_file_name(format!("{stem}-{index:04}.{ext}"))
+    }
+
+    /// Opens the next file with its schemas and channels.
+    fn open(&mut self, topics: &[&'static str]) -> Result<(FileWriter, Channels)> {
+        self.index += 1;
+        self.current = if self.rotating {
+            Self::rotated_path(&self.base, self.index)
+        } else {
+            self.base.clone()
+        };
+        let file = std::fs::File::create(&self.current)
+            .with_context(|| format!("cannot create {}", self.current.display()))?;
+        self.current_size = Default::default();
+        self.current_start_ns = monotonic_ns();
+        // Uncompressed: no chunks, every message is written through (bounded memory, a file
+        // cut short stays readable up to its last whole record, replay maps the pixels in
+        // place). Compressed: LZ4 chunks of ~4 MB (readable up to the last whole chunk).
+        let options = mcap::WriteOptions::new()
+            .use_chunks(self.compress)
+            .compression(self.compress.then_some(mcap::Compression::Lz4))
+            .chunk_size(Some(4 << 20))
+            .profile("tspose")
+            .library(concat!("tspose ", env!("CARGO_PKG_VERSION")));
+        let mut writer = options.create(Counting {
+            inner: BufWriter::with_capacity(1 << 20, file),
+            pos: 0,
+            size: self.current_size.clone(),
+        })?;
+        let channels = add_channels(&mut writer, topics)?;
+        self.written.push((self.current.clone(), 0));
+        Ok((writer, channels))
+    }
+
+    fn current_bytes(&self) -> u64 {
+        self.current_size.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// The current file passed its size or its duration.
+    fn due(&self) -> bool {
+        self.rotate_bytes.is_some_and(|b| self.current_bytes() >= b)
+            || self
+                .rotate_ns
+                .is_some_and(|d| monotonic_ns().saturating_sub(self.current_start_ns) >= d)
+    }
+
+    /// Finishes the current file (summary written, flushed to the file).
+    fn finish(&mut self, mut writer: FileWriter) -> Result<()> {
+        writer.finish()?;
+        drop(writer); // flushes the buffer
+        let size = self.current_bytes();
+        self.finished.push_back((self.current.clone(), size));
+        self.finished_bytes += size;
+        Ok(())
+    }
+
+    /// Removes the oldest finished files while the recording's files pass the total.
+    fn enforce_total(&mut self) {
+        let Some(keep) = self.keep_bytes else { return };
+        while self.finished_bytes + self.current_bytes() > keep
+            && let Some((path, size)) = self.finished.pop_front()
+        {
+            if let Err(e) = std::fs::remove_file(&path) {
+                tracing::warn!("cannot remove {}: {e}", path.display());
+            }
+            self.finished_bytes -= size;
+            self.removed.push(path);
+        }
+    }
+}
+
+/// `--full-frame-every`: which frames are recorded whole, and where the spot is.
+struct Reduction {
+    every: u64,
+    window_px: u32,
+    frames_seen: u64,
+    /// Recent spot centroids (sensor pixels) by frame sequence.
+    by_frame: BTreeMap<u64, (f64, f64)>,
+    last: Option<(f64, f64)>,
+}
+
+impl Reduction {
+    fn on_spot(&mut self, m: &SpotCentroid) {
+        if m.flags & tspose_ipc_types::spot_flags::VALID == 0 || !m.u_px.is_finite() || !m.v_px.is_finite() {
+            return;
+        }
+        self.by_frame.insert(m.frame_sequence, (m.u_px, m.v_px));
+        while self.by_frame.len() > 256 {
+            self.by_frame.pop_first();
+        }
+        self.last = Some((m.u_px, m.v_px));
+    }
+
+    /// The window of frame `h` to record (its header), or `None`: record the frame whole.
+    fn window(&mut self, h: &FrameHeader) -> Option<FrameHeader> {
+        let k = self.frames_seen;
+        self.frames_seen += 1;
+        if k.is_multiple_of(self.every.max(1)) || h.pixel_format != tspose_ipc_types::pixel_format::MONO8 {
+            return None;
+        }
+        let (u, v) = self.by_frame.get(&h.sequence).copied().or(self.last)?;
+        window_header(h, u, v, self.window_px)
+    }
+}
+
+/// The header of the `side`×`side` window (cut to the frame) centred on sensor pixel
+/// (`u`, `v`) of frame `h` and shifted, not cut, at the frame's edges; `None` when the point
+/// is outside the frame or the window would be the whole frame.
+pub fn window_header(h: &FrameHeader, u: f64, v: f64, side: u32) -> Option<FrameHeader> {
+    let (lu, lv) = (u - f64::from(h.offset_x_px), v - f64::from(h.offset_y_px));
+    let (w, hh) = (h.width_px, h.height_px);
+    let inside = lu >= -0.5 && lu < f64::from(w) - 0.5 && lv >= -0.5 && lv < f64::from(hh) - 0.5;
+    if !inside || side == 0 || (side >= w && side >= hh) {
+        return None;
+    }
+    let (ww, wh) = (side.min(w), side.min(hh));
+    let x0 = ((lu.round() as i64) - i64::from(side / 2)).clamp(0, i64::from(w - ww)) as u32;
+    let y0 = ((lv.round() as i64) - i64::from(side / 2)).clamp(0, i64::from(hh - wh)) as u32;
+    Some(FrameHeader {
+        width_px: ww,
+        height_px: wh,
+        stride_bytes: ww,
+        offset_x_px: h.offset_x_px + x0,
+        offset_y_px: h.offset_y_px + y0,
+        ..*h
+    })
+}
+
+/// Copies the pixels of window `win` (from [`window_header`]) out of frame `h`'s pixels.
+pub fn copy_window(h: &FrameHeader, pixels: &[u8], win: &FrameHeader, out: &mut Vec<u8>) {
+    let (x0, y0) = (
+        (win.offset_x_px - h.offset_x_px) as usize,
+        (win.offset_y_px - h.offset_y_px) as usize,
+    );
+    let (w, stride) = (win.width_px as usize, h.stride_bytes as usize);
+    for y in y0..y0 + win.height_px as usize {
+        let row = &pixels[y * stride + x0..y * stride + x0 + w];
+        out.extend_from_slice(row);
+    }
+}
+
+struct Recorder<'a> {
+    writer: Option<FileWriter>,
     channels: Channels,
+    topics: Vec<&'static str>,
+    output: Output,
+    reduction: Option<Reduction>,
     frames: Option<&'a tspose_node::FrameSubscriber>,
     spots: Option<&'a tspose_node::Subscriber<SpotCentroid>>,
     tilts: Option<&'a tspose_node::Subscriber<TiltSample>>,
@@ -119,30 +340,61 @@ struct Recorder<'a, W: Write + Seek> {
     poses: Option<&'a tspose_node::Subscriber<Pose>>,
     truths: Option<&'a tspose_node::Subscriber<Truth>>,
     counts: BTreeMap<&'static str, u64>,
+    windowed_frames: u64,
     error: Option<anyhow::Error>,
     end_ns: Option<u64>,
     buf: Vec<u8>,
 }
 
-impl<W: Write + Seek> Recorder<'_, W> {
+impl Recorder<'_> {
+    /// Starts the next file when the current one is due: the current one is finished
+    /// (summary written) first.
+    fn rotate_if_due(&mut self) -> Result<()> {
+        if !self.output.rotating || !self.output.due() {
+            return Ok(());
+        }
+        if let Some(w) = self.writer.take() {
+            self.output.finish(w)?;
+        }
+        let (w, c) = self.output.open(&self.topics)?;
+        self.writer = Some(w);
+        self.channels = c;
+        self.output.enforce_total();
+        Ok(())
+    }
+
+    fn write_raw(&mut self, header: &MessageHeader, data: &[u8]) {
+        let Some(w) = self.writer.as_mut() else { return };
+        if let Err(e) = w.write_to_known_channel(header, data) {
+            self.error.get_or_insert(e.into());
+        }
+        if let Some(last) = self.output.written.last_mut() {
+            last.1 += 1;
+        }
+    }
+
     fn write(&mut self, topic: &'static str, sequence: u64, sensor_ns: u64, data: &[u8]) {
-        let Some(&channel_id) = self.channels.ids.get(topic) else {
+        if !self.channels.ids.contains_key(topic) {
             return;
-        };
+        }
+        if let Err(e) = self.rotate_if_due() {
+            self.error.get_or_insert(e);
+            return;
+        }
+        let channel_id = self.channels.ids[topic];
         let header = MessageHeader {
             channel_id,
             sequence: sequence as u32,
             log_time: clock::realtime_ns(),
             publish_time: sensor_ns,
         };
-        if let Err(e) = self.writer.write_to_known_channel(&header, data) {
-            self.error.get_or_insert(e.into());
-        }
+        self.write_raw(&header, data);
         *self.counts.entry(topic).or_default() += 1;
+        self.output.enforce_total();
     }
 }
 
-impl<W: Write + Seek> EventHandler for Recorder<'_, W> {
+impl EventHandler for Recorder<'_> {
     fn on_input(&mut self, input: &str) -> Flow {
         let Some(topic) = topic::ALL.iter().copied().find(|t| *t == input) else {
             return Flow::Continue;
@@ -151,16 +403,33 @@ impl<W: Write + Seek> EventHandler for Recorder<'_, W> {
         let r = match topic {
             topic::FRAMES => self.frames.map(|s| {
                 let buf = &mut self.buf;
+                let reduction = &mut self.reduction;
+                let windowed = &mut self.windowed_frames;
                 s.drain(|h, px| {
                     buf.clear();
-                    buf.extend_from_slice(h.as_bytes());
-                    buf.extend_from_slice(px);
+                    match reduction.as_mut().and_then(|r| r.window(h)) {
+                        Some(win) => {
+                            buf.extend_from_slice(win.as_bytes());
+                            copy_window(h, px, &win, buf);
+                            *windowed += 1;
+                        }
+                        None => {
+                            buf.extend_from_slice(h.as_bytes());
+                            buf.extend_from_slice(px);
+                        }
+                    }
                     batch.push((h.sequence, h.exposure_mid_time_ns, std::mem::take(buf)));
                 })
             }),
-            topic::SPOT => self
-                .spots
-                .map(|s| s.drain(|m| batch.push((m.sequence, m.time_ns, m.as_bytes().to_vec())))),
+            topic::SPOT => self.spots.map(|s| {
+                let reduction = &mut self.reduction;
+                s.drain(|m| {
+                    if let Some(r) = reduction.as_mut() {
+                        r.on_spot(m);
+                    }
+                    batch.push((m.sequence, m.time_ns, m.as_bytes().to_vec()));
+                })
+            }),
             topic::TILT => self
                 .tilts
                 .map(|s| s.drain(|m| batch.push((m.sequence, m.time_ns, m.as_bytes().to_vec())))),
@@ -177,18 +446,15 @@ impl<W: Write + Seek> EventHandler for Recorder<'_, W> {
                         }
                     })
                 });
-                if let Some(id) = self.channels.pose_enu {
-                    for (seq, t, json) in enu {
-                        let header = MessageHeader {
-                            channel_id: id,
-                            sequence: seq as u32,
-                            log_time: clock::realtime_ns(),
-                            publish_time: t,
-                        };
-                        if let Err(e) = self.writer.write_to_known_channel(&header, json.as_bytes()) {
-                            self.error.get_or_insert(e.into());
-                        }
-                    }
+                for (seq, t, json) in enu {
+                    let Some(id) = self.channels.pose_enu else { break };
+                    let header = MessageHeader {
+                        channel_id: id,
+                        sequence: seq as u32,
+                        log_time: clock::realtime_ns(),
+                        publish_time: t,
+                    };
+                    self.write_raw(&header, json.as_bytes());
                 }
                 r
             }
@@ -252,10 +518,20 @@ pub fn record(args: &RecordArgs) -> Result<()> {
         .contains(&topic::FRAMES)
         .then(|| rt.attach_frame_subscriber())
         .transpose()?;
-    let spots = topics
-        .contains(&topic::SPOT)
-        .then(|| rt.attach_subscriber::<SpotCentroid>(topic::SPOT))
-        .transpose()?;
+    // Frame reduction follows the spot topic even when it is not recorded.
+    let spots = if topics.contains(&topic::SPOT) {
+        Some(rt.attach_subscriber::<SpotCentroid>(topic::SPOT)?)
+    } else if args.full_frame_every.is_some() && frames.is_some() {
+        match rt.attach_subscriber::<SpotCentroid>(topic::SPOT) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                tracing::warn!("no spot topic ({e}): frames are recorded whole");
+                None
+            }
+        }
+    } else {
+        None
+    };
     let tilts = topics
         .contains(&topic::TILT)
         .then(|| rt.attach_subscriber::<TiltSample>(topic::TILT))
@@ -272,19 +548,38 @@ pub fn record(args: &RecordArgs) -> Result<()> {
         .contains(&topic::TRUTH)
         .then(|| rt.attach_subscriber::<Truth>(topic::TRUTH))
         .transpose()?;
-    let file = std::fs::File::create(&args.output)
-        .with_context(|| format!("cannot create {}", args.output.display()))?;
-    // Uncompressed: no chunks, every message is written through (bounded memory, a file cut
-    // short stays readable up to its last whole record, replay maps the pixels in place).
-    // Compressed: LZ4 chunks of ~4 MB (readable up to the last whole chunk).
-    let options = mcap::WriteOptions::new()
-        .use_chunks(args.compress)
-        .compression(args.compress.then_some(mcap::Compression::Lz4))
-        .chunk_size(Some(4 << 20))
-        .profile("tspose")
-        .library(concat!("tspose ", env!("CARGO_PKG_VERSION")));
-    let mut writer = options.create(BufWriter::with_capacity(1 << 20, file))?;
-    let channels = add_channels(&mut writer, &topics)?;
+    let mb = |v: Option<f64>, name: &str| -> Result<Option<u64>> {
+        match v {
+            Some(v) if !(v > 0.0) || !v.is_finite() => bail!("--{name} must be > 0"),
+            v => Ok(v.map(|v| (v * 1e6) as u64)),
+        }
+    };
+    let rotate_bytes = mb(args.rotate_mb, "rotate-mb")?;
+    let rotate_ns = mb(args.rotate_s, "rotate-s")?.map(|us| us * 1000);
+    let keep_bytes = mb(args.keep_total_mb, "keep-total-mb")?;
+    let rotating = rotate_bytes.is_some() || rotate_ns.is_some();
+    anyhow::ensure!(
+        keep_bytes.is_none() || rotating,
+        "--keep-total-mb needs --rotate-mb or --rotate-s"
+    );
+    anyhow::ensure!(args.full_frame_every != Some(0), "--full-frame-every must be ≥ 1");
+    let mut output = Output {
+        base: args.output.clone(),
+        rotating,
+        compress: args.compress,
+        rotate_bytes,
+        rotate_ns,
+        keep_bytes,
+        index: 0,
+        finished: Default::default(),
+        finished_bytes: 0,
+        current: PathBuf::new(),
+        current_size: Default::default(),
+        current_start_ns: 0,
+        written: Vec::new(),
+        removed: Vec::new(),
+    };
+    let (writer, channels) = output.open(&topics)?;
     let mut ls: Vec<tspose_node::Input<'_>> = Vec::new();
     ls.extend(frames.as_ref().map(|f| f.input()));
     ls.extend(spots.as_ref().map(|s| s.input()));
@@ -293,8 +588,18 @@ pub fn record(args: &RecordArgs) -> Result<()> {
     ls.extend(poses.as_ref().map(|s| s.input()));
     ls.extend(truths.as_ref().map(|s| s.input()));
     let mut rec = Recorder {
-        writer,
+        writer: Some(writer),
         channels,
+        topics: topics.clone(),
+        output,
+        reduction: args.full_frame_every.map(|every| Reduction {
+            every,
+            window_px: args.window_px,
+            frames_seen: 0,
+            by_frame: BTreeMap::new(),
+            last: None,
+        }),
+        windowed_frames: 0,
         frames: frames.as_ref(),
         spots: spots.as_ref(),
         tilts: tilts.as_ref(),
@@ -309,18 +614,24 @@ pub fn record(args: &RecordArgs) -> Result<()> {
     eprintln!(
         "recording instance {} to {}",
         args.instance,
-        args.output.display()
+        rec.output.current.display()
     );
     rt.run(&ls, &mut rec)?;
-    let summary = rec.writer.finish()?;
+    if let Some(w) = rec.writer.take() {
+        rec.output.finish(w)?;
+    }
     if let Some(e) = rec.error {
         return Err(e.context("recording"));
     }
     let lost = frames.as_ref().map_or(0, |f| f.lost());
+    let messages: u64 = rec.output.written.iter().map(|(_, n)| n).sum();
     eprintln!(
-        "recorded {:?} (frames lost: {lost}); {} messages",
+        "recorded {:?} (frames lost: {lost}, windowed: {}); {messages} messages in {} file(s), {} removed, {} bytes kept",
         rec.counts,
-        summary.stats.map_or(0, |s| s.message_count)
+        rec.windowed_frames,
+        rec.output.written.len(),
+        rec.output.removed.len(),
+        rec.output.finished_bytes,
     );
     Ok(())
 }
@@ -472,14 +783,18 @@ impl Player<'_> {
                 t.sequence += ds(1);
                 t.time_ns += dt;
                 fresh(&mut t.trail);
-                let _ = self.tilts.publish(counters, stage::SOURCE_PUBLISHED, t);
+                if let Err(e) = self.tilts.publish(counters, stage::SOURCE_PUBLISHED, t) {
+                    tracing::warn!("tilt {}: {e}", t.sequence);
+                }
             }
             Replayed::Station(s) => {
                 let mut s = *s;
                 s.sequence += ds(2);
                 s.time_ns += dt;
                 fresh(&mut s.trail);
-                let _ = self.stations.publish(counters, stage::SOURCE_PUBLISHED, s);
+                if let Err(e) = self.stations.publish(counters, stage::SOURCE_PUBLISHED, s) {
+                    tracing::warn!("station {}: {e}", s.sequence);
+                }
             }
         }
         self.next += 1;
@@ -567,7 +882,6 @@ pub fn replay(args: &ReplayArgs) -> Result<()> {
     let frames = rt.frame_publisher(max_frame)?;
     let tilts = rt.publisher::<TiltSample>(topic::TILT)?;
     let stations = rt.publisher::<StationObservation>(topic::STATION)?;
-    let n_frames = frame_times.len() as u64;
     let mut player = Player {
         rt: &rt,
         lap_span_ns: (last_log - first_log).max(sensor_span) + period,
@@ -579,9 +893,9 @@ pub fn replay(args: &ReplayArgs) -> Result<()> {
         first_log,
         speed: args.speed,
         looping: args.r#loop,
-        frames_left: args
-            .frames
-            .unwrap_or(if args.r#loop { u64::MAX } else { n_frames }),
+        // Without --frames: the whole file (including the tilt and station samples after its
+        // last frame), or forever with --loop.
+        frames_left: args.frames.unwrap_or(u64::MAX),
         frames,
         tilts,
         stations,

@@ -688,23 +688,31 @@ impl Detector {
                 stride,
             });
         }
-        if let Some(win) = self.roi_window(width, height) {
-            let (bg, noise) = Self::ring_background(pixels, stride, win);
-            self.row_maxima(pixels, stride, win, None);
-            let found = self.search(pixels, width, height, stride, win, bg, noise);
-            if found.det.flags & spot_flags::VALID != 0 && !found.touches_window_edge {
-                let mut det = found.det;
-                det.flags |= spot_flags::FROM_ROI;
-                self.remember(&det);
-                return Ok(det);
-            }
-        }
         let full = Window {
             x0: 0,
             x1: width,
             y0: 0,
             y1: height,
         };
+        // A frame no larger than the search window (a small camera ROI, a recording's window
+        // around the spot) is searched as that window: background from its border ring, as
+        // the window of a full frame would be, not from the sparse full-frame sample.
+        let half = self.config.roi_half_px as usize;
+        let small = half > 0 && width <= 2 * half && height <= 2 * half;
+        let roi = self.roi_window(width, height);
+        if let Some(win) = roi.or(small.then_some(full)) {
+            let (bg, noise) = Self::ring_background(pixels, stride, win);
+            self.row_maxima(pixels, stride, win, None);
+            let found = self.search(pixels, width, height, stride, win, bg, noise);
+            if found.det.flags & spot_flags::VALID != 0 && !found.touches_window_edge {
+                let mut det = found.det;
+                if roi.is_some() {
+                    det.flags |= spot_flags::FROM_ROI;
+                }
+                self.remember(&det);
+                return Ok(det);
+            }
+        }
         // One streaming pass: row maxima, and the background from every 7th row's every
         // `background_step`-th pixel while the row is in cache.
         let mut hist = [0u32; 256];

@@ -165,4 +165,60 @@ mod tests {
             );
         }
     }
+
+    #[test]
+    fn a_window_cut_around_the_spot_gives_the_centroid_of_the_full_frame() {
+        let cfg = tspose_sim::scene::CameraSim::default();
+        let r = tspose_sim::FrameRenderer::new(320, 240, &cfg, 7);
+        let full_header = tspose_ipc_types::FrameHeader {
+            width_px: 320,
+            height_px: 240,
+            stride_bytes: 320,
+            pixel_format: pixel_format::MONO8,
+            ..Default::default()
+        };
+        let mut f = vec![0; r.frame_bytes()];
+        let mut live = Detector::new(DetectorConfig::default());
+        let mut windowed = Detector::new(DetectorConfig::default());
+        let mut prev = centroid_message(
+            &mut live,
+            &full_header,
+            &{
+                r.render(0, Some((150.3, 120.7)), &mut f);
+                f.clone()
+            },
+            0,
+        );
+        for k in 1..20u64 {
+            let spot = (150.3 + 0.37 * k as f64, 120.7 - 0.21 * k as f64);
+            r.render(k, Some(spot), &mut f);
+            let whole = centroid_message(&mut live, &full_header, &f, 0);
+            assert_ne!(whole.flags & spot_flags::FROM_ROI, 0, "{whole:?}");
+            // The 64×64 window a recorder cuts around the previous centroid.
+            let (x0, y0) = ((prev.u_px.round() as u32) - 32, (prev.v_px.round() as u32) - 32);
+            let mut px = Vec::new();
+            for y in y0..y0 + 64 {
+                px.extend_from_slice(&f[(y * 320 + x0) as usize..(y * 320 + x0 + 64) as usize]);
+            }
+            let header = tspose_ipc_types::FrameHeader {
+                width_px: 64,
+                height_px: 64,
+                stride_bytes: 64,
+                offset_x_px: x0,
+                offset_y_px: y0,
+                ..full_header
+            };
+            let cut = centroid_message(&mut windowed, &header, &px, 0);
+            assert_ne!(cut.flags & spot_flags::VALID, 0, "{cut:?}");
+            assert!(
+                (cut.u_px - whole.u_px).abs() < 1e-9 && (cut.v_px - whole.v_px).abs() < 1e-9,
+                "frame {k}: window ({}, {}), full frame ({}, {})",
+                cut.u_px,
+                cut.v_px,
+                whole.u_px,
+                whole.v_px
+            );
+            prev = whole;
+        }
+    }
 }
