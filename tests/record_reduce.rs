@@ -325,3 +325,41 @@ fn windowed_frames_replay_into_the_spot_service_with_the_full_frame_centroids() 
     eprintln!("{compared} windowed centroids within {worst:.4} px of the full-frame ones");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_rotating_recorder_killed_mid_run_leaves_finished_files_and_a_readable_last_one() {
+    let pid = std::process::id();
+    let dir = temp_dir("rotkill");
+    let inst = format!("t-rotkill-{pid}");
+    let run = spawn_run("demo.toml", &inst, 20.0);
+    let mut rec = record(
+        &inst,
+        &dir.join("k.mcap"),
+        &["--rotate-mb", "20", "--duration", "30"],
+    );
+    // Until a few files are finished (not a timing assertion: waits for the files).
+    let t0 = Instant::now();
+    while rotated(&dir, "k").len() < 4 {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no rotation");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    rec.kill().unwrap(); // SIGKILL
+    let _ = rec.wait();
+    drop(run);
+    let files = rotated(&dir, "k");
+    let last = *files.keys().last().unwrap();
+    for (i, path) in &files {
+        if *i < last {
+            assert!(messages(path).len() > 10, "file {i}"); // complete, summary included
+        } else {
+            let bytes = std::fs::read(path).unwrap();
+            let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
+            let n = mcap::read::RawMessageStream::new_with_options(&bytes, options)
+                .unwrap()
+                .take_while(Result::is_ok)
+                .count();
+            assert!(n > 0 || bytes.len() < 2_000_000, "file {i}: {n} messages");
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -7,6 +7,11 @@
 //! is the recorder's wall-clock receive time, `publish_time` the sensor time (host monotonic;
 //! the monotonic times stay in the payload). A `/pose_enu` channel carries each valid pose as
 //! `foxglove.PoseInFrame` JSON in a right-handed east-north-up frame, for viewing.
+//!
+//! To fit a disk: rotation (`--rotate-mb`, `--rotate-s`: files `<stem>-0001.mcap`, …, each
+//! complete, the oldest removed past `--keep-total-mb`) and frame reduction
+//! (`--full-frame-every N`: the other frames recorded as a `--window-px` square around the spot,
+//! a frame of that size whose header carries its sensor offset).
 
 use anyhow::{Context, Result, bail};
 use mcap::records::MessageHeader;
@@ -921,5 +926,103 @@ fn sensor_time(r: &Replayed<'_>) -> u64 {
         Replayed::Frame(h, _) => h.exposure_mid_time_ns,
         Replayed::Tilt(t) => t.time_ns,
         Replayed::Station(s) => s.time_ns,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn windows_are_cut_inside_the_frame_and_keep_sensor_offsets() {
+        // A 100×80 camera ROI at sensor (200, 100), stride 104.
+        let h = FrameHeader {
+            width_px: 100,
+            height_px: 80,
+            stride_bytes: 104,
+            offset_x_px: 200,
+            offset_y_px: 100,
+            sequence: 7,
+            ..Default::default()
+        };
+        let px: Vec<u8> = (0..104 * 80).map(|i| ((i % 104) + (i / 104) * 3) as u8).collect();
+        // Centred on the spot.
+        let w = window_header(&h, 250.2, 140.7, 16).unwrap();
+        assert_eq!(
+            (
+                w.width_px,
+                w.height_px,
+                w.stride_bytes,
+                w.offset_x_px,
+                w.offset_y_px,
+                w.sequence
+            ),
+            (16, 16, 16, 242, 133, 7)
+        );
+        let mut out = Vec::new();
+        copy_window(&h, &px, &w, &mut out);
+        assert_eq!(out.len(), 256);
+        // Window pixel (x, y) is frame pixel (42 + x, 33 + y).
+        assert_eq!(out[5 * 16 + 3], px[(33 + 5) * 104 + 42 + 3]);
+        // Shifted, not cut, at the frame's edges.
+        let w = window_header(&h, 201.0, 178.9, 16).unwrap();
+        assert_eq!(
+            (w.offset_x_px, w.offset_y_px, w.width_px, w.height_px),
+            (200, 164, 16, 16)
+        );
+        // Larger than the frame in one direction: cut to it.
+        let w = window_header(&h, 250.0, 140.0, 90).unwrap();
+        assert_eq!(
+            (w.offset_x_px, w.offset_y_px, w.width_px, w.height_px),
+            (205, 100, 90, 80)
+        );
+        // Outside the frame, or as large as it: the whole frame.
+        assert!(window_header(&h, 150.0, 140.0, 16).is_none());
+        assert!(window_header(&h, f64::NAN, 140.0, 16).is_none());
+        assert!(window_header(&h, 250.0, 140.0, 128).is_none());
+    }
+
+    #[test]
+    fn every_nth_frame_is_whole_and_no_spot_means_whole() {
+        let mut r = Reduction {
+            every: 3,
+            window_px: 8,
+            frames_seen: 0,
+            by_frame: BTreeMap::new(),
+            last: None,
+        };
+        let h = |sequence| FrameHeader {
+            width_px: 64,
+            height_px: 64,
+            stride_bytes: 64,
+            pixel_format: tspose_ipc_types::pixel_format::MONO8,
+            sequence,
+            ..Default::default()
+        };
+        assert!(r.window(&h(1)).is_none()); // 1st: whole
+        assert!(r.window(&h(2)).is_none()); // no spot known yet
+        let spot = |frame_sequence, u_px, v_px| SpotCentroid {
+            frame_sequence,
+            u_px,
+            v_px,
+            flags: tspose_ipc_types::spot_flags::VALID,
+            ..Default::default()
+        };
+        r.on_spot(&spot(2, 20.0, 30.0));
+        r.on_spot(&spot(3, 40.0, 30.0));
+        // Frame 3 uses its own centroid.
+        assert_eq!(r.window(&h(3)).map(|w| w.offset_x_px), Some(36));
+        assert!(r.window(&h(4)).is_none()); // every 3rd frame whole
+        // Frame 5: not seen yet, the last known spot.
+        assert_eq!(
+            r.window(&h(5)).map(|w| (w.offset_x_px, w.offset_y_px)),
+            Some((36, 26))
+        );
+        // An invalid centroid is not a spot.
+        r.on_spot(&SpotCentroid {
+            flags: 0,
+            ..spot(6, 10.0, 10.0)
+        });
+        assert_eq!(r.window(&h(6)).map(|w| w.offset_x_px), Some(36));
     }
 }
