@@ -224,3 +224,38 @@ fn tcp_loopback_without_crc() {
     drop(s);
     emu.stop();
 }
+
+#[test]
+fn identification_and_a_line_at_another_rate() {
+    use tspose_devices::geocom::{CallError, InfoError, instrument_info};
+    use tspose_sim::emulators::geocom::{FIRMWARE, INSTRUMENT_NAME, INSTRUMENT_SERIAL};
+    let emu = spawn_pty(scene(""), monotonic_ns(), GeocomOptions { baud: 115200 }).unwrap();
+    let open = |baud| {
+        let link = LinkConfig::Serial {
+            path: emu.path().to_string(),
+            baud,
+        };
+        Client::new(
+            link.open(Duration::from_secs(2)).unwrap(),
+            ClientConfig::default(),
+        )
+    };
+    let timeout = Duration::from_secs(2);
+    let info = instrument_info(&mut open(115200), timeout).unwrap();
+    assert_eq!(info.name, INSTRUMENT_NAME);
+    assert_eq!(info.serial_number, i64::from(INSTRUMENT_SERIAL));
+    let (r, v, s) = FIRMWARE;
+    assert_eq!(info.firmware, (i64::from(r), i64::from(v), i64::from(s)));
+    // At another rate the instrument does not understand the request: no reply.
+    let e = instrument_info(&mut open(9600), Duration::from_millis(300)).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            InfoError::Call {
+                source: CallError::Timeout(_),
+                ..
+            }
+        ),
+        "{e}"
+    );
+}

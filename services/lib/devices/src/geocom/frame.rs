@@ -116,6 +116,19 @@ impl Reply {
         }
     }
 
+    /// A double-quoted string (`\"` inside unescaped).
+    pub fn string_at(&self, index: usize) -> Result<String, ReplyError> {
+        let text = self.value(index)?;
+        match text.strip_prefix('"').and_then(|t| t.strip_suffix('"')) {
+            Some(inner) => Ok(inner.replace("\\\"", "\"")),
+            None => Err(ReplyError::Value {
+                index,
+                text: text.chars().take(32).collect(),
+                kind: "quoted string",
+            }),
+        }
+    }
+
     pub fn i64_at(&self, index: usize) -> Result<i64, ReplyError> {
         let text = self.value(index)?;
         text.parse::<i64>().map_err(|_| ReplyError::Value {

@@ -6,6 +6,7 @@
 
 pub mod client;
 pub mod frame;
+pub mod info;
 pub mod pacing;
 pub mod rc;
 pub mod session;
@@ -14,6 +15,7 @@ pub use client::{CallError, Client, ClientConfig, ClientStats, Received};
 pub use frame::{
     LineEvent, LineFramer, ParsedLine, Reply, ReplyError, crc16_arc, encode_request, parse_line,
 };
+pub use info::{InfoError, InstrumentInfo, instrument_info};
 pub use rc::{RcClass, ReturnCode};
 pub use session::{
     FullMeasurement, MAX_STEP_WAIT, Observation, ObservationKind, RelockPolicy, SessionError, SessionState,
@@ -33,6 +35,9 @@ pub mod rpc {
     pub const AUT_FINE_ADJUST: u16 = 9037;
     pub const AUS_SET_USER_ATR_STATE: u16 = 18005;
     pub const AUS_SET_USER_LOCK_STATE: u16 = 18007;
+    pub const CSV_GET_INSTRUMENT_NO: u16 = 5003;
+    pub const CSV_GET_INSTRUMENT_NAME: u16 = 5004;
+    pub const CSV_GET_SW_VERSION: u16 = 5034;
 }
 
 /// `TMC_MEASURE_PRG` values.

@@ -2,7 +2,9 @@
 //! milliseconds since then, reported in DistTime), measures at `station.rate_hz` of the scene
 //! while it tracks, and answers the RPCs a tracking client uses: COM_NullProc,
 //! AUS_SetUserAtrState / AUS_SetUserLockState, TMC_SetEdmMode, AUT_FineAdjust, AUT_LockIn,
-//! TMC_DoMeasure, MOT_ReadLockStatus, TMC_GetFullMeas and TMC_GetSimpleMea. Replies carry
+//! TMC_DoMeasure, MOT_ReadLockStatus, TMC_GetFullMeas and TMC_GetSimpleMea, and the
+//! identification RPCs CSV_GetInstrumentName, CSV_GetInstrumentNo and CSV_GetSWVersion
+//! (fixed values, [`INSTRUMENT_NAME`] and the like). Replies carry
 //! a CRC-16/ARC field when the request did. Like the instrument it is synchronous: a request
 //! is read, answered (paced at the baud), then the next one. Lock losses of the scene drop
 //! the lock and stop the distance measurement until the client locks in again.
@@ -21,6 +23,12 @@ use std::time::Duration;
 
 /// The instrument was switched on this long before scene time 0 (its clock's origin).
 pub const POWER_ON_BEFORE_EPOCH_MS: u64 = 3_723_000;
+/// What CSV_GetInstrumentName (5004) answers.
+pub const INSTRUMENT_NAME: &str = "TS30 0.5";
+/// What CSV_GetInstrumentNo (5003) answers.
+pub const INSTRUMENT_SERIAL: u32 = 362_042;
+/// What CSV_GetSWVersion (5034) answers: release, version, subversion.
+pub const FIRMWARE: (u32, u32, u32) = (3, 4, 1);
 /// From the end of a measurement to its result being available.
 const PROCESSING_NS: u64 = 2_000_000;
 
@@ -213,6 +221,9 @@ impl Instrument {
                 rc(0)
             }
             6021 => Some((0, u8::from(self.locked).to_string())),
+            5004 => Some((0, format!("\"{INSTRUMENT_NAME}\""))),
+            5003 => Some((0, INSTRUMENT_SERIAL.to_string())),
+            5034 => Some((0, format!("{},{},{}", FIRMWARE.0, FIRMWARE.1, FIRMWARE.2))),
             2167 => {
                 let (c, values) = self.full_meas(now_ns);
                 Some((c, values))
@@ -239,7 +250,7 @@ pub struct GeocomOptions {
 
 /// Starts the instrument on a new pseudo-terminal pair; a driver opens [`EmulatorHandle::path`].
 pub fn spawn_pty(scene: Scene, epoch_ns: u64, options: GeocomOptions) -> io::Result<EmulatorHandle> {
-    let (link, slave, path) = pty_pair()?;
+    let (link, slave, path) = pty_pair(options.baud)?;
     EmulatorHandle::spawn("geocom-emulator", path, Some(slave), move |stop, counts| {
         run(link, scene, epoch_ns, options, &stop, counts)
     })
@@ -454,5 +465,7 @@ mod tests {
         inst.handle(&req(2008, &["1", "1"]), back);
         assert_eq!(inst.handle(&req(2167, &["0", "1"]), back).unwrap().0, 0);
         assert_eq!(inst.counts.summary().lock_loss, 1);
+        assert_eq!(inst.handle(&req(5004, &[]), back).unwrap().1, "\"TS30 0.5\"");
+        assert_eq!(inst.handle(&req(5034, &[]), back).unwrap().1, "3,4,1");
     }
 }

@@ -66,7 +66,7 @@ fn bcd(value: f64, bytes: usize, decimals: u32) -> Vec<u8> {
 }
 
 pub fn spawn_pty(scene: Scene, epoch_ns: u64, options: HcaOptions) -> io::Result<EmulatorHandle> {
-    let (link, slave, path) = pty_pair()?;
+    let (link, slave, path) = pty_pair(options.baud)?;
     EmulatorHandle::spawn("hca-emulator", path, Some(slave), move |stop, counts| {
         run(link, scene, epoch_ns, options, &stop, counts)
     })

@@ -189,7 +189,10 @@ impl Pacer {
 
 /// The device end of a link.
 pub enum DeviceLink {
-    Pty(TTYPort),
+    /// A pseudo-terminal carries bytes at any rate: a line the driver set to another rate
+    /// than the device's `baud` is modelled as one on which neither end understands the
+    /// other (reads dropped, nothing written), as a UART at the wrong rate shows.
+    Pty { port: TTYPort, baud: u32 },
     Tcp {
         listener: TcpListener,
         client: Option<TcpStream>,
@@ -200,9 +203,12 @@ impl DeviceLink {
     /// Reads what arrives within `timeout` (0 on timeout or while no TCP client is connected).
     pub fn read(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
         match self {
-            Self::Pty(p) => {
-                p.set_timeout(timeout).map_err(io::Error::other)?;
-                match p.read(buf) {
+            Self::Pty { port, baud } => {
+                let mismatch = rate_mismatch(port, *baud);
+                port.set_timeout(timeout).map_err(io::Error::other)?;
+                match port.read(buf) {
+                    // Bytes sent at another rate are not understood: dropped.
+                    Ok(_) if mismatch => Ok(0),
                     Ok(n) => Ok(n),
                     Err(e) if matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::Interrupted) => {
                         Ok(0)
@@ -246,19 +252,25 @@ impl DeviceLink {
 
     pub fn writer(&mut self) -> Option<&mut dyn Write> {
         match self {
-            Self::Pty(p) => Some(p),
+            Self::Pty { port, baud } => (!rate_mismatch(port, *baud)).then_some(port as &mut dyn Write),
             Self::Tcp { client, .. } => client.as_mut().map(|c| c as &mut dyn Write),
         }
     }
 }
 
-/// A pseudo-terminal pair: the device end and the path a driver opens.
-pub fn pty_pair() -> io::Result<(DeviceLink, TTYPort, String)> {
+/// Whether the driver set the line (the pair's termios, which the master reads through) to
+/// another rate than the device's `baud` (0: no rate, nothing checked).
+fn rate_mismatch(port: &TTYPort, baud: u32) -> bool {
+    baud != 0 && port.baud_rate().is_ok_and(|line| line != baud)
+}
+
+/// A pseudo-terminal pair for a device at `baud`: the device end and the path a driver opens.
+pub fn pty_pair(baud: u32) -> io::Result<(DeviceLink, TTYPort, String)> {
     let (master, slave) = TTYPort::pair().map_err(io::Error::other)?;
     let path = slave
         .name()
         .ok_or_else(|| io::Error::other("pty without a name"))?;
-    Ok((DeviceLink::Pty(master), slave, path))
+    Ok((DeviceLink::Pty { port: master, baud }, slave, path))
 }
 
 /// A TCP listener on `addr` (port 0: any free port); returns the address to connect to.

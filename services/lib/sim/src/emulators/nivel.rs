@@ -37,7 +37,7 @@ fn answer_frame(text: &str) -> Vec<u8> {
 }
 
 pub fn spawn_pty(scene: Scene, epoch_ns: u64, options: NivelOptions) -> io::Result<EmulatorHandle> {
-    let (link, slave, path) = pty_pair()?;
+    let (link, slave, path) = pty_pair(options.baud)?;
     EmulatorHandle::spawn("nivel-emulator", path, Some(slave), move |stop, counts| {
         run(link, scene, epoch_ns, options, &stop, counts)
     })
