@@ -5,6 +5,7 @@
 pub mod bench_micro;
 pub mod cmd_bench;
 pub mod cmd_calibrate;
+pub mod cmd_doctor;
 pub mod cmd_echo;
 pub mod cmd_evaluate;
 pub mod cmd_montecarlo;

@@ -2,7 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use tspose::{
-    cmd_bench, cmd_calibrate, cmd_echo, cmd_evaluate, cmd_montecarlo, cmd_pose, cmd_run, cmd_service, record,
+    cmd_bench, cmd_calibrate, cmd_doctor, cmd_echo, cmd_evaluate, cmd_montecarlo, cmd_pose, cmd_run,
+    cmd_service, record,
 };
 
 #[derive(Parser)]
@@ -43,6 +44,8 @@ enum Command {
     Replay(record::ReplayArgs),
     /// Load and latency benchmarks on replayed streams, frame hop, spot detection.
     Bench(cmd_bench::BenchArgs),
+    /// Check a launch file's devices and the system without starting the pipeline.
+    Doctor(cmd_doctor::DoctorArgs),
     /// Run one service (started by `tspose run`).
     #[command(hide = true)]
     Service(cmd_service::ServiceArgs),
@@ -63,6 +66,7 @@ fn main() -> std::process::ExitCode {
         Command::Record(args) => record::record(args),
         Command::Replay(args) => record::replay(args),
         Command::Bench(args) => cmd_bench::run(args),
+        Command::Doctor(args) => cmd_doctor::run(args),
         Command::Service(args) => cmd_service::run(args),
     };
     match result {

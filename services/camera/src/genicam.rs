@@ -100,7 +100,7 @@ impl GenicamConfig {
 }
 
 #[cfg(feature = "genicam")]
-pub use source::GenicamFrameSource;
+pub use source::{GenicamFrameSource, probe};
 
 #[cfg(feature = "genicam")]
 mod source {
@@ -189,47 +189,60 @@ mod source {
         stopped: bool,
     }
 
+    /// Opens the camera and sets Mono8 and the configured region (read back and compared):
+    /// the camera, its model text and the region (x, y, w, h).
+    fn open_camera(config: &GenicamConfig) -> Result<(Camera, String, (u32, u32, u32, u32)), SourceError> {
+        config.validate().map_err(SourceError::config("camera"))?;
+        let camera = Camera::new(config.device_id.as_deref()).map_err(arv(match &config.device_id {
+            Some(_) => "cannot open the camera",
+            None => "no camera found",
+        }))?;
+        let model = format!(
+            "{} {} ({})",
+            camera.vendor_name().map(|s| s.to_string()).unwrap_or_default(),
+            camera.model_name().map(|s| s.to_string()).unwrap_or_default(),
+            camera.device_id().map(|s| s.to_string()).unwrap_or_default()
+        );
+        // Stop a previous session's acquisition (a crashed service leaves it running).
+        let _ = camera.stop_acquisition();
+        camera
+            .set_pixel_format(PixelFormat::MONO_8)
+            .map_err(arv("Mono8"))?;
+        let (_, _, cur_w, cur_h) = camera.region().map_err(arv("region"))?;
+        let want = (
+            config.offset_x_px,
+            config.offset_y_px,
+            config.width_px.unwrap_or(cur_w.max(0) as u32),
+            config.height_px.unwrap_or(cur_h.max(0) as u32),
+        );
+        let int =
+            |v: u32| i32::try_from(v).map_err(|_| SourceError::config("camera")(format!("genicam: {v} px")));
+        camera
+            .set_region(int(want.0)?, int(want.1)?, int(want.2)?, int(want.3)?)
+            .map_err(arv("region"))?;
+        let (x, y, w, h) = camera.region().map_err(arv("region"))?;
+        let got = (x.max(0) as u32, y.max(0) as u32, w.max(0) as u32, h.max(0) as u32);
+        if got != want {
+            return Err(genicam_error(format!(
+                "the camera set the region (x, y, w, h) = {got:?}, not {want:?} (check \
+                     its increments and bounds)"
+            )));
+        }
+        Ok((camera, model, got))
+    }
+
+    /// What `tspose doctor` checks: the camera enumerates and takes Mono8 and the region
+    /// (acquisition is not started). The model and the region it set.
+    pub fn probe(config: &GenicamConfig) -> Result<String, SourceError> {
+        let (_, model, (x, y, w, h)) = open_camera(config)?;
+        Ok(format!("{model}: Mono8, region {w}×{h} at ({x}, {y})"))
+    }
+
     impl GenicamFrameSource {
         /// Opens the camera, configures it (Mono8, ROI, exposure, gain, trigger), starts the
         /// acquisition and the device thread, which wakes the loop of `rt` for each frame.
         pub fn open(rt: &Runtime, config: &GenicamConfig) -> Result<Self, SourceError> {
-            config.validate().map_err(SourceError::config("camera"))?;
-            let camera = Camera::new(config.device_id.as_deref()).map_err(arv(match &config.device_id {
-                Some(_) => "cannot open the camera",
-                None => "no camera found",
-            }))?;
-            let model = format!(
-                "{} {} ({})",
-                camera.vendor_name().map(|s| s.to_string()).unwrap_or_default(),
-                camera.model_name().map(|s| s.to_string()).unwrap_or_default(),
-                camera.device_id().map(|s| s.to_string()).unwrap_or_default()
-            );
-            // Stop a previous session's acquisition (a crashed service leaves it running).
-            let _ = camera.stop_acquisition();
-            camera
-                .set_pixel_format(PixelFormat::MONO_8)
-                .map_err(arv("Mono8"))?;
-            let (_, _, cur_w, cur_h) = camera.region().map_err(arv("region"))?;
-            let want = (
-                config.offset_x_px,
-                config.offset_y_px,
-                config.width_px.unwrap_or(cur_w.max(0) as u32),
-                config.height_px.unwrap_or(cur_h.max(0) as u32),
-            );
-            let int = |v: u32| {
-                i32::try_from(v).map_err(|_| SourceError::config("camera")(format!("genicam: {v} px")))
-            };
-            camera
-                .set_region(int(want.0)?, int(want.1)?, int(want.2)?, int(want.3)?)
-                .map_err(arv("region"))?;
-            let (x, y, w, h) = camera.region().map_err(arv("region"))?;
-            let got = (x.max(0) as u32, y.max(0) as u32, w.max(0) as u32, h.max(0) as u32);
-            if got != want {
-                return Err(genicam_error(format!(
-                    "the camera set the region (x, y, w, h) = {got:?}, not {want:?} (check \
-                     its increments and bounds)"
-                )));
-            }
+            let (camera, model, got) = open_camera(config)?;
             if let Some(us) = config.exposure_us {
                 let auto = camera.is_exposure_auto_available();
                 let off = || camera.set_exposure_time_auto(aravis::Auto::Off);

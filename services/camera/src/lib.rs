@@ -109,6 +109,23 @@ pub fn device_source(rt: &Runtime, config: &CameraConfig) -> Result<Box<dyn Fram
     Ok(Box::new(genicam::GenicamFrameSource::open(rt, g)?))
 }
 
+/// Opens the configured camera and sets its pixel format and region without acquiring
+/// (`tspose doctor`): the model and the region it set.
+#[cfg(feature = "genicam")]
+pub fn probe(config: &CameraConfig) -> Result<String, SourceError> {
+    let g = config
+        .genicam
+        .as_ref()
+        .ok_or_else(|| SourceError::config("camera")("source `genicam` needs a `genicam` table".into()))?;
+    genicam::probe(g)
+}
+
+/// Without the `genicam` feature there is no camera to probe: the error says how to build one.
+#[cfg(not(feature = "genicam"))]
+pub fn probe(_config: &CameraConfig) -> Result<String, SourceError> {
+    Err(SourceError::config("camera")(GENICAM_MISSING.into()))
+}
+
 /// Whether this build has the GenICam source (cargo feature `genicam`).
 pub const GENICAM_BUILT: bool = cfg!(feature = "genicam");
 

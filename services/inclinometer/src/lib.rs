@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use std::time::Duration;
 use tspose_devices::hca::{HcaConfig, HcaDriver, OutputMode, Resolution};
 use tspose_devices::nivel::{NivelConfig, NivelDriver};
-use tspose_devices::{AxisMapping, LinkConfig, TiltDriver, TiltReading};
+use tspose_devices::{AxisMapping, LinkConfig, TiltDriver, TiltReading, Transport};
 use tspose_ipc_types::{TiltSample, stage, tilt_flags, topic};
 use tspose_node::Runtime;
 use tspose_node::source::{
@@ -88,9 +88,21 @@ struct TiltConnect {
     driver: DriverConfig,
 }
 
-enum DriverConfig {
+/// The driver of a device source and its settings.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DriverConfig {
     Hca(HcaConfig),
     Nivel(NivelConfig),
+}
+
+impl DriverConfig {
+    /// The driver on an open link (not started).
+    pub fn driver(&self, transport: Box<dyn Transport>) -> Box<dyn TiltDriver> {
+        match self {
+            Self::Hca(c) => Box::new(HcaDriver::new(transport, *c)),
+            Self::Nivel(c) => Box::new(NivelDriver::new(transport, c.clone())),
+        }
+    }
 }
 
 impl Connect<TiltSample> for TiltConnect {
@@ -99,10 +111,7 @@ impl Connect<TiltSample> for TiltConnect {
             .link
             .open(Duration::from_secs(2))
             .map_err(|e| DeviceError::new("cannot open the port", e))?;
-        let mut driver: Box<dyn TiltDriver> = match &self.driver {
-            DriverConfig::Hca(c) => Box::new(HcaDriver::new(transport, *c)),
-            DriverConfig::Nivel(c) => Box::new(NivelDriver::new(transport, c.clone())),
-        };
+        let mut driver = self.driver.driver(transport);
         if let Err(e) = driver.start() {
             return Err(DeviceError::new("set-up failed", e).with_errors(driver.errors()));
         }
@@ -148,40 +157,44 @@ pub fn device_source(
     rt: &Runtime,
     config: &InclinometerConfig,
 ) -> Result<DeviceThread<TiltSample>, SourceError> {
-    config.validate().map_err(SourceError::config("inclinometer"))?;
-    let (connect, ring) = match (&config.hca, &config.nivel) {
-        (Some(h), _) if config.source == TiltSourceKind::Hca => {
-            let resolution = h.validate().map_err(SourceError::config("inclinometer"))?;
-            tracing::info!(resolution_deg = resolution.deg(), angle_bytes = resolution.bytes, mode = ?h.mode, port = %h.port, "hca inclinometer");
-            let connect = TiltConnect {
-                link: LinkConfig::Serial {
-                    path: h.port.clone(),
-                    baud: h.baud,
-                },
-                driver: DriverConfig::Hca(h.driver_config(resolution)),
-            };
-            (connect, h.ring_capacity)
-        }
-        (_, Some(n)) if config.source == TiltSourceKind::Nivel => {
-            tracing::info!(port = %n.port, sensor = %n.sensor_address, "nivel inclinometer");
-            let connect = TiltConnect {
-                link: LinkConfig::Serial {
-                    path: n.port.clone(),
-                    baud: n.baud,
-                },
-                driver: DriverConfig::Nivel(n.driver_config()),
-            };
-            (connect, n.ring_capacity)
-        }
-        _ => return Err(SourceError::config("inclinometer")("not a device source".into())),
-    };
+    let (link, driver, ring) = device_link(config)?;
     Ok(DeviceThread::spawn(
         rt,
         "tilt-reader",
-        connect,
+        TiltConnect { link, driver },
         ring,
         Backoff::default(),
     )?)
+}
+
+/// The link, the driver settings and the ring capacity of a device source (`hca` or
+/// `nivel`), validated: what the device thread opens (and `tspose doctor` checks).
+pub fn device_link(config: &InclinometerConfig) -> Result<(LinkConfig, DriverConfig, usize), SourceError> {
+    config.validate().map_err(SourceError::config("inclinometer"))?;
+    match (&config.hca, &config.nivel) {
+        (Some(h), _) if config.source == TiltSourceKind::Hca => {
+            let resolution = h.validate().map_err(SourceError::config("inclinometer"))?;
+            tracing::info!(resolution_deg = resolution.deg(), angle_bytes = resolution.bytes, mode = ?h.mode, port = %h.port, "hca inclinometer");
+            let link = LinkConfig::Serial {
+                path: h.port.clone(),
+                baud: h.baud,
+            };
+            Ok((
+                link,
+                DriverConfig::Hca(h.driver_config(resolution)),
+                h.ring_capacity,
+            ))
+        }
+        (_, Some(n)) if config.source == TiltSourceKind::Nivel => {
+            tracing::info!(port = %n.port, sensor = %n.sensor_address, "nivel inclinometer");
+            let link = LinkConfig::Serial {
+                path: n.port.clone(),
+                baud: n.baud,
+            };
+            Ok((link, DriverConfig::Nivel(n.driver_config()), n.ring_capacity))
+        }
+        _ => Err(SourceError::config("inclinometer")("not a device source".into())),
+    }
 }
 
 /// The `[config.hca]` table.

@@ -204,11 +204,11 @@ impl DeviceLink {
     pub fn read(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
         match self {
             Self::Pty { port, baud } => {
-                let mismatch = rate_mismatch(port, *baud);
                 port.set_timeout(timeout).map_err(io::Error::other)?;
                 match port.read(buf) {
-                    // Bytes sent at another rate are not understood: dropped.
-                    Ok(_) if mismatch => Ok(0),
+                    // Bytes sent at another rate are not understood: dropped (the rate as it
+                    // is now: the driver sets it before it writes).
+                    Ok(_) if rate_mismatch(port, *baud) => Ok(0),
                     Ok(n) => Ok(n),
                     Err(e) if matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::Interrupted) => {
                         Ok(0)
