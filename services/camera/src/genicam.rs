@@ -191,7 +191,10 @@ mod source {
 
     /// Opens the camera and sets Mono8 and the configured region (read back and compared):
     /// the camera, its model text and the region (x, y, w, h).
-    fn open_camera(config: &GenicamConfig) -> Result<(Camera, String, (u32, u32, u32, u32)), SourceError> {
+    /// A region of interest: x, y, width, height (px).
+    type Region = (u32, u32, u32, u32);
+
+    fn open_camera(config: &GenicamConfig) -> Result<(Camera, String, Region), SourceError> {
         config.validate().map_err(SourceError::config("camera"))?;
         let camera = Camera::new(config.device_id.as_deref()).map_err(arv(match &config.device_id {
             Some(_) => "cannot open the camera",
