@@ -14,7 +14,7 @@ use tspose_sim::emulators::{EmulatorHandle, hca};
 fn scene() -> Scene {
     let text = "seed = 5\n[trajectory]\nkind = \"static\"\nposition_m = [20.0, 3.0, 1.0]\n\
                 [oscillation.pitch]\noffset_deg = 2.0\n[station]\nrate_hz = 20.0\n\
-                [inclinometer]\nrate_hz = 100.0\nsigma_deg = 0.0\n";
+                [inclinometer]\nrate_hz = 100.0\ntilt_sigma_deg = 0.0\n";
     Scene::from_toml_str(text, "test", Path::new(".")).unwrap()
 }
 
