@@ -88,24 +88,21 @@ fn add_channels<W: Write + Seek>(w: &mut mcap::Writer<W>, topics: &[&'static str
 
 const POSE_IN_FRAME_SCHEMA: &str = r#"{"title":"foxglove.PoseInFrame","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"pose":{"type":"object","properties":{"position":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"orientation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}}}"#;
 
-/// The pose in a right-handed east-north-up frame: swap x and y of positions and conjugate
-/// the rotation with that swap (`P·R_TS·P`, a proper rotation again).
+/// The pose in a right-handed east-north-up frame ([`tspose_model::enu::pose_t_to_enu`]).
 pub fn pose_enu_json(p: &Pose, wall_ns: u64) -> String {
-    use tspose_model::nalgebra::{Matrix3, Rotation3, UnitQuaternion};
-    let r = tspose_model::rotation_from_rpy(p.roll_rad, p.pitch_rad, p.yaw_rad);
-    let swap = Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
-    let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(swap * r * swap));
+    let e = tspose_model::enu::pose_t_to_enu(p.position_m, p.roll_rad, p.pitch_rad, p.yaw_rad);
+    let (t, q) = (e.position_m, e.quaternion_xyzw);
     format!(
         r#"{{"timestamp":{{"sec":{},"nsec":{}}},"frame_id":"station_enu","pose":{{"position":{{"x":{},"y":{},"z":{}}},"orientation":{{"x":{},"y":{},"z":{},"w":{}}}}}}}"#,
         wall_ns / 1_000_000_000,
         wall_ns % 1_000_000_000,
-        p.position_m[1],
-        p.position_m[0],
-        p.position_m[2],
-        q.i,
-        q.j,
-        q.k,
-        q.w
+        t[0],
+        t[1],
+        t[2],
+        q[0],
+        q[1],
+        q[2],
+        q[3]
     )
 }
 

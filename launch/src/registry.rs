@@ -83,6 +83,7 @@ fn needs_scene(ctx: &ServiceContext) -> Result<()> {
 }
 
 use tspose_camera::{CameraConfig, CameraSourceKind};
+use tspose_foxglove::FoxgloveConfig;
 use tspose_fusion::FusionConfig;
 use tspose_inclinometer::{InclinometerConfig, TiltSourceKind};
 use tspose_sim::emulators::service::EmulatorConfig;
@@ -199,6 +200,17 @@ static FUSION: Kind<FusionConfig> = Kind {
     run: |rt, ctx, c| Ok(tspose_fusion::run(rt, ctx, c)?),
 };
 
+static FOXGLOVE: Kind<FoxgloveConfig> = Kind {
+    name: "foxglove",
+    // A consumer: up before the producers, like fusion.
+    start_rank: 1,
+    check: |c, _| {
+        c.validate().map_err(anyhow::Error::msg)?;
+        Ok(Ports::new(&[], &tspose_foxglove::SUBSCRIBES))
+    },
+    run: |rt, ctx, c| Ok(tspose_foxglove::run(rt, ctx, c)?),
+};
+
 static EMULATOR: Kind<EmulatorConfig> = Kind {
     name: "emulator",
     start_rank: 0,
@@ -211,7 +223,15 @@ static EMULATOR: Kind<EmulatorConfig> = Kind {
 };
 
 /// Every kind of service.
-pub static KINDS: [&dyn ServiceKind; 6] = [&CAMERA, &SPOT, &INCLINOMETER, &STATION, &FUSION, &EMULATOR];
+pub static KINDS: [&dyn ServiceKind; 7] = [
+    &CAMERA,
+    &SPOT,
+    &INCLINOMETER,
+    &STATION,
+    &FUSION,
+    &FOXGLOVE,
+    &EMULATOR,
+];
 
 /// The kind of this name.
 pub fn kind(name: &str) -> Result<&'static dyn ServiceKind> {

@@ -8,6 +8,7 @@
 
 pub mod calibration;
 pub mod camera;
+pub mod enu;
 pub mod inclinometer;
 pub mod pose;
 pub mod rotation;
