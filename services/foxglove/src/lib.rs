@@ -33,7 +33,8 @@ use tspose_ipc_types::{
     stage, topic,
 };
 use tspose_node::{
-    EventHandler, Flow, FrameSubscriber, NodeError, Runtime, ServiceContext, Subscriber, monotonic_ns,
+    Counters, EventHandler, Flow, FrameSubscriber, NodeError, Runtime, ServiceContext, Subscriber,
+    monotonic_ns,
 };
 
 /// The service's config (`[[service]] kind = "foxglove"`).
@@ -242,8 +243,8 @@ impl View {
                     timestamp: Some(stamp),
                     frame_id: "station_enu".into(),
                     pose: Some(foxglove::messages::Pose {
-                        position: Some(position.clone()),
-                        orientation: Some(orientation.clone()),
+                        position: Some(position),
+                        orientation: Some(orientation),
                     }),
                 };
                 self.pose.log_with_time(&msg, now);
@@ -426,6 +427,7 @@ pub fn downscale(
 }
 
 struct ViewLoop<'a> {
+    rt: &'a Runtime,
     view: View,
     clock: WallClock,
     poses: &'a Subscriber<Pose>,
@@ -442,13 +444,24 @@ struct ViewLoop<'a> {
 impl EventHandler for ViewLoop<'_> {
     fn on_input(&mut self, input: &str) -> Flow {
         let (view, clock) = (&self.view, &self.clock);
+        let mut n = 0u64;
         let result = match input {
-            topic::POSE => self.poses.drain(|p| view.log_pose(p, clock)),
-            topic::TILT => self.tilts.drain(|t| view.log_tilt(t, clock)),
-            topic::STATION => self.stations.drain(|s| view.log_station(s, clock)),
+            topic::POSE => self.poses.drain(|p| {
+                n += 1;
+                view.log_pose(p, clock)
+            }),
+            topic::TILT => self.tilts.drain(|t| {
+                n += 1;
+                view.log_tilt(t, clock)
+            }),
+            topic::STATION => self.stations.drain(|s| {
+                n += 1;
+                view.log_station(s, clock)
+            }),
             topic::SPOT => {
                 let last = &mut self.last_spot;
                 self.spots.drain(|s| {
+                    n += 1;
                     if s.flags & spot_flags::VALID != 0 {
                         *last = Some((s.u_px, s.v_px));
                     }
@@ -461,6 +474,7 @@ impl EventHandler for ViewLoop<'_> {
                 let (scale, spot) = (self.scale, self.last_spot);
                 let mut image = None;
                 let r = self.frames.drain_latest(|h, px| {
+                    n += 1;
                     if due {
                         image = downscale(h, px, scale, spot).map(|mut i| {
                             i.timestamp = Some(timestamp(clock.wall_ns(h.exposure_mid_time_ns)));
@@ -476,8 +490,14 @@ impl EventHandler for ViewLoop<'_> {
             }
             _ => Ok(0),
         };
-        if let Err(e) = result {
-            tracing::warn!("foxglove: {input}: {e}");
+        let counters = self.rt.counters();
+        Counters::add(&counters.processed, n);
+        match result {
+            Ok(lost) => Counters::add(&counters.lost_inputs, lost),
+            Err(e) => {
+                Counters::add(&counters.errors, 1);
+                tracing::warn!("foxglove: {input}: {e}");
+            }
         }
         Flow::Continue
     }
@@ -502,6 +522,7 @@ pub fn run(rt: &Runtime, _ctx: &ServiceContext, config: FoxgloveConfig) -> Resul
         frames.input(),
     ];
     let mut handler = ViewLoop {
+        rt,
         view,
         clock: WallClock::new(),
         poses: &poses,
