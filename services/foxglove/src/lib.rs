@@ -439,10 +439,43 @@ struct ViewLoop<'a> {
     image_period_ns: u64,
     next_image_ns: u64,
     last_spot: Option<(f64, f64)>,
+    last_drain_ns: u64,
 }
 
-impl EventHandler for ViewLoop<'_> {
-    fn on_input(&mut self, input: &str) -> Flow {
+/// The loop wakes on poses only (and, without poses, every [`IDLE_DRAIN_NS`]): each wake-up
+/// drains every topic. Waking on every frame, spot and tilt too would put four more context
+/// switches per frame onto the pipeline's cores (measured: p50 +30 % on 2 cores).
+const IDLE_DRAIN_NS: u64 = 100_000_000;
+
+impl ViewLoop<'_> {
+    fn drain_all(&mut self) {
+        // Spots before poses (the image's cross), frames last; the other topics' wake-ups are
+        // consumed unseen, so that their listeners never fill.
+        for t in [
+            topic::SPOT,
+            topic::TILT,
+            topic::STATION,
+            topic::FRAMES,
+            topic::POSE,
+        ] {
+            let listener = match t {
+                topic::SPOT => self.spots.listener(),
+                topic::TILT => self.tilts.listener(),
+                topic::STATION => self.stations.listener(),
+                topic::FRAMES => self.frames.listener(),
+                _ => self.poses.listener(),
+            };
+            if t != topic::POSE
+                && let Err(e) = listener.try_wait(|_| {})
+            {
+                tracing::debug!("foxglove: {t} listener: {e:?}");
+            }
+            self.drain_topic(t);
+        }
+        self.last_drain_ns = monotonic_ns();
+    }
+
+    fn drain_topic(&mut self, input: &str) {
         let (view, clock) = (&self.view, &self.clock);
         let mut n = 0u64;
         let result = match input {
@@ -499,6 +532,19 @@ impl EventHandler for ViewLoop<'_> {
                 tracing::warn!("foxglove: {input}: {e}");
             }
         }
+    }
+}
+
+impl EventHandler for ViewLoop<'_> {
+    fn on_input(&mut self, _input: &str) -> Flow {
+        self.drain_all();
+        Flow::Continue
+    }
+    fn next_deadline_ns(&mut self) -> Option<u64> {
+        Some(self.last_drain_ns + IDLE_DRAIN_NS)
+    }
+    fn on_deadline(&mut self, _now_ns: u64) -> Flow {
+        self.drain_all();
         Flow::Continue
     }
 }
@@ -514,13 +560,7 @@ pub fn run(rt: &Runtime, _ctx: &ServiceContext, config: FoxgloveConfig) -> Resul
     let view = View::start(&config)?;
     tracing::info!("foxglove live view on ws://{}:{}", config.address, view.port());
     rt.signal_ready();
-    let inputs = [
-        poses.input(),
-        spots.input(),
-        tilts.input(),
-        stations.input(),
-        frames.input(),
-    ];
+    let inputs = [poses.input()];
     let mut handler = ViewLoop {
         rt,
         view,
@@ -534,6 +574,7 @@ pub fn run(rt: &Runtime, _ctx: &ServiceContext, config: FoxgloveConfig) -> Resul
         image_period_ns: (1e9 / config.image_hz) as u64,
         next_image_ns: 0,
         last_spot: None,
+        last_drain_ns: monotonic_ns(),
     };
     rt.run(&inputs, &mut handler)?;
     Ok(())
