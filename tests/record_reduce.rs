@@ -308,7 +308,10 @@ fn windowed_frames_replay_into_the_spot_service_with_the_full_frame_centroids() 
         let (Some(&(ua, va, fa)), Some(&(ub, vb, fb))) = (live.get(seq), replayed.get(seq)) else {
             continue;
         };
-        if fa & spot_flags::VALID == 0 {
+        // A windowed frame reproduces the tracking search (a window with its ring background):
+        // compare with live centroids found that way; a live full-frame search (acquisition,
+        // re-acquisition) estimates the background from sampled rows and differs by ~0.1 px.
+        if fa & spot_flags::VALID == 0 || fa & spot_flags::FROM_ROI == 0 {
             continue;
         }
         assert_ne!(fb & spot_flags::VALID, 0, "frame {seq}: {fb:#x}");
@@ -318,7 +321,7 @@ fn windowed_frames_replay_into_the_spot_service_with_the_full_frame_centroids() 
         compared += 1;
     }
     assert!(
-        compared as f64 >= 0.9 * windowed.len() as f64,
+        compared as f64 >= 0.8 * windowed.len() as f64,
         "{compared} of {} compared",
         windowed.len()
     );
