@@ -5,48 +5,12 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Output, Stdio};
 use std::time::{Duration, Instant};
+
+mod common;
+use common::{spawn_run, tspose};
 use tspose_ipc_types::{FrameHeader, SpotCentroid, Wire, spot_flags};
-
-fn tspose() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_tspose"))
-}
-
-fn launch(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(name)
-}
-
-/// Kills the process if a test panics (services follow their launcher).
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        if self.0.try_wait().ok().flatten().is_none() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
-
-fn spawn_run(file: &str, instance: &str, duration: f64) -> Guard {
-    Guard(
-        tspose()
-            .arg("run")
-            .arg(launch(file))
-            .args([
-                "--instance",
-                instance,
-                "--quiet",
-                "--duration",
-                &duration.to_string(),
-            ])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    )
-}
 
 /// Starts a recorder once the instance's topics exist (retries until it attaches).
 fn record(instance: &str, out: &Path, args: &[&str]) -> Child {

@@ -3,48 +3,12 @@
 //! same times, same poses). Also: a recorder killed with SIGKILL leaves a readable file.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-fn tspose() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_tspose"))
-}
-
-fn launch(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(name)
-}
-
-/// Kills the process if a test panics (services follow their launcher).
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        if self.0.try_wait().ok().flatten().is_none() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
-
-fn spawn_run(file: &str, instance: &str, duration: f64) -> Guard {
-    Guard(
-        tspose()
-            .arg("run")
-            .arg(launch(file))
-            .args([
-                "--instance",
-                instance,
-                "--quiet",
-                "--duration",
-                &duration.to_string(),
-            ])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    )
-}
+mod common;
+use common::{spawn_run, tspose};
 
 fn record(instance: &str, out: &Path, topics: &str, duration: f64) -> Child {
     // The topics exist once the pipeline is up: retry until the recorder attaches.
