@@ -272,16 +272,16 @@ fn windowed_frames_replay_into_the_spot_service_with_the_full_frame_centroids() 
         let (Some(&(ua, va, fa)), Some(&(ub, vb, fb))) = (live.get(seq), replayed.get(seq)) else {
             continue;
         };
-        // A windowed frame reproduces the tracking search (a window with its ring background):
-        // compare with live centroids found that way; a live full-frame search (acquisition,
-        // re-acquisition) estimates the background from sampled rows and differs by ~0.1 px.
+        // A windowed frame is the live search window (centred on the previous centroid):
+        // compare with the live centroids found in that window; a live full-frame search
+        // (acquisition, re-acquisition) estimates the background from sampled rows instead.
         if fa & spot_flags::VALID == 0 || fa & spot_flags::FROM_ROI == 0 {
             continue;
         }
         assert_ne!(fb & spot_flags::VALID, 0, "frame {seq}: {fb:#x}");
         let d = (ua - ub).abs().max((va - vb).abs());
         worst = worst.max(d);
-        assert!(d <= 0.05, "frame {seq}: live ({ua}, {va}), windowed ({ub}, {vb})");
+        assert!(d <= 1e-9, "frame {seq}: live ({ua}, {va}), windowed ({ub}, {vb})");
         compared += 1;
     }
     assert!(

@@ -58,7 +58,8 @@ pub struct RecordArgs {
     /// (its header gives the window's size and sensor offset).
     #[arg(long)]
     full_frame_every: Option<u64>,
-    /// Side of the window recorded around the spot with --full-frame-every (pixels).
+    /// Side of the window recorded around the spot with --full-frame-every (pixels): the spot
+    /// detector's search window (2 × `roi_half_px`, 64 by default) reproduces its centroids.
     #[arg(long, default_value_t = 64)]
     window_px: u32,
 }
@@ -259,36 +260,54 @@ impl Output {
     }
 }
 
-/// `--full-frame-every`: which frames are recorded whole, and where the spot is.
+/// `--full-frame-every`: which frames are recorded whole, and where the spot detector will
+/// search the others.
+///
+/// A frame's window is the detector's own search window: centred on the last good centroid
+/// the spot service had before that frame (its prediction), so a replayed window yields the
+/// centroid the live window search did. Without the spot of the previous frame, whole.
 struct Reduction {
     every: u64,
     window_px: u32,
     frames_seen: u64,
-    /// Recent spot centroids (sensor pixels) by frame sequence.
-    by_frame: BTreeMap<u64, (f64, f64)>,
-    last: Option<(f64, f64)>,
+    /// The detector's prediction after each recent frame (sensor pixels; `None`: no good
+    /// centroid yet), by frame sequence.
+    by_frame: BTreeMap<u64, Option<(f64, f64)>>,
+    last_good: Option<(f64, f64)>,
+    previous_frame: Option<u64>,
 }
 
 impl Reduction {
-    fn on_spot(&mut self, m: &SpotCentroid) {
-        if m.flags & tspose_ipc_types::spot_flags::VALID == 0 || !m.u_px.is_finite() || !m.v_px.is_finite() {
-            return;
+    fn new(every: u64, window_px: u32) -> Self {
+        Reduction {
+            every,
+            window_px,
+            frames_seen: 0,
+            by_frame: BTreeMap::new(),
+            last_good: None,
+            previous_frame: None,
         }
-        self.by_frame.insert(m.frame_sequence, (m.u_px, m.v_px));
+    }
+
+    fn on_spot(&mut self, m: &SpotCentroid) {
+        if m.flags & tspose_ipc_types::spot_flags::VALID != 0 && m.u_px.is_finite() && m.v_px.is_finite() {
+            self.last_good = Some((m.u_px, m.v_px));
+        }
+        self.by_frame.insert(m.frame_sequence, self.last_good);
         while self.by_frame.len() > 256 {
             self.by_frame.pop_first();
         }
-        self.last = Some((m.u_px, m.v_px));
     }
 
     /// The window of frame `h` to record (its header), or `None`: record the frame whole.
     fn window(&mut self, h: &FrameHeader) -> Option<FrameHeader> {
         let k = self.frames_seen;
         self.frames_seen += 1;
+        let previous = self.previous_frame.replace(h.sequence);
         if k.is_multiple_of(self.every.max(1)) || h.pixel_format != tspose_ipc_types::pixel_format::MONO8 {
             return None;
         }
-        let (u, v) = self.by_frame.get(&h.sequence).copied().or(self.last)?;
+        let (u, v) = (*self.by_frame.get(&previous?)?)?;
         window_header(h, u, v, self.window_px)
     }
 }
@@ -594,13 +613,9 @@ pub fn record(args: &RecordArgs) -> Result<()> {
         channels,
         topics: topics.clone(),
         output,
-        reduction: args.full_frame_every.map(|every| Reduction {
-            every,
-            window_px: args.window_px,
-            frames_seen: 0,
-            by_frame: BTreeMap::new(),
-            last: None,
-        }),
+        reduction: args
+            .full_frame_every
+            .map(|every| Reduction::new(every, args.window_px)),
         windowed_frames: 0,
         frames: frames.as_ref(),
         spots: spots.as_ref(),
@@ -981,13 +996,7 @@ mod tests {
 
     #[test]
     fn every_nth_frame_is_whole_and_no_spot_means_whole() {
-        let mut r = Reduction {
-            every: 3,
-            window_px: 8,
-            frames_seen: 0,
-            by_frame: BTreeMap::new(),
-            last: None,
-        };
+        let mut r = Reduction::new(3, 8);
         let h = |sequence| FrameHeader {
             width_px: 64,
             height_px: 64,
@@ -1007,19 +1016,23 @@ mod tests {
         };
         r.on_spot(&spot(2, 20.0, 30.0));
         r.on_spot(&spot(3, 40.0, 30.0));
-        // Frame 3 uses its own centroid.
-        assert_eq!(r.window(&h(3)).map(|w| w.offset_x_px), Some(36));
-        assert!(r.window(&h(4)).is_none()); // every 3rd frame whole
-        // Frame 5: not seen yet, the last known spot.
+        // Frame 3: centred on frame 2's centroid, the detector's prediction for frame 3.
         assert_eq!(
-            r.window(&h(5)).map(|w| (w.offset_x_px, w.offset_y_px)),
-            Some((36, 26))
+            r.window(&h(3)).map(|w| (w.offset_x_px, w.offset_y_px)),
+            Some((16, 26))
         );
-        // An invalid centroid is not a spot.
+        assert!(r.window(&h(4)).is_none()); // every 3rd frame whole
+        // Frame 5: the spot of frame 4 is not known (yet): whole.
+        assert!(r.window(&h(5)).is_none());
+        r.on_spot(&spot(5, 44.0, 30.0));
+        assert_eq!(r.window(&h(6)).map(|w| w.offset_x_px), Some(40));
+        assert!(r.window(&h(7)).is_none()); // every 3rd frame whole
+        // An invalid centroid keeps the last good one as the prediction.
         r.on_spot(&SpotCentroid {
             flags: 0,
-            ..spot(6, 10.0, 10.0)
+            ..spot(7, 10.0, 10.0)
         });
-        assert_eq!(r.window(&h(6)).map(|w| w.offset_x_px), Some(36));
+        assert_eq!(r.window(&h(8)).map(|w| w.offset_x_px), Some(40));
+        assert!(r.window(&h(9)).is_none()); // frame 8 unknown
     }
 }
