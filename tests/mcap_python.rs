@@ -35,7 +35,7 @@ with open(sys.argv[1], "rb") as f:
         counts[channel.topic] = counts.get(channel.topic, 0) + 1
         assert message.log_time > 1_600_000_000 * 10**9, "log time is wall clock"
         if channel.topic == "/pose":
-            assert schema.name == "tspose::Pose" and len(message.data) == 288
+            assert schema.name == "tspose::Pose" and len(message.data) == 584
             t_ns = struct.unpack_from("<Q", message.data, 8)[0]
             assert message.publish_time == t_ns, "publish time is the sensor time"
             assert t_ns > last.get("pose", 0); last["pose"] = t_ns

@@ -4,7 +4,7 @@
     pip install iceoryx2==0.10.0
     python3 examples/python/pose_subscriber.py demo [COUNT]
 
-The ctypes layout mirrors ipc-types/README.md (tspose::Pose, 288 bytes, align 8).
+The ctypes layout mirrors ipc-types/README.md (tspose::Pose, 584 bytes, align 8, layout_version 2).
 """
 import ctypes
 import math
@@ -40,6 +40,9 @@ class Pose(ctypes.Structure):
         ("model_status", ctypes.c_uint32),
         ("_pad", ctypes.c_uint32),
         ("trail", StageTrail),
+        ("covariance", ctypes.c_double * 36),
+        ("layout_version", ctypes.c_uint32),
+        ("_pad2", ctypes.c_uint32),
     ]
 
     @staticmethod
@@ -47,9 +50,10 @@ class Pose(ctypes.Structure):
         return "tspose::Pose"
 
 
-assert ctypes.sizeof(Pose) == 288, ctypes.sizeof(Pose)
+assert ctypes.sizeof(Pose) == 584, ctypes.sizeof(Pose)
+LAYOUT_VERSION = 2
 VALID = 1
-QUALITY_MASK = 0x7FC  # tilt_degraded … stale_input, see ipc-types/README.md
+QUALITY_MASK = 0x5FFC  # tilt_degraded … estimator_reset, see ipc-types/README.md
 
 
 def main() -> int:
@@ -72,11 +76,15 @@ def main() -> int:
         listener.try_wait()
         while (sample := subscriber.receive()) is not None:
             p = sample.payload().contents
+            if p.layout_version != LAYOUT_VERSION:
+                print(f"pose layout {p.layout_version}, this reader knows {LAYOUT_VERSION}", file=sys.stderr)
+                return 1
             ok = p.flags & VALID and not p.flags & QUALITY_MASK
             print(
                 f"{p.time_ns} x={p.position_m[0]:.4f} y={p.position_m[1]:.4f} z={p.position_m[2]:.4f} m "
                 f"roll={math.degrees(p.roll_rad):.4f} pitch={math.degrees(p.pitch_rad):.4f} "
-                f"yaw={math.degrees(p.yaw_rad):.4f} deg {'ok' if ok else 'flagged'}",
+                f"yaw={math.degrees(p.yaw_rad):.4f} deg σ_roll={math.degrees(math.sqrt(max(p.covariance[21], 0.0))):.4f} "
+                f"{'ok' if ok else 'flagged'}",
                 flush=True,
             )
             sample.delete()

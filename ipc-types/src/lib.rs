@@ -278,7 +278,7 @@ flag_set! {
         VALID = 0;
         /// Inputs were predicted beyond their latest sample (policy marker, not a fault).
         EXTRAPOLATED = 1;
-        /// The trajectory accelerates enough to corrupt the inclinometer's tilt.
+        /// Roll or pitch σ above the configured limit (e.g. acceleration corrupts the tilt).
         TILT_DEGRADED = 2;
         MISSING_SPOT = 3;
         MISSING_TILT = 4;
@@ -293,6 +293,14 @@ flag_set! {
         MODEL_ERROR = 9;
         /// An input is older than the configured staleness limit.
         STALE_INPUT = 10;
+        /// Position σ above the configured limit.
+        POSITION_DEGRADED = 11;
+        /// Yaw σ above the configured limit.
+        YAW_DEGRADED = 12;
+        /// A measurement failed its innovation test and was not fused (estimator).
+        MEASUREMENT_GATED = 13;
+        /// The estimator (re)started from the measurements alone since the last pose.
+        ESTIMATOR_RESET = 14;
     }
 
     /// Flags that make a pose unfit for use and for error statistics.
@@ -304,7 +312,10 @@ flag_set! {
         | BEYOND_HORIZON
         | SPOT_SUSPECT
         | MODEL_ERROR
-        | STALE_INPUT;
+        | STALE_INPUT
+        | POSITION_DEGRADED
+        | YAW_DEGRADED
+        | ESTIMATOR_RESET;
 }
 
 /// Alignment policies of [`Pose::policy`].
@@ -312,6 +323,10 @@ pub mod policy {
     pub const LATEST: u32 = 0;
     pub const INTERPOLATE: u32 = 1;
     pub const EXTRAPOLATE: u32 = 2;
+    /// The state estimator, a pose for every frame at once.
+    pub const ESTIMATE: u32 = 3;
+    /// The state estimator's fixed-lag smoother.
+    pub const ESTIMATE_SMOOTHED: u32 = 4;
 }
 
 /// Model status codes of [`Pose::model_status`].
@@ -350,8 +365,11 @@ pub mod input {
     pub const STATION: usize = 2;
 }
 
+/// [`Pose::layout_version`] of this layout (2: the covariance appended).
+pub const POSE_LAYOUT_VERSION: u32 = 2;
+
 /// The 6-DOF pose of the sensor (frame S) in the station frame T at one camera frame's time.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("tspose::Pose")]
 #[repr(C)]
 pub struct Pose {
@@ -379,6 +397,39 @@ pub struct Pose {
     pub model_status: u32,
     pub _pad: u32,
     pub trail: StageTrail,
+    /// Covariance of (x, y, z in m; roll, pitch, yaw in rad), row-major; `sigma` holds the
+    /// square roots of its diagonal. Includes the calibration uncertainty when configured.
+    pub covariance: [f64; 36],
+    /// [`POSE_LAYOUT_VERSION`] (0: a sender of the 288-byte layout 1).
+    pub layout_version: u32,
+    pub _pad2: u32,
+}
+
+impl Default for Pose {
+    fn default() -> Self {
+        Self {
+            sequence: 0,
+            time_ns: 0,
+            frame_sequence: 0,
+            position_m: [0.0; 3],
+            roll_rad: 0.0,
+            pitch_rad: 0.0,
+            yaw_rad: 0.0,
+            quaternion_wxyz: [0.0; 4],
+            sigma: [0.0; 6],
+            input_age_ns: [0; 3],
+            input_sequence: [0; 3],
+            beam_elevation_mismatch_rad: 0.0,
+            flags: 0,
+            policy: 0,
+            model_status: 0,
+            _pad: 0,
+            trail: StageTrail::default(),
+            covariance: [0.0; 36],
+            layout_version: POSE_LAYOUT_VERSION,
+            _pad2: 0,
+        }
+    }
 }
 
 /// The simulator's ground truth at one frame time.
@@ -611,7 +662,7 @@ const _: () = {
     assert!(size_of::<SpotCentroid>() == 136 && align_of::<SpotCentroid>() == 8);
     assert!(size_of::<TiltSample>() == 128 && align_of::<TiltSample>() == 8);
     assert!(size_of::<StationObservation>() == 128 && align_of::<StationObservation>() == 8);
-    assert!(size_of::<Pose>() == 288 && align_of::<Pose>() == 8);
+    assert!(size_of::<Pose>() == 584 && align_of::<Pose>() == 8);
     assert!(size_of::<Truth>() == 80 && align_of::<Truth>() == 8);
     assert!(size_of::<ServiceStats>() == 96 && align_of::<ServiceStats>() == 8);
     assert!(size_of::<ServiceHealth>() == 200 && align_of::<ServiceHealth>() == 8);
@@ -660,14 +711,14 @@ mod tests {
         };
         p.trail.stamp(stage::ACQUIRED, 77);
         let b = p.as_bytes().to_vec();
-        assert_eq!(b.len(), 288);
+        assert_eq!(b.len(), 584);
         assert_eq!(Pose::from_bytes(&b), Some(p));
         assert_eq!(Pose::from_bytes(&b[1..]), None);
     }
 
     #[test]
     fn quality_mask_as_documented() {
-        assert_eq!(pose_flags::QUALITY_MASK, 0x7FC);
+        assert_eq!(pose_flags::QUALITY_MASK, 0x5FFC);
     }
 
     #[test]
@@ -698,7 +749,7 @@ mod layout_print {
         table!(SpotCentroid: sequence, frame_sequence, time_ns, u_px, v_px, intensity_dn, background_dn, peak_dn, _pad0, area_px, components, flags, _pad1, trail);
         table!(TiltSample: sequence, time_ns, device_time_ns, receive_time_ns, eta_rad, theta_rad, temperature_c, flags, _pad, trail);
         table!(StationObservation: sequence, time_ns, device_time_ns, receive_time_ns, hz_rad, zenith_rad, slope_distance_m, flags, return_code, trail);
-        table!(Pose: sequence, time_ns, frame_sequence, position_m, roll_rad, pitch_rad, yaw_rad, quaternion_wxyz, sigma, input_age_ns, input_sequence, beam_elevation_mismatch_rad, flags, policy, model_status, _pad, trail);
+        table!(Pose: sequence, time_ns, frame_sequence, position_m, roll_rad, pitch_rad, yaw_rad, quaternion_wxyz, sigma, input_age_ns, input_sequence, beam_elevation_mismatch_rad, flags, policy, model_status, _pad, trail, covariance, layout_version, _pad2);
         table!(Truth: frame_sequence, time_ns, position_m, roll_rad, pitch_rad, yaw_rad, spot_u_px, spot_v_px);
         table!(ServiceStats: time_ns, processed, published, lost_inputs, errors, process_cpu_ns, sim_cpu_ns, pid, _pad, service);
     }

@@ -19,15 +19,27 @@ pub enum Policy {
     Latest,
     Interpolate,
     Extrapolate,
+    /// The state estimator: a pose for every frame at once.
+    Estimate,
+    /// The estimator's fixed-lag smoother (`estimator.lag_ms` later).
+    EstimateSmoothed,
 }
 
 impl Policy {
-    pub const ALL: [Policy; 3] = [Policy::Latest, Policy::Interpolate, Policy::Extrapolate];
+    pub const ALL: [Policy; 5] = [
+        Policy::Latest,
+        Policy::Interpolate,
+        Policy::Extrapolate,
+        Policy::Estimate,
+        Policy::EstimateSmoothed,
+    ];
     pub fn code(self) -> u32 {
         match self {
             Self::Latest => policy::LATEST,
             Self::Interpolate => policy::INTERPOLATE,
             Self::Extrapolate => policy::EXTRAPOLATE,
+            Self::Estimate => policy::ESTIMATE,
+            Self::EstimateSmoothed => policy::ESTIMATE_SMOOTHED,
         }
     }
     pub fn name(self) -> &'static str {
@@ -35,17 +47,21 @@ impl Policy {
             Self::Latest => "latest",
             Self::Interpolate => "interpolate",
             Self::Extrapolate => "extrapolate",
+            Self::Estimate => "estimate",
+            Self::EstimateSmoothed => "estimate_smoothed",
         }
     }
-    pub fn aligner(self, config: &AlignConfig) -> Box<dyn Aligner> {
+    /// The aligner of an alignment policy (`None`: the estimator's policies).
+    pub fn aligner(self, config: &AlignConfig) -> Option<Box<dyn Aligner>> {
         match self {
-            Self::Latest => Box::new(LatestAligner::default()),
-            Self::Interpolate | Self::Extrapolate => Box::new(HistoryAligner {
+            Self::Latest => Some(Box::new(LatestAligner::default())),
+            Self::Interpolate | Self::Extrapolate => Some(Box::new(HistoryAligner {
                 policy: self,
                 config: *config,
                 history: History::default(),
                 pending: VecDeque::new(),
-            }),
+            })),
+            Self::Estimate | Self::EstimateSmoothed => None,
         }
     }
 }
@@ -290,7 +306,7 @@ mod tests {
 
     #[test]
     fn interpolate_waits_for_brackets_then_times_out() {
-        let mut a = Policy::Interpolate.aligner(&AlignConfig::default());
+        let mut a = Policy::Interpolate.aligner(&AlignConfig::default()).unwrap();
         for t in [0, 10, 20, 30] {
             a.push_tilt(tilt(t));
         }
@@ -317,7 +333,7 @@ mod tests {
 
     #[test]
     fn extrapolate_answers_at_once_and_flags_the_horizon() {
-        let mut a = Policy::Extrapolate.aligner(&AlignConfig::default());
+        let mut a = Policy::Extrapolate.aligner(&AlignConfig::default()).unwrap();
         for t in [0, 10, 20] {
             a.push_tilt(tilt(t));
         }

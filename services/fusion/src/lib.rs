@@ -191,7 +191,12 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: FusionConfig) -> Result<(
     let tilts = rt.subscriber::<TiltSample>(topic::TILT)?;
     let stations = rt.subscriber::<StationObservation>(topic::STATION)?;
     let poses = rt.publisher::<Pose>(&config.output_topic)?;
-    let aligner = config.policy.aligner(&config.align);
+    let Some(aligner) = config.policy.aligner(&config.align) else {
+        return Err(FusionError::Config(format!(
+            "policy {} is not built yet",
+            config.policy.name()
+        )));
+    };
     rt.signal_ready();
     let listeners = [spots.input(), tilts.input(), stations.input()];
     let mut handler = FusionLoop {
