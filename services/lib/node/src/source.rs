@@ -665,14 +665,16 @@ mod tests {
         assert!(t.wait_first(Duration::from_secs(20)));
         let mut got = Vec::new();
         let end = monotonic_ns() + 20_000_000_000;
-        while got.len() < 6 && monotonic_ns() < end {
+        // Sessions 2 and 3 have certainly ended (and been counted) once session 4 delivers.
+        while got.len() < 7 && monotonic_ns() < end {
             t.poll(0, &mut |s| got.push(s));
             std::thread::sleep(Duration::from_millis(1));
         }
         t.stop();
-        assert_eq!(&got[..6], &[2001, 2002, 2003, 3001, 3002, 3003]);
+        assert_eq!(&got[..7], &[2001, 2002, 2003, 3001, 3002, 3003, 4001]);
         // 2 + 1 for the failed connect, 1 per ended session.
-        assert!(t.take_errors() >= 5);
+        let errors = t.take_errors();
+        assert!(errors >= 5, "{errors} errors");
         assert_eq!(t.take_errors(), 0, "taken once");
     }
 
