@@ -108,6 +108,32 @@ pub struct AlignedInputs {
     pub flags: u32,
     /// The prism's acceleration at the spot's instant, when the history allows an estimate.
     pub acceleration_m_s2: Option<Vector3<f64>>,
+    /// The station input's variance relative to one raw observation (an extrapolating fit's
+    /// prediction variance), and the tilt input's.
+    pub station_variance_scale: f64,
+    pub tilt_variance_scale: f64,
+    /// What the policy's way of aligning may be off by (σ-sized, systematic): the position
+    /// (velocity × a stale input's age, an extrapolation's unmodelled acceleration) and the
+    /// tilt (its rate × age).
+    pub position_bias_m: Vector3<f64>,
+    pub tilt_bias_rad: [f64; 2],
+}
+
+impl AlignedInputs {
+    /// The inputs as they are, nothing derived.
+    pub fn raw(spot: SpotCentroid, tilt: Option<TiltSample>, station: Option<StationObservation>) -> Self {
+        Self {
+            spot,
+            tilt,
+            station,
+            flags: 0,
+            acceleration_m_s2: None,
+            station_variance_scale: 1.0,
+            tilt_variance_scale: 1.0,
+            position_bias_m: Vector3::zeros(),
+            tilt_bias_rad: [0.0; 2],
+        }
+    }
 }
 
 pub trait Aligner {
@@ -123,13 +149,18 @@ pub trait Aligner {
     }
 }
 
-/// The naive baseline: each spot with the newest tilt and station sample received.
+/// The naive baseline: each spot with the newest tilt and station sample received. A short
+/// history only says how far they may be off (rate × age, for the covariance).
 #[derive(Debug, Default)]
 pub struct LatestAligner {
     pending: VecDeque<SpotCentroid>,
     tilt: Option<TiltSample>,
     station: Option<StationObservation>,
+    history: History,
 }
+
+/// Samples of the rate estimates of `latest`'s covariance.
+const LATEST_RATE_SAMPLES: usize = 4;
 
 impl Aligner for LatestAligner {
     fn policy(&self) -> Policy {
@@ -142,21 +173,26 @@ impl Aligner for LatestAligner {
         if self.tilt.is_none_or(|t| tilt.time_ns >= t.time_ns) {
             self.tilt = Some(tilt);
         }
+        self.history.push_tilt(tilt);
     }
     fn push_station(&mut self, station: StationObservation) {
         if self.station.is_none_or(|s| station.time_ns >= s.time_ns) {
             self.station = Some(station);
         }
+        self.history.push_station(station);
     }
     fn pop_ready(&mut self, _now_ns: u64) -> Option<AlignedInputs> {
         let spot = self.pending.pop_front()?;
-        Some(AlignedInputs {
-            spot,
-            tilt: self.tilt,
-            station: self.station,
-            flags: 0,
-            acceleration_m_s2: None,
-        })
+        let mut inputs = AlignedInputs::raw(spot, self.tilt, self.station);
+        let age_s = |time_ns: u64| (spot.time_ns as f64 - time_ns as f64) * 1e-9;
+        if let (Some(s), Some(v)) = (self.station, self.history.station_velocity(LATEST_RATE_SAMPLES)) {
+            inputs.position_bias_m = v * age_s(s.time_ns);
+        }
+        if let (Some(t), Some(rate)) = (self.tilt, self.history.tilt_rate(LATEST_RATE_SAMPLES)) {
+            inputs.tilt_bias_rad = [rate[0] * age_s(t.time_ns), rate[1] * age_s(t.time_ns)];
+        }
+        inputs.acceleration_m_s2 = self.history.acceleration_at(spot.time_ns, 1.0);
+        Some(inputs)
     }
 }
 
@@ -191,13 +227,28 @@ impl HistoryAligner {
                 }
             }
         }
-        AlignedInputs {
-            spot,
-            tilt: tilt.map(|s| s.0),
-            station: station.map(|s| s.0),
-            flags,
-            acceleration_m_s2: self.history.acceleration_at(t, c.acceleration_half_window_s),
+        let mut inputs = AlignedInputs::raw(spot, tilt.map(|s| s.0), station.map(|s| s.0));
+        inputs.flags = flags;
+        inputs.acceleration_m_s2 = self.history.acceleration_at(t, c.acceleration_half_window_s);
+        if let Some((_, Derivation::Extrapolated { beyond_ns })) = station {
+            let (scale, _) = self
+                .history
+                .fit_variance_scales(t, c.station_fit_samples, c.tilt_fit_samples);
+            inputs.station_variance_scale = scale;
+            let _ = beyond_ns;
+            if let Some(a) = inputs.acceleration_m_s2 {
+                inputs.position_bias_m = a * self
+                    .history
+                    .station_fit_acceleration_factor_s2(t, c.station_fit_samples);
+            }
         }
+        if let Some((_, Derivation::Extrapolated { .. })) = tilt {
+            let (_, scale) = self
+                .history
+                .fit_variance_scales(t, c.station_fit_samples, c.tilt_fit_samples);
+            inputs.tilt_variance_scale = scale;
+        }
+        inputs
     }
 }
 

@@ -51,7 +51,88 @@ fn line_at(points: &[(f64, f64)]) -> f64 {
     my - (sty / stt) * mt
 }
 
+/// Variance of a least-squares line's value at `at` relative to one sample's (times relative
+/// to anything): `1/n + (at − t̄)²/Σ(t − t̄)²`.
+fn line_variance_scale(times: &[f64], at: f64) -> f64 {
+    let n = times.len() as f64;
+    if n == 0.0 {
+        return f64::INFINITY;
+    }
+    let mt = times.iter().sum::<f64>() / n;
+    let stt: f64 = times.iter().map(|t| (t - mt).powi(2)).sum();
+    if stt <= 0.0 {
+        return 1.0;
+    }
+    1.0 / n + (at - mt).powi(2) / stt
+}
+
+/// Slope of the least-squares line through (t, y).
+fn line_slope(points: &[(f64, f64)]) -> Option<f64> {
+    let n = points.len() as f64;
+    if points.len() < 2 {
+        return None;
+    }
+    let mt = points.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = points.iter().map(|p| p.1).sum::<f64>() / n;
+    let stt: f64 = points.iter().map(|p| (p.0 - mt).powi(2)).sum();
+    (stt > 0.0).then(|| points.iter().map(|p| (p.0 - mt) * (p.1 - my)).sum::<f64>() / stt)
+}
+
 impl History {
+    /// The prism's velocity from a line through the newest `fit_samples` station positions.
+    pub fn station_velocity(&self, fit_samples: usize) -> Option<Vector3<f64>> {
+        let from = self.station.len().saturating_sub(fit_samples.max(2));
+        let pts: Vec<&(StationObservation, Vector3<f64>)> = self.station.range(from..).collect();
+        let t0 = pts.first()?.0.time_ns;
+        let mut v = Vector3::zeros();
+        for axis in 0..3 {
+            let xy: Vec<(f64, f64)> = pts
+                .iter()
+                .map(|s| ((s.0.time_ns - t0) as f64 * 1e-9, s.1[axis]))
+                .collect();
+            v[axis] = line_slope(&xy)?;
+        }
+        Some(v)
+    }
+
+    /// The tilt's rate (η, θ per second) from a line through the newest `fit_samples`.
+    pub fn tilt_rate(&self, fit_samples: usize) -> Option<[f64; 2]> {
+        let from = self.tilt.len().saturating_sub(fit_samples.max(2));
+        let t0 = self.tilt.get(from)?.time_ns;
+        let rel = |s: &TiltSample| (s.time_ns - t0) as f64 * 1e-9;
+        let eta: Vec<(f64, f64)> = self.tilt.range(from..).map(|s| (rel(s), s.eta_rad)).collect();
+        let theta: Vec<(f64, f64)> = self.tilt.range(from..).map(|s| (rel(s), s.theta_rad)).collect();
+        Some([line_slope(&eta)?, line_slope(&theta)?])
+    }
+
+    /// What a constant-velocity fit over the newest `fit_samples` station samples misses at
+    /// `t_ns` under a constant acceleration `a`: `a/2 · (t² − line through (tᵢ, tᵢ²) at t)`.
+    pub fn station_fit_acceleration_factor_s2(&self, t_ns: u64, fit_samples: usize) -> f64 {
+        let from = self.station.len().saturating_sub(fit_samples.max(1));
+        let pts: Vec<(f64, f64)> = self
+            .station
+            .range(from..)
+            .map(|s| {
+                let t = (s.0.time_ns as f64 - t_ns as f64) * 1e-9;
+                (t, t * t)
+            })
+            .collect();
+        if pts.is_empty() {
+            return 0.0;
+        }
+        -0.5 * line_at(&pts)
+    }
+
+    /// An extrapolation's variance relative to one sample's: station and tilt fits at `t_ns`.
+    pub fn fit_variance_scales(&self, t_ns: u64, station_fit: usize, tilt_fit: usize) -> (f64, f64) {
+        let rel = |time: u64| (time as f64 - t_ns as f64) * 1e-9;
+        let from = self.station.len().saturating_sub(station_fit.max(1));
+        let st: Vec<f64> = self.station.range(from..).map(|s| rel(s.0.time_ns)).collect();
+        let from = self.tilt.len().saturating_sub(tilt_fit.max(1));
+        let tt: Vec<f64> = self.tilt.range(from..).map(|s| rel(s.time_ns)).collect();
+        (line_variance_scale(&st, 0.0), line_variance_scale(&tt, 0.0))
+    }
+
     pub fn push_station(&mut self, s: StationObservation) {
         let usable = s.flags & station_flags::VALID != 0 && s.flags & station_flags::ANGLES_ONLY == 0;
         if !usable || !(s.slope_distance_m > 0.0) {

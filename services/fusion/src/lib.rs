@@ -3,11 +3,13 @@
 //! ages and uncertainty, published on `pose`.
 
 pub mod align;
+pub mod estimator;
 pub mod history;
 pub mod pose;
 
 pub use align::{AlignConfig, AlignedInputs, Aligner, LatestAligner, Policy};
-pub use pose::{NoiseModel, compute_pose};
+pub use estimator::{Estimator, EstimatorConfig};
+pub use pose::{NoiseModel, SigmaLimits, compute_pose};
 
 use serde::{Deserialize, Serialize};
 use tspose_ipc_types::{Pose, SpotCentroid, StationObservation, TiltSample, stage, topic};
@@ -32,24 +34,17 @@ pub struct FusionConfig {
     pub noise: tspose_model::NoiseSection,
     #[serde(default)]
     pub align: AlignConfig,
-    /// Horizontal acceleration above which the inclinometer's tilt is flagged degraded
-    /// (its reading is specific force: 0.001 m/s² tilts it by 0.0057°).
-    #[serde(default = "default_degraded_acceleration")]
-    pub tilt_degraded_acceleration_m_s2: f64,
-    /// Beam-elevation mismatch (camera and tilt vs station) above which the tilt is flagged.
-    #[serde(default = "default_degraded_mismatch")]
-    pub tilt_degraded_mismatch_deg: f64,
+    /// The state estimator's settings (policies `estimate`, `estimate_smoothed`).
+    #[serde(default)]
+    pub estimator: EstimatorConfig,
+    /// σ limits of the quality flags, judged on the noise-driven covariance.
+    #[serde(default)]
+    pub limits: SigmaLimits,
     /// The topic the poses go to (`pose`; `tspose evaluate` runs one fusion per policy).
     #[serde(default = "default_topic")]
     pub output_topic: String,
 }
 
-fn default_degraded_acceleration() -> f64 {
-    0.03
-}
-fn default_degraded_mismatch() -> f64 {
-    0.03
-}
 fn default_topic() -> String {
     topic::POSE.to_string()
 }
@@ -87,11 +82,10 @@ impl FusionConfig {
             "align.acceleration_half_window_s",
             self.align.acceleration_half_window_s,
         )?;
-        positive(
-            "tilt_degraded_acceleration_m_s2",
-            self.tilt_degraded_acceleration_m_s2,
-        )?;
-        positive("tilt_degraded_mismatch_deg", self.tilt_degraded_mismatch_deg)?;
+        positive("limits.position_mm", self.limits.position_mm)?;
+        positive("limits.tilt_deg", self.limits.tilt_deg)?;
+        positive("limits.yaw_deg", self.limits.yaw_deg)?;
+        self.estimator.validate().map_err(FusionError::Config)?;
         let n = &self.noise;
         for (key, v) in [
             ("noise.station_angle_arcsec", n.station_angle_arcsec),
@@ -125,24 +119,89 @@ pub fn load_calibration(ctx: &ServiceContext, name: &str) -> Result<Calibration,
     })
 }
 
+/// What turns inputs into poses: an alignment policy and the measurement model, or the
+/// estimator.
+enum PoseMaker {
+    Aligned {
+        aligner: Box<dyn Aligner>,
+        calibration: Box<Calibration>,
+        noise: NoiseModel,
+    },
+    Estimated(Box<Estimator>),
+}
+
+impl PoseMaker {
+    fn new(config: &FusionConfig, calibration: Calibration) -> Self {
+        let noise = NoiseModel::resolve(&config.noise, calibration.noise());
+        match config.policy.aligner(&config.align) {
+            Some(aligner) => Self::Aligned {
+                aligner,
+                calibration: Box::new(calibration),
+                noise,
+            },
+            None => Self::Estimated(Box::new(Estimator::new(
+                config.estimator,
+                calibration,
+                noise,
+                config.limits,
+                config.max_input_age_ms,
+                config.policy == Policy::EstimateSmoothed,
+            ))),
+        }
+    }
+    fn push_spot(&mut self, spot: SpotCentroid, received_ns: u64) {
+        match self {
+            Self::Aligned { aligner, .. } => aligner.push_spot(spot),
+            Self::Estimated(e) => e.push_spot(&spot, received_ns),
+        }
+    }
+    fn push_tilt(&mut self, tilt: &TiltSample) {
+        match self {
+            Self::Aligned { aligner, .. } => aligner.push_tilt(*tilt),
+            Self::Estimated(e) => e.push_tilt(tilt),
+        }
+    }
+    fn push_station(&mut self, station: &StationObservation) {
+        match self {
+            Self::Aligned { aligner, .. } => aligner.push_station(*station),
+            Self::Estimated(e) => e.push_station(station),
+        }
+    }
+    fn pop_ready(&mut self, now_ns: u64, config: &FusionConfig) -> Option<Pose> {
+        match self {
+            Self::Aligned {
+                aligner,
+                calibration,
+                noise,
+            } => aligner
+                .pop_ready(now_ns)
+                .map(|inputs| compute_pose(&inputs, calibration, config, noise)),
+            Self::Estimated(e) => e.pop_ready(now_ns),
+        }
+    }
+    fn next_deadline_ns(&self) -> Option<u64> {
+        match self {
+            Self::Aligned { aligner, .. } => aligner.next_deadline_ns(),
+            Self::Estimated(e) => e.next_deadline_ns(),
+        }
+    }
+}
+
 struct FusionLoop<'a> {
     rt: &'a Runtime,
     spots: &'a Subscriber<SpotCentroid>,
     tilts: &'a Subscriber<TiltSample>,
     stations: &'a Subscriber<StationObservation>,
     poses: Publisher<Pose>,
-    aligner: Box<dyn Aligner>,
-    calibration: Calibration,
+    maker: PoseMaker,
     config: FusionConfig,
-    noise: NoiseModel,
 }
 
 impl FusionLoop<'_> {
     fn emit_ready(&mut self, now_ns: u64) {
         let counters = self.rt.counters();
-        while let Some(inputs) = self.aligner.pop_ready(now_ns) {
-            let mut pose = compute_pose(&inputs, &self.calibration, &self.config, &self.noise);
-            pose.policy = self.aligner.policy().code();
+        while let Some(mut pose) = self.maker.pop_ready(now_ns, &self.config) {
+            pose.policy = self.config.policy.code();
             Counters::add(&counters.processed, 1);
             if let Err(e) = self.poses.publish(counters, stage::POSE_PUBLISHED, pose) {
                 Counters::add(&counters.errors, 1);
@@ -153,30 +212,32 @@ impl FusionLoop<'_> {
 }
 
 impl EventHandler for FusionLoop<'_> {
-    fn on_input(&mut self, input: &str) -> Flow {
+    /// Any input drains every topic, tilt and station before spots: a frame then finds the
+    /// samples the host received before it.
+    fn on_input(&mut self, _input: &str) -> Flow {
         let now = monotonic_ns();
         let counters = self.rt.counters();
-        let aligner = &mut self.aligner;
-        let lost = match input {
-            topic::SPOT => self.spots.drain(|s| {
+        let maker = &mut self.maker;
+        for lost in [
+            self.tilts.drain(|t| maker.push_tilt(t)),
+            self.stations.drain(|s| maker.push_station(s)),
+            self.spots.drain(|s| {
                 let mut s = *s;
                 s.trail.stamp(stage::FUSION_RECEIVED, now);
-                aligner.push_spot(s);
+                maker.push_spot(s, now);
             }),
-            topic::TILT => self.tilts.drain(|t| aligner.push_tilt(*t)),
-            topic::STATION => self.stations.drain(|s| aligner.push_station(*s)),
-            _ => Ok(0),
-        };
-        match lost {
-            Ok(n) => Counters::add(&counters.lost_inputs, n),
-            Err(e) => tracing::warn!("{e}"),
+        ] {
+            match lost {
+                Ok(n) => Counters::add(&counters.lost_inputs, n),
+                Err(e) => tracing::warn!("{e}"),
+            }
         }
         self.emit_ready(now);
         Flow::Continue
     }
 
     fn next_deadline_ns(&mut self) -> Option<u64> {
-        self.aligner.next_deadline_ns()
+        self.maker.next_deadline_ns()
     }
 
     fn on_deadline(&mut self, now_ns: u64) -> Flow {
@@ -191,26 +252,21 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: FusionConfig) -> Result<(
     let tilts = rt.subscriber::<TiltSample>(topic::TILT)?;
     let stations = rt.subscriber::<StationObservation>(topic::STATION)?;
     let poses = rt.publisher::<Pose>(&config.output_topic)?;
-    let Some(aligner) = config.policy.aligner(&config.align) else {
-        return Err(FusionError::Config(format!(
-            "policy {} is not built yet",
-            config.policy.name()
-        )));
-    };
     rt.signal_ready();
     let listeners = [spots.input(), tilts.input(), stations.input()];
+    let noise = NoiseModel::resolve(&config.noise, calibration.noise());
+    tracing::info!(?noise, "pose σ from this instrument noise");
+    let maker = PoseMaker::new(&config, calibration);
     let mut handler = FusionLoop {
         rt,
         spots: &spots,
         tilts: &tilts,
         stations: &stations,
         poses,
-        noise: NoiseModel::resolve(&config.noise, calibration.noise()),
-        aligner,
-        calibration,
+        maker,
         config,
     };
-    tracing::info!(noise = ?handler.noise, "pose σ from this instrument noise");
+    tracing::info!(policy = handler.config.policy.name(), "fusion");
     rt.run(&listeners, &mut handler)?;
     Ok(())
 }

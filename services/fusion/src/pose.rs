@@ -3,12 +3,19 @@
 use crate::FusionConfig;
 use crate::align::AlignedInputs;
 use serde::{Deserialize, Serialize};
-use tspose_ipc_types::{Pose, input, model_status, pose_flags, spot_flags, station_flags, tilt_flags};
-use tspose_model::NoiseSection;
-use tspose_model::nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
-use tspose_model::{
-    Calibration, PixelPoint, RawObservation, StationMeasurement, TiltReading, solve_pose_with,
+use std::ops::AddAssign;
+use tspose_ipc_types::{
+    Pose, SpotCentroid, input, model_status, pose_flags, spot_flags, station_flags, tilt_flags,
 };
+use tspose_model::nalgebra::{
+    self, Matrix2, Matrix3, Matrix6, Rotation3, SMatrix, UnitQuaternion, Vector2, Vector3, Vector6,
+};
+use tspose_model::{
+    Calibration, NoiseSection, PixelPoint, Pose as ModelPose, RawObservation, StationMeasurement,
+    TiltReading, UncertaintySection, rpy_from_rotation, solve_pose_with, wrap_pi,
+};
+
+type Matrix7<T> = SMatrix<T, 7, 7>;
 
 /// Instrument noise used for the pose's uncertainty estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -52,54 +59,49 @@ impl NoiseModel {
             spot_sigma_px: pick(launch.spot_sigma_px, c.spot_sigma_px, d.spot_sigma_px),
         }
     }
+}
 
-    /// σ of x, y, z (m) and roll, pitch, yaw (rad), first-order propagation.
-    pub fn pose_sigma(&self, m: &StationMeasurement, pitch_rad: f64, roll_rad: f64, ax_px: f64) -> [f64; 6] {
-        let sa = (self.station_angle_arcsec / 3600.0).to_radians();
-        let sd = self.distance_mm * 1e-3 + self.distance_ppm * 1e-6 * m.slope_distance_m;
-        let (sv, cv) = m.zenith_rad.sin_cos();
-        let (sh, ch) = m.hz_rad.sin_cos();
-        let d = m.slope_distance_m;
-        // Columns: ∂t/∂Hz, ∂t/∂V, ∂t/∂d.
-        let j = Matrix3::new(
-            -d * sv * sh,
-            d * cv * ch,
-            sv * ch,
-            d * sv * ch,
-            d * cv * sh,
-            sv * sh,
-            0.0,
-            -d * sv,
-            cv,
-        );
-        let cov = j * Matrix3::from_diagonal(&Vector3::new(sa * sa, sa * sa, sd * sd)) * j.transpose();
-        let st = self.tilt_sigma_deg.to_radians();
-        let yaw_spot = self.spot_sigma_px / ax_px;
-        let yaw_tilt = st * pitch_rad.tan().abs();
-        [
-            cov[(0, 0)].sqrt(),
-            cov[(1, 1)].sqrt(),
-            cov[(2, 2)].sqrt(),
-            st / (pitch_rad.cos() * roll_rad.cos()).abs().max(1e-9),
-            st,
-            (yaw_spot * yaw_spot + sa * sa + yaw_tilt * yaw_tilt).sqrt(),
-        ]
+/// σ limits of the quality flags (noise-driven part of the covariance).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SigmaLimits {
+    /// 3-D position σ (`position_degraded`).
+    pub position_mm: f64,
+    /// Roll or pitch σ (`tilt_degraded`).
+    pub tilt_deg: f64,
+    /// Yaw σ (`yaw_degraded`).
+    pub yaw_deg: f64,
+}
+
+impl Default for SigmaLimits {
+    fn default() -> Self {
+        Self {
+            position_mm: 2.0,
+            tilt_deg: 0.01,
+            yaw_deg: 0.005,
+        }
     }
 }
 
-fn age_ns(pose_time: u64, input_time: u64) -> i64 {
-    (pose_time as i128 - input_time as i128).clamp(i64::MIN as i128, i64::MAX as i128) as i64
+/// The flags of a pose covariance (x, y, z, roll, pitch, yaw) against the limits.
+pub fn covariance_flags(cov: &Matrix6<f64>, limits: &SigmaLimits) -> u32 {
+    let mut flags = 0;
+    let position = (cov[(0, 0)] + cov[(1, 1)] + cov[(2, 2)]).sqrt();
+    if !(position <= limits.position_mm * 1e-3) {
+        flags |= pose_flags::POSITION_DEGRADED;
+    }
+    let tilt = limits.tilt_deg.to_radians();
+    if !(cov[(3, 3)].sqrt() <= tilt && cov[(4, 4)].sqrt() <= tilt) {
+        flags |= pose_flags::TILT_DEGRADED;
+    }
+    if !(cov[(5, 5)].sqrt() <= limits.yaw_deg.to_radians()) {
+        flags |= pose_flags::YAW_DEGRADED;
+    }
+    flags
 }
 
-/// The pose message for one spot. Never silently wrong: anything missing or rejected leaves
-/// `VALID` unset, values NaN, and the reason in the flags and `model_status`.
-pub fn compute_pose(
-    inputs: &AlignedInputs,
-    cal: &Calibration,
-    config: &FusionConfig,
-    noise: &NoiseModel,
-) -> Pose {
-    let spot = &inputs.spot;
+/// An invalid pose of frame `spot` (NaN values) carrying `flags`, to be filled.
+pub fn pose_from_parts(spot: &SpotCentroid, flags: u32) -> Pose {
     let mut pose = Pose {
         time_ns: spot.time_ns,
         frame_sequence: spot.frame_sequence,
@@ -109,14 +111,164 @@ pub fn compute_pose(
         yaw_rad: f64::NAN,
         quaternion_wxyz: [f64::NAN; 4],
         sigma: [f64::NAN; 6],
+        covariance: [f64::NAN; 36],
         beam_elevation_mismatch_rad: f64::NAN,
-        flags: inputs.flags,
+        flags,
         model_status: model_status::NOT_RUN,
         trail: spot.trail,
         ..Pose::default()
     };
     pose.input_sequence[input::SPOT] = spot.sequence;
     pose.input_age_ns[input::SPOT] = 0;
+    pose
+}
+
+/// Position, attitude and covariance into `pose`, `VALID` and the σ flags: `noise` is the
+/// covariance the flags judge, `calibration` what a calibration uncertainty adds to it.
+pub fn set_pose_values(
+    pose: &mut Pose,
+    position_m: &Vector3<f64>,
+    r_ts: &Matrix3<f64>,
+    noise: &Matrix6<f64>,
+    calibration: &Matrix6<f64>,
+    limits: &SigmaLimits,
+) {
+    let (roll, pitch, yaw) = rpy_from_rotation(r_ts);
+    pose.position_m = [position_m.x, position_m.y, position_m.z];
+    pose.roll_rad = roll;
+    pose.pitch_rad = pitch;
+    pose.yaw_rad = yaw;
+    let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r_ts));
+    pose.quaternion_wxyz = [q.w, q.i, q.j, q.k];
+    let total = noise + calibration;
+    for r in 0..6 {
+        for c in 0..6 {
+            pose.covariance[6 * r + c] = total[(r, c)];
+        }
+        pose.sigma[r] = total[(r, r)].max(0.0).sqrt();
+    }
+    pose.flags |= pose_flags::VALID | covariance_flags(noise, limits);
+}
+
+/// The 6×6 covariance of (x, y, z, roll, pitch, yaw) from the covariance of (δp, δθ) (δθ a
+/// small rotation in T, `R = Exp(δθ)·R̂`).
+pub fn rpy_covariance(r_ts: &Matrix3<f64>, position_attitude: &Matrix6<f64>) -> Option<Matrix6<f64>> {
+    let (roll, pitch, yaw) = rpy_from_rotation(r_ts);
+    let e = tspose_model::rpy_jacobian(roll, pitch, yaw)?;
+    let mut g = Matrix6::identity();
+    g.fixed_view_mut::<3, 3>(3, 3).copy_from(&e);
+    Some(g * position_attitude * g.transpose())
+}
+
+/// Fills the pose from an estimator belief: position, `R_TS`, the (δp, δθ) covariance blocks
+/// and the attitude covariance a calibration uncertainty adds.
+#[allow(clippy::too_many_arguments)]
+pub fn fill_pose(
+    pose: &mut Pose,
+    position_m: &Vector3<f64>,
+    r_ts: &Matrix3<f64>,
+    cov_pp: &Matrix3<f64>,
+    cov_pa: &Matrix3<f64>,
+    cov_aa: &Matrix3<f64>,
+    cal_aa: &Matrix3<f64>,
+    limits: &SigmaLimits,
+) {
+    let mut noise = Matrix6::zeros();
+    noise.fixed_view_mut::<3, 3>(0, 0).copy_from(cov_pp);
+    noise.fixed_view_mut::<3, 3>(0, 3).copy_from(cov_pa);
+    noise.fixed_view_mut::<3, 3>(3, 0).copy_from(&cov_pa.transpose());
+    noise.fixed_view_mut::<3, 3>(3, 3).copy_from(cov_aa);
+    let mut cal = Matrix6::zeros();
+    cal.fixed_view_mut::<3, 3>(3, 3).copy_from(cal_aa);
+    match (rpy_covariance(r_ts, &noise), rpy_covariance(r_ts, &cal)) {
+        (Some(n), Some(c)) => set_pose_values(pose, position_m, r_ts, &n, &c, limits),
+        _ => {
+            pose.model_status = model_status::DEGENERATE_GEOMETRY;
+            pose.flags |= pose_flags::MODEL_ERROR;
+        }
+    }
+}
+
+/// The mount angles' and inclinometer zeros' σ of `[uncertainty]`, through the sensitivity
+/// of the four attitude constraints at attitude `r_ts`, prism `position_m` and specific
+/// force `force_t`: the attitude covariance (δθ, rad²) a calibration error of that size gives.
+pub fn calibration_attitude_covariance(
+    cal: &Calibration,
+    u: &UncertaintySection,
+    noise: &NoiseModel,
+    r_ts: &Matrix3<f64>,
+    position_m: &Vector3<f64>,
+    force_t: &Vector3<f64>,
+) -> Matrix3<f64> {
+    let deg2 = |v: Option<f64>| v.unwrap_or(0.0).to_radians().powi(2);
+    let mount = Vector3::new(deg2(u.theta_x_deg), deg2(u.theta_y_deg), deg2(u.theta_z_deg));
+    let zero = Vector2::new(
+        deg2(u.inclinometer_zero_eta_deg),
+        deg2(u.inclinometer_zero_theta_deg),
+    );
+    if mount.iter().chain(zero.iter()).all(|v| *v == 0.0) {
+        return Matrix3::zeros();
+    }
+    let Ok(spot) = tspose_model::spot_from_beam(cal, r_ts, position_m, tspose_model::CameraChecks::NONE)
+    else {
+        return Matrix3::zeros();
+    };
+    let (sp, st) = (noise.spot_sigma_px, noise.tilt_sigma_deg.to_radians());
+    let c = tspose_model::AttitudeConstraints {
+        beam_t: *position_m,
+        spot,
+        spot_covariance_px2: Matrix2::identity() * (sp * sp).max(1e-12),
+        tilt: tspose_model::tilt_from_specific_force(r_ts, force_t),
+        tilt_covariance_rad2: Matrix2::identity() * (st * st).max(1e-18),
+        specific_force_t: *force_t,
+    };
+    let (Ok((sens, _)), Ok(d_spot_d_mount)) = (
+        tspose_model::attitude_sensitivity(cal, &c, r_ts),
+        tspose_model::spot_mount_jacobian(cal, r_ts, position_m),
+    ) else {
+        return Matrix3::zeros();
+    };
+    // Mount Euler angles → small rotation in S: δm = E·(dθx, dθy, dθz).
+    let m = cal.mount();
+    let (x, y, z) = (
+        m.theta_x_deg.to_radians(),
+        m.theta_y_deg.to_radians(),
+        m.theta_z_deg.to_radians(),
+    );
+    let Some(e_inv) = tspose_model::rpy_jacobian(x, y, z) else {
+        return Matrix3::zeros();
+    };
+    let Some(e) = e_inv.try_inverse() else {
+        return Matrix3::zeros();
+    };
+    // Biases of (u, v, η, θ): the spot moves with the mount, the readings with their zeros.
+    let spot_bias = d_spot_d_mount * e;
+    let mut b = nalgebra::Matrix4x5::<f64>::zeros();
+    b.fixed_view_mut::<2, 3>(0, 0).copy_from(&spot_bias);
+    b[(2, 3)] = 1.0;
+    b[(3, 4)] = 1.0;
+    let mut sigma = nalgebra::Matrix5::<f64>::zeros();
+    for k in 0..3 {
+        sigma[(k, k)] = mount[k];
+    }
+    sigma[(3, 3)] = zero[0];
+    sigma[(4, 4)] = zero[1];
+    let j = sens * b;
+    j * sigma * j.transpose()
+}
+
+/// The pose message for one spot. Never silently wrong: anything missing or rejected leaves
+/// `VALID` unset, values NaN, and the reason in the flags and `model_status`. The covariance is
+/// the first-order propagation of the instrument noise through eqs 6–10 plus what the policy
+/// adds (staleness times rate, the acceleration's tilt of the inclinometer).
+pub fn compute_pose(
+    inputs: &AlignedInputs,
+    cal: &Calibration,
+    config: &FusionConfig,
+    noise: &NoiseModel,
+) -> Pose {
+    let spot = &inputs.spot;
+    let mut pose = pose_from_parts(spot, inputs.flags);
     let max_age_ns = (config.max_input_age_ms * 1e6) as i64;
     if spot.flags & (spot_flags::NO_SPOT | spot_flags::BAD_FRAME) != 0 {
         pose.flags |= pose_flags::MISSING_SPOT;
@@ -162,13 +314,12 @@ pub fn compute_pose(
     if pose.flags & missing != 0 {
         return pose;
     }
-    let station_m = StationMeasurement {
-        hz_rad: station.hz_rad,
-        zenith_rad: station.zenith_rad,
-        slope_distance_m: station.slope_distance_m,
-    };
     let obs = RawObservation {
-        station: station_m,
+        station: StationMeasurement {
+            hz_rad: station.hz_rad,
+            zenith_rad: station.zenith_rad,
+            slope_distance_m: station.slope_distance_m,
+        },
         tilt: TiltReading {
             eta_rad: tilt.eta_rad,
             theta_rad: tilt.theta_rad,
@@ -181,24 +332,17 @@ pub fn compute_pose(
     match solve_pose_with(&obs, cal, tspose_model::ModelChecks::ALL) {
         Ok(sol) => {
             let p = sol.pose;
-            pose.position_m = [p.position_m.x, p.position_m.y, p.position_m.z];
-            pose.roll_rad = p.roll_rad;
-            pose.pitch_rad = p.pitch_rad;
-            pose.yaw_rad = p.yaw_rad;
-            let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(p.rotation()));
-            pose.quaternion_wxyz = [q.w, q.i, q.j, q.k];
-            pose.sigma = noise.pose_sigma(&station_m, p.pitch_rad, p.roll_rad, cal.camera().ax_px);
             pose.beam_elevation_mismatch_rad = sol.beam_elevation_mismatch_rad();
             pose.model_status = model_status::OK;
-            pose.flags |= pose_flags::VALID;
-            let accelerating = inputs
-                .acceleration_m_s2
-                .is_some_and(|a| a.x.hypot(a.y) > config.tilt_degraded_acceleration_m_s2);
-            let mismatched =
-                pose.beam_elevation_mismatch_rad.abs() > config.tilt_degraded_mismatch_deg.to_radians();
-            if accelerating || mismatched {
-                pose.flags |= pose_flags::TILT_DEGRADED;
-            }
+            let (noise_cov, cal_cov) = aligned_covariance(&obs, &p, inputs, cal, noise);
+            set_pose_values(
+                &mut pose,
+                &p.position_m,
+                &p.rotation(),
+                &noise_cov,
+                &cal_cov,
+                &config.limits,
+            );
         }
         Err(e) => {
             pose.model_status = model_status::from_short_name(e.short_name());
@@ -206,6 +350,113 @@ pub fn compute_pose(
         }
     }
     pose
+}
+
+/// (x, y, z, roll, pitch, yaw) of eqs 6–10 as a vector, angles unwrapped around `reference`.
+fn pose_vector(obs: &RawObservation, cal: &Calibration, reference: &ModelPose) -> Option<Vector6<f64>> {
+    let p = solve_pose_with(obs, cal, tspose_model::ModelChecks::ANALYSIS)
+        .ok()?
+        .pose;
+    Some(Vector6::new(
+        p.position_m.x,
+        p.position_m.y,
+        p.position_m.z,
+        p.roll_rad,
+        p.pitch_rad,
+        reference.yaw_rad + wrap_pi(p.yaw_rad - reference.yaw_rad),
+    ))
+}
+
+/// The covariance of an aligned policy's pose: (noise-driven, calibration) parts.
+fn aligned_covariance(
+    obs: &RawObservation,
+    pose: &ModelPose,
+    inputs: &AlignedInputs,
+    cal: &Calibration,
+    noise: &NoiseModel,
+) -> (Matrix6<f64>, Matrix6<f64>) {
+    // Inputs (Hz, V, d, η, θ, u, v) and their covariance.
+    let sa = (noise.station_angle_arcsec / 3600.0).to_radians();
+    let sd = noise.distance_mm * 1e-3 + noise.distance_ppm * 1e-6 * obs.station.slope_distance_m;
+    let st = noise.tilt_sigma_deg.to_radians();
+    let sp = noise.spot_sigma_px;
+    let mut sz = Matrix7::<f64>::zeros();
+    let station_scale = inputs.station_variance_scale;
+    let tilt_scale = inputs.tilt_variance_scale;
+    for (k, v) in [
+        sa * sa * station_scale,
+        sa * sa * station_scale,
+        sd * sd * station_scale,
+        st * st * tilt_scale,
+        st * st * tilt_scale,
+        sp * sp,
+        sp * sp,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        sz[(k, k)] = v;
+    }
+    // The acceleration tilts the inclinometer (specific force) by what it reads beyond gravity;
+    // a tilt input older than the frame is off by its rate times its age.
+    let r = pose.rotation();
+    let g = Vector3::new(0.0, 0.0, tspose_model::GRAVITY_M_S2);
+    if let Some(a) = inputs.acceleration_m_s2 {
+        let (at, at_rest) = (
+            tspose_model::tilt_from_specific_force(&r, &(a + g)),
+            tspose_model::tilt_from_specific_force(&r, &g),
+        );
+        sz[(3, 3)] += (at.eta_rad - at_rest.eta_rad).powi(2);
+        sz[(4, 4)] += (at.theta_rad - at_rest.theta_rad).powi(2);
+    }
+    sz[(3, 3)] += inputs.tilt_bias_rad[0].powi(2);
+    sz[(4, 4)] += inputs.tilt_bias_rad[1].powi(2);
+    let mut noise_cov = Matrix6::zeros();
+    if let Some(j) = numeric_jacobian(obs, cal, pose) {
+        noise_cov = j * sz * j.transpose();
+    }
+    let b = inputs.position_bias_m;
+    noise_cov
+        .fixed_view_mut::<3, 3>(0, 0)
+        .add_assign(&(b * b.transpose()));
+    let cal_cov = match cal.uncertainty() {
+        Some(u) => {
+            let aa = calibration_attitude_covariance(cal, u, noise, &r, &pose.position_m, &g);
+            let mut c = Matrix6::zeros();
+            c.fixed_view_mut::<3, 3>(3, 3).copy_from(&aa);
+            rpy_covariance(&r, &c).unwrap_or_else(Matrix6::zeros)
+        }
+        None => Matrix6::zeros(),
+    };
+    (noise_cov, cal_cov)
+}
+
+/// ∂(x, y, z, roll, pitch, yaw)/∂(Hz, V, d, η, θ, u, v) of eqs 6–10 by central differences.
+fn numeric_jacobian(obs: &RawObservation, cal: &Calibration, pose: &ModelPose) -> Option<SMatrix<f64, 6, 7>> {
+    let steps = [1e-7, 1e-7, 1e-5, 1e-7, 1e-7, 1e-3, 1e-3];
+    let mut j = SMatrix::<f64, 6, 7>::zeros();
+    for (k, h) in steps.into_iter().enumerate() {
+        let shifted = |d: f64| {
+            let mut o = *obs;
+            match k {
+                0 => o.station.hz_rad += d,
+                1 => o.station.zenith_rad += d,
+                2 => o.station.slope_distance_m += d,
+                3 => o.tilt.eta_rad += d,
+                4 => o.tilt.theta_rad += d,
+                5 => o.spot.u_px += d,
+                _ => o.spot.v_px += d,
+            }
+            pose_vector(&o, cal, pose)
+        };
+        let (plus, minus) = (shifted(h)?, shifted(-h)?);
+        j.set_column(k, &((plus - minus) / (2.0 * h)));
+    }
+    Some(j)
+}
+
+fn age_ns(pose_time: u64, input_time: u64) -> i64 {
+    (pose_time as i128 - input_time as i128).clamp(i64::MIN as i128, i64::MAX as i128) as i64
 }
 
 #[cfg(test)]
@@ -222,8 +473,8 @@ mod tests {
             max_input_age_ms: 500.0,
             noise: NoiseSection::default(),
             align: crate::AlignConfig::default(),
-            tilt_degraded_acceleration_m_s2: 0.03,
-            tilt_degraded_mismatch_deg: 0.03,
+            estimator: crate::EstimatorConfig::default(),
+            limits: SigmaLimits::default(),
             output_topic: "pose".into(),
         }
     }
@@ -265,6 +516,10 @@ mod tests {
             }),
             flags: 0,
             acceleration_m_s2: None,
+            station_variance_scale: 1.0,
+            tilt_variance_scale: 1.0,
+            position_bias_m: Vector3::zeros(),
+            tilt_bias_rad: [0.0; 2],
         }
     }
 

@@ -995,6 +995,7 @@ pub fn uncertainty_section(report: &Report) -> UncertaintySection {
         reference_x_m: sigma("ref_x_m"),
         reference_y_m: sigma("ref_y_m"),
         reference_z_m: sigma("ref_z_m"),
+        ..UncertaintySection::default()
     }
 }
 

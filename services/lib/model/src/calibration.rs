@@ -48,11 +48,28 @@ impl CameraMount {
 #[serde(deny_unknown_fields)]
 pub struct InclinometerConfig {
     pub range_deg: f64,
+    /// The inclinometer's offset from the prism in frame S: rotations add `α × r + ω × (ω × r)`
+    /// to the specific force it senses.
+    #[serde(default, skip_serializing_if = "is_zero3")]
+    pub lever_arm_m: [f64; 3],
+}
+
+fn is_zero3(v: &[f64; 3]) -> bool {
+    v.iter().all(|x| *x == 0.0)
 }
 
 impl Default for InclinometerConfig {
     fn default() -> Self {
-        Self { range_deg: 15.0 }
+        Self {
+            range_deg: 15.0,
+            lever_arm_m: [0.0; 3],
+        }
+    }
+}
+
+impl InclinometerConfig {
+    pub fn lever_arm(&self) -> Vector3<f64> {
+        Vector3::new(self.lever_arm_m[0], self.lever_arm_m[1], self.lever_arm_m[2])
     }
 }
 
@@ -112,6 +129,11 @@ pub struct UncertaintySection {
     pub reference_y_m: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reference_z_m: Option<f64>,
+    /// σ of the inclinometer's zero offsets (η, θ).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inclinometer_zero_eta_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inclinometer_zero_theta_deg: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -327,6 +349,16 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
     ];
     if let Some(i) = &file.inclinometer {
         finite.push(("inclinometer.range_deg", i.range_deg));
+        for (k, v) in i.lever_arm_m.iter().enumerate() {
+            finite.push((
+                [
+                    "inclinometer.lever_arm_m[0]",
+                    "inclinometer.lever_arm_m[1]",
+                    "inclinometer.lever_arm_m[2]",
+                ][k],
+                *v,
+            ));
+        }
     }
     // σ: finite and not negative.
     let mut sigmas: Vec<(&'static str, Option<f64>)> = Vec::new();

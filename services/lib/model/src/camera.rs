@@ -64,6 +64,19 @@ pub struct CameraChecks {
     pub image_bounds: bool,
 }
 
+impl CameraChecks {
+    /// No validity rule (linearisations, fits).
+    pub const NONE: CameraChecks = CameraChecks {
+        field_of_view: false,
+        image_bounds: false,
+    };
+    /// Every validity rule.
+    pub const ALL: CameraChecks = CameraChecks {
+        field_of_view: true,
+        image_bounds: true,
+    };
+}
+
 impl CameraIntrinsics {
     /// The design values: 25 mm lens, 5.3 µm pixels, 1280×1024, no distortion (table 2).
     pub fn ideal() -> Self {

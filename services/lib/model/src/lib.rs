@@ -6,6 +6,7 @@
 //! Pure functions on plain values: no IPC, no threads, no files (the TOML text of a
 //! calibration is parsed here, reading it from disk is the caller's business).
 
+pub mod attitude;
 pub mod calibration;
 pub mod camera;
 pub mod enu;
@@ -14,6 +15,11 @@ pub mod pose;
 pub mod rotation;
 pub mod station;
 
+pub use attitude::{
+    AttitudeConstraints, AttitudeError, AttitudeSolution, GRAVITY_M_S2, attitude_least_squares,
+    attitude_sensitivity, exp_rotation, lever_arm_acceleration, log_rotation, rpy_jacobian, skew,
+    spot_from_beam, spot_jacobian, spot_mount_jacobian, tilt_from_specific_force, tilt_jacobian,
+};
 pub use calibration::{
     Calibration, CalibrationError, CameraMount, InclinometerConfig, NoiseSection, ReferencePoint,
     UncertaintySection,

@@ -1,0 +1,1147 @@
+//! The state estimator of policies `estimate` and `estimate_smoothed`: an error-state extended
+//! Kalman filter over the prism's track (position, velocity, acceleration, jerk in T) and the
+//! sensor's attitude (`R_TS`, angular rate and acceleration in T).
+//!
+//! Every measurement is fused at its own mapped time: the station's polar observation, the
+//! spot (u, v) through the camera model (two attitude DOF, free of acceleration), the
+//! inclinometer as specific force `a + α × r + ω × (ω × r) + g·ẑ` in S. Measurements are kept in
+//! a time-ordered chain with the belief after each; a late one (the station's ~30 ms) is
+//! inserted at its time and the chain re-filtered from there.
+//!
+//! Which measurements a frame's pose includes is fixed by the data, not by arrival timing: all
+//! those the host had received by the frame's instant (`receive_time_ns ≤ time_ns`), so a
+//! replay of the same inputs gives the same poses. The smoother's pose of a frame comes from
+//! the chain once a frame `lag_ms` later has been filtered (Rauch–Tung–Striebel backwards).
+
+use crate::pose::{NoiseModel, SigmaLimits, pose_from_parts};
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+use tspose_ipc_types::{
+    Pose, SpotCentroid, StationObservation, TiltSample, input, model_status, pose_flags, spot_flags, stage,
+    station_flags, tilt_flags,
+};
+use tspose_model::nalgebra::{Matrix2, Matrix3, SMatrix, SVector, Vector2, Vector3};
+use tspose_model::{
+    Calibration, CameraChecks, GRAVITY_M_S2, PixelPoint, RawObservation, StationMeasurement, TiltReading,
+    exp_rotation, lever_arm_acceleration, log_rotation, skew, solve_pose_with, spot_from_beam, spot_jacobian,
+    tilt_from_specific_force, tilt_jacobian, wrap_pi,
+};
+
+/// Error-state dimension: δp, δv, δa, δj, δθ, δω, δα (3 each).
+pub const N: usize = 21;
+const P: usize = 0;
+const V: usize = 3;
+const A: usize = 6;
+const J: usize = 9;
+const TH: usize = 12;
+const W: usize = 15;
+const AL: usize = 18;
+
+type Cov = SMatrix<f64, N, N>;
+type ErrorState = SVector<f64, N>;
+
+/// Settings of the estimator (`[estimator]` of the fusion config).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorConfig {
+    /// Spectral density of the prism's snap (white noise driving the jerk), (m/s⁴)²·s per axis.
+    pub snap_psd_m2_s7: f64,
+    /// Spectral density of the angular jerk (white noise driving the angular acceleration),
+    /// (rad/s³)²·s, about the sensor's X_S (roll, about the beam: only gravity sees it), Y_S
+    /// and Z_S (the camera sees those).
+    pub angular_jerk_psd_rad2_s5: [f64; 3],
+    /// Innovation gates: normalised innovation squared above these is not fused (χ² 99.9 %
+    /// for 2 and 3 DOF by default).
+    pub gate_2dof: f64,
+    pub gate_3dof: f64,
+    /// Consecutive gated measurements of one sensor that restart the estimator.
+    pub reset_after_gated: u32,
+    /// A second consecutive gated measurement of one sensor is taken as a manoeuvre, not an
+    /// outlier: its prediction is retried with the process noise ×10, ×100 … up to this
+    /// factor; the factor then decays back to 1 with this time constant.
+    pub manoeuvre_inflation_max: f64,
+    pub manoeuvre_decay_s: f64,
+    /// How far back late measurements are still fused (ms of measurement time).
+    pub buffer_ms: f64,
+    /// `estimate_smoothed`: the fixed lag.
+    pub lag_ms: f64,
+    /// `estimate_smoothed`: a frame is published at the latest this long after `lag_ms`
+    /// without later frames (end of a stream).
+    pub smoother_timeout_ms: f64,
+    /// Initial σ of the track's derivatives and the angular rates (a start or a reset).
+    pub initial_velocity_m_s: f64,
+    pub initial_acceleration_m_s2: f64,
+    pub initial_jerk_m_s3: f64,
+    pub initial_attitude_deg: f64,
+    pub initial_angular_rate_deg_s: f64,
+    pub initial_angular_acceleration_deg_s2: f64,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        Self {
+            snap_psd_m2_s7: 1e-6,
+            angular_jerk_psd_rad2_s5: [0.003, 3.0, 3.0],
+            gate_2dof: 13.82,
+            gate_3dof: 16.27,
+            reset_after_gated: 20,
+            manoeuvre_inflation_max: 1e4,
+            manoeuvre_decay_s: 0.5,
+            buffer_ms: 500.0,
+            lag_ms: 100.0,
+            smoother_timeout_ms: 200.0,
+            initial_velocity_m_s: 3.0,
+            initial_acceleration_m_s2: 1.0,
+            initial_jerk_m_s3: 1.0,
+            initial_attitude_deg: 1.0,
+            initial_angular_rate_deg_s: 10.0,
+            initial_angular_acceleration_deg_s2: 20.0,
+        }
+    }
+}
+
+impl EstimatorConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        for (key, v) in [
+            ("snap_psd_m2_s7", self.snap_psd_m2_s7),
+            ("angular_jerk_psd_rad2_s5[0]", self.angular_jerk_psd_rad2_s5[0]),
+            ("angular_jerk_psd_rad2_s5[1]", self.angular_jerk_psd_rad2_s5[1]),
+            ("angular_jerk_psd_rad2_s5[2]", self.angular_jerk_psd_rad2_s5[2]),
+            ("gate_2dof", self.gate_2dof),
+            ("gate_3dof", self.gate_3dof),
+            ("manoeuvre_decay_s", self.manoeuvre_decay_s),
+            ("buffer_ms", self.buffer_ms),
+            ("lag_ms", self.lag_ms),
+            ("smoother_timeout_ms", self.smoother_timeout_ms),
+            ("initial_velocity_m_s", self.initial_velocity_m_s),
+            ("initial_acceleration_m_s2", self.initial_acceleration_m_s2),
+            ("initial_jerk_m_s3", self.initial_jerk_m_s3),
+            ("initial_attitude_deg", self.initial_attitude_deg),
+            ("initial_angular_rate_deg_s", self.initial_angular_rate_deg_s),
+            (
+                "initial_angular_acceleration_deg_s2",
+                self.initial_angular_acceleration_deg_s2,
+            ),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("estimator.{key} must be a positive number, not {v}"));
+            }
+        }
+        if !(self.manoeuvre_inflation_max >= 1.0 && self.manoeuvre_inflation_max.is_finite()) {
+            return Err(format!(
+                "estimator.manoeuvre_inflation_max must be a finite factor ≥ 1, not {}",
+                self.manoeuvre_inflation_max
+            ));
+        }
+        if self.reset_after_gated == 0 {
+            return Err("estimator.reset_after_gated must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// The nominal state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Nominal {
+    p: Vector3<f64>,
+    v: Vector3<f64>,
+    a: Vector3<f64>,
+    j: Vector3<f64>,
+    r: Matrix3<f64>,
+    w: Vector3<f64>,
+    al: Vector3<f64>,
+}
+
+impl Nominal {
+    fn inject(&mut self, dx: &ErrorState) {
+        self.p += dx.fixed_rows::<3>(P);
+        self.v += dx.fixed_rows::<3>(V);
+        self.a += dx.fixed_rows::<3>(A);
+        self.j += dx.fixed_rows::<3>(J);
+        self.r = orthonormalise(&(exp_rotation(&dx.fixed_rows::<3>(TH).into_owned()) * self.r));
+        self.w += dx.fixed_rows::<3>(W);
+        self.al += dx.fixed_rows::<3>(AL);
+    }
+
+    /// `self ⊟ other` as an error state.
+    fn difference(&self, other: &Nominal) -> ErrorState {
+        let mut d = ErrorState::zeros();
+        d.fixed_rows_mut::<3>(P).copy_from(&(self.p - other.p));
+        d.fixed_rows_mut::<3>(V).copy_from(&(self.v - other.v));
+        d.fixed_rows_mut::<3>(A).copy_from(&(self.a - other.a));
+        d.fixed_rows_mut::<3>(J).copy_from(&(self.j - other.j));
+        d.fixed_rows_mut::<3>(TH)
+            .copy_from(&log_rotation(&(self.r * other.r.transpose())));
+        d.fixed_rows_mut::<3>(W).copy_from(&(self.w - other.w));
+        d.fixed_rows_mut::<3>(AL).copy_from(&(self.al - other.al));
+        d
+    }
+}
+
+fn orthonormalise(r: &Matrix3<f64>) -> Matrix3<f64> {
+    let q = tspose_model::nalgebra::UnitQuaternion::from_matrix(r);
+    q.to_rotation_matrix().into_inner()
+}
+
+/// A belief: nominal state and error covariance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Belief {
+    x: Nominal,
+    p: Cov,
+    /// Process-noise factors (≥ 1) of a manoeuvre in progress: track, attitude.
+    q_scale: [f64; 2],
+}
+
+/// One measurement in the chain.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Measurement {
+    Station(StationMeasurement),
+    Spot(PixelPoint),
+    Tilt(TiltReading),
+    /// A frame without a usable spot: the belief at its time, nothing fused.
+    Frame,
+}
+
+impl Measurement {
+    fn sensor(&self) -> usize {
+        match self {
+            Self::Spot(_) | Self::Frame => input::SPOT,
+            Self::Tilt(_) => input::TILT,
+            Self::Station(_) => input::STATION,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Entry {
+    time_ns: u64,
+    /// Order among equal times: station, tilt, spot.
+    rank: u8,
+    sequence: u64,
+    measurement: Measurement,
+    /// Belief predicted to `time_ns` (before this measurement).
+    prior: Belief,
+    /// Belief after it.
+    post: Belief,
+    gated: bool,
+}
+
+impl Entry {
+    fn key(&self) -> (u64, u8, u64) {
+        (self.time_ns, self.rank, self.sequence)
+    }
+}
+
+/// The transition of the error state over `dt` and its process noise.
+fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig) -> (Nominal, Cov, Cov) {
+    let (dt2, dt3) = (dt * dt, dt * dt * dt);
+    let phi = x.w * dt + x.al * (0.5 * dt2);
+    let rot = exp_rotation(&phi);
+    let next = Nominal {
+        p: x.p + x.v * dt + x.a * (0.5 * dt2) + x.j * (dt3 / 6.0),
+        v: x.v + x.a * dt + x.j * (0.5 * dt2),
+        a: x.a + x.j * dt,
+        j: x.j,
+        r: rot * x.r,
+        w: x.w + x.al * dt,
+        al: x.al,
+    };
+    let mut f = Cov::identity();
+    let i3 = Matrix3::<f64>::identity();
+    for (row, col, c) in [
+        (P, V, dt),
+        (P, A, 0.5 * dt2),
+        (P, J, dt3 / 6.0),
+        (V, A, dt),
+        (V, J, 0.5 * dt2),
+        (A, J, dt),
+        (TH, W, dt),
+        (TH, AL, 0.5 * dt2),
+        (W, AL, dt),
+    ] {
+        f.fixed_view_mut::<3, 3>(row, col).copy_from(&(i3 * c));
+    }
+    f.fixed_view_mut::<3, 3>(TH, TH).copy_from(&rot);
+    let mut q = Cov::zeros();
+    let qs = cfg.snap_psd_m2_s7;
+    let qa_s = cfg.angular_jerk_psd_rad2_s5;
+    let qa = x.r * Matrix3::from_diagonal(&Vector3::new(qa_s[0], qa_s[1], qa_s[2])) * x.r.transpose();
+    let (dt4, dt5) = (dt2 * dt2, dt2 * dt3);
+    let (dt6, dt7) = (dt3 * dt3, dt3 * dt2 * dt2);
+    // White snap through four integrators (p, v, a, j), white angular jerk through three.
+    let track = [
+        [dt7 / 252.0, dt6 / 72.0, dt5 / 30.0, dt4 / 24.0],
+        [dt6 / 72.0, dt5 / 20.0, dt4 / 8.0, dt3 / 6.0],
+        [dt5 / 30.0, dt4 / 8.0, dt3 / 3.0, dt2 / 2.0],
+        [dt4 / 24.0, dt3 / 6.0, dt2 / 2.0, dt],
+    ];
+    let turn = [
+        [dt5 / 20.0, dt4 / 8.0, dt3 / 6.0],
+        [dt4 / 8.0, dt3 / 3.0, dt2 / 2.0],
+        [dt3 / 6.0, dt2 / 2.0, dt],
+    ];
+    for (a, ra) in [P, V, A, J].iter().enumerate() {
+        for (b, rb) in [P, V, A, J].iter().enumerate() {
+            q.fixed_view_mut::<3, 3>(*ra, *rb)
+                .copy_from(&(i3 * (qs * track[a][b])));
+        }
+    }
+    for (a, ra) in [TH, W, AL].iter().enumerate() {
+        for (b, rb) in [TH, W, AL].iter().enumerate() {
+            q.fixed_view_mut::<3, 3>(*ra, *rb)
+                .copy_from(&(i3 * (qa * turn[a][b])));
+        }
+    }
+    (next, f, q)
+}
+
+/// `F·P·Fᵀ` over F's non-zero entries only (F is block-sparse).
+fn propagate(f: &Cov, p: &Cov) -> Cov {
+    let nz: Vec<(usize, usize, f64)> = (0..N)
+        .flat_map(|i| (0..N).map(move |j| (i, j)))
+        .filter_map(|(i, j)| {
+            let v = f[(i, j)];
+            (v != 0.0).then_some((i, j, v))
+        })
+        .collect();
+    let mut fp = Cov::zeros();
+    for &(i, j, v) in &nz {
+        for c in 0..N {
+            fp[(i, c)] += v * p[(j, c)];
+        }
+    }
+    let mut out = Cov::zeros();
+    for &(i, j, v) in &nz {
+        for r in 0..N {
+            out[(r, i)] += v * fp[(r, j)];
+        }
+    }
+    out
+}
+
+/// The belief `dt` later, its process noise scaled by `q_scale` (track, attitude; the
+/// factors then decay).
+fn predict(b: &Belief, dt: f64, q_scale: [f64; 2], cfg: &EstimatorConfig) -> Belief {
+    if dt == 0.0 {
+        return Belief { q_scale, ..*b };
+    }
+    let (x, f, mut q) = transition(&b.x, dt, cfg);
+    q.view_mut((0, 0), (TH, TH)).scale_mut(q_scale[0]);
+    q.view_mut((TH, TH), (N - TH, N - TH)).scale_mut(q_scale[1]);
+    let p = propagate(&f, &b.p) + q;
+    let decay = (-dt / cfg.manoeuvre_decay_s).exp();
+    Belief {
+        x,
+        p: (p + p.transpose()) * 0.5,
+        q_scale: q_scale.map(|s| 1.0 + (s - 1.0) * decay),
+    }
+}
+
+/// A linearised measurement: innovation, Jacobian, noise.
+struct Linear<const M: usize> {
+    innovation: SVector<f64, M>,
+    h: SMatrix<f64, M, N>,
+    r: SMatrix<f64, M, M>,
+}
+
+/// The Kalman update in Joseph form; `None` when the innovation fails the gate (or S is
+/// singular): nothing fused.
+fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Option<Belief> {
+    let pht = b.p * m.h.transpose();
+    let s = m.h * pht + m.r;
+    let s_inv = s.try_inverse()?;
+    let nis = (m.innovation.transpose() * s_inv * m.innovation)[0];
+    if !(nis <= gate) {
+        if std::env::var("EST_DEBUG").is_ok() {
+            eprintln!("gated M={M} nis={nis:.1} innov={:?}", m.innovation.as_slice());
+        }
+        return None;
+    }
+    let k = pht * s_inv;
+    // (I − KH)·P·(I − KH)ᵀ + K·R·Kᵀ without forming I − KH: X = P − K·(PHᵀ)ᵀ, X − (X·Hᵀ)·Kᵀ.
+    let x_ = b.p - k * pht.transpose();
+    let p = x_ - (x_ * m.h.transpose()) * k.transpose() + k * m.r * k.transpose();
+    let mut x = b.x;
+    x.inject(&(k * m.innovation));
+    Some(Belief {
+        x,
+        p: (p + p.transpose()) * 0.5,
+        q_scale: b.q_scale,
+    })
+}
+
+/// Everything the measurement models need.
+struct Models<'a> {
+    cal: &'a Calibration,
+    noise: &'a NoiseModel,
+    lever_arm_s: Vector3<f64>,
+}
+
+impl Models<'_> {
+    fn station(&self, b: &Belief, m: &StationMeasurement) -> Option<Linear<3>> {
+        let p = b.x.p;
+        let rho2 = p.x * p.x + p.y * p.y;
+        let r2 = rho2 + p.z * p.z;
+        if !(rho2 > 1e-12) {
+            return None;
+        }
+        let (rho, r) = (rho2.sqrt(), r2.sqrt());
+        let predicted = StationMeasurement::from_position_m(&p);
+        let mut h = SMatrix::<f64, 3, N>::zeros();
+        #[rustfmt::skip]
+        let d = Matrix3::new(
+            -p.y / rho2, p.x / rho2, 0.0,
+            p.z * p.x / (rho * r2), p.z * p.y / (rho * r2), -rho / r2,
+            p.x / r, p.y / r, p.z / r,
+        );
+        h.fixed_view_mut::<3, 3>(0, P).copy_from(&d);
+        let sa = (self.noise.station_angle_arcsec / 3600.0).to_radians();
+        let sd = self.noise.distance_mm * 1e-3 + self.noise.distance_ppm * 1e-6 * m.slope_distance_m;
+        Some(Linear {
+            innovation: SVector::<f64, 3>::new(
+                wrap_pi(m.hz_rad - predicted.hz_rad),
+                m.zenith_rad - predicted.zenith_rad,
+                m.slope_distance_m - predicted.slope_distance_m,
+            ),
+            h,
+            r: SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sa * sa, sa * sa, sd * sd)),
+        })
+    }
+
+    fn spot(&self, b: &Belief, m: &PixelPoint) -> Option<Linear<2>> {
+        let predicted = spot_from_beam(self.cal, &b.x.r, &b.x.p, CameraChecks::NONE).ok()?;
+        let j = spot_jacobian(self.cal, &b.x.r, &b.x.p).ok()?;
+        let mut h = SMatrix::<f64, 2, N>::zeros();
+        h.fixed_view_mut::<2, 3>(0, P).copy_from(&j.d_spot_d_position);
+        h.fixed_view_mut::<2, 3>(0, TH).copy_from(&j.d_spot_d_attitude);
+        let s = self.noise.spot_sigma_px;
+        Some(Linear {
+            innovation: Vector2::new(m.u_px - predicted.u_px, m.v_px - predicted.v_px),
+            h,
+            r: Matrix2::identity() * (s * s),
+        })
+    }
+
+    /// The specific force at the inclinometer (frame T) and the lever arm in T.
+    fn specific_force(&self, x: &Nominal) -> (Vector3<f64>, Vector3<f64>) {
+        let r_t = x.r * self.lever_arm_s;
+        let f = x.a + lever_arm_acceleration(&x.w, &x.al, &r_t) + Vector3::new(0.0, 0.0, GRAVITY_M_S2);
+        (f, r_t)
+    }
+
+    fn tilt(&self, b: &Belief, m: &TiltReading) -> Option<Linear<2>> {
+        let x = &b.x;
+        let (f, r_t) = self.specific_force(x);
+        let predicted = tilt_from_specific_force(&x.r, &f);
+        let j = tilt_jacobian(&x.r, &f);
+        let df = j.d_tilt_d_force;
+        let mut h = SMatrix::<f64, 2, N>::zeros();
+        h.fixed_view_mut::<2, 3>(0, A).copy_from(&df);
+        // Lever arm: ∂/∂r = [α]× + [ω]×[ω]×, ∂r/∂δθ = −[r]×; ∂/∂ω = (ω·r)I + ω rᵀ − 2 r ωᵀ.
+        let d_lever_d_r = skew(&x.al) + skew(&x.w) * skew(&x.w);
+        let d_att = j.d_tilt_d_attitude - df * d_lever_d_r * skew(&r_t);
+        h.fixed_view_mut::<2, 3>(0, TH).copy_from(&d_att);
+        let d_w = Matrix3::identity() * x.w.dot(&r_t) + x.w * r_t.transpose() - 2.0 * r_t * x.w.transpose();
+        h.fixed_view_mut::<2, 3>(0, W).copy_from(&(df * d_w));
+        h.fixed_view_mut::<2, 3>(0, AL).copy_from(&(df * -skew(&r_t)));
+        let s = self.noise.tilt_sigma_deg.to_radians();
+        Some(Linear {
+            innovation: Vector2::new(m.eta_rad - predicted.eta_rad, m.theta_rad - predicted.theta_rad),
+            h,
+            r: Matrix2::identity() * (s * s),
+        })
+    }
+
+    /// The belief after `m` (the prior when gated or not linearisable) and whether it was gated.
+    fn fuse(&self, prior: &Belief, m: &Measurement, cfg: &EstimatorConfig) -> (Belief, bool) {
+        let post = match m {
+            Measurement::Frame => return (*prior, false),
+            Measurement::Station(s) => self.station(prior, s).map(|l| update(prior, &l, cfg.gate_3dof)),
+            Measurement::Spot(s) => self.spot(prior, s).map(|l| update(prior, &l, cfg.gate_2dof)),
+            Measurement::Tilt(t) => self.tilt(prior, t).map(|l| update(prior, &l, cfg.gate_2dof)),
+        };
+        match post.flatten() {
+            Some(b) => (b, false),
+            None => (*prior, true),
+        }
+    }
+}
+
+/// A measurement waiting for the frame that releases it (its receive time ≤ the frame's time).
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    release_ns: u64,
+    time_ns: u64,
+    rank: u8,
+    sequence: u64,
+    measurement: Measurement,
+}
+
+/// A frame whose smoothed pose is due.
+#[derive(Debug, Clone, Copy)]
+struct Waiting {
+    spot: SpotCentroid,
+    flags: u32,
+    received_ns: u64,
+}
+
+/// The estimator behind both policies.
+pub struct Estimator {
+    cfg: EstimatorConfig,
+    cal: Calibration,
+    noise: NoiseModel,
+    limits: SigmaLimits,
+    max_age_ns: i64,
+    smoothed: bool,
+    pending: Vec<Pending>,
+    chain: VecDeque<Entry>,
+    /// Consecutive gated measurements per sensor (spot, tilt, station).
+    gated_run: [u32; 3],
+    /// Flags for the next pose: a gated measurement, a (re)start.
+    carried_flags: u32,
+    /// Poses ready to publish.
+    out: VecDeque<Pose>,
+    waiting: VecDeque<Waiting>,
+    /// Measurements that came too late for the buffer.
+    pub late_dropped: u64,
+    pub resets: u64,
+    /// The newest tilt and spot before the chain starts (its initial attitude).
+    start_tilt: Option<TiltReading>,
+    start_spot: Option<PixelPoint>,
+}
+
+fn release_ns(receive_time_ns: u64, trail_acquired_ns: u64, time_ns: u64) -> u64 {
+    if receive_time_ns > 0 {
+        receive_time_ns
+    } else if trail_acquired_ns > 0 {
+        trail_acquired_ns
+    } else {
+        time_ns
+    }
+}
+
+impl Estimator {
+    pub fn new(
+        cfg: EstimatorConfig,
+        cal: Calibration,
+        noise: NoiseModel,
+        limits: SigmaLimits,
+        max_input_age_ms: f64,
+        smoothed: bool,
+    ) -> Self {
+        Self {
+            cfg,
+            cal,
+            noise,
+            limits,
+            max_age_ns: (max_input_age_ms * 1e6) as i64,
+            smoothed,
+            pending: Vec::new(),
+            chain: VecDeque::new(),
+            gated_run: [0; 3],
+            carried_flags: 0,
+            out: VecDeque::new(),
+            waiting: VecDeque::new(),
+            late_dropped: 0,
+            resets: 0,
+            start_tilt: None,
+            start_spot: None,
+        }
+    }
+
+    pub fn push_tilt(&mut self, t: &TiltSample) {
+        if t.flags & tilt_flags::VALID == 0 || !(t.eta_rad.is_finite() && t.theta_rad.is_finite()) {
+            return;
+        }
+        self.pending.push(Pending {
+            release_ns: release_ns(t.receive_time_ns, t.trail.stamps_ns[stage::ACQUIRED], t.time_ns),
+            time_ns: t.time_ns,
+            rank: 1,
+            sequence: t.sequence,
+            measurement: Measurement::Tilt(TiltReading {
+                eta_rad: t.eta_rad,
+                theta_rad: t.theta_rad,
+            }),
+        });
+    }
+
+    pub fn push_station(&mut self, s: &StationObservation) {
+        let m = StationMeasurement {
+            hz_rad: s.hz_rad,
+            zenith_rad: s.zenith_rad,
+            slope_distance_m: s.slope_distance_m,
+        };
+        let usable = s.flags & station_flags::VALID != 0 && s.flags & station_flags::ANGLES_ONLY == 0;
+        if !usable || !m.is_finite() || !(m.slope_distance_m > 0.0) {
+            return;
+        }
+        self.pending.push(Pending {
+            release_ns: release_ns(s.receive_time_ns, s.trail.stamps_ns[stage::ACQUIRED], s.time_ns),
+            time_ns: s.time_ns,
+            rank: 0,
+            sequence: s.sequence,
+            measurement: Measurement::Station(m),
+        });
+    }
+
+    /// A frame: the measurements received by its instant join the chain, then the spot; the
+    /// `estimate` pose is ready at once, the smoothed one after the lag.
+    pub fn push_spot(&mut self, spot: &SpotCentroid, received_ns: u64) {
+        let t = spot.time_ns;
+        let mut flags = 0;
+        let usable = spot.flags & spot_flags::VALID != 0
+            && spot.flags & (spot_flags::SATURATED | spot_flags::AT_EDGE | spot_flags::SEVERAL_SPOTS) == 0
+            && spot.u_px.is_finite()
+            && spot.v_px.is_finite();
+        if spot.flags & (spot_flags::NO_SPOT | spot_flags::BAD_FRAME) != 0 {
+            flags |= pose_flags::MISSING_SPOT;
+        } else if !usable {
+            flags |= pose_flags::SPOT_SUSPECT;
+        }
+        let mut released: Vec<Pending> = Vec::new();
+        self.pending.retain(|p| {
+            let go = p.release_ns <= t;
+            if go {
+                released.push(*p);
+            }
+            !go
+        });
+        released.sort_by_key(|p| (p.time_ns, p.rank, p.sequence));
+        for p in released {
+            self.insert(p.time_ns, p.rank, p.sequence, p.measurement);
+        }
+        let measurement = if usable {
+            Measurement::Spot(PixelPoint {
+                u_px: spot.u_px,
+                v_px: spot.v_px,
+            })
+        } else {
+            Measurement::Frame
+        };
+        self.insert(t, 2, spot.sequence, measurement);
+        self.prune(t);
+        if self.smoothed {
+            self.waiting.push_back(Waiting {
+                spot: *spot,
+                flags,
+                received_ns,
+            });
+            self.emit_smoothed(t, None);
+        } else {
+            let pose = self.pose_at(spot, flags, false);
+            self.out.push_back(pose);
+        }
+    }
+
+    /// The next pose ready at `now_ns`.
+    pub fn pop_ready(&mut self, now_ns: u64) -> Option<Pose> {
+        if self.smoothed {
+            self.emit_smoothed(u64::MAX, Some(now_ns));
+        }
+        self.out.pop_front()
+    }
+
+    /// When a smoothed pose is due without later frames.
+    pub fn next_deadline_ns(&self) -> Option<u64> {
+        let w = self.waiting.front()?;
+        Some(w.received_ns + ((self.cfg.lag_ms + self.cfg.smoother_timeout_ms) * 1e6) as u64)
+    }
+
+    fn emit_smoothed(&mut self, newest_frame_ns: u64, now_ns: Option<u64>) {
+        let lag_ns = (self.cfg.lag_ms * 1e6) as u64;
+        let timeout_ns = ((self.cfg.lag_ms + self.cfg.smoother_timeout_ms) * 1e6) as u64;
+        while let Some(w) = self.waiting.front().copied() {
+            let by_lag = newest_frame_ns != u64::MAX && newest_frame_ns >= w.spot.time_ns + lag_ns;
+            let by_timeout = now_ns.is_some_and(|n| n >= w.received_ns + timeout_ns);
+            if !(by_lag || by_timeout) {
+                break;
+            }
+            self.waiting.pop_front();
+            let pose = self.pose_at(&w.spot, w.flags, true);
+            self.out.push_back(pose);
+        }
+    }
+
+    /// Drops the chain older than the buffer (keeping one entry as the start).
+    fn prune(&mut self, newest_ns: u64) {
+        let keep_ns = (self.cfg.buffer_ms * 1e6) as u64 + (self.cfg.lag_ms * 1e6) as u64;
+        while self.chain.len() > 1 && self.chain[1].time_ns + keep_ns < newest_ns {
+            self.chain.pop_front();
+        }
+    }
+
+    /// Inserts a measurement at its time and re-filters the chain after it.
+    fn insert(&mut self, time_ns: u64, rank: u8, sequence: u64, measurement: Measurement) {
+        let key = (time_ns, rank, sequence);
+        let Some(first) = self.chain.front() else {
+            self.start(time_ns, rank, sequence, measurement);
+            return;
+        };
+        if key <= first.key() {
+            self.late_dropped += 1;
+            return;
+        }
+        let idx = self.chain.partition_point(|e| e.key() < key);
+        if idx < self.chain.len() && self.chain[idx].key() == key {
+            return; // a repeated message
+        }
+        let blank = Belief {
+            x: self.chain[idx - 1].post.x,
+            p: Cov::zeros(),
+            q_scale: [1.0; 2],
+        };
+        self.chain.insert(
+            idx,
+            Entry {
+                time_ns,
+                rank,
+                sequence,
+                measurement,
+                prior: blank,
+                post: blank,
+                gated: false,
+            },
+        );
+        self.refilter(idx);
+    }
+
+    fn refilter(&mut self, from: usize) {
+        let models = Models {
+            cal: &self.cal,
+            noise: &self.noise,
+            lever_arm_s: self.cal.inclinometer().lever_arm(),
+        };
+        for i in from..self.chain.len() {
+            let (before, dt) = {
+                let prev = &self.chain[i - 1];
+                (prev.post, (self.chain[i].time_ns - prev.time_ns) as f64 * 1e-9)
+            };
+            let measurement = self.chain[i].measurement;
+            let mut prior = predict(&before, dt, before.q_scale, &self.cfg);
+            let (mut post, mut gated) = models.fuse(&prior, &measurement, &self.cfg);
+            if gated && self.previous_gated(i) {
+                // A second disagreement in a row: a manoeuvre the process noise did not allow
+                // (the station sees the track's, the camera the attitude's, the tilt both).
+                let which = match measurement {
+                    Measurement::Station(_) => [true, false],
+                    Measurement::Spot(_) => [false, true],
+                    _ => [true, true],
+                };
+                let mut factor = 10.0;
+                while gated && factor <= self.cfg.manoeuvre_inflation_max {
+                    let mut scale = before.q_scale;
+                    for k in 0..2 {
+                        if which[k] {
+                            scale[k] = (scale[k] * factor).min(self.cfg.manoeuvre_inflation_max);
+                        }
+                    }
+                    prior = predict(&before, dt, scale, &self.cfg);
+                    (post, gated) = models.fuse(&prior, &measurement, &self.cfg);
+                    factor *= 10.0;
+                }
+            }
+            let e = &mut self.chain[i];
+            e.prior = prior;
+            e.post = post;
+            e.gated = gated;
+        }
+        // Gating runs and resets look at the newest entries only.
+        if let Some(last) = self.chain.back() {
+            let sensor = last.measurement.sensor();
+            if from == self.chain.len() - 1 && !matches!(last.measurement, Measurement::Frame) {
+                if last.gated {
+                    self.gated_run[sensor] += 1;
+                    self.carried_flags |= pose_flags::MEASUREMENT_GATED;
+                } else {
+                    self.gated_run[sensor] = 0;
+                }
+            } else if self.chain.range(from..).any(|e| e.gated) {
+                self.carried_flags |= pose_flags::MEASUREMENT_GATED;
+            }
+        }
+        let diverged = self
+            .chain
+            .back()
+            .is_some_and(|e| !e.post.p.iter().all(|v| v.is_finite()));
+        if diverged || self.gated_run.iter().any(|n| *n >= self.cfg.reset_after_gated) {
+            tracing::warn!(
+                gated = ?self.gated_run,
+                diverged,
+                "estimator restarts from the measurements"
+            );
+            self.chain.clear();
+            self.gated_run = [0; 3];
+            self.resets += 1;
+        }
+    }
+
+    /// Starts the chain: at a station observation, with the attitude from the newest tilt and
+    /// spot by the paper's model once both are there. Until then nothing is kept.
+    fn start(&mut self, time_ns: u64, rank: u8, sequence: u64, measurement: Measurement) {
+        let Measurement::Station(m) = measurement else {
+            self.remember_for_start(measurement);
+            return;
+        };
+        let Some((tilt, spot)) = self.start_tilt.zip(self.start_spot) else {
+            return;
+        };
+        let obs = RawObservation {
+            station: m,
+            tilt,
+            spot,
+        };
+        let Ok(sol) = solve_pose_with(&obs, &self.cal, tspose_model::ModelChecks::ALL) else {
+            return;
+        };
+        let c = &self.cfg;
+        let sa = (self.noise.station_angle_arcsec / 3600.0).to_radians();
+        let sd = self.noise.distance_mm * 1e-3 + self.noise.distance_ppm * 1e-6 * m.slope_distance_m;
+        let lateral = m.slope_distance_m * sa;
+        let pos_sigma = sd.max(lateral);
+        let mut p = Cov::zeros();
+        let i3 = Matrix3::<f64>::identity();
+        for (k, s) in [
+            (P, pos_sigma),
+            (V, c.initial_velocity_m_s),
+            (A, c.initial_acceleration_m_s2),
+            (J, c.initial_jerk_m_s3),
+            (TH, c.initial_attitude_deg.to_radians()),
+            (W, c.initial_angular_rate_deg_s.to_radians()),
+            (AL, c.initial_angular_acceleration_deg_s2.to_radians()),
+        ] {
+            p.fixed_view_mut::<3, 3>(k, k).copy_from(&(i3 * (s * s)));
+        }
+        let x = Nominal {
+            p: m.position_m(),
+            v: Vector3::zeros(),
+            a: Vector3::zeros(),
+            j: Vector3::zeros(),
+            r: sol.pose.rotation(),
+            w: Vector3::zeros(),
+            al: Vector3::zeros(),
+        };
+        let b = Belief {
+            x,
+            p,
+            q_scale: [1.0; 2],
+        };
+        self.chain.push_back(Entry {
+            time_ns,
+            rank,
+            sequence,
+            measurement,
+            prior: b,
+            post: b,
+            gated: false,
+        });
+        self.carried_flags |= pose_flags::ESTIMATOR_RESET;
+    }
+
+    /// Whether the entry before `i` of the same sensor was gated.
+    fn previous_gated(&self, i: usize) -> bool {
+        let sensor = self.chain[i].measurement.sensor();
+        self.chain
+            .range(..i)
+            .rev()
+            .take(64)
+            .find(|e| e.measurement.sensor() == sensor && !matches!(e.measurement, Measurement::Frame))
+            .is_some_and(|e| e.gated)
+    }
+
+    fn remember_for_start(&mut self, m: Measurement) {
+        match m {
+            Measurement::Tilt(t) => self.start_tilt = Some(t),
+            Measurement::Spot(s) => self.start_spot = Some(s),
+            _ => {}
+        }
+    }
+
+    /// The belief at chain entry `idx`: filtered, or smoothed backwards from the chain's end
+    /// (Rauch–Tung–Striebel on the error state).
+    fn belief_at(&self, idx: usize, smoothed: bool) -> Belief {
+        let mut b = self.chain[idx].post;
+        if !smoothed {
+            return b;
+        }
+        let last = self.chain.len() - 1;
+        let mut s = self.chain[last].post;
+        for k in (idx..last).rev() {
+            let (fk, next) = (&self.chain[k], &self.chain[k + 1]);
+            let dt = (next.time_ns - fk.time_ns) as f64 * 1e-9;
+            let (_, f, _) = transition(&fk.post.x, dt, &self.cfg);
+            let Some(chol) = next.prior.p.cholesky() else {
+                return b;
+            };
+            // C = P_f·Fᵀ·P_p⁻¹ = (P_p⁻¹·F·P_f)ᵀ
+            let c = chol.solve(&(f * fk.post.p)).transpose();
+            let mut x = fk.post.x;
+            x.inject(&(c * s.x.difference(&next.prior.x)));
+            let p = fk.post.p + c * (s.p - next.prior.p) * c.transpose();
+            s = Belief {
+                x,
+                p: (p + p.transpose()) * 0.5,
+                q_scale: fk.post.q_scale,
+            };
+        }
+        b = s;
+        b
+    }
+
+    /// The pose of frame `spot` from the chain.
+    fn pose_at(&mut self, spot: &SpotCentroid, flags: u32, smoothed: bool) -> Pose {
+        let key = (spot.time_ns, 2u8, spot.sequence);
+        let idx = self.chain.iter().position(|e| e.key() == key);
+        let mut pose = pose_from_parts(spot, flags);
+        let mut newest = [None::<(u64, u64)>; 3];
+        if let Some(idx) = idx {
+            for e in self.chain.range(..=idx) {
+                let sensor = e.measurement.sensor();
+                if sensor != input::SPOT {
+                    newest[sensor] = Some((e.time_ns, e.sequence));
+                }
+            }
+        }
+        for (sensor, missing) in [
+            (input::TILT, pose_flags::MISSING_TILT),
+            (input::STATION, pose_flags::MISSING_STATION),
+        ] {
+            match newest[sensor] {
+                Some((time_ns, sequence)) => {
+                    let age = (spot.time_ns as i128 - time_ns as i128) as i64;
+                    pose.input_age_ns[sensor] = age;
+                    pose.input_sequence[sensor] = sequence;
+                    if age.abs() > self.max_age_ns {
+                        pose.flags |= pose_flags::STALE_INPUT;
+                    }
+                }
+                None => pose.flags |= missing,
+            }
+        }
+        let Some(idx) = idx else {
+            return pose;
+        };
+        pose.flags |= std::mem::take(&mut self.carried_flags);
+        let b = self.belief_at(idx, smoothed);
+        crate::pose::fill_pose(
+            &mut pose,
+            &b.x.p,
+            &b.x.r,
+            &b.p.fixed_view::<3, 3>(P, P).into_owned(),
+            &b.p.fixed_view::<3, 3>(P, TH).into_owned(),
+            &b.p.fixed_view::<3, 3>(TH, TH).into_owned(),
+            &self.calibration_attitude_covariance(&b.x),
+            &self.limits,
+        );
+        pose.model_status = model_status::OK;
+        pose
+    }
+
+    /// The attitude covariance (δθ, rad²) a calibration uncertainty adds: the mount angles'
+    /// and the inclinometer zeros' σ through the sensitivity of the four attitude constraints.
+    fn calibration_attitude_covariance(&self, x: &Nominal) -> Matrix3<f64> {
+        let Some(u) = self.cal.uncertainty() else {
+            return Matrix3::zeros();
+        };
+        let (f, _) = Models {
+            cal: &self.cal,
+            noise: &self.noise,
+            lever_arm_s: self.cal.inclinometer().lever_arm(),
+        }
+        .specific_force(x);
+        crate::pose::calibration_attitude_covariance(&self.cal, u, &self.noise, &x.r, &x.p, &f)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand_distr::{Distribution, Normal};
+    use std::path::Path;
+    use tspose_model::{Pose as ModelPose, observe_with};
+    use tspose_sim::Scene;
+
+    /// Errors (x, y, z m; roll, pitch, yaw rad) and σ of the unflagged poses of a scene fed to
+    /// the estimator at exact times: station 20 Hz received 36 ms late, tilt 100 Hz received
+    /// 5 ms late, frames 100 Hz with 0.05 px of spot noise.
+    pub(crate) fn run_scene(
+        scene_toml: &str,
+        seconds: f64,
+        smoothed: bool,
+    ) -> Vec<([f64; 6], [f64; 6], u32)> {
+        let scene = Scene::from_toml_str(scene_toml, "test", Path::new(".")).unwrap();
+        let cal = Calibration::paper();
+        let noise = NoiseModel {
+            spot_sigma_px: 0.05,
+            ..NoiseModel::default()
+        };
+        let mut est = Estimator::new(
+            EstimatorConfig::default(),
+            cal.clone(),
+            noise,
+            SigmaLimits::default(),
+            500.0,
+            smoothed,
+        );
+        let t0: u64 = 1_000_000_000;
+        let ns = |t_s: f64| t0 + (t_s * 1e9).round() as u64;
+        // (release time, message)
+        enum Msg {
+            Station(StationObservation),
+            Tilt(TiltSample),
+            Spot(SpotCentroid),
+        }
+        let mut msgs: Vec<(u64, Msg)> = Vec::new();
+        let n_frames = (seconds * 100.0) as u64;
+        let mut raw = 0.0;
+        for k in 0..n_frames / 5 {
+            let t = k as f64 * 0.05;
+            let m = scene.station_sample(k, t).measurement;
+            raw += (m.position_m() - scene.truth(t).pose.position_m).x.powi(2);
+            msgs.push((
+                ns(t + 0.036),
+                Msg::Station(StationObservation {
+                    sequence: k,
+                    time_ns: ns(t),
+                    receive_time_ns: ns(t + 0.036),
+                    hz_rad: m.hz_rad,
+                    zenith_rad: m.zenith_rad,
+                    slope_distance_m: m.slope_distance_m,
+                    flags: station_flags::VALID,
+                    ..Default::default()
+                }),
+            ));
+        }
+        eprintln!("raw station x rms {}", (raw / (n_frames / 5) as f64).sqrt());
+        let spot_noise = Normal::new(0.0, 0.05).unwrap();
+        let mut rng = tspose_sim::sensors::sample_rng(3, 99, 0);
+        for k in 0..n_frames {
+            let t = k as f64 * 0.01;
+            let tilt = scene.tilt_sample(k, t).reading;
+            msgs.push((
+                ns(t + 0.005),
+                Msg::Tilt(TiltSample {
+                    sequence: k,
+                    time_ns: ns(t),
+                    receive_time_ns: ns(t + 0.005),
+                    eta_rad: tilt.eta_rad,
+                    theta_rad: tilt.theta_rad,
+                    flags: tilt_flags::VALID,
+                    ..Default::default()
+                }),
+            ));
+            let tf = t + 0.003;
+            let truth = scene.truth(tf).pose;
+            let o = observe_with(&truth, &cal, tspose_model::ModelChecks::ANALYSIS).unwrap();
+            msgs.push((
+                ns(tf + 0.003),
+                Msg::Spot(SpotCentroid {
+                    sequence: k,
+                    frame_sequence: k,
+                    time_ns: ns(tf),
+                    u_px: o.spot.u_px + spot_noise.sample(&mut rng),
+                    v_px: o.spot.v_px + spot_noise.sample(&mut rng),
+                    flags: spot_flags::VALID,
+                    ..Default::default()
+                }),
+            ));
+        }
+        msgs.sort_by_key(|m| m.0);
+        let mut out = Vec::new();
+        let mut take = |p: Pose, out: &mut Vec<([f64; 6], [f64; 6], u32)>| {
+            if p.flags & pose_flags::VALID == 0 {
+                return;
+            }
+            let tf = (p.time_ns - t0) as f64 * 1e-9;
+            let truth: ModelPose = scene.truth(tf).pose;
+            let e = [
+                p.position_m[0] - truth.position_m.x,
+                p.position_m[1] - truth.position_m.y,
+                p.position_m[2] - truth.position_m.z,
+                wrap_pi(p.roll_rad - truth.roll_rad),
+                wrap_pi(p.pitch_rad - truth.pitch_rad),
+                wrap_pi(p.yaw_rad - truth.yaw_rad),
+            ];
+            out.push((e, p.sigma, p.flags));
+        };
+        let dbg = std::env::var("EST_DEBUG").is_ok();
+        for (at, m) in msgs {
+            match m {
+                Msg::Station(s) => est.push_station(&s),
+                Msg::Tilt(t) => est.push_tilt(&t),
+                Msg::Spot(s) => est.push_spot(&s, at),
+            }
+            while let Some(p) = est.pop_ready(at) {
+                if dbg && p.frame_sequence > 380 && p.frame_sequence < 420 {
+                    eprintln!(
+                        "{} flags {:#x} σx {:.5} chain {} pending {}",
+                        p.frame_sequence,
+                        p.flags,
+                        p.sigma[0],
+                        est.chain.len(),
+                        est.pending.len()
+                    );
+                }
+                take(p, &mut out);
+            }
+        }
+        eprintln!("late dropped {} resets {}", est.late_dropped, est.resets);
+        out
+    }
+
+    pub(crate) fn rms(poses: &[([f64; 6], [f64; 6], u32)], from: usize) -> ([f64; 6], [f64; 6], usize) {
+        let tail = &poses[from.min(poses.len())..];
+        let n = tail.len().max(1) as f64;
+        let mut e = [0.0; 6];
+        let mut z = [0.0; 6];
+        for (err, sigma, _) in tail {
+            for k in 0..6 {
+                e[k] += err[k] * err[k] / n;
+                z[k] += (err[k] / sigma[k]).powi(2) / n;
+            }
+        }
+        (e.map(f64::sqrt), z.map(f64::sqrt), tail.len())
+    }
+
+    const LINE: &str = r#"
+seed = 7
+[trajectory]
+kind = "line"
+start_m = [12.0, 0.0, 0.3]
+velocity_m_s = [1.0, 0.2, 0.0]
+[oscillation.yaw]
+amplitude_deg = 3.0
+frequency_hz = 0.5
+[oscillation.pitch]
+amplitude_deg = 2.0
+frequency_hz = 0.3
+[oscillation.roll]
+amplitude_deg = 2.0
+frequency_hz = 0.2
+"#;
+
+    #[test]
+    fn tracks_a_line_with_oscillating_attitude_consistently() {
+        let mut poses = Vec::new();
+        for seed in 1..=6 {
+            let p = run_scene(&LINE.replace("seed = 7", &format!("seed = {seed}")), 8.0, false);
+            poses.extend_from_slice(&p[200..]);
+        }
+        let mut counts = [0u32; 16];
+        for p in &poses {
+            for b in 0..16 {
+                counts[b] += (p.2 >> b) & 1;
+            }
+        }
+        eprintln!("flags {counts:?}");
+        let (e, z, n) = rms(&poses, 0);
+        eprintln!("rms {e:?}\nnormalised {z:?} over {n}");
+        assert!(n > 500);
+        let pos = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+        assert!(pos < 1.0e-3, "position {pos}");
+        assert!(e[3].to_degrees() < 0.005, "roll {}", e[3].to_degrees());
+        assert!(e[4].to_degrees() < 0.003 && e[5].to_degrees() < 0.001);
+        for (k, z) in z.iter().enumerate() {
+            assert!((0.6..1.5).contains(z), "dof {k}: normalised rms {z}");
+        }
+    }
+}
