@@ -995,6 +995,8 @@ pub fn uncertainty_section(report: &Report) -> UncertaintySection {
         reference_x_m: sigma("ref_x_m"),
         reference_y_m: sigma("ref_y_m"),
         reference_z_m: sigma("ref_z_m"),
+        // Level II does not fit the inclinometer's zero offsets.
+        ..UncertaintySection::default()
     }
 }
 

@@ -95,8 +95,8 @@ pub struct NoiseSection {
     pub spot_sigma_px: Option<f64>,
 }
 
-/// `[uncertainty]`: σ of the fitted parameters (level II): the mount angles and the reference
-/// point; each key optional.
+/// `[uncertainty]`: σ of the fitted parameters (level II): the mount angles, the reference
+/// point and the inclinometer's zero offsets (η, θ); each key optional.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct UncertaintySection {
@@ -112,6 +112,22 @@ pub struct UncertaintySection {
     pub reference_y_m: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reference_z_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inclinometer_zero_eta_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inclinometer_zero_theta_deg: Option<f64>,
+}
+
+impl UncertaintySection {
+    /// σ of the mount angles (θx, θy, θz), rad; unset keys 0.
+    pub fn mount_sigma_rad(&self) -> [f64; 3] {
+        [self.theta_x_deg, self.theta_y_deg, self.theta_z_deg].map(|s| s.unwrap_or(0.0).to_radians())
+    }
+    /// σ of the inclinometer's zero offsets (η, θ), rad; unset keys 0.
+    pub fn inclinometer_zero_sigma_rad(&self) -> [f64; 2] {
+        [self.inclinometer_zero_eta_deg, self.inclinometer_zero_theta_deg]
+            .map(|s| s.unwrap_or(0.0).to_radians())
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -347,6 +363,14 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
             ("uncertainty.reference_x_m", u.reference_x_m),
             ("uncertainty.reference_y_m", u.reference_y_m),
             ("uncertainty.reference_z_m", u.reference_z_m),
+            (
+                "uncertainty.inclinometer_zero_eta_deg",
+                u.inclinometer_zero_eta_deg,
+            ),
+            (
+                "uncertainty.inclinometer_zero_theta_deg",
+                u.inclinometer_zero_theta_deg,
+            ),
         ]);
     }
     for (key, sigma) in sigmas {
@@ -455,7 +479,7 @@ z_m = 0.043
     #[test]
     fn noise_and_uncertainty_sections_round_trip() {
         let text = format!(
-            "{PAPER}\n[noise]\nstation_angle_arcsec = 0.8\ndistance_mm = 0.4\n\n[uncertainty]\ntheta_x_deg = 0.02\nreference_z_m = 0.0001\n"
+            "{PAPER}\n[noise]\nstation_angle_arcsec = 0.8\ndistance_mm = 0.4\n\n[uncertainty]\ntheta_x_deg = 0.02\nreference_z_m = 0.0001\ninclinometer_zero_theta_deg = 0.01\n"
         );
         let c = Calibration::from_toml_str(&text, "t").unwrap();
         let n = c.noise().unwrap();
@@ -463,7 +487,10 @@ z_m = 0.043
             (n.station_angle_arcsec, n.distance_mm, n.tilt_sigma_deg),
             (Some(0.8), Some(0.4), None)
         );
-        assert_eq!(c.uncertainty().unwrap().theta_x_deg, Some(0.02));
+        let u = c.uncertainty().unwrap();
+        assert_eq!(u.theta_x_deg, Some(0.02));
+        assert_eq!(u.inclinometer_zero_sigma_rad(), [0.0, 0.01f64.to_radians()]);
+        assert_eq!(u.mount_sigma_rad()[1], 0.0);
         let again = Calibration::from_toml_str(&c.to_toml_string(), "again").unwrap();
         assert_eq!(again, c);
         assert_eq!(
@@ -473,6 +500,10 @@ z_m = 0.043
         );
         let e = err(&format!("{PAPER}\n[noise]\ndistance_mm = -1.0\n"));
         assert!(e.contains("noise.distance_mm") && e.contains("σ"), "{e}");
+        let e = err(&format!(
+            "{PAPER}\n[uncertainty]\ninclinometer_zero_eta_deg = -0.1\n"
+        ));
+        assert!(e.contains("uncertainty.inclinometer_zero_eta_deg"), "{e}");
         let e = err(&format!("{PAPER}\n[noise]\ndistance_sigma_mm = 1.0\n"));
         assert!(e.contains("distance_sigma_mm"), "{e}");
     }
