@@ -25,6 +25,14 @@ pub enum Trajectory {
         #[serde(default)]
         start_angle_deg: f64,
     },
+    /// Constant velocity from `start_m` at scene time 0 until `brake_at_s`, then a constant
+    /// deceleration along the velocity to rest, held from then on.
+    Braking {
+        start_m: [f64; 3],
+        velocity_m_s: [f64; 3],
+        brake_at_s: f64,
+        deceleration_m_s2: f64,
+    },
     /// Piecewise cubic Hermite (Catmull-Rom tangents) through timed points; held at the ends.
     Waypoints {
         points: Vec<Waypoint>,
@@ -102,6 +110,18 @@ impl Trajectory {
                 let acc = -radius_m * w * w * Vector3::new(c, s, 0.0);
                 (p, v, acc)
             }
+            Self::Braking {
+                start_m,
+                velocity_m_s,
+                brake_at_s,
+                deceleration_m_s2,
+            } => braking(
+                v3(*start_m),
+                v3(*velocity_m_s),
+                *brake_at_s,
+                *deceleration_m_s2,
+                t_s,
+            ),
             Self::Waypoints { points } => hermite(points, t_s),
         }
     }
@@ -132,6 +152,20 @@ impl Trajectory {
                     Ok(())
                 }
             }
+            Self::Braking {
+                start_m,
+                velocity_m_s,
+                brake_at_s,
+                deceleration_m_s2,
+            } => {
+                if !finite(start_m) || !finite(velocity_m_s) || !brake_at_s.is_finite() {
+                    Err("braking needs finite start_m, velocity_m_s and brake_at_s".into())
+                } else if !(*deceleration_m_s2 > 0.0 && deceleration_m_s2.is_finite()) {
+                    Err("braking needs a positive deceleration_m_s2".into())
+                } else {
+                    Ok(())
+                }
+            }
             Self::Waypoints { points } => {
                 if points.len() < 2 {
                     return Err("waypoints need at least two points".into());
@@ -146,6 +180,39 @@ impl Trajectory {
             _ => Ok(()),
         }
     }
+}
+
+/// Cruise at `v`, brake at `d` from `brake_at_s` until rest, then hold.
+fn braking(
+    start: Vector3<f64>,
+    v: Vector3<f64>,
+    brake_at_s: f64,
+    d: f64,
+    t_s: f64,
+) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+    if t_s <= brake_at_s {
+        return (start + v * t_s, v, Vector3::zeros());
+    }
+    let at_brake = start + v * brake_at_s;
+    let speed = v.norm();
+    if speed == 0.0 {
+        return (at_brake, Vector3::zeros(), Vector3::zeros());
+    }
+    let dir = v / speed;
+    let stop_after_s = speed / d;
+    let tau = t_s - brake_at_s;
+    if tau >= stop_after_s {
+        return (
+            at_brake + dir * (speed * speed / (2.0 * d)),
+            Vector3::zeros(),
+            Vector3::zeros(),
+        );
+    }
+    (
+        at_brake + v * tau - dir * (0.5 * d * tau * tau),
+        v - dir * (d * tau),
+        -dir * d,
+    )
 }
 
 /// Cubic Hermite through the points with Catmull-Rom tangents (zero at the ends).
@@ -228,6 +295,12 @@ mod tests {
                 speed_m_s: 3.0,
                 start_angle_deg: 10.0,
             },
+            Trajectory::Braking {
+                start_m: [12.0, 0.0, 0.3],
+                velocity_m_s: [2.0, 0.0, 0.0],
+                brake_at_s: 1.0,
+                deceleration_m_s2: 0.5,
+            },
             Trajectory::Waypoints {
                 points: vec![
                     Waypoint {
@@ -269,6 +342,46 @@ mod tests {
         };
         let (_, v, a) = c.kinematics(2.0);
         assert!((v.norm() - 3.0).abs() < 1e-12 && (a.norm() - 0.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn braking_stops_where_and_when_expected() {
+        let b = Trajectory::Braking {
+            start_m: [12.0, 0.0, 0.3],
+            velocity_m_s: [2.0, 0.0, 0.0],
+            brake_at_s: 4.0,
+            deceleration_m_s2: 0.5,
+        };
+        assert!(b.validate().is_ok());
+        let (p, v, a) = b.kinematics(3.0);
+        assert!((p - Vector3::new(18.0, 0.0, 0.3)).norm() < 1e-12 && (v.x - 2.0).abs() < 1e-12);
+        assert_eq!(a, Vector3::zeros());
+        let (_, v, a) = b.kinematics(6.0);
+        assert!((v.x - 1.0).abs() < 1e-12 && (a.x + 0.5).abs() < 1e-12);
+        // 4 s of braking from 2 m/s: 4 m beyond (20, 0, 0.3), at rest from t = 8 s.
+        let rest = Vector3::new(24.0, 0.0, 0.3);
+        for t in [8.0, 8.0 + 1e-9, 30.0] {
+            let (p, v, a) = b.kinematics(t);
+            assert!((p - rest).norm() < 1e-9 && v.norm() < 1e-8 && (t == 8.0 || a == Vector3::zeros()));
+        }
+        let (p, _, _) = b.kinematics(8.0 - 1e-6);
+        assert!((p - rest).norm() < 1e-9, "continuous at the stop");
+        for (bad, what) in [(0.0, "deceleration"), (f64::NAN, "deceleration")] {
+            let t = Trajectory::Braking {
+                start_m: [0.0; 3],
+                velocity_m_s: [1.0, 0.0, 0.0],
+                brake_at_s: 1.0,
+                deceleration_m_s2: bad,
+            };
+            assert!(t.validate().unwrap_err().contains(what));
+        }
+        let still = Trajectory::Braking {
+            start_m: [5.0, 0.0, 0.0],
+            velocity_m_s: [0.0; 3],
+            brake_at_s: 0.0,
+            deceleration_m_s2: 1.0,
+        };
+        assert_eq!(still.kinematics(3.0).0, Vector3::new(5.0, 0.0, 0.0));
     }
 
     #[test]
