@@ -12,8 +12,8 @@ pub mod trajectory;
 
 pub use render::{FrameRenderer, RenderedSpot};
 pub use scene::{
-    CalibrationSource, CameraSim, DeviceClockSim, InclinometerSim, Scene, SceneError, StationSim,
-    TransportSim,
+    CalibrationErrorSim, CalibrationOffsets, CalibrationSource, CameraSim, DeviceClockSim, InclinometerSim,
+    Scene, SceneError, StationSim, TransportSim,
 };
 pub use sensors::{Schedule, SimStationSample, SimTiltSample, sample_rng};
 pub use sources::{SimFrameSource, SimStationSource, SimTiltSource};

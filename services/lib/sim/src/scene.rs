@@ -1,9 +1,10 @@
 //! The scene file (TOML): what is simulated, at which rates, with which noise.
 
 use crate::trajectory::{Oscillation, Trajectory, TruthState, truth_at};
+use rand_distr::Distribution;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use tspose_model::Calibration;
+use tspose_model::{Calibration, CameraMount};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
@@ -135,6 +136,10 @@ pub struct InclinometerSim {
     pub latency_ms: f64,
     /// The sensor's low-pass filter: a reading shows the tilt of this long ago.
     pub filter_delay_ms: f64,
+    /// First-order low-pass of the sensed specific force (−3 dB), Hz; 0: none.
+    pub bandwidth_hz: f64,
+    /// The inclinometer's offset from the prism, in frame S.
+    pub lever_arm_m: [f64; 3],
     pub clock: DeviceClockSim,
     pub transport: TransportSim,
 }
@@ -147,6 +152,8 @@ impl Default for InclinometerSim {
             range_deg: 15.0,
             latency_ms: 5.0,
             filter_delay_ms: 0.0,
+            bandwidth_hz: 0.0,
+            lever_arm_m: [0.0; 3],
             clock: DeviceClockSim::default(),
             transport: TransportSim::default(),
         }
@@ -181,6 +188,27 @@ impl Default for StationSim {
             transport: TransportSim::default(),
         }
     }
+}
+
+/// `[scene.calibration_error]`: how the true calibration the scene is rendered with differs
+/// from its `calibration` (the fusion keeps its own file). Each angle is the fixed part plus a
+/// per-seed Gaussian draw of the given σ.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrationErrorSim {
+    /// Added to the mount's (θx, θy, θz).
+    pub camera_to_sensor_deg: [f64; 3],
+    /// Added to every inclinometer reading (η, θ).
+    pub inclinometer_zero_deg: [f64; 2],
+    pub camera_to_sensor_sigma_deg: f64,
+    pub inclinometer_zero_sigma_deg: f64,
+}
+
+/// The calibration error of one scene (seed): fixed part plus its random draw.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct CalibrationOffsets {
+    pub camera_to_sensor_deg: [f64; 3],
+    pub inclinometer_zero_deg: [f64; 2],
 }
 
 /// A lock loss of the emulated total station: from scene time `at_s`, for `duration_s`.
@@ -240,6 +268,8 @@ pub struct Scene {
     pub inclinometer: InclinometerSim,
     #[serde(default)]
     pub station: StationSim,
+    #[serde(default)]
+    pub calibration_error: CalibrationErrorSim,
     /// Faults of the device emulators.
     #[serde(default)]
     pub faults: Faults,
@@ -316,6 +346,15 @@ impl Scene {
             ("station.distance_ppm", self.station.distance_ppm),
             ("station.latency_ms", self.station.latency_ms),
             ("inclinometer.filter_delay_ms", self.inclinometer.filter_delay_ms),
+            ("inclinometer.bandwidth_hz", self.inclinometer.bandwidth_hz),
+            (
+                "calibration_error.camera_to_sensor_sigma_deg",
+                self.calibration_error.camera_to_sensor_sigma_deg,
+            ),
+            (
+                "calibration_error.inclinometer_zero_sigma_deg",
+                self.calibration_error.inclinometer_zero_sigma_deg,
+            ),
             ("camera.transport.jitter_ms", self.camera.transport.jitter_ms),
             (
                 "inclinometer.transport.jitter_ms",
@@ -329,6 +368,22 @@ impl Scene {
         for (key, v) in non_negative {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err(format!("`{key}` must be a non-negative number"));
+            }
+        }
+        let finite = [
+            ("inclinometer.lever_arm_m", &self.inclinometer.lever_arm_m[..]),
+            (
+                "calibration_error.camera_to_sensor_deg",
+                &self.calibration_error.camera_to_sensor_deg[..],
+            ),
+            (
+                "calibration_error.inclinometer_zero_deg",
+                &self.calibration_error.inclinometer_zero_deg[..],
+            ),
+        ];
+        for (key, v) in finite {
+            if !v.iter().all(|x| x.is_finite()) {
+                return Err(format!("`{key}` must be finite"));
             }
         }
         for (device, f) in [
@@ -352,9 +407,47 @@ impl Scene {
         Ok(())
     }
 
-    /// The true calibration of the simulated sensor.
+    /// The true calibration of the simulated sensor: `calibration` with the mount error of
+    /// [`Scene::calibration_offsets`].
     pub fn true_calibration(&self) -> Result<Calibration, SceneError> {
-        self.calibration.load(&self.base_dir)
+        let nominal = self.calibration.load(&self.base_dir)?;
+        let [dx, dy, dz] = self.calibration_offsets().camera_to_sensor_deg;
+        if [dx, dy, dz] == [0.0; 3] {
+            return Ok(nominal);
+        }
+        let m = nominal.mount();
+        let mount = CameraMount {
+            theta_x_deg: m.theta_x_deg + dx,
+            theta_y_deg: m.theta_y_deg + dy,
+            theta_z_deg: m.theta_z_deg + dz,
+        };
+        Ok(nominal.with_mount(mount)?)
+    }
+
+    /// The calibration error of this scene: the fixed part plus the seed's draw (its own random
+    /// stream: the mount angles from sample 0, the zero offsets from sample 1).
+    pub fn calibration_offsets(&self) -> CalibrationOffsets {
+        let e = &self.calibration_error;
+        let draw = |k: u64, sigma_deg: f64, fixed: &[f64]| -> Vec<f64> {
+            let mut rng = crate::sensors::sample_rng(self.seed, crate::sensors::STREAM_CALIBRATION, k);
+            fixed
+                .iter()
+                .map(|&f| {
+                    if sigma_deg > 0.0 {
+                        let z: f64 = rand_distr::StandardNormal.sample(&mut rng);
+                        f + sigma_deg * z
+                    } else {
+                        f
+                    }
+                })
+                .collect()
+        };
+        let m = draw(0, e.camera_to_sensor_sigma_deg, &e.camera_to_sensor_deg);
+        let z = draw(1, e.inclinometer_zero_sigma_deg, &e.inclinometer_zero_deg);
+        CalibrationOffsets {
+            camera_to_sensor_deg: [m[0], m[1], m[2]],
+            inclinometer_zero_deg: [z[0], z[1]],
+        }
     }
 
     /// Ground truth at scene time `t_s` (seconds since the run's epoch).
@@ -417,5 +510,32 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("fsp"), "{e}");
+        let base = "[trajectory]\nkind = \"static\"\nposition_m = [1.0, 0.0, 0.0]\n";
+        for (text, key) in [
+            (
+                "[inclinometer]\nbandwidth_hz = -1.0\n",
+                "inclinometer.bandwidth_hz",
+            ),
+            (
+                "[calibration_error]\ninclinometer_zero_sigma_deg = -0.1\n",
+                "inclinometer_zero_sigma_deg",
+            ),
+            (
+                "[calibration_error]\ncamera_to_sensor_deg = [0.0, 1.0]\n",
+                "camera_to_sensor_deg",
+            ),
+            ("[calibration_error]\nzero_deg = [0.0, 1.0]\n", "zero_deg"),
+        ] {
+            let e = Scene::from_toml_str(&format!("{base}{text}"), "t", Path::new(".")).unwrap_err();
+            assert!(e.to_string().contains(key), "{key}: {e}");
+        }
+        let s = Scene::from_toml_str(
+            &format!("{base}[inclinometer]\nlever_arm_m = [0.0, 0.0, -0.05]\nbandwidth_hz = 20.0\n[calibration_error]\ncamera_to_sensor_sigma_deg = 0.02\n"),
+            "t",
+            Path::new("."),
+        )
+        .unwrap();
+        assert_eq!(s.inclinometer.lever_arm_m, [0.0, 0.0, -0.05]);
+        assert_eq!(s.calibration_error.camera_to_sensor_sigma_deg, 0.02);
     }
 }
