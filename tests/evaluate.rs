@@ -16,6 +16,9 @@ fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
             "4",
             "--warmup",
             "2",
+            // The estimator's policies are not built on every branch yet.
+            "--policies",
+            "latest,interpolate,extrapolate",
             "--instance",
             &format!("t-eval-{}", std::process::id()),
             "--json",
@@ -42,7 +45,27 @@ fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
         ] {
             assert!(r[policy][key].as_f64().is_some(), "{policy}.{key} in {r}");
         }
+        for key in [
+            "unflagged_share",
+            "nees_outliers_unflagged",
+            "nees_outliers_unflagged_count",
+            "beyond_5sigma_unflagged",
+        ] {
+            assert!(r[policy][key].as_f64().is_some(), "{policy}.{key} in {r}");
+        }
+        for dof in ["x", "y", "z", "roll", "pitch", "yaw"] {
+            let c = &r[policy]["consistency"][dof];
+            assert!(
+                c["coverage_3sigma"].as_f64().is_some(),
+                "{policy}.consistency.{dof} in {r}"
+            );
+            assert!(
+                c.get("normalised_rms").is_some(),
+                "{policy}.consistency.{dof} in {r}"
+            );
+        }
     }
+    assert!(r.get("estimate").is_none(), "only the policies asked for");
     let i = &r["interpolate"];
     assert!(i["position_rms_mm"].as_f64().unwrap() < 1.5, "{i}");
     assert!(i["yaw_rms_deg"].as_f64().unwrap() < 0.01, "{i}");

@@ -1,12 +1,13 @@
-//! `tspose evaluate LAUNCH.toml`: one run of the scenario feeding one fusion service per
-//! alignment policy (the same inputs for all three), then the error against truth per DOF
-//! (all valid poses, and those without quality flags) and the latency each policy costs.
-//! The evaluation is an [`Observer`] of the run: one pose stream per policy, and the truth.
+//! `tspose evaluate LAUNCH.toml`: runs of the scenario (one per scene seed) feeding one fusion
+//! service per policy (the same inputs for all), then, pooled over the runs, the error against
+//! truth per DOF (all valid poses, and those without quality flags), the consistency of the
+//! poses' covariance with those errors, and the latency each policy costs.
+//! The evaluation is an [`Observer`] of a run: one pose stream per policy, and the truth.
 
 use crate::cmd_run::run_duration;
 use crate::launchfile::{LaunchFile, check_instance};
 use crate::pipeline::Pipeline;
-use crate::stats::{ErrorLog, ErrorTable, Latencies, SpanLatency, TruthWindow, is_clean};
+use crate::stats::{DofConsistency, ErrorLog, ErrorTable, Latencies, SpanLatency, TruthWindow, is_clean};
 use crate::supervisor::Observer;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
@@ -32,6 +33,22 @@ pub struct EvaluateArgs {
     /// Write the per-policy results here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// The fusion policies evaluated, comma-separated (default: all).
+    #[arg(long, value_delimiter = ',', value_parser = parse_policy)]
+    policies: Vec<Policy>,
+    /// Runs of the scenario with scene seeds seed, seed+1, …; statistics pooled over all.
+    #[arg(long, default_value_t = 1)]
+    seeds: u32,
+    /// Write SVGs of the error over time with the ±3σ band here (per policy, first run).
+    #[arg(long)]
+    plots: Option<PathBuf>,
+}
+
+fn parse_policy(name: &str) -> Result<Policy, String> {
+    Policy::ALL.into_iter().find(|p| p.name() == name).ok_or_else(|| {
+        let names: Vec<&str> = Policy::ALL.iter().map(|p| p.name()).collect();
+        format!("unknown policy `{name}` (one of {})", names.join(", "))
+    })
 }
 
 /// The pose topic of a policy's fusion service.
@@ -59,12 +76,25 @@ impl EvaluationTopics {
 
 /// What one policy's pose stream gave since the warm-up ended.
 #[derive(Default)]
-struct PolicyStream {
+pub struct PolicyStream {
     latencies: Latencies,
     errors: ErrorLog,
     poses: u64,
     flagged: u64,
     flag_counts: [u64; 32],
+}
+
+impl PolicyStream {
+    /// Another run's stream pooled into this one.
+    fn absorb(&mut self, other: PolicyStream) {
+        self.latencies.absorb(&other.latencies);
+        self.errors.absorb(other.errors);
+        self.poses += other.poses;
+        self.flagged += other.flagged;
+        for (c, o) in self.flag_counts.iter_mut().zip(other.flag_counts) {
+            *c += o;
+        }
+    }
 }
 
 /// The per-policy pose streams of a run, compared with the truth.
@@ -96,6 +126,11 @@ impl<'s> Evaluation<'s> {
             .zip(&self.streams)
             .map(|((policy, _), s)| (*policy, PolicyReport::of(s)))
             .collect()
+    }
+
+    /// Each policy's stream, in the order of the topics.
+    pub fn into_streams(self) -> Vec<PolicyStream> {
+        self.streams
     }
 }
 
@@ -166,11 +201,23 @@ pub struct PolicyReport {
     /// Errors of all valid poses.
     pub all: ErrorTable,
     pub latency_us: BTreeMap<String, SpanLatency>,
+    /// Unflagged valid poses over all published poses.
+    pub unflagged_share: f64,
+    /// The covariance against the errors of the unflagged poses, per DOF (x, y, z, roll,
+    /// pitch, yaw).
+    pub consistency: BTreeMap<String, DofConsistency>,
+    /// Fraction of unflagged poses whose 6-DOF NEES exceeds 19.8 (χ²₆ 99.7 %) or whose
+    /// covariance is not positive definite.
+    pub nees_outliers_unflagged: f64,
+    pub nees_outliers_unflagged_count: usize,
+    /// Unflagged poses with any DOF's |error| > 5σ.
+    pub beyond_5sigma_unflagged: usize,
 }
 
 impl PolicyReport {
     fn of(s: &PolicyStream) -> Self {
         let unflagged = s.errors.table(true);
+        let consistency = s.errors.consistency_clean();
         let latency_us = s.latencies.summary_us();
         let end_to_end = latency_us.get("end_to_end");
         Self {
@@ -188,20 +235,33 @@ impl PolicyReport {
                 .filter(|(_, n)| *n > 0)
                 .collect(),
             unflagged,
+            unflagged_share: if s.poses == 0 {
+                f64::NAN
+            } else {
+                unflagged.n as f64 / s.poses as f64
+            },
             all: s.errors.table(false),
             latency_us,
+            nees_outliers_unflagged: consistency.nees_outlier_fraction(),
+            nees_outliers_unflagged_count: consistency.nees_outliers,
+            beyond_5sigma_unflagged: consistency.beyond_5sigma,
+            consistency: consistency.dofs,
         }
     }
 }
 
 /// The launch file with its fusion service replaced by one per policy, each publishing on
 /// its own pose topic.
-fn with_fusion_per_policy(mut lf: LaunchFile, file: &std::path::Path) -> Result<LaunchFile> {
+fn with_fusion_per_policy(
+    mut lf: LaunchFile,
+    file: &std::path::Path,
+    policies: &[Policy],
+) -> Result<LaunchFile> {
     let Some(idx) = lf.services.iter().position(|s| s.kind == "fusion") else {
         bail!("{}: no fusion service to evaluate", file.display());
     };
     let template = lf.services.remove(idx);
-    for policy in Policy::ALL {
+    for &policy in policies {
         let mut entry = template.clone();
         entry.name = format!("fusion-{}", policy.name());
         entry
@@ -260,19 +320,71 @@ fn print_table(reports: &[(Policy, PolicyReport)]) {
         let flags = serde_json::to_string(&r.flag_counts).unwrap_or_default();
         println!("{:<12} flags: {flags}", policy.name());
     }
+    print_consistency(reports);
 }
 
-pub fn run(args: &EvaluateArgs) -> Result<()> {
-    let lf = with_fusion_per_policy(LaunchFile::load(&args.file)?, &args.file)?;
-    let instance = args
-        .instance
-        .clone()
-        .unwrap_or_else(|| format!("eval-{}", std::process::id()));
-    check_instance(&instance)?;
+/// Per policy: 3σ coverage and RMS of error/σ per DOF over the unflagged poses, NEES outliers
+/// and poses beyond 5σ.
+fn print_consistency(reports: &[(Policy, PolicyReport)]) {
+    println!(
+        "{:<22} {:>7} {:>7} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} | {:>7} {:>6}",
+        "consistency", "n", "share", "x", "y", "z", "roll", "pitch", "yaw", "NEES>", ">5σ"
+    );
+    for (policy, r) in reports {
+        for (label, pick) in [
+            (
+                "cover 3σ",
+                (|c: &DofConsistency| c.coverage_3sigma) as fn(&DofConsistency) -> f64,
+            ),
+            ("rms e/σ", |c: &DofConsistency| c.normalised_rms),
+        ] {
+            let cells: Vec<String> = crate::stats::DOFS
+                .iter()
+                .map(|d| format!("{:>7.3}", r.consistency.get(*d).map_or(f64::NAN, pick)))
+                .collect();
+            println!(
+                "{:<22} {:>7} {:>6.1}% | {} | {:>6.2}% {:>6}",
+                format!("{} {label}", policy.name()),
+                r.unflagged.n,
+                r.unflagged_share * 100.0,
+                cells.join(" "),
+                r.nees_outliers_unflagged * 100.0,
+                r.beyond_5sigma_unflagged
+            );
+        }
+    }
+    println!("(over unflagged poses; share = unflagged / published; NEES> = 6-DOF NEES above 19.8)");
+}
+
+/// The launch file of run `i`: its scene's seed moved on by `i`.
+fn with_seed(mut lf: LaunchFile, file: &std::path::Path, i: u32) -> Result<(LaunchFile, i64)> {
+    let Some(scene) = lf.scene.as_mut() else {
+        bail!("{}: no [scene] to evaluate against", file.display());
+    };
+    let base = match scene.get("seed") {
+        None => 1,
+        Some(toml::Value::Integer(s)) => *s,
+        Some(other) => bail!("{}: [scene] seed must be an integer, not {other}", file.display()),
+    };
+    let seed = base
+        .checked_add(i64::from(i))
+        .with_context(|| format!("{}: seed {base} + {i} overflows", file.display()))?;
+    scene.insert("seed".into(), toml::Value::Integer(seed));
+    Ok((lf, seed))
+}
+
+/// One run of the scenario: each policy's stream since the warm-up.
+fn run_once(
+    args: &EvaluateArgs,
+    lf: &LaunchFile,
+    instance: &str,
+    policies: &[Policy],
+) -> Result<Vec<PolicyStream>> {
+    check_instance(instance)?;
     let duration = run_duration(Some(args.duration + args.warmup.max(0.0)))?;
-    let pipeline = Pipeline::prepare(&lf, &instance)?;
+    let pipeline = Pipeline::prepare(lf, instance)?;
     let rt = pipeline.runtime()?;
-    let topics = EvaluationTopics::open(&rt, &Policy::ALL)?;
+    let topics = EvaluationTopics::open(&rt, policies)?;
     let mut evaluation = Evaluation::new(&topics, args.warmup);
     let mut supervisor = pipeline.supervisor();
     let outcome = supervisor
@@ -281,7 +393,62 @@ pub fn run(args: &EvaluateArgs) -> Result<()> {
     if let Some(e) = outcome.failure {
         return Err(anyhow::Error::from(e).context("evaluation run"));
     }
-    let reports = evaluation.reports();
+    Ok(evaluation.into_streams())
+}
+
+pub fn run(args: &EvaluateArgs) -> Result<()> {
+    let policies: Vec<Policy> = if args.policies.is_empty() {
+        Policy::ALL.to_vec()
+    } else {
+        args.policies.clone()
+    };
+    if args.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    let base_instance = args
+        .instance
+        .clone()
+        .unwrap_or_else(|| format!("eval-{}", std::process::id()));
+    let mut pooled: Vec<PolicyStream> = policies.iter().map(|_| PolicyStream::default()).collect();
+    for i in 0..args.seeds {
+        let (lf, seed) = with_seed(LaunchFile::load(&args.file)?, &args.file, i)?;
+        let lf = with_fusion_per_policy(lf, &args.file, &policies)?;
+        let instance = if args.seeds == 1 {
+            base_instance.clone()
+        } else {
+            format!("{base_instance}-{i}")
+        };
+        tracing::info!(
+            "evaluation run {}/{} (scene seed {seed}, instance {instance})",
+            i + 1,
+            args.seeds
+        );
+        let streams = run_once(args, &lf, &instance, &policies)?;
+        if i == 0
+            && let Some(dir) = &args.plots
+        {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            for (policy, s) in policies.iter().zip(&streams) {
+                let path = dir.join(format!("{}.svg", policy.name()));
+                crate::eval_plot::error_bands_svg(&path, policy.name(), &s.errors.rows)?;
+                tracing::info!("wrote {}", path.display());
+            }
+        }
+        for (p, s) in pooled.iter_mut().zip(streams) {
+            p.absorb(s);
+        }
+    }
+    let reports: Vec<(Policy, PolicyReport)> = policies
+        .iter()
+        .zip(&pooled)
+        .map(|(p, s)| (*p, PolicyReport::of(s)))
+        .collect();
+    if args.seeds > 1 {
+        println!(
+            "pooled over {} runs (scene seeds from the launch file's on)",
+            args.seeds
+        );
+    }
     print_table(&reports);
     let rms_of = |name: &str| {
         reports

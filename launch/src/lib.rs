@@ -14,6 +14,7 @@ pub mod cmd_run;
 pub mod cmd_service;
 pub mod cmd_status;
 pub mod csv_io;
+pub mod eval_plot;
 pub mod launchfile;
 pub mod monitor;
 pub mod pipeline;

@@ -5,6 +5,7 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use tspose_ipc_types::{Pose, SpotCentroid, Truth, pose_flags, stage};
+use tspose_model::nalgebra::{Matrix6, Vector6};
 
 /// Latency spans measured on every pose trail: (name, from stage, to stage).
 pub const SPANS: [(&str, usize, usize); 6] = [
@@ -42,6 +43,12 @@ impl Latencies {
     }
     pub fn reset(&mut self) {
         self.hist.iter_mut().for_each(Histogram::reset);
+    }
+    /// Another run's histograms added to these.
+    pub fn absorb(&mut self, other: &Latencies) {
+        for (h, o) in self.hist.iter_mut().zip(&other.hist) {
+            let _ = h.add(o);
+        }
     }
     pub fn get(&self, name: &str) -> Option<&Histogram<u64>> {
         SPANS
@@ -293,12 +300,62 @@ mod tests {
     }
 }
 
+/// The pose's six DOF in the order of `Pose::covariance`.
+pub const DOFS: [&str; 6] = ["x", "y", "z", "roll", "pitch", "yaw"];
+
+/// χ²₆ 99.7 % quantile: the 6-DOF NEES above which a pose is an outlier.
+pub const NEES_99_7_6DOF: f64 = 19.8;
+
+/// One valid pose against its frame's truth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ErrorRow {
+    pub clean: bool,
+    pub time_ns: u64,
+    /// Pose − truth: x, y, z (m), roll, pitch, yaw (rad, wrapped to ±π).
+    pub error: [f64; 6],
+    /// The pose's covariance (row-major 6×6 over the same DOF).
+    pub covariance: [f64; 36],
+}
+
+impl ErrorRow {
+    pub fn of(p: &Pose, t: &Truth) -> Self {
+        let d = |i: usize| p.position_m[i] - t.position_m[i];
+        Self {
+            clean: is_clean(p),
+            time_ns: p.time_ns,
+            error: [
+                d(0),
+                d(1),
+                d(2),
+                angle_error(p.roll_rad, t.roll_rad),
+                angle_error(p.pitch_rad, t.pitch_rad),
+                angle_error(p.yaw_rad, t.yaw_rad),
+            ],
+            covariance: p.covariance,
+        }
+    }
+    /// σ of DOF `i`: the square root of the covariance's diagonal.
+    pub fn sigma(&self, i: usize) -> f64 {
+        self.covariance[6 * i + i].sqrt()
+    }
+    /// eᵀ·Σ⁻¹·e; `None` when Σ is not positive definite (or not finite).
+    pub fn nees(&self) -> Option<f64> {
+        if !self.covariance.iter().chain(&self.error).all(|v| v.is_finite()) {
+            return None;
+        }
+        let cov = Matrix6::from_row_slice(&self.covariance);
+        let chol = cov.cholesky()?;
+        let e = Vector6::from_row_slice(&self.error);
+        let nees = e.dot(&chol.solve(&e));
+        nees.is_finite().then_some(nees)
+    }
+}
+
 /// Per-pose errors against truth for one pose stream (one fusion policy), for RMS, p95 and
-/// max tables: all valid poses and those without quality flags.
+/// max tables and the covariance's consistency: all valid poses and those without quality flags.
 #[derive(Default)]
 pub struct ErrorLog {
-    /// (clean, [position mm, roll °, pitch °, yaw °]).
-    pub rows: Vec<(bool, [f64; 4])>,
+    pub rows: Vec<ErrorRow>,
     pending: HashMap<u64, Pose>,
 }
 
@@ -308,7 +365,7 @@ impl ErrorLog {
             return;
         }
         match truth {
-            Some(t) => self.record(p, t),
+            Some(t) => self.rows.push(ErrorRow::of(p, t)),
             None => {
                 if self.pending.len() < TRUTH_WINDOW {
                     self.pending.insert(p.frame_sequence, *p);
@@ -318,28 +375,29 @@ impl ErrorLog {
     }
     pub fn truth_arrived(&mut self, t: &Truth) {
         if let Some(p) = self.pending.remove(&t.frame_sequence) {
-            self.record(&p, t);
+            self.rows.push(ErrorRow::of(&p, t));
         }
     }
-    fn record(&mut self, p: &Pose, t: &Truth) {
-        let d2: f64 = (0..3).map(|i| (p.position_m[i] - t.position_m[i]).powi(2)).sum();
-        self.rows.push((
-            is_clean(p),
-            [
-                d2.sqrt() * 1e3,
-                angle_error(p.roll_rad, t.roll_rad).to_degrees().abs(),
-                angle_error(p.pitch_rad, t.pitch_rad).to_degrees().abs(),
-                angle_error(p.yaw_rad, t.yaw_rad).to_degrees().abs(),
-            ],
-        ));
+    /// The rows of another log (another run of the scenario) appended.
+    pub fn absorb(&mut self, other: ErrorLog) {
+        self.rows.extend(other.rows);
     }
-    /// RMS, p95 and maximum per DOF over all valid poses or the clean ones.
+    /// RMS, p95 and maximum per DOF over all valid poses or the clean ones (position: the 3-D
+    /// distance).
     pub fn table(&self, clean_only: bool) -> ErrorTable {
-        let rows: Vec<&[f64; 4]> = self
+        let rows: Vec<[f64; 4]> = self
             .rows
             .iter()
-            .filter(|r| !clean_only || r.0)
-            .map(|r| &r.1)
+            .filter(|r| !clean_only || r.clean)
+            .map(|r| {
+                let e = &r.error;
+                [
+                    (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt() * 1e3,
+                    e[3].to_degrees().abs(),
+                    e[4].to_degrees().abs(),
+                    e[5].to_degrees().abs(),
+                ]
+            })
             .collect();
         let column = |i: usize| {
             let mut v: Vec<f64> = rows.iter().map(|r| r[i]).collect();
@@ -354,8 +412,86 @@ impl ErrorLog {
             yaw_deg: column(3),
         }
     }
+    /// The covariance's consistency over the clean poses.
+    pub fn consistency_clean(&self) -> Consistency {
+        Consistency::of(self.rows.iter().filter(|r| r.clean))
+    }
 }
 
+/// How well one DOF's σ describes its errors.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct DofConsistency {
+    /// Fraction of poses with |e| ≤ 3σ (a zero or NaN σ is not covered).
+    pub coverage_3sigma: f64,
+    /// RMS of e/σ (infinite when some σ is zero; NaN without poses).
+    pub normalised_rms: f64,
+}
+
+/// The covariance against the errors over a set of poses.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Consistency {
+    pub n: usize,
+    /// Per DOF of [`DOFS`].
+    pub dofs: BTreeMap<String, DofConsistency>,
+    /// Poses whose 6-DOF NEES exceeds [`NEES_99_7_6DOF`] (or whose Σ is not positive definite).
+    pub nees_outliers: usize,
+    /// Poses with some DOF's |e| > 5σ.
+    pub beyond_5sigma: usize,
+}
+
+impl Consistency {
+    pub fn of<'a>(rows: impl IntoIterator<Item = &'a ErrorRow>) -> Self {
+        let (mut n, mut covered, mut sum_z2) = (0usize, [0usize; 6], [0.0f64; 6]);
+        let (mut nees_outliers, mut beyond_5sigma) = (0, 0);
+        for r in rows {
+            n += 1;
+            let mut beyond = false;
+            for i in 0..6 {
+                let (e, sigma) = (r.error[i].abs(), r.sigma(i));
+                let z = e / sigma;
+                if sigma > 0.0 && e <= 3.0 * sigma {
+                    covered[i] += 1;
+                }
+                sum_z2[i] += if z.is_nan() { f64::INFINITY } else { z * z };
+                beyond |= !(e <= 5.0 * sigma);
+            }
+            beyond_5sigma += usize::from(beyond);
+            nees_outliers += usize::from(r.nees().is_none_or(|v| v > NEES_99_7_6DOF));
+        }
+        let dofs = DOFS
+            .iter()
+            .enumerate()
+            .map(|(i, name)| {
+                let c = if n == 0 {
+                    DofConsistency {
+                        coverage_3sigma: f64::NAN,
+                        normalised_rms: f64::NAN,
+                    }
+                } else {
+                    DofConsistency {
+                        coverage_3sigma: covered[i] as f64 / n as f64,
+                        normalised_rms: (sum_z2[i] / n as f64).sqrt(),
+                    }
+                };
+                (name.to_string(), c)
+            })
+            .collect();
+        Self {
+            n,
+            dofs,
+            nees_outliers,
+            beyond_5sigma,
+        }
+    }
+    /// The fraction of NEES outliers (NaN without poses).
+    pub fn nees_outlier_fraction(&self) -> f64 {
+        if self.n == 0 {
+            f64::NAN
+        } else {
+            self.nees_outliers as f64 / self.n as f64
+        }
+    }
+}
 /// Errors of a pose stream against truth per DOF (position in mm, angles in degrees).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ErrorTable {
@@ -390,5 +526,113 @@ impl DofError {
             p95: v[((n - 1) as f64 * 0.95).round() as usize],
             max: v[n - 1],
         }
+    }
+}
+
+#[cfg(test)]
+mod consistency_tests {
+    use super::*;
+
+    fn row(z: [f64; 6], sigma: [f64; 6]) -> ErrorRow {
+        let mut covariance = [0.0; 36];
+        for i in 0..6 {
+            covariance[6 * i + i] = sigma[i] * sigma[i];
+        }
+        ErrorRow {
+            clean: true,
+            time_ns: 0,
+            error: std::array::from_fn(|i| z[i] * sigma[i]),
+            covariance,
+        }
+    }
+
+    #[test]
+    fn coverage_normalised_rms_nees_and_5_sigma_of_known_errors() {
+        let sigma = [1e-3, 2e-3, 1e-3, 1e-5, 2e-5, 1e-5];
+        let mut rows: Vec<ErrorRow> = (0..100)
+            .map(|k| {
+                let s = if k % 2 == 0 { 1.0 } else { -1.0 };
+                row([s; 6], sigma)
+            })
+            .collect();
+        for r in rows.iter_mut().take(5) {
+            r.error[0] = 4.0 * sigma[0]; // NEES 5 + 16 = 21
+        }
+        for r in rows.iter_mut().skip(10).take(2) {
+            r.error[5] = -6.0 * sigma[5]; // NEES 5 + 36, beyond 5σ
+        }
+        let c = Consistency::of(&rows);
+        assert_eq!(c.n, 100);
+        assert!((c.dofs["x"].coverage_3sigma - 0.95).abs() < 1e-12);
+        assert!((c.dofs["yaw"].coverage_3sigma - 0.98).abs() < 1e-12);
+        assert_eq!(c.dofs["pitch"].coverage_3sigma, 1.0);
+        assert!((c.dofs["x"].normalised_rms - 1.75f64.sqrt()).abs() < 1e-9);
+        assert!((c.dofs["roll"].normalised_rms - 1.0).abs() < 1e-9);
+        assert_eq!((c.nees_outliers, c.beyond_5sigma), (7, 2));
+        assert!((c.nees_outlier_fraction() - 0.07).abs() < 1e-12);
+        assert!((rows[20].nees().unwrap() - 6.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn degenerate_covariances_are_neither_covered_nor_consistent() {
+        let zero = ErrorRow {
+            clean: true,
+            time_ns: 0,
+            error: [1e-4, 0.0, 0.0, 0.0, 0.0, 0.0],
+            covariance: [0.0; 36],
+        };
+        assert_eq!(zero.nees(), None);
+        let c = Consistency::of([&zero]);
+        assert_eq!(c.dofs["x"].coverage_3sigma, 0.0);
+        assert_eq!(
+            c.dofs["y"].coverage_3sigma, 0.0,
+            "a zero σ is not covered even at e = 0"
+        );
+        assert!(c.dofs["x"].normalised_rms.is_infinite() && c.dofs["y"].normalised_rms.is_infinite());
+        assert_eq!((c.nees_outliers, c.beyond_5sigma), (1, 1));
+        let mut nan = row([0.5; 6], [1.0; 6]);
+        nan.covariance[7] = f64::NAN;
+        assert_eq!(nan.nees(), None);
+        assert_eq!(Consistency::of([&nan]).dofs["y"].coverage_3sigma, 0.0);
+        // Not positive definite: a correlation above 1.
+        let mut bad = row([0.5; 6], [1.0; 6]);
+        bad.covariance[1] = 2.0;
+        bad.covariance[6] = 2.0;
+        assert_eq!(bad.nees(), None);
+        assert_eq!(Consistency::of([&bad]).nees_outliers, 1);
+        let empty = Consistency::of(std::iter::empty::<&ErrorRow>());
+        assert!(empty.dofs["x"].coverage_3sigma.is_nan() && empty.nees_outlier_fraction().is_nan());
+    }
+
+    #[test]
+    fn nees_uses_the_full_covariance() {
+        // x, y correlated 0.5: eᵀΣ⁻¹e = [1 1]·[[1, .5], [.5, 1]]⁻¹·[1 1]ᵀ = 2 / 1.5.
+        let mut r = row([0.0; 6], [1.0; 6]);
+        r.error[0] = 1.0;
+        r.error[1] = 1.0;
+        r.covariance[1] = 0.5;
+        r.covariance[6] = 0.5;
+        assert!((r.nees().unwrap() - 2.0 / 1.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn rows_hold_signed_wrapped_errors() {
+        let t = Truth {
+            position_m: [20.0, 0.0, 0.0],
+            yaw_rad: std::f64::consts::PI - 1e-3,
+            ..Truth::default()
+        };
+        let p = Pose {
+            position_m: [20.001, -0.002, 0.0],
+            yaw_rad: -std::f64::consts::PI + 1e-3,
+            flags: pose_flags::VALID,
+            ..Pose::default()
+        };
+        let r = ErrorRow::of(&p, &t);
+        assert!((r.error[0] - 1e-3).abs() < 1e-12 && (r.error[1] + 2e-3).abs() < 1e-12);
+        assert!((r.error[5] - 2e-3).abs() < 1e-12, "{}", r.error[5]);
+        let mut log = ErrorLog::default();
+        log.push(&p, Some(&t));
+        assert!((log.table(true).position_mm.rms - 5f64.sqrt()).abs() < 1e-9);
     }
 }
