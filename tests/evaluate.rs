@@ -30,7 +30,13 @@ fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
         "{table}"
     );
     let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    for policy in ["latest", "interpolate", "extrapolate"] {
+    for policy in [
+        "latest",
+        "interpolate",
+        "extrapolate",
+        "estimate",
+        "estimate_smoothed",
+    ] {
         for key in [
             "position_rms_mm",
             "roll_rms_deg",
@@ -41,6 +47,25 @@ fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
             "flagged",
         ] {
             assert!(r[policy][key].as_f64().is_some(), "{policy}.{key} in {r}");
+        }
+        for key in [
+            "unflagged_share",
+            "nees_outliers_unflagged",
+            "nees_outliers_unflagged_count",
+            "beyond_5sigma_unflagged",
+        ] {
+            assert!(r[policy][key].as_f64().is_some(), "{policy}.{key} in {r}");
+        }
+        for dof in ["x", "y", "z", "roll", "pitch", "yaw"] {
+            let c = &r[policy]["consistency"][dof];
+            assert!(
+                c["coverage_3sigma"].as_f64().is_some(),
+                "{policy}.consistency.{dof} in {r}"
+            );
+            assert!(
+                c.get("normalised_rms").is_some(),
+                "{policy}.consistency.{dof} in {r}"
+            );
         }
     }
     let i = &r["interpolate"];

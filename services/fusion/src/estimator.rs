@@ -1047,7 +1047,7 @@ mod tests {
         }
         msgs.sort_by_key(|m| m.0);
         let mut out = Vec::new();
-        let mut take = |p: Pose, out: &mut Vec<([f64; 6], [f64; 6], u32)>| {
+        let take = |p: Pose, out: &mut Vec<([f64; 6], [f64; 6], u32)>| {
             if p.flags & pose_flags::VALID == 0 {
                 return;
             }

@@ -200,12 +200,8 @@ pub fn calibration_attitude_covariance(
     position_m: &Vector3<f64>,
     force_t: &Vector3<f64>,
 ) -> Matrix3<f64> {
-    let deg2 = |v: Option<f64>| v.unwrap_or(0.0).to_radians().powi(2);
-    let mount = Vector3::new(deg2(u.theta_x_deg), deg2(u.theta_y_deg), deg2(u.theta_z_deg));
-    let zero = Vector2::new(
-        deg2(u.inclinometer_zero_eta_deg),
-        deg2(u.inclinometer_zero_theta_deg),
-    );
+    let mount = Vector3::from(u.mount_sigma_rad().map(|s| s * s));
+    let zero = Vector2::from(u.inclinometer_zero_sigma_rad().map(|s| s * s));
     if mount.iter().chain(zero.iter()).all(|v| *v == 0.0) {
         return Matrix3::zeros();
     }
