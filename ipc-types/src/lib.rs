@@ -315,6 +315,7 @@ flag_set! {
         | STALE_INPUT
         | POSITION_DEGRADED
         | YAW_DEGRADED
+        | MEASUREMENT_GATED
         | ESTIMATOR_RESET;
 }
 
@@ -718,7 +719,7 @@ mod tests {
 
     #[test]
     fn quality_mask_as_documented() {
-        assert_eq!(pose_flags::QUALITY_MASK, 0x5FFC);
+        assert_eq!(pose_flags::QUALITY_MASK, 0x7FFC);
     }
 
     #[test]

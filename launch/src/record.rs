@@ -1036,3 +1036,57 @@ mod tests {
         assert!(r.window(&h(9)).is_none()); // frame 8 unknown
     }
 }
+
+#[cfg(test)]
+mod offline_fusion_debug {
+    use tspose_ipc_types::{SpotCentroid, StationObservation, TiltSample, Truth, Wire};
+
+    #[test]
+    #[ignore]
+    fn refuse_recording() {
+        let path = std::env::var("TSPOSE_RECORDING").unwrap_or("/tmp/turn.mcap".into());
+        let bytes = std::fs::read(&path).unwrap();
+        let cal = tspose_model::Calibration::paper();
+        let noise = tspose_fusion::NoiseModel::default();
+        let mut est =
+            tspose_fusion::Estimator::new(Default::default(), cal, noise, Default::default(), 500.0, false);
+        let mut truths = std::collections::BTreeMap::new();
+        let mut poses = Vec::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            let d = &m.data;
+            match m.channel.topic.as_str() {
+                "/tilt" => est.push_tilt(&TiltSample::from_bytes(d).unwrap()),
+                "/station" => est.push_station(&StationObservation::from_bytes(d).unwrap()),
+                "/spot" => est.push_spot(&SpotCentroid::from_bytes(d).unwrap(), m.log_time),
+                "/truth" => {
+                    let t = Truth::from_bytes(d).unwrap();
+                    truths.insert(t.frame_sequence, t);
+                }
+                _ => {}
+            }
+            while let Some(p) = est.pop_ready(u64::MAX / 2) {
+                poses.push(p);
+            }
+        }
+        eprintln!("resets {} late {}", est.resets, est.late_dropped);
+        for p in poses.iter().step_by(25) {
+            let Some(t) = truths.get(&p.frame_sequence) else {
+                continue;
+            };
+            println!(
+                "{} flags {:#x} e=({:.5},{:.5},{:.5}) m σ=({:.5},{:.5},{:.5}) roll e {:.4}° σ {:.4}°",
+                p.frame_sequence,
+                p.flags,
+                p.position_m[0] - t.position_m[0],
+                p.position_m[1] - t.position_m[1],
+                p.position_m[2] - t.position_m[2],
+                p.sigma[0],
+                p.sigma[1],
+                p.sigma[2],
+                (p.roll_rad - t.roll_rad).to_degrees(),
+                p.sigma[3].to_degrees()
+            );
+        }
+    }
+}

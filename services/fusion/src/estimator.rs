@@ -224,6 +224,10 @@ struct Entry {
     /// Belief after it.
     post: Belief,
     gated: bool,
+    /// Consecutive gated measurements of this sensor up to this one.
+    gated_run: u32,
+    /// A manoeuvre began between the previous measurement of this sensor and this one.
+    onset: bool,
 }
 
 impl Entry {
@@ -337,6 +341,45 @@ fn predict(b: &Belief, dt: f64, q_scale: [f64; 2], cfg: &EstimatorConfig) -> Bel
     }
 }
 
+/// The belief with covariance added for a manoeuvre that began within the last `onset_s`: a
+/// step `δ` of the highest-order group `at` (the track's acceleration, the attitude's angular
+/// acceleration) and what it did since to the lower ones (covariance augmentation on
+/// manoeuvre detection), twice its size.
+fn augment(b: &Belief, at: usize, delta: &Vector3<f64>, onset_s: f64) -> Belief {
+    // The step at a uniformly unknown instant of the interval T: the lower derivatives moved
+    // by δ·τ, δ·τ²/2 (τ the time since), mean at τ = T/2 and a spread about it.
+    let lowest = if at == A { P } else { TH };
+    let mut mean = ErrorState::zeros();
+    let mut spread = ErrorState::zeros();
+    let t = onset_s;
+    for (k, (m, s)) in [
+        (0usize, (1.0, 0.0)),
+        (1, (t / 2.0, t / 12f64.sqrt())),
+        (2, (t * t / 6.0, t * t / 8.0)),
+    ] {
+        if k > (at - lowest) / 3 {
+            break;
+        }
+        let row = at - 3 * k;
+        mean.fixed_rows_mut::<3>(row).copy_from(&(delta * (2.0 * m)));
+        spread.fixed_rows_mut::<3>(row).copy_from(&(delta * (2.0 * s)));
+    }
+    let mut out = *b;
+    out.p += mean * mean.transpose() + spread * spread.transpose();
+    out
+}
+
+/// The least-norm change of the 3-state group at `first` that explains the innovation of `m`.
+fn explaining_change<const M: usize>(m: &Linear<M>, first: usize) -> Option<Vector3<f64>> {
+    let h = m.h.fixed_view::<M, 3>(0, first).into_owned();
+    // Regularised normal equations: a tilt does not see the specific force's magnitude, a
+    // spot not the rotation about the beam.
+    let normal = h.transpose() * h;
+    let eps = 1e-9 * normal.trace().max(1e-300);
+    let x = (normal + Matrix3::identity() * eps).try_inverse()? * h.transpose() * m.innovation;
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
 /// A linearised measurement: innovation, Jacobian, noise.
 struct Linear<const M: usize> {
     innovation: SVector<f64, M>,
@@ -351,6 +394,9 @@ fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Option<Belief
     let s = m.h * pht + m.r;
     let s_inv = s.try_inverse()?;
     let nis = (m.innovation.transpose() * s_inv * m.innovation)[0];
+    if M == 3 && std::env::var("EST_DEBUG_ALL").is_ok() {
+        eprintln!("station nis={nis:.1} innov={:?}", m.innovation.as_slice());
+    }
     if !(nis <= gate) {
         if std::env::var("EST_DEBUG").is_ok() {
             eprintln!("gated M={M} nis={nis:.1} innov={:?}", m.innovation.as_slice());
@@ -452,6 +498,33 @@ impl Models<'_> {
         })
     }
 
+    /// The prior with a manoeuvre that would explain `m` allowed for: the track for the
+    /// station (from the position) and the tilt (from the acceleration), the attitude for the
+    /// spot (from the angle).
+    fn allow_manoeuvre(&self, prior: &Belief, m: &Measurement, onset_s: f64) -> Option<Belief> {
+        let t2 = onset_s * onset_s * 0.5;
+        Some(match m {
+            // The station's disagreements are left to the gate and the reset: its late,
+            // sparse samples would put a noisy acceleration onto the track; the tilt sees an
+            // acceleration's onset first.
+            Measurement::Station(_) => return None,
+            Measurement::Tilt(t) => {
+                // A horizontal change: the tilt does not see the specific force's magnitude,
+                // and a least-norm change across the tilted force would invent a vertical one.
+                let mut l = self.tilt(prior, t)?;
+                l.h.column_mut(A + 2).fill(0.0);
+                let mut delta = explaining_change(&l, A)?;
+                delta.z = 0.0;
+                augment(prior, A, &delta, onset_s)
+            }
+            Measurement::Spot(s) => {
+                let l = self.spot(prior, s)?;
+                augment(prior, AL, &(explaining_change(&l, TH)? / t2), onset_s)
+            }
+            Measurement::Frame => return None,
+        })
+    }
+
     /// The belief after `m` (the prior when gated or not linearisable) and whether it was gated.
     fn fuse(&self, prior: &Belief, m: &Measurement, cfg: &EstimatorConfig) -> (Belief, bool) {
         let post = match m {
@@ -495,8 +568,6 @@ pub struct Estimator {
     smoothed: bool,
     pending: Vec<Pending>,
     chain: VecDeque<Entry>,
-    /// Consecutive gated measurements per sensor (spot, tilt, station).
-    gated_run: [u32; 3],
     /// Flags for the next pose: a gated measurement, a (re)start.
     carried_flags: u32,
     /// Poses ready to publish.
@@ -538,7 +609,6 @@ impl Estimator {
             smoothed,
             pending: Vec::new(),
             chain: VecDeque::new(),
-            gated_run: [0; 3],
             carried_flags: 0,
             out: VecDeque::new(),
             waiting: VecDeque::new(),
@@ -700,6 +770,8 @@ impl Estimator {
                 prior: blank,
                 post: blank,
                 gated: false,
+                gated_run: 0,
+                onset: false,
             },
         );
         self.refilter(idx);
@@ -711,66 +783,63 @@ impl Estimator {
             noise: &self.noise,
             lever_arm_s: self.cal.inclinometer().lever_arm(),
         };
-        for i in from..self.chain.len() {
+        let mut restart = false;
+        let mut i = from;
+        while i < self.chain.len() {
             let (before, dt) = {
                 let prev = &self.chain[i - 1];
                 (prev.post, (self.chain[i].time_ns - prev.time_ns) as f64 * 1e-9)
             };
             let measurement = self.chain[i].measurement;
+            let previous = self.previous_of_sensor(i);
+            let previous_run = previous.map_or(0, |j| self.chain[j].gated_run);
             let mut prior = predict(&before, dt, before.q_scale, &self.cfg);
             let (mut post, mut gated) = models.fuse(&prior, &measurement, &self.cfg);
-            if gated && self.previous_gated(i) {
-                // A second disagreement in a row: a manoeuvre the process noise did not allow
-                // (the station sees the track's, the camera the attitude's, the tilt both).
-                let which = match measurement {
-                    Measurement::Station(_) => [true, false],
-                    Measurement::Spot(_) => [false, true],
-                    _ => [true, true],
-                };
-                let mut factor = 10.0;
-                while gated && factor <= self.cfg.manoeuvre_inflation_max {
-                    let mut scale = before.q_scale;
-                    for k in 0..2 {
-                        if which[k] {
-                            scale[k] = (scale[k] * factor).min(self.cfg.manoeuvre_inflation_max);
-                        }
+            if gated && self.chain[i].onset {
+                // A manoeuvre began since this sensor's previous measurement: retried with the
+                // covariance it needs (a step of the highest derivative within that interval).
+                let onset_s = previous.map_or(dt, |j| {
+                    (self.chain[i].time_ns - self.chain[j].time_ns) as f64 * 1e-9
+                });
+                if let Some(allowed) = models.allow_manoeuvre(&prior, &measurement, onset_s.max(1e-3)) {
+                    let (p, g) = models.fuse(&allowed, &measurement, &self.cfg);
+                    if !g {
+                        (prior, post, gated) = (allowed, p, g);
                     }
-                    prior = predict(&before, dt, scale, &self.cfg);
-                    (post, gated) = models.fuse(&prior, &measurement, &self.cfg);
-                    factor *= 10.0;
                 }
             }
+            if gated && previous_run == 1 && !self.chain[i].onset {
+                // A second disagreement in a row is a manoeuvre, not an outlier: it began
+                // before the first one, which is re-filtered allowing for it.
+                if let Some(j) = previous.filter(|&j| !self.chain[j].onset && j >= from.min(i)) {
+                    self.chain[j].onset = true;
+                    i = j;
+                    continue;
+                } else if let Some(j) = previous.filter(|&j| !self.chain[j].onset) {
+                    self.chain[j].onset = true;
+                    i = j;
+                    continue;
+                }
+            }
+            let run = if gated { previous_run + 1 } else { 0 };
+            restart |= run >= self.cfg.reset_after_gated;
             let e = &mut self.chain[i];
             e.prior = prior;
             e.post = post;
             e.gated = gated;
+            e.gated_run = run;
+            i += 1;
         }
-        // Gating runs and resets look at the newest entries only.
-        if let Some(last) = self.chain.back() {
-            let sensor = last.measurement.sensor();
-            if from == self.chain.len() - 1 && !matches!(last.measurement, Measurement::Frame) {
-                if last.gated {
-                    self.gated_run[sensor] += 1;
-                    self.carried_flags |= pose_flags::MEASUREMENT_GATED;
-                } else {
-                    self.gated_run[sensor] = 0;
-                }
-            } else if self.chain.range(from..).any(|e| e.gated) {
-                self.carried_flags |= pose_flags::MEASUREMENT_GATED;
-            }
+        if self.chain.range(from..).any(|e| e.gated) {
+            self.carried_flags |= pose_flags::MEASUREMENT_GATED;
         }
         let diverged = self
             .chain
             .back()
             .is_some_and(|e| !e.post.p.iter().all(|v| v.is_finite()));
-        if diverged || self.gated_run.iter().any(|n| *n >= self.cfg.reset_after_gated) {
-            tracing::warn!(
-                gated = ?self.gated_run,
-                diverged,
-                "estimator restarts from the measurements"
-            );
+        if diverged || restart {
+            tracing::warn!(diverged, "estimator restarts from the measurements");
             self.chain.clear();
-            self.gated_run = [0; 3];
             self.resets += 1;
         }
     }
@@ -833,19 +902,19 @@ impl Estimator {
             prior: b,
             post: b,
             gated: false,
+            gated_run: 0,
+            onset: false,
         });
         self.carried_flags |= pose_flags::ESTIMATOR_RESET;
     }
 
-    /// Whether the entry before `i` of the same sensor was gated.
-    fn previous_gated(&self, i: usize) -> bool {
+    /// The index of the previous measurement of the sensor of entry `i`.
+    fn previous_of_sensor(&self, i: usize) -> Option<usize> {
         let sensor = self.chain[i].measurement.sensor();
-        self.chain
-            .range(..i)
-            .rev()
-            .take(64)
-            .find(|e| e.measurement.sensor() == sensor && !matches!(e.measurement, Measurement::Frame))
-            .is_some_and(|e| e.gated)
+        (i.saturating_sub(256)..i).rev().find(|&j| {
+            let e = &self.chain[j];
+            e.measurement.sensor() == sensor && !matches!(e.measurement, Measurement::Frame)
+        })
     }
 
     fn remember_for_start(&mut self, m: Measurement) {
@@ -922,6 +991,18 @@ impl Estimator {
         };
         pose.flags |= std::mem::take(&mut self.carried_flags);
         let b = self.belief_at(idx, smoothed);
+        if std::env::var("EST_TRACE").is_ok() {
+            eprintln!(
+                "trace {} a=({:.4},{:.4},{:.4}) σa=({:.4}) v=({:.4}) q={:?}",
+                spot.frame_sequence,
+                b.x.a.x,
+                b.x.a.y,
+                b.x.a.z,
+                b.p[(A, A)].sqrt(),
+                b.x.v.x,
+                b.q_scale
+            );
+        }
         crate::pose::fill_pose(
             &mut pose,
             &b.x.p,
@@ -969,7 +1050,12 @@ mod tests {
         smoothed: bool,
     ) -> Vec<([f64; 6], [f64; 6], u32)> {
         let scene = Scene::from_toml_str(scene_toml, "test", Path::new(".")).unwrap();
-        let cal = Calibration::paper();
+        let cal = Calibration::paper()
+            .with_inclinometer(tspose_model::InclinometerConfig {
+                lever_arm_m: scene.inclinometer.lever_arm_m,
+                ..*Calibration::paper().inclinometer()
+            })
+            .unwrap();
         let noise = NoiseModel {
             spot_sigma_px: 0.05,
             ..NoiseModel::default()
@@ -992,11 +1078,11 @@ mod tests {
         }
         let mut msgs: Vec<(u64, Msg)> = Vec::new();
         let n_frames = (seconds * 100.0) as u64;
-        let mut raw = 0.0;
-        for k in 0..n_frames / 5 {
-            let t = k as f64 * 0.05;
+        let station_period = 1.0 / scene.station.rate_hz;
+        let tilt_period = 1.0 / scene.inclinometer.rate_hz;
+        for k in 0..(seconds / station_period) as u64 {
+            let t = k as f64 * station_period;
             let m = scene.station_sample(k, t).measurement;
-            raw += (m.position_m() - scene.truth(t).pose.position_m).x.powi(2);
             msgs.push((
                 ns(t + 0.036),
                 Msg::Station(StationObservation {
@@ -1011,11 +1097,10 @@ mod tests {
                 }),
             ));
         }
-        eprintln!("raw station x rms {}", (raw / (n_frames / 5) as f64).sqrt());
         let spot_noise = Normal::new(0.0, 0.05).unwrap();
         let mut rng = tspose_sim::sensors::sample_rng(3, 99, 0);
-        for k in 0..n_frames {
-            let t = k as f64 * 0.01;
+        for k in 0..(seconds / tilt_period) as u64 {
+            let t = k as f64 * tilt_period;
             let tilt = scene.tilt_sample(k, t).reading;
             msgs.push((
                 ns(t + 0.005),
@@ -1029,7 +1114,9 @@ mod tests {
                     ..Default::default()
                 }),
             ));
-            let tf = t + 0.003;
+        }
+        for k in 0..n_frames {
+            let tf = k as f64 * 0.01 + 0.003;
             let truth = scene.truth(tf).pose;
             let o = observe_with(&truth, &cal, tspose_model::ModelChecks::ANALYSIS).unwrap();
             msgs.push((
@@ -1100,6 +1187,109 @@ mod tests {
             }
         }
         (e.map(f64::sqrt), z.map(f64::sqrt), tail.len())
+    }
+
+    /// The `[scene]` of a launch file in launch/.
+    pub(crate) fn launch_scene(name: &str) -> String {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../launch/{name}.toml"));
+        let doc: toml::Table = std::fs::read_to_string(path).unwrap().parse().unwrap();
+        toml::to_string(&doc["scene"]).unwrap()
+    }
+
+    fn report(
+        name: &str,
+        seeds: u64,
+        seconds: f64,
+        smoothed: bool,
+    ) -> ([f64; 6], [f64; 6], usize, [u32; 16]) {
+        let text = launch_scene(name);
+        let mut poses = Vec::new();
+        for seed in 0..seeds {
+            let t = text.replacen("seed = ", &format!("seed = {}", 100 + seed), 1);
+            let t = t.replacen(
+                &format!("seed = {}", 100 + seed),
+                &format!("seed = {}\nold_seed = ", 100 + seed),
+                1,
+            );
+            let _ = t;
+            let mut doc: toml::Table = text.parse().unwrap();
+            doc.insert("seed".into(), toml::Value::Integer(100 + seed as i64));
+            let p = run_scene(&toml::to_string(&doc).unwrap(), seconds, smoothed);
+            let tail = &p[200.min(p.len())..];
+            let clean: Vec<_> = tail
+                .iter()
+                .copied()
+                .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
+                .collect();
+            let (e, z, n) = rms(&clean, 0);
+            eprintln!(
+                "  seed {}: {n} of {} clean, e {:?} z {:?}",
+                100 + seed,
+                tail.len(),
+                e.map(|v| (v * 1e6).round() / 1e6),
+                z.map(|v| (v * 100.0).round() / 100.0)
+            );
+            poses.extend_from_slice(tail);
+        }
+        let mut counts = [0u32; 16];
+        for p in &poses {
+            for (b, c) in counts.iter_mut().enumerate() {
+                *c += (p.2 >> b) & 1;
+            }
+        }
+        let clean: Vec<_> = poses
+            .iter()
+            .copied()
+            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
+            .collect();
+        let (e, z, n) = rms(&clean, 0);
+        eprintln!(
+            "{name}: {n} of {} unflagged; rms pos {:.3} mm roll {:.5} pitch {:.5} yaw {:.5} deg; e/σ {:?}; flags {counts:?}",
+            poses.len(),
+            (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt() * 1e3,
+            e[3].to_degrees(),
+            e[4].to_degrees(),
+            e[5].to_degrees(),
+            z.map(|v| (v * 100.0).round() / 100.0)
+        );
+        (e, z, n, counts)
+    }
+
+    #[test]
+    #[ignore]
+    fn scene_trace() {
+        let name = std::env::var("SCENE").unwrap_or("braking".into());
+        let mut doc: toml::Table = launch_scene(&name).parse().unwrap();
+        if let Ok(seed) = std::env::var("SEED") {
+            doc.insert("seed".into(), toml::Value::Integer(seed.parse().unwrap()));
+        }
+        let poses = run_scene(&toml::to_string(&doc).unwrap(), 10.0, false);
+        for (k, p) in poses.iter().enumerate().step_by(20) {
+            eprintln!(
+                "{k} {:#06x} e=[{:.2} {:.2} {:.2}]mm [{:.4} {:.4} {:.4}]° σ=[{:.2} {:.2} {:.2}]mm [{:.4} {:.4} {:.4}]°",
+                p.2,
+                p.0[0] * 1e3,
+                p.0[1] * 1e3,
+                p.0[2] * 1e3,
+                p.0[3].to_degrees(),
+                p.0[4].to_degrees(),
+                p.0[5].to_degrees(),
+                p.1[0] * 1e3,
+                p.1[1] * 1e3,
+                p.1[2] * 1e3,
+                p.1[3].to_degrees(),
+                p.1[4].to_degrees(),
+                p.1[5].to_degrees(),
+            );
+        }
+    }
+
+    #[test]
+    #[ignore]
+    fn scenes_report() {
+        for name in ["dynamic", "turn", "braking", "vibration", "dynamic-fast"] {
+            report(name, 3, 10.0, false);
+        }
     }
 
     const LINE: &str = r#"

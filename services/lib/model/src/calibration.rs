@@ -298,6 +298,9 @@ impl Calibration {
     pub fn with_camera(&self, camera: CameraIntrinsics) -> Result<Self, CalibrationError> {
         self.rebuild(|f| f.camera = camera)
     }
+    pub fn with_inclinometer(&self, inclinometer: InclinometerConfig) -> Result<Self, CalibrationError> {
+        self.rebuild(|f| f.inclinometer = Some(inclinometer))
+    }
     pub fn with_mount(&self, mount: CameraMount) -> Result<Self, CalibrationError> {
         self.rebuild(|f| f.camera_to_sensor = mount)
     }
