@@ -56,11 +56,13 @@ pub struct EstimatorConfig {
     pub gate_3dof: f64,
     /// Consecutive gated measurements of one sensor that restart the estimator.
     pub reset_after_gated: u32,
-    /// A second consecutive gated measurement of one sensor is taken as a manoeuvre, not an
-    /// outlier: its prediction is retried with the process noise ×10, ×100 … up to this
-    /// factor; the factor then decays back to 1 with this time constant.
-    pub manoeuvre_inflation_max: f64,
-    pub manoeuvre_decay_s: f64,
+    /// The track's process noise adapts to the station's innovations: up to this factor while
+    /// their normalised squares average above 1 (the track curves more than the noise allows),
+    /// back down to 1 while they average below; the average runs over about this many samples.
+    pub track_adapt_max: f64,
+    pub track_adapt_samples: f64,
+    /// The tilt's and the spot's noise likewise (up to this factor, over 5× as many samples).
+    pub noise_adapt_max: f64,
     /// How far back late measurements are still fused (ms of measurement time).
     pub buffer_ms: f64,
     /// `estimate_smoothed`: the fixed lag.
@@ -85,8 +87,9 @@ impl Default for EstimatorConfig {
             gate_2dof: 13.82,
             gate_3dof: 16.27,
             reset_after_gated: 20,
-            manoeuvre_inflation_max: 1e4,
-            manoeuvre_decay_s: 0.5,
+            track_adapt_max: 1.0,
+            track_adapt_samples: 10.0,
+            noise_adapt_max: 1e4,
             buffer_ms: 500.0,
             lag_ms: 100.0,
             smoother_timeout_ms: 200.0,
@@ -109,7 +112,7 @@ impl EstimatorConfig {
             ("angular_jerk_psd_rad2_s5[2]", self.angular_jerk_psd_rad2_s5[2]),
             ("gate_2dof", self.gate_2dof),
             ("gate_3dof", self.gate_3dof),
-            ("manoeuvre_decay_s", self.manoeuvre_decay_s),
+            ("track_adapt_samples", self.track_adapt_samples),
             ("buffer_ms", self.buffer_ms),
             ("lag_ms", self.lag_ms),
             ("smoother_timeout_ms", self.smoother_timeout_ms),
@@ -127,10 +130,16 @@ impl EstimatorConfig {
                 return Err(format!("estimator.{key} must be a positive number, not {v}"));
             }
         }
-        if !(self.manoeuvre_inflation_max >= 1.0 && self.manoeuvre_inflation_max.is_finite()) {
+        if !(self.noise_adapt_max >= 1.0 && self.noise_adapt_max.is_finite()) {
             return Err(format!(
-                "estimator.manoeuvre_inflation_max must be a finite factor ≥ 1, not {}",
-                self.manoeuvre_inflation_max
+                "estimator.noise_adapt_max must be a finite factor ≥ 1, not {}",
+                self.noise_adapt_max
+            ));
+        }
+        if !(self.track_adapt_max >= 1.0 && self.track_adapt_max.is_finite()) {
+            return Err(format!(
+                "estimator.track_adapt_max must be a finite factor ≥ 1, not {}",
+                self.track_adapt_max
             ));
         }
         if self.reset_after_gated == 0 {
@@ -188,8 +197,13 @@ fn orthonormalise(r: &Matrix3<f64>) -> Matrix3<f64> {
 struct Belief {
     x: Nominal,
     p: Cov,
-    /// Process-noise factors (≥ 1) of a manoeuvre in progress: track, attitude.
+    /// Process-noise factors (≥ 1): track, attitude.
     q_scale: [f64; 2],
+    /// Running mean of the station's normalised innovation squared per DOF (1 when the track
+    /// model fits).
+    station_nis: f64,
+    /// Noise factors of the tilt and the spot, following their innovations (≥ 1).
+    r_scale: [f64; 2],
 }
 
 /// One measurement in the chain.
@@ -323,21 +337,19 @@ fn propagate(f: &Cov, p: &Cov) -> Cov {
     out
 }
 
-/// The belief `dt` later, its process noise scaled by `q_scale` (track, attitude; the
-/// factors then decay).
+/// The belief `dt` later, its process noise scaled by `q_scale` (track, attitude).
 fn predict(b: &Belief, dt: f64, q_scale: [f64; 2], cfg: &EstimatorConfig) -> Belief {
     if dt == 0.0 {
-        return Belief { q_scale, ..*b };
+        return *b;
     }
     let (x, f, mut q) = transition(&b.x, dt, cfg);
     q.view_mut((0, 0), (TH, TH)).scale_mut(q_scale[0]);
     q.view_mut((TH, TH), (N - TH, N - TH)).scale_mut(q_scale[1]);
     let p = propagate(&f, &b.p) + q;
-    let decay = (-dt / cfg.manoeuvre_decay_s).exp();
     Belief {
         x,
         p: (p + p.transpose()) * 0.5,
-        q_scale: q_scale.map(|s| 1.0 + (s - 1.0) * decay),
+        ..*b
     }
 }
 
@@ -389,18 +401,12 @@ struct Linear<const M: usize> {
 
 /// The Kalman update in Joseph form; `None` when the innovation fails the gate (or S is
 /// singular): nothing fused.
-fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Option<Belief> {
+fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Option<(Belief, f64)> {
     let pht = b.p * m.h.transpose();
     let s = m.h * pht + m.r;
     let s_inv = s.try_inverse()?;
     let nis = (m.innovation.transpose() * s_inv * m.innovation)[0];
-    if M == 3 && std::env::var("EST_DEBUG_ALL").is_ok() {
-        eprintln!("station nis={nis:.1} innov={:?}", m.innovation.as_slice());
-    }
     if !(nis <= gate) {
-        if std::env::var("EST_DEBUG").is_ok() {
-            eprintln!("gated M={M} nis={nis:.1} innov={:?}", m.innovation.as_slice());
-        }
         return None;
     }
     let k = pht * s_inv;
@@ -409,11 +415,28 @@ fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Option<Belief
     let p = x_ - (x_ * m.h.transpose()) * k.transpose() + k * m.r * k.transpose();
     let mut x = b.x;
     x.inject(&(k * m.innovation));
-    Some(Belief {
-        x,
-        p: (p + p.transpose()) * 0.5,
-        q_scale: b.q_scale,
-    })
+    Some((
+        Belief {
+            x,
+            p: (p + p.transpose()) * 0.5,
+            ..*b
+        },
+        nis,
+    ))
+}
+
+/// An update whose noise follows the sensor's innovations (`which`: 0 tilt, 1 spot): what the
+/// model cannot explain (a vibration, a filter it does not know) counts as noise, so that the
+/// covariance stays honest. The factor moves by the innovation's normalised square to the
+/// power 1/`track_adapt_samples`·5, never below 1.
+fn adaptive_update(prior: &Belief, mut l: Linear<2>, which: usize, cfg: &EstimatorConfig) -> Option<Belief> {
+    let scale = prior.r_scale[which];
+    l.r *= scale;
+    // The gate judges the nominal noise: a gross outlier stays one.
+    let (mut b, nis) = update(prior, &l, cfg.gate_2dof * scale)?;
+    let n = 5.0 * cfg.track_adapt_samples;
+    b.r_scale[which] = (scale * (nis / 2.0).max(1e-3).powf(1.0 / n)).clamp(1.0, cfg.noise_adapt_max);
+    Some(b)
 }
 
 /// Everything the measurement models need.
@@ -502,12 +525,18 @@ impl Models<'_> {
     /// station (from the position) and the tilt (from the acceleration), the attitude for the
     /// spot (from the angle).
     fn allow_manoeuvre(&self, prior: &Belief, m: &Measurement, onset_s: f64) -> Option<Belief> {
-        let t2 = onset_s * onset_s * 0.5;
         Some(match m {
-            // The station's disagreements are left to the gate and the reset: its late,
-            // sparse samples would put a noisy acceleration onto the track; the tilt sees an
-            // acceleration's onset first.
-            Measurement::Station(_) => return None,
+            // An acceleration step within the interval moves the position by δa·T²/6 on
+            // average.
+            Measurement::Station(s) => {
+                let l = self.station(prior, s)?;
+                augment(
+                    prior,
+                    A,
+                    &(explaining_change(&l, P)? * (6.0 / (onset_s * onset_s))),
+                    onset_s,
+                )
+            }
             Measurement::Tilt(t) => {
                 // A horizontal change: the tilt does not see the specific force's magnitude,
                 // and a least-norm change across the tilted force would invent a vertical one.
@@ -519,7 +548,12 @@ impl Models<'_> {
             }
             Measurement::Spot(s) => {
                 let l = self.spot(prior, s)?;
-                augment(prior, AL, &(explaining_change(&l, TH)? / t2), onset_s)
+                augment(
+                    prior,
+                    AL,
+                    &(explaining_change(&l, TH)? * (6.0 / (onset_s * onset_s))),
+                    onset_s,
+                )
             }
             Measurement::Frame => return None,
         })
@@ -529,11 +563,29 @@ impl Models<'_> {
     fn fuse(&self, prior: &Belief, m: &Measurement, cfg: &EstimatorConfig) -> (Belief, bool) {
         let post = match m {
             Measurement::Frame => return (*prior, false),
-            Measurement::Station(s) => self.station(prior, s).map(|l| update(prior, &l, cfg.gate_3dof)),
-            Measurement::Spot(s) => self.spot(prior, s).map(|l| update(prior, &l, cfg.gate_2dof)),
-            Measurement::Tilt(t) => self.tilt(prior, t).map(|l| update(prior, &l, cfg.gate_2dof)),
+            Measurement::Station(s) => self.station(prior, s).and_then(|l| {
+                let (mut b, nis) = update(prior, &l, cfg.gate_3dof)?;
+                // The track's process noise follows the station's innovations.
+                let w = 1.0 / cfg.track_adapt_samples;
+                b.station_nis = (1.0 - w) * b.station_nis + w * nis / 3.0;
+                let q = &mut b.q_scale[0];
+                *q = if b.station_nis > 1.3 {
+                    (*q * 1.3).min(cfg.track_adapt_max)
+                } else if b.station_nis < 1.0 {
+                    (*q / 1.1).max(1.0)
+                } else {
+                    *q
+                };
+                Some(b)
+            }),
+            Measurement::Spot(s) => self
+                .spot(prior, s)
+                .and_then(|l| adaptive_update(prior, l, 1, cfg)),
+            Measurement::Tilt(t) => self
+                .tilt(prior, t)
+                .and_then(|l| adaptive_update(prior, l, 0, cfg)),
         };
-        match post.flatten() {
+        match post {
             Some(b) => (b, false),
             None => (*prior, true),
         }
@@ -576,9 +628,8 @@ pub struct Estimator {
     /// Measurements that came too late for the buffer.
     pub late_dropped: u64,
     pub resets: u64,
-    /// The newest tilt and spot before the chain starts (its initial attitude).
-    start_tilt: Option<TiltReading>,
-    start_spot: Option<PixelPoint>,
+    /// Measurements released before the chain starts, by key.
+    prestart: Vec<((u64, u8, u64), Measurement)>,
 }
 
 fn release_ns(receive_time_ns: u64, trail_acquired_ns: u64, time_ns: u64) -> u64 {
@@ -614,8 +665,7 @@ impl Estimator {
             waiting: VecDeque::new(),
             late_dropped: 0,
             resets: 0,
-            start_tilt: None,
-            start_spot: None,
+            prestart: Vec::new(),
         }
     }
 
@@ -759,6 +809,8 @@ impl Estimator {
             x: self.chain[idx - 1].post.x,
             p: Cov::zeros(),
             q_scale: [1.0; 2],
+            station_nis: 1.0,
+            r_scale: [1.0; 2],
         };
         self.chain.insert(
             idx,
@@ -784,6 +836,9 @@ impl Estimator {
             lever_arm_s: self.cal.inclinometer().lever_arm(),
         };
         let mut restart = false;
+        for e in self.chain.range_mut(from..) {
+            e.onset = false;
+        }
         let mut i = from;
         while i < self.chain.len() {
             let (before, dt) = {
@@ -810,12 +865,12 @@ impl Estimator {
             }
             if gated && previous_run == 1 && !self.chain[i].onset {
                 // A second disagreement in a row is a manoeuvre, not an outlier: it began
-                // before the first one, which is re-filtered allowing for it.
-                if let Some(j) = previous.filter(|&j| !self.chain[j].onset && j >= from.min(i)) {
-                    self.chain[j].onset = true;
-                    i = j;
-                    continue;
-                } else if let Some(j) = previous.filter(|&j| !self.chain[j].onset) {
+                // before the first one, which is re-filtered allowing for it (and everything
+                // after it decided anew).
+                if let Some(j) = previous.filter(|&j| !self.chain[j].onset) {
+                    for e in self.chain.range_mut(j + 1..) {
+                        e.onset = false;
+                    }
                     self.chain[j].onset = true;
                     i = j;
                     continue;
@@ -833,10 +888,16 @@ impl Estimator {
         if self.chain.range(from..).any(|e| e.gated) {
             self.carried_flags |= pose_flags::MEASUREMENT_GATED;
         }
-        let diverged = self
-            .chain
-            .back()
-            .is_some_and(|e| !e.post.p.iter().all(|v| v.is_finite()));
+        let diverged = self.chain.back().is_some_and(|e| {
+            let p = &e.post.p;
+            let position_var = p[(0, 0)] + p[(1, 1)] + p[(2, 2)];
+            let attitude_var = p[(TH, TH)] + p[(TH + 1, TH + 1)] + p[(TH + 2, TH + 2)];
+            // Lost: not finite, or the prism or the attitude no longer known to 1 m or 10°.
+            !(p.iter().all(|v| v.is_finite())
+                && e.post.x.p.iter().all(|v| v.is_finite())
+                && position_var < 1.0
+                && attitude_var < 10f64.to_radians().powi(2))
+        });
         if diverged || restart {
             tracing::warn!(diverged, "estimator restarts from the measurements");
             self.chain.clear();
@@ -847,31 +908,87 @@ impl Estimator {
     /// Starts the chain: at a station observation, with the attitude from the newest tilt and
     /// spot by the paper's model once both are there. Until then nothing is kept.
     fn start(&mut self, time_ns: u64, rank: u8, sequence: u64, measurement: Measurement) {
-        let Measurement::Station(m) = measurement else {
-            self.remember_for_start(measurement);
+        let key = (time_ns, rank, sequence);
+        let at = self.prestart.partition_point(|p| p.0 < key);
+        if self.prestart.get(at).is_none_or(|p| p.0 != key) {
+            self.prestart.insert(at, (key, measurement));
+        }
+        // Two seconds of measurements at most wait for a start.
+        let newest = self.prestart.last().map_or(0, |p| p.0.0);
+        self.prestart.retain(|p| p.0.0 + 2_000_000_000 >= newest);
+        // The first station with a station before it (≤ 0.5 s: the velocity) and a tilt and a
+        // spot at most 0.1 s before it (the attitude), all by measurement time.
+        let window_ns = 100_000_000;
+        let found = self.prestart.iter().enumerate().find_map(|(i, (k, m))| {
+            let Measurement::Station(m1) = m else { return None };
+            let before = &self.prestart[..i];
+            let latest = |f: &dyn Fn(&Measurement) -> bool| {
+                before
+                    .iter()
+                    .rev()
+                    .find(|p| f(&p.1) && p.0.0 + window_ns >= k.0)
+                    .map(|p| p.1)
+            };
+            let (Some(Measurement::Tilt(tilt)), Some(Measurement::Spot(spot))) = (
+                latest(&|m| matches!(m, Measurement::Tilt(_))),
+                latest(&|m| matches!(m, Measurement::Spot(_))),
+            ) else {
+                return None;
+            };
+            let (k0, m0) = before.iter().rev().find_map(|p| match p.1 {
+                Measurement::Station(s) => Some((p.0, s)),
+                _ => None,
+            })?;
+            let dt = (k.0 - k0.0) as f64 * 1e-9;
+            (dt > 0.0 && dt <= 0.5).then_some((i, *k, *m1, m0, dt, tilt, spot))
+        });
+        let Some((i, (time_ns, rank, sequence), m, m0, dt, tilt, spot)) = found else {
             return;
         };
-        let Some((tilt, spot)) = self.start_tilt.zip(self.start_spot) else {
+        let measurement = Measurement::Station(m);
+        let later: Vec<_> = self.prestart.drain(..).skip(i + 1).collect();
+        if !self.begin_chain(time_ns, rank, sequence, measurement, m, m0, dt, tilt, spot) {
             return;
-        };
+        }
+        for ((t, r, q), m) in later {
+            self.insert(t, r, q, m);
+        }
+    }
+
+    /// The chain's first entry: position and velocity from two station samples, attitude from
+    /// eqs 6–10 with a tilt and a spot; `false` when the model rejects them.
+    #[allow(clippy::too_many_arguments)]
+    fn begin_chain(
+        &mut self,
+        time_ns: u64,
+        rank: u8,
+        sequence: u64,
+        measurement: Measurement,
+        m: StationMeasurement,
+        m0: StationMeasurement,
+        dt: f64,
+        tilt: TiltReading,
+        spot: PixelPoint,
+    ) -> bool {
         let obs = RawObservation {
             station: m,
             tilt,
             spot,
         };
         let Ok(sol) = solve_pose_with(&obs, &self.cal, tspose_model::ModelChecks::ALL) else {
-            return;
+            return false;
         };
         let c = &self.cfg;
-        let sa = (self.noise.station_angle_arcsec / 3600.0).to_radians();
-        let sd = self.noise.distance_mm * 1e-3 + self.noise.distance_ppm * 1e-6 * m.slope_distance_m;
-        let lateral = m.slope_distance_m * sa;
-        let pos_sigma = sd.max(lateral);
+        let (cov1, cov0) = (self.station_covariance(&m), self.station_covariance(&m0));
         let mut p = Cov::zeros();
         let i3 = Matrix3::<f64>::identity();
+        let slack = c.initial_acceleration_m_s2 * dt * 0.5;
+        p.fixed_view_mut::<3, 3>(P, P).copy_from(&cov1);
+        p.fixed_view_mut::<3, 3>(P, V).copy_from(&(cov1 / dt));
+        p.fixed_view_mut::<3, 3>(V, P).copy_from(&(cov1 / dt));
+        p.fixed_view_mut::<3, 3>(V, V)
+            .copy_from(&((cov1 + cov0) / (dt * dt) + i3 * (slack * slack)));
         for (k, s) in [
-            (P, pos_sigma),
-            (V, c.initial_velocity_m_s),
             (A, c.initial_acceleration_m_s2),
             (J, c.initial_jerk_m_s3),
             (TH, c.initial_attitude_deg.to_radians()),
@@ -882,7 +999,7 @@ impl Estimator {
         }
         let x = Nominal {
             p: m.position_m(),
-            v: Vector3::zeros(),
+            v: (m.position_m() - m0.position_m()) / dt,
             a: Vector3::zeros(),
             j: Vector3::zeros(),
             r: sol.pose.rotation(),
@@ -893,6 +1010,8 @@ impl Estimator {
             x,
             p,
             q_scale: [1.0; 2],
+            station_nis: 1.0,
+            r_scale: [1.0; 2],
         };
         self.chain.push_back(Entry {
             time_ns,
@@ -906,6 +1025,24 @@ impl Estimator {
             onset: false,
         });
         self.carried_flags |= pose_flags::ESTIMATOR_RESET;
+        true
+    }
+
+    /// Covariance of a station observation's position (first order through the polar form).
+    fn station_covariance(&self, m: &StationMeasurement) -> Matrix3<f64> {
+        let sa = (self.noise.station_angle_arcsec / 3600.0).to_radians();
+        let sd = self.noise.distance_mm * 1e-3 + self.noise.distance_ppm * 1e-6 * m.slope_distance_m;
+        let (sv, cv) = m.zenith_rad.sin_cos();
+        let (sh, ch) = m.hz_rad.sin_cos();
+        let d = m.slope_distance_m;
+        // Columns: ∂t/∂Hz, ∂t/∂V, ∂t/∂d.
+        #[rustfmt::skip]
+        let j = Matrix3::new(
+            -d * sv * sh, d * cv * ch, sv * ch,
+            d * sv * ch, d * cv * sh, sv * sh,
+            0.0, -d * sv, cv,
+        );
+        j * Matrix3::from_diagonal(&Vector3::new(sa * sa, sa * sa, sd * sd)) * j.transpose()
     }
 
     /// The index of the previous measurement of the sensor of entry `i`.
@@ -915,14 +1052,6 @@ impl Estimator {
             let e = &self.chain[j];
             e.measurement.sensor() == sensor && !matches!(e.measurement, Measurement::Frame)
         })
-    }
-
-    fn remember_for_start(&mut self, m: Measurement) {
-        match m {
-            Measurement::Tilt(t) => self.start_tilt = Some(t),
-            Measurement::Spot(s) => self.start_spot = Some(s),
-            _ => {}
-        }
     }
 
     /// The belief at chain entry `idx`: filtered, or smoothed backwards from the chain's end
@@ -949,7 +1078,7 @@ impl Estimator {
             s = Belief {
                 x,
                 p: (p + p.transpose()) * 0.5,
-                q_scale: fk.post.q_scale,
+                ..fk.post
             };
         }
         b = s;
@@ -991,18 +1120,6 @@ impl Estimator {
         };
         pose.flags |= std::mem::take(&mut self.carried_flags);
         let b = self.belief_at(idx, smoothed);
-        if std::env::var("EST_TRACE").is_ok() {
-            eprintln!(
-                "trace {} a=({:.4},{:.4},{:.4}) σa=({:.4}) v=({:.4}) q={:?}",
-                spot.frame_sequence,
-                b.x.a.x,
-                b.x.a.y,
-                b.x.a.z,
-                b.p[(A, A)].sqrt(),
-                b.x.v.x,
-                b.q_scale
-            );
-        }
         crate::pose::fill_pose(
             &mut pose,
             &b.x.p,
@@ -1102,11 +1219,19 @@ mod tests {
         for k in 0..(seconds / tilt_period) as u64 {
             let t = k as f64 * tilt_period;
             let tilt = scene.tilt_sample(k, t).reading;
+            // What the inclinometer service does: the reading describes the state one filter
+            // group delay earlier.
+            let bw = scene.inclinometer.bandwidth_hz;
+            let delay = if bw > 0.0 {
+                1.0 / (std::f64::consts::TAU * bw)
+            } else {
+                0.0
+            };
             msgs.push((
                 ns(t + 0.005),
                 Msg::Tilt(TiltSample {
                     sequence: k,
-                    time_ns: ns(t),
+                    time_ns: ns(t - delay),
                     receive_time_ns: ns(t + 0.005),
                     eta_rad: tilt.eta_rad,
                     theta_rad: tilt.theta_rad,
@@ -1150,7 +1275,6 @@ mod tests {
             ];
             out.push((e, p.sigma, p.flags));
         };
-        let dbg = std::env::var("EST_DEBUG").is_ok();
         for (at, m) in msgs {
             match m {
                 Msg::Station(s) => est.push_station(&s),
@@ -1158,20 +1282,9 @@ mod tests {
                 Msg::Spot(s) => est.push_spot(&s, at),
             }
             while let Some(p) = est.pop_ready(at) {
-                if dbg && p.frame_sequence > 380 && p.frame_sequence < 420 {
-                    eprintln!(
-                        "{} flags {:#x} σx {:.5} chain {} pending {}",
-                        p.frame_sequence,
-                        p.flags,
-                        p.sigma[0],
-                        est.chain.len(),
-                        est.pending.len()
-                    );
-                }
                 take(p, &mut out);
             }
         }
-        eprintln!("late dropped {} resets {}", est.late_dropped, est.resets);
         out
     }
 
@@ -1292,46 +1405,226 @@ mod tests {
         }
     }
 
-    const LINE: &str = r#"
-seed = 7
-[trajectory]
-kind = "line"
-start_m = [12.0, 0.0, 0.3]
-velocity_m_s = [1.0, 0.2, 0.0]
-[oscillation.yaw]
-amplitude_deg = 3.0
-frequency_hz = 0.5
-[oscillation.pitch]
-amplitude_deg = 2.0
-frequency_hz = 0.3
-[oscillation.roll]
-amplitude_deg = 2.0
-frequency_hz = 0.2
-"#;
+    /// The scene tests' accuracy and consistency bounds: unflagged share, position (mm),
+    /// roll, pitch, yaw (deg): the issue's targets for `estimate`.
+    fn check(name: &str, share: f64, limits: [f64; 4]) {
+        let (e, z, n, _) = report(name, 3, 10.0, false);
+        let all = 3.0 * (1000.0 - 200.0);
+        assert!(n as f64 >= share * all * 0.97, "{name}: {n} unflagged");
+        let pos = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt() * 1e3;
+        assert!(pos <= limits[0], "{name}: position {pos} mm");
+        for (k, limit) in limits[1..].iter().enumerate() {
+            let deg = e[3 + k].to_degrees();
+            assert!(deg <= *limit, "{name}: angle {k} {deg}°");
+        }
+        for (k, z) in z.iter().enumerate() {
+            assert!((0.6..1.4).contains(z), "{name}: dof {k}: normalised rms {z}");
+        }
+    }
 
     #[test]
-    fn tracks_a_line_with_oscillating_attitude_consistently() {
-        let mut poses = Vec::new();
-        for seed in 1..=6 {
-            let p = run_scene(&LINE.replace("seed = 7", &format!("seed = {seed}")), 8.0, false);
-            poses.extend_from_slice(&p[200..]);
+    fn estimate_meets_the_targets_of_the_line_the_turn_and_braking() {
+        check("dynamic", 0.99, [1.0, 0.005, 0.003, 0.001]);
+        check("turn", 0.95, [1.5, 0.01, 0.005, 0.002]);
+        check("braking", 0.95, [1.5, 0.005, 0.005, 0.002]);
+    }
+
+    #[test]
+    fn the_smoother_is_more_accurate_than_the_filter() {
+        let (filtered, ..) = report("dynamic", 1, 6.0, false);
+        let (smoothed, z, ..) = report("dynamic", 1, 6.0, true);
+        for k in 0..6 {
+            assert!(
+                smoothed[k] <= filtered[k] * 1.05,
+                "dof {k}: {} vs {}",
+                smoothed[k],
+                filtered[k]
+            );
+            assert!((0.5..1.5).contains(&z[k]), "dof {k}: normalised rms {}", z[k]);
         }
-        let mut counts = [0u32; 16];
-        for p in &poses {
-            for b in 0..16 {
-                counts[b] += (p.2 >> b) & 1;
+    }
+
+    fn estimator() -> Estimator {
+        Estimator::new(
+            EstimatorConfig::default(),
+            Calibration::paper(),
+            NoiseModel {
+                spot_sigma_px: 0.05,
+                ..NoiseModel::default()
+            },
+            SigmaLimits::default(),
+            500.0,
+            false,
+        )
+    }
+
+    #[test]
+    fn poses_do_not_depend_on_arrival_order() {
+        // The same measurements, a late station arriving before or after the frames it
+        // precedes: the frames' poses depend on what the host had received by their instant.
+        let scene = Scene::from_toml_str(&launch_scene("dynamic"), "t", Path::new(".")).unwrap();
+        let cal = Calibration::paper();
+        let ns = |t: f64| 1_000_000_000 + (t * 1e9) as u64;
+        let mut stations = Vec::new();
+        let mut tilts = Vec::new();
+        let mut spots = Vec::new();
+        for k in 0..60u64 {
+            let t = k as f64 * 0.05;
+            let m = scene.station_sample(k, t).measurement;
+            stations.push(StationObservation {
+                sequence: k,
+                time_ns: ns(t),
+                receive_time_ns: ns(t + 0.036),
+                hz_rad: m.hz_rad,
+                zenith_rad: m.zenith_rad,
+                slope_distance_m: m.slope_distance_m,
+                flags: station_flags::VALID,
+                ..Default::default()
+            });
+        }
+        for k in 0..300u64 {
+            let t = k as f64 * 0.01;
+            let r = scene.tilt_sample(k, t).reading;
+            tilts.push(TiltSample {
+                sequence: k,
+                time_ns: ns(t),
+                receive_time_ns: ns(t + 0.005),
+                eta_rad: r.eta_rad,
+                theta_rad: r.theta_rad,
+                flags: tilt_flags::VALID,
+                ..Default::default()
+            });
+            let o = observe_with(
+                &scene.truth(t + 0.003).pose,
+                &cal,
+                tspose_model::ModelChecks::ANALYSIS,
+            )
+            .unwrap();
+            spots.push(SpotCentroid {
+                sequence: k,
+                frame_sequence: k,
+                time_ns: ns(t + 0.003),
+                u_px: o.spot.u_px,
+                v_px: o.spot.v_px,
+                flags: spot_flags::VALID,
+                ..Default::default()
+            });
+        }
+        // Deliver each tilt and station `lag` ns after its receive time, before the frames
+        // that arrive by then.
+        let run = |tilt_lag: u64, station_lag: u64| {
+            let mut e = estimator();
+            let mut out = Vec::new();
+            let (mut si, mut ti) = (0, 0);
+            for spot in &spots {
+                let by = spot.time_ns + 2_000_000;
+                while ti < tilts.len() && tilts[ti].receive_time_ns + tilt_lag <= by {
+                    e.push_tilt(&tilts[ti]);
+                    ti += 1;
+                }
+                // Only the first half of the stations is held back.
+                let lag = |s: &StationObservation| if s.sequence < 30 { station_lag } else { 0 };
+                while si < stations.len() && stations[si].receive_time_ns + lag(&stations[si]) <= by {
+                    e.push_station(&stations[si]);
+                    si += 1;
+                }
+                e.push_spot(spot, by);
+                while let Some(p) = e.pop_ready(by) {
+                    out.push(p);
+                }
+            }
+            out
+        };
+        let bits = |p: &Pose| {
+            (
+                p.flags,
+                p.position_m.map(f64::to_bits),
+                p.covariance.map(f64::to_bits),
+            )
+        };
+        // Early or just in time (before the frame whose instant releases them): the same.
+        let (a, b) = (run(0, 0), run(1_900_000, 1_900_000));
+        assert_eq!(a.len(), b.len());
+        assert!(a.iter().zip(&b).all(|(x, y)| bits(x) == bits(y)));
+        let valid = a.iter().filter(|p| p.flags & pose_flags::VALID != 0).count();
+        assert!(valid > 250, "{valid} valid poses");
+        // Stations 30 ms later than that: the frames before they are in lack them; every
+        // pose after the last one is in equals the early run's.
+        let c = run(0, 30_000_000);
+        let differing = a.iter().zip(&c).filter(|(x, y)| bits(x) != bits(y)).count();
+        let in_by = stations[29].receive_time_ns + 30_000_000;
+        let after: Vec<_> = a.iter().zip(&c).filter(|(x, _)| x.time_ns > in_by).collect();
+        assert!(differing > 0 && after.len() > 100);
+        assert!(
+            after.iter().all(|(x, y)| bits(x) == bits(y)),
+            "poses after the late stations are in differ"
+        );
+    }
+
+    #[test]
+    fn an_outlier_spot_is_gated_and_flagged_not_fused() {
+        let mut poses = Vec::new();
+        let text = launch_scene("demo");
+        let scene = Scene::from_toml_str(&text, "t", Path::new(".")).unwrap();
+        let cal = Calibration::paper();
+        let mut e = estimator();
+        let ns = |t: f64| 1_000_000_000 + (t * 1e9) as u64;
+        for k in 0..400u64 {
+            let t = k as f64 * 0.01;
+            if k % 5 == 0 {
+                let m = scene.station_sample(k / 5, t).measurement;
+                e.push_station(&StationObservation {
+                    sequence: k / 5,
+                    time_ns: ns(t),
+                    receive_time_ns: ns(t),
+                    hz_rad: m.hz_rad,
+                    zenith_rad: m.zenith_rad,
+                    slope_distance_m: m.slope_distance_m,
+                    flags: station_flags::VALID,
+                    ..Default::default()
+                });
+            }
+            let r = scene.tilt_sample(k, t).reading;
+            e.push_tilt(&TiltSample {
+                sequence: k,
+                time_ns: ns(t),
+                receive_time_ns: ns(t),
+                eta_rad: r.eta_rad,
+                theta_rad: r.theta_rad,
+                flags: tilt_flags::VALID,
+                ..Default::default()
+            });
+            let o = observe_with(
+                &scene.truth(t + 0.003).pose,
+                &cal,
+                tspose_model::ModelChecks::ANALYSIS,
+            )
+            .unwrap();
+            let outlier = if k == 300 { 5.0 } else { 0.0 };
+            e.push_spot(
+                &SpotCentroid {
+                    sequence: k,
+                    frame_sequence: k,
+                    time_ns: ns(t + 0.003),
+                    u_px: o.spot.u_px + outlier,
+                    v_px: o.spot.v_px,
+                    flags: spot_flags::VALID,
+                    ..Default::default()
+                },
+                ns(t + 0.004),
+            );
+            while let Some(p) = e.pop_ready(0) {
+                poses.push(p);
             }
         }
-        eprintln!("flags {counts:?}");
-        let (e, z, n) = rms(&poses, 0);
-        eprintln!("rms {e:?}\nnormalised {z:?} over {n}");
-        assert!(n > 500);
-        let pos = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
-        assert!(pos < 1.0e-3, "position {pos}");
-        assert!(e[3].to_degrees() < 0.005, "roll {}", e[3].to_degrees());
-        assert!(e[4].to_degrees() < 0.003 && e[5].to_degrees() < 0.001);
-        for (k, z) in z.iter().enumerate() {
-            assert!((0.6..1.5).contains(z), "dof {k}: normalised rms {z}");
-        }
+        let p = &poses[300];
+        assert_ne!(p.flags & pose_flags::MEASUREMENT_GATED, 0, "{:#x}", p.flags);
+        let truth = scene.truth(3.003).pose;
+        assert!(
+            (p.yaw_rad - truth.yaw_rad).abs() < 5.0 * p.sigma[5],
+            "the outlier was not fused"
+        );
+        assert_eq!(poses[310].flags & pose_flags::MEASUREMENT_GATED, 0);
+        assert_eq!(e.resets, 0);
     }
 }

@@ -182,13 +182,16 @@ pub enum AttitudeError {
     NoConvergence,
 }
 
+/// Residuals, Jacobian by δθ and weight of the four constraints.
+type Linearised = (Vector4<f64>, Matrix4x3<f64>, Matrix4<f64>);
+
 /// The linearised four constraints at attitude `r_ts`: residuals (u, v, η, θ), their Jacobian
 /// by δθ and their weight (inverse covariance).
 fn linearise(
     cal: &Calibration,
     c: &AttitudeConstraints,
     r_ts: &Matrix3<f64>,
-) -> Result<(Vector4<f64>, Matrix4x3<f64>, Matrix4<f64>), AttitudeError> {
+) -> Result<Linearised, AttitudeError> {
     let w_spot = c
         .spot_covariance_px2
         .try_inverse()
