@@ -1051,6 +1051,7 @@ mod offline_fusion_debug {
         let mut est =
             tspose_fusion::Estimator::new(Default::default(), cal, noise, Default::default(), 500.0, false);
         let mut truths = std::collections::BTreeMap::new();
+        let mut live = std::collections::BTreeMap::new();
         let mut poses = Vec::new();
         for m in mcap::MessageStream::new(&bytes).unwrap() {
             let m = m.unwrap();
@@ -1059,6 +1060,10 @@ mod offline_fusion_debug {
                 "/tilt" => est.push_tilt(&TiltSample::from_bytes(d).unwrap()),
                 "/station" => est.push_station(&StationObservation::from_bytes(d).unwrap()),
                 "/spot" => est.push_spot(&SpotCentroid::from_bytes(d).unwrap(), m.log_time),
+                "/pose" => {
+                    let p = tspose_ipc_types::Pose::from_bytes(d).unwrap();
+                    live.insert(p.frame_sequence, p);
+                }
                 "/truth" => {
                     let t = Truth::from_bytes(d).unwrap();
                     truths.insert(t.frame_sequence, t);
@@ -1070,7 +1075,25 @@ mod offline_fusion_debug {
             }
         }
         eprintln!("resets {} late {}", est.resets, est.late_dropped);
-        for p in poses.iter().step_by(25) {
+        let mut same = 0;
+        let mut differ = 0;
+        for p in &poses {
+            if let Some(l) = live.get(&p.frame_sequence) {
+                if l.position_m.map(f64::to_bits) == p.position_m.map(f64::to_bits) {
+                    same += 1
+                } else {
+                    if differ < 10 {
+                        eprintln!(
+                            "frame {} live {:?} {:#x} offline {:?} {:#x}",
+                            p.frame_sequence, l.position_m, l.flags, p.position_m, p.flags
+                        );
+                    }
+                    differ += 1
+                }
+            }
+        }
+        eprintln!("live vs offline: {same} same, {differ} differ");
+        for p in live.values().step_by(25) {
             let Some(t) = truths.get(&p.frame_sequence) else {
                 continue;
             };

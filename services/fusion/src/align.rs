@@ -15,11 +15,11 @@ use tspose_model::nalgebra::Vector3;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Policy {
-    #[default]
     Latest,
     Interpolate,
     Extrapolate,
     /// The state estimator: a pose for every frame at once.
+    #[default]
     Estimate,
     /// The estimator's fixed-lag smoother (`estimator.lag_ms` later).
     EstimateSmoothed,

@@ -35,7 +35,7 @@ impl Default for NoiseModel {
             distance_mm: 1.0,
             distance_ppm: 1.5,
             tilt_sigma_deg: 0.005,
-            spot_sigma_px: 0.1,
+            spot_sigma_px: 0.05,
         }
     }
 }
