@@ -37,15 +37,14 @@ fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
         "estimate",
         "estimate_smoothed",
     ] {
-        for key in [
-            "position_rms_mm",
-            "roll_rms_deg",
-            "pitch_rms_deg",
-            "yaw_rms_deg",
-            "end_to_end_p99_us",
-            "poses",
-            "flagged",
-        ] {
+        for key in ["end_to_end_p99_us", "poses", "flagged", "unflagged_share"] {
+            assert!(r[policy][key].as_f64().is_some(), "{policy}.{key} in {r}");
+        }
+        // `latest` may have no unflagged pose on a moving target (its covariance says so).
+        if policy == "latest" {
+            continue;
+        }
+        for key in ["position_rms_mm", "roll_rms_deg", "pitch_rms_deg", "yaw_rms_deg"] {
             assert!(r[policy][key].as_f64().is_some(), "{policy}.{key} in {r}");
         }
         for key in [
@@ -79,6 +78,11 @@ fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
         r["position_ratio_latest_over_interpolate"].as_f64().unwrap() > 20.0,
         "{r}"
     );
+    let e = &r["estimate"];
+    assert!(e["unflagged_share"].as_f64().unwrap() > 0.9, "{e}");
+    assert!(e["position_rms_mm"].as_f64().unwrap() < 1.0, "{e}");
+    assert!(e["roll_rms_deg"].as_f64().unwrap() < 0.01, "{e}");
+    assert!(e["yaw_rms_deg"].as_f64().unwrap() < 0.002, "{e}");
     assert!(
         r["extrapolate"]["position_rms_mm"].as_f64().unwrap() < 5.0,
         "{}",

@@ -10,8 +10,8 @@ fn a_misspelt_key_stops_the_run_before_any_process_starts() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let demo = std::fs::read_to_string(root.join("demo.toml")).unwrap();
     let bad = demo.replace(
-        "policy = \"latest\", calibration",
-        "polcy = \"latest\", calibration",
+        "policy = \"estimate\", calibration",
+        "polcy = \"estimate\", calibration",
     );
     assert_ne!(bad, demo, "the demo's fusion config has a policy key");
     let dir = std::env::temp_dir().join(format!("tspose-launch-check-{}", std::process::id()));

@@ -6,9 +6,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
+use tspose_ipc_types::Wire;
 
 mod common;
-use common::{spawn_run, tspose};
+use common::{launch, spawn_run, tspose};
 
 fn record(instance: &str, out: &Path, topics: &str, duration: f64) -> Child {
     // The topics exist once the pipeline is up: retry until the recorder attaches.
@@ -135,6 +136,96 @@ fn replayed_poses_equal_the_live_ones() {
     }
     assert!(compared > 150, "only {compared} poses compared");
     eprintln!("{compared} replayed poses equal to the live ones within 1e-12");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// σ of the recorded poses by frame (x, y, z, roll, pitch, yaw).
+fn sigmas(path: &Path) -> BTreeMap<u64, [f64; 6]> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut out = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic != "/pose" {
+            continue;
+        }
+        let p = tspose_ipc_types::Pose::from_bytes(&m.data).unwrap();
+        out.insert(p.frame_sequence, p.sigma);
+    }
+    out
+}
+
+#[test]
+fn replayed_estimate_poses_converge_to_the_live_ones() {
+    // The estimator's pose of a frame is a function of the measurements the host had received
+    // by the frame's instant: a replay of the same inputs gives the same poses once the
+    // replay's own start (the recording's first samples) is forgotten.
+    let pid = std::process::id();
+    let dir = std::env::temp_dir().join(format!("tspose-rre-{pid}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (live, rep) = (format!("t-live-e-{pid}"), format!("t-rep-e-{pid}"));
+    let live_file = dir.join("live.mcap");
+    let mut run = spawn_run("turn.toml", &live, 12.0);
+    let mut rec = record(&live, &live_file, "frames,tilt,station,pose", 10.0);
+    assert!(rec.wait().unwrap().success());
+    assert!(run.0.wait().unwrap().success());
+
+    // replay.toml with the estimator, beside it for its relative calibration path.
+    let template = std::fs::read_to_string(launch("replay.toml")).unwrap();
+    let name = format!(".test-replay-estimate-{pid}.toml");
+    std::fs::write(
+        launch(&name),
+        template.replace("policy = \"interpolate\"", "policy = \"estimate\""),
+    )
+    .unwrap();
+    let rep_file = dir.join("replay.mcap");
+    let mut run = spawn_run(&name, &rep, 18.0);
+    let mut rec = record(&rep, &rep_file, "pose", 12.0);
+    let out = tspose()
+        .arg("replay")
+        .arg(&live_file)
+        .args(["--instance", &rep, "--lossless", "--speed", "1"])
+        .output()
+        .unwrap();
+    std::fs::remove_file(launch(&name)).ok();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(rec.wait().unwrap().success());
+    // SAFETY: SIGINT to our child.
+    unsafe { libc::kill(run.0.id() as i32, libc::SIGINT) };
+    let _ = run.0.wait();
+
+    let (a, b) = (poses(&live_file), poses(&rep_file));
+    let sigma = sigmas(&live_file);
+    let first = *a.keys().next().unwrap();
+    let mut deltas = Vec::new();
+    for (frame, (flags_a, va)) in &a {
+        let (Some((_, vb)), Some(s)) = (b.get(frame), sigma.get(frame)) else {
+            continue;
+        };
+        if flags_a & 1 == 0 {
+            continue;
+        }
+        let d = (0..6).map(|i| (va[i] - vb[i]).abs() / s[i]).fold(0.0, f64::max);
+        deltas.push((frame - first, d));
+    }
+    let median = |v: &[(u64, f64)]| {
+        let mut d: Vec<f64> = v.iter().map(|x| x.1).collect();
+        d.sort_by(f64::total_cmp);
+        d.get(d.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    let n = deltas.len();
+    assert!(n > 600, "only {n} poses compared");
+    // The replay forgets its start: the differences shrink to a small fraction of σ.
+    let (early, late) = (median(&deltas[200..300]), median(&deltas[n - 100..]));
+    let mut tail: Vec<f64> = deltas[n - 200..].iter().map(|x| x.1).collect();
+    tail.sort_by(f64::total_cmp);
+    let p95 = tail[(tail.len() * 95) / 100];
+    assert!(
+        late < early / 4.0 && p95 < 0.1,
+        "Δ/σ: median {early} early, {late} late, p95 of the last 200 {p95}"
+    );
+    let compared = n;
+    let worst = p95;
+    eprintln!("{compared} replayed estimate poses; the last 200 within {worst:.2e} σ (p95) of the live ones");
     std::fs::remove_dir_all(&dir).ok();
 }
 

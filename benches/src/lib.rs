@@ -3,6 +3,7 @@
 //! a JSON form), so that `tspose bench` can run them too.
 
 pub mod device_links;
+pub mod estimator;
 pub mod frame_hop;
 pub mod spot;
 

@@ -789,7 +789,9 @@ mod flag_tests {
         let names: Vec<String> = pose_flags::all().into_iter().map(|(n, _)| n).collect();
         assert_eq!(names[0], "valid");
         assert_eq!(names[2], "tilt_degraded");
-        assert_eq!(names.len(), 11);
+        assert_eq!(names.len(), 15);
+        assert_eq!(names[14], "estimator_reset");
+        assert_eq!(pose_flags::MEASUREMENT_GATED, 1 << 13);
         assert_eq!(
             pose_flags::names(pose_flags::VALID | pose_flags::EXTRAPOLATED),
             ["valid", "extrapolated"]

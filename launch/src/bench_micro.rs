@@ -1,4 +1,5 @@
-//! The frame-hop and spot-detection micro-benchmarks of `tspose bench` (from tspose-benches).
+//! The frame-hop, spot-detection and estimator micro-benchmarks of `tspose bench` (from
+//! tspose-benches).
 
 use anyhow::Result;
 use serde_json::Value;
@@ -46,6 +47,16 @@ pub fn run(quick: bool, out: &mut Value) -> Result<()> {
         }
         println!("\n{}", s.table());
         m.insert("spot".into(), s.to_json());
+        let seconds = if quick { 5.0 } else { 30.0 };
+        let (filtered, smoothed) = (
+            tspose_benches::estimator::run(seconds, false),
+            tspose_benches::estimator::run(seconds, true),
+        );
+        println!("\n{}\n{}", filtered.table(), smoothed.table());
+        m.insert(
+            "estimator".into(),
+            serde_json::json!({"estimate": filtered.to_json(), "estimate_smoothed": smoothed.to_json()}),
+        );
     }
     Ok(())
 }

@@ -137,12 +137,14 @@ fn record_demo(launch_dir: &Path, dir: &Path, seconds: f64) -> Result<PathBuf> {
     Ok(file)
 }
 
-/// The processing pipeline (spot + fusion, policy extrapolate) fed by a replay.
+/// The processing pipeline (spot + fusion with `policy`) fed by a replay.
+#[allow(clippy::too_many_arguments)]
 fn replay_run(
     launch_dir: &Path,
     recording: &Path,
     dir: &Path,
     tag: &str,
+    policy: &str,
     speed: f64,
     frames: Option<u64>,
     seconds: f64,
@@ -153,7 +155,7 @@ fn replay_run(
     let file = launch_dir.join(format!(".bench-{tag}-{}.toml", std::process::id()));
     std::fs::write(
         &file,
-        template.replace("policy = \"interpolate\"", "policy = \"extrapolate\""),
+        template.replace("policy = \"interpolate\"", &format!("policy = \"{policy}\"")),
     )?;
     let summary = dir.join(format!("{tag}.summary.json"));
     let report = dir.join(format!("{tag}.replay.json"));
@@ -257,6 +259,7 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         &recording,
         dir,
         "realtime",
+        "extrapolate",
         1.0,
         None,
         rt_seconds + 10.0,
@@ -265,12 +268,27 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         "pipeline, replay at recorded pace (100 fps), policy extrapolate",
         &rt,
     );
+    let (rt_est, _) = replay_run(
+        &launch_dir,
+        &recording,
+        dir,
+        "realtime-estimate",
+        "estimate",
+        1.0,
+        None,
+        rt_seconds + 10.0,
+    )?;
+    latency_table(
+        "pipeline, replay at recorded pace (100 fps), policy estimate",
+        &rt_est,
+    );
     let max_frames = if args.quick { 1000 } else { 5000 };
     let (mx, rep) = replay_run(
         &launch_dir,
         &recording,
         dir,
         "maxspeed",
+        "extrapolate",
         0.0,
         Some(max_frames),
         120.0,
@@ -302,6 +320,16 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
             "poses_per_s": rt["pose_rate_hz"],
             "dropped": rt["dropped"],
             "cpu_percent": rt["cpu_percent"],
+        },
+        "realtime_100fps_estimate": {
+            "end_to_end_p50_us": rt_est["latency_us"]["end_to_end"]["p50"],
+            "end_to_end_p99_us": rt_est["latency_us"]["end_to_end"]["p99"],
+            "end_to_end_p999_us": rt_est["latency_us"]["end_to_end"]["p999"],
+            "latency_us": rt_est["latency_us"],
+            "poses_per_s": rt_est["pose_rate_hz"],
+            "dropped": rt_est["dropped"],
+            "cpu_percent": rt_est["cpu_percent"],
+            "fusion_cpu_percent": rt_est["cpu_percent"]["fusion"],
         },
         "replay_max_speed": {
             "frames_per_s": fps,

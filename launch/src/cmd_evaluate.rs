@@ -454,10 +454,11 @@ pub fn run(args: &EvaluateArgs) -> Result<()> {
         reports
             .iter()
             .find(|(p, _)| p.name() == name)
-            .map_or(f64::NAN, |(_, r)| r.position_rms_mm)
+            .map_or(f64::NAN, |(_, r)| r.all.position_mm.rms)
     };
+    // Over all valid poses: `latest`'s are flagged (rightly) while the prism moves.
     let ratio = rms_of("latest") / rms_of("interpolate");
-    println!("position RMS ratio latest / interpolate: {ratio:.1}");
+    println!("position RMS ratio latest / interpolate (all valid poses): {ratio:.1}");
     if let Some(path) = &args.json {
         let out = EvaluationJson {
             policies: reports.iter().map(|(p, r)| (p.name().to_string(), r)).collect(),

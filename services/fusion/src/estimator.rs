@@ -59,6 +59,9 @@ pub struct EstimatorConfig {
     /// Uncertainty of a station observation's mapped time (the clock mapping's residual
     /// jitter): the prism's velocity times it counts as observation noise.
     pub station_time_sigma_ms: f64,
+    /// Uncertainty of a frame's mapped time: the pose at a time off by δt is off by the
+    /// velocity and the angular rate times δt (added to the pose's covariance).
+    pub frame_time_sigma_ms: f64,
     /// The track's process noise adapts to the station's innovations: up to this factor while
     /// their normalised squares average above 1 (the track curves more than the noise allows),
     /// back down to 1 while they average below; the average runs over about this many samples.
@@ -91,6 +94,7 @@ impl Default for EstimatorConfig {
             gate_3dof: 16.27,
             reset_after_gated: 20,
             station_time_sigma_ms: 0.5,
+            frame_time_sigma_ms: 0.0,
             track_adapt_max: 1.0,
             track_adapt_samples: 10.0,
             noise_adapt_max: 1e4,
@@ -144,6 +148,12 @@ impl EstimatorConfig {
             return Err(format!(
                 "estimator.track_adapt_max must be a finite factor ≥ 1, not {}",
                 self.track_adapt_max
+            ));
+        }
+        if !(self.frame_time_sigma_ms >= 0.0 && self.frame_time_sigma_ms.is_finite()) {
+            return Err(format!(
+                "estimator.frame_time_sigma_ms must be a finite σ ≥ 0, not {}",
+                self.frame_time_sigma_ms
             ));
         }
         if !(self.station_time_sigma_ms >= 0.0 && self.station_time_sigma_ms.is_finite()) {
@@ -1134,7 +1144,13 @@ impl Estimator {
             return pose;
         };
         pose.flags |= std::mem::take(&mut self.carried_flags);
-        let b = self.belief_at(idx, smoothed);
+        let mut b = self.belief_at(idx, smoothed);
+        // The frame's time is uncertain: the state moves by its rates times δt.
+        let st = self.cfg.frame_time_sigma_ms * 1e-3;
+        let mut w = ErrorState::zeros();
+        w.fixed_rows_mut::<3>(P).copy_from(&(b.x.v * st));
+        w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.w * st));
+        b.p += w * w.transpose();
         crate::pose::fill_pose(
             &mut pose,
             &b.x.p,
