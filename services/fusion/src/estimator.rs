@@ -333,28 +333,32 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig) -> (Nominal, Cov, Cov
     (next, f, q)
 }
 
-/// `F·P·Fᵀ` over F's non-zero entries only (F is block-sparse).
-fn propagate(f: &Cov, p: &Cov) -> Cov {
-    let nz: Vec<(usize, usize, f64)> = (0..N)
-        .flat_map(|i| (0..N).map(move |j| (i, j)))
-        .filter_map(|(i, j)| {
-            let v = f[(i, j)];
-            (v != 0.0).then_some((i, j, v))
-        })
-        .collect();
-    let mut fp = Cov::zeros();
-    for &(i, j, v) in &nz {
-        for c in 0..N {
-            fp[(i, c)] += v * p[(j, c)];
-        }
-    }
-    let mut out = Cov::zeros();
-    for &(i, j, v) in &nz {
-        for r in 0..N {
-            out[(r, i)] += v * fp[(r, j)];
+/// `F·M` for the transition over `dt` with attitude block `rot`, by rows (F is block-sparse:
+/// the chains p ← v ← a ← j and θ ← ω ← α).
+fn transition_rows(m: &Cov, dt: f64, rot: &Matrix3<f64>) -> Cov {
+    let (h2, h3) = (0.5 * dt * dt, dt * dt * dt / 6.0);
+    let mut out = *m;
+    for c in 0..N {
+        for k in 0..3 {
+            let (p, v, a, j) = (m[(P + k, c)], m[(V + k, c)], m[(A + k, c)], m[(J + k, c)]);
+            out[(P + k, c)] = p + dt * v + h2 * a + h3 * j;
+            out[(V + k, c)] = v + dt * a + h2 * j;
+            out[(A + k, c)] = a + dt * j;
+            let (w, al) = (m[(W + k, c)], m[(AL + k, c)]);
+            out[(TH + k, c)] = rot[(k, 0)] * m[(TH, c)]
+                + rot[(k, 1)] * m[(TH + 1, c)]
+                + rot[(k, 2)] * m[(TH + 2, c)]
+                + dt * w
+                + h2 * al;
+            out[(W + k, c)] = w + dt * al;
         }
     }
     out
+}
+
+/// `F·P·Fᵀ` by rows twice (`F·(F·P)ᵀ`, P symmetric).
+fn propagate(dt: f64, rot: &Matrix3<f64>, p: &Cov) -> Cov {
+    transition_rows(&transition_rows(p, dt, rot).transpose(), dt, rot)
 }
 
 /// The belief `dt` later, its process noise scaled by `q_scale` (track, attitude).
@@ -365,7 +369,8 @@ fn predict(b: &Belief, dt: f64, q_scale: [f64; 2], cfg: &EstimatorConfig) -> Bel
     let (x, f, mut q) = transition(&b.x, dt, cfg);
     q.view_mut((0, 0), (TH, TH)).scale_mut(q_scale[0]);
     q.view_mut((TH, TH), (N - TH, N - TH)).scale_mut(q_scale[1]);
-    let p = propagate(&f, &b.p) + q;
+    let rot = f.fixed_view::<3, 3>(TH, TH).into_owned();
+    let p = propagate(dt, &rot, &b.p) + q;
     Belief {
         x,
         p: (p + p.transpose()) * 0.5,
@@ -1453,6 +1458,27 @@ mod tests {
         for (k, z) in z.iter().enumerate() {
             assert!((0.6..1.4).contains(z), "{name}: dof {k}: normalised rms {z}");
         }
+    }
+
+    #[test]
+    fn the_sparse_propagation_is_f_p_ft() {
+        let x = Nominal {
+            p: Vector3::new(20.0, 1.0, 0.3),
+            v: Vector3::new(1.0, 0.2, 0.0),
+            a: Vector3::new(0.01, -0.02, 0.0),
+            j: Vector3::zeros(),
+            r: tspose_model::rotation_from_rpy(0.01, 0.02, 0.3),
+            w: Vector3::new(0.1, -0.05, 0.2),
+            al: Vector3::new(0.3, 0.0, -0.1),
+        };
+        let m = SMatrix::<f64, N, N>::from_fn(|r, c| {
+            ((r * 7 + c * 3) % 11) as f64 * 0.1 + if r == c { 5.0 } else { 0.0 }
+        });
+        let p = m * m.transpose();
+        let (_, f, _) = transition(&x, 0.013, &EstimatorConfig::default());
+        let rot = f.fixed_view::<3, 3>(TH, TH).into_owned();
+        let dense = f * p * f.transpose();
+        assert!((propagate(0.013, &rot, &p) - dense).abs().max() < 1e-12 * dense.abs().max());
     }
 
     #[test]
