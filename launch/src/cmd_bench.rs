@@ -137,6 +137,15 @@ fn record_demo(launch_dir: &Path, dir: &Path, seconds: f64) -> Result<PathBuf> {
     Ok(file)
 }
 
+/// What runs beside the processing pipeline of a replay.
+#[derive(Clone, Copy, Default)]
+struct Extras {
+    /// A `foxglove` service on this port.
+    foxglove_port: Option<u16>,
+    /// And a client subscribed to every channel it advertises.
+    foxglove_client: bool,
+}
+
 /// The processing pipeline (spot + fusion with `policy`) fed by a replay.
 #[allow(clippy::too_many_arguments)]
 fn replay_run(
@@ -148,15 +157,23 @@ fn replay_run(
     speed: f64,
     frames: Option<u64>,
     seconds: f64,
+    extras: Extras,
 ) -> Result<(Value, Value)> {
     let instance = format!("bench-{tag}-{}", std::process::id());
     let template = std::fs::read_to_string(launch_dir.join("replay.toml"))?;
     // Beside the original, so that its relative paths (calibration) still resolve.
     let file = launch_dir.join(format!(".bench-{tag}-{}.toml", std::process::id()));
-    std::fs::write(
-        &file,
-        template.replace("policy = \"interpolate\"", &format!("policy = \"{policy}\"")),
-    )?;
+    let mut text = template.replace("policy = \"interpolate\"", &format!("policy = \"{policy}\""));
+    if let Some(port) = extras.foxglove_port {
+        text = text.replace(
+            "frames = { max_subscribers = 3, buffer = 4 }",
+            "frames = { max_subscribers = 4, buffer = 4 }",
+        );
+        text.push_str(&format!(
+            "\n[[service]]\nname = \"foxglove\"\nkind = \"foxglove\"\nconfig = {{ port = {port} }}\n"
+        ));
+    }
+    std::fs::write(&file, text)?;
     let summary = dir.join(format!("{tag}.summary.json"));
     let report = dir.join(format!("{tag}.replay.json"));
     let mut run = spawn(&[
@@ -170,8 +187,17 @@ fn replay_run(
         "--summary-json",
         &summary.to_string_lossy(),
     ])?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut client = None;
     let result = (|| -> Result<()> {
         wait_for_topics(&instance)?;
+        if let (Some(port), true) = (extras.foxglove_port, extras.foxglove_client) {
+            let stop = stop.clone();
+            let c = std::thread::spawn(move || foxglove_client(port, &stop));
+            client = Some(c);
+            // Connected and subscribed before the replay starts.
+            std::thread::sleep(std::time::Duration::from_millis(1500));
+        }
         let mut args = vec![
             "replay".to_string(),
             recording.to_string_lossy().into_owned(),
@@ -197,11 +223,151 @@ fn replay_run(
         let _ = rustix::process::kill_process(pid, rustix::process::Signal::INT);
     }
     run.wait()?;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let received = match client.map(|c| c.join()) {
+        Some(Ok(Ok(n))) => Some(n),
+        Some(Ok(Err(e))) => bail!("foxglove client: {e:#}"),
+        Some(Err(_)) => bail!("foxglove client thread panicked"),
+        None => None,
+    };
     let _ = std::fs::remove_file(&file);
     result?;
-    let s: Value = serde_json::from_str(&std::fs::read_to_string(&summary)?)?;
+    let mut s: Value = serde_json::from_str(&std::fs::read_to_string(&summary)?)?;
+    if let (Some(n), Value::Object(m)) = (received, &mut s) {
+        m.insert("foxglove_messages_received".into(), json!(n));
+    }
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&report)?)?;
     Ok((s, r))
+}
+
+/// End-to-end latency at 100 fps (policy estimate) with a `foxglove` service, with and without
+/// a client subscribed to all its channels: `rounds` pairs, alternating which goes first; the
+/// medians over the rounds and their ratios.
+fn foxglove_comparison(
+    launch_dir: &Path,
+    recording: &Path,
+    dir: &Path,
+    rounds: usize,
+    seconds: f64,
+) -> Result<Value> {
+    let port = 18765 + (std::process::id() % 1000) as u16;
+    let mut runs: [Vec<(f64, f64)>; 2] = [Vec::new(), Vec::new()];
+    let mut received = Vec::new();
+    for round in 0..rounds {
+        let order = if round % 2 == 0 {
+            [false, true]
+        } else {
+            [true, false]
+        };
+        for client in order {
+            let tag = format!("foxglove-{}-{round}", if client { "client" } else { "alone" });
+            let (s, _) = replay_run(
+                launch_dir,
+                recording,
+                dir,
+                &tag,
+                "estimate",
+                1.0,
+                None,
+                seconds + 10.0,
+                Extras {
+                    foxglove_port: Some(port),
+                    foxglove_client: client,
+                },
+            )?;
+            let e2e = &s["latency_us"]["end_to_end"];
+            runs[usize::from(client)].push((f(&e2e["p50"]), f(&e2e["p99"])));
+            if client {
+                received.push(s["foxglove_messages_received"].as_u64().unwrap_or(0));
+            }
+        }
+    }
+    let median = |v: &[(f64, f64)], k: usize| {
+        let mut x: Vec<f64> = v.iter().map(|r| if k == 0 { r.0 } else { r.1 }).collect();
+        x.sort_by(f64::total_cmp);
+        x[x.len() / 2]
+    };
+    let (p50_alone, p99_alone) = (median(&runs[0], 0), median(&runs[0], 1));
+    let (p50_client, p99_client) = (median(&runs[1], 0), median(&runs[1], 1));
+    println!(
+        "\nend-to-end with a foxglove service at 100 fps (policy estimate), median of {rounds} round(s) (µs)"
+    );
+    println!("{:<28} {:>9} {:>9}", "", "p50", "p99");
+    println!("{:<28} {p50_alone:>9.1} {p99_alone:>9.1}", "no client");
+    println!(
+        "{:<28} {p50_client:>9.1} {p99_client:>9.1}",
+        "client on every channel"
+    );
+    println!(
+        "ratio with / without: p50 {:.3} (target ≤ 1.10), p99 {:.3} (target ≤ 1.25); client received {:?} messages",
+        p50_client / p50_alone,
+        p99_client / p99_alone,
+        received
+    );
+    Ok(json!({
+        "rounds": rounds,
+        "without_client": {"p50_us": p50_alone, "p99_us": p99_alone, "runs": runs[0]},
+        "with_client": {"p50_us": p50_client, "p99_us": p99_client, "runs": runs[1]},
+        "p50_ratio": p50_client / p50_alone,
+        "p99_ratio": p99_client / p99_alone,
+        "client_messages_received": received,
+    }))
+}
+
+/// A Foxglove WebSocket client (subprotocol `foxglove.sdk.v1`) subscribed to every advertised
+/// channel, reading until `stop`; the number of messages it received.
+fn foxglove_client(port: u16, stop: &std::sync::atomic::AtomicBool) -> Result<u64> {
+    use std::sync::atomic::Ordering;
+    use tungstenite::client::IntoClientRequest;
+    use tungstenite::{Error, Message};
+    let t0 = std::time::Instant::now();
+    let stream = loop {
+        match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            Ok(s) => break s,
+            Err(e) if t0.elapsed().as_secs() < 10 => {
+                tracing::debug!("foxglove client: {e}");
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+            Err(e) => return Err(e).context("cannot reach the foxglove service"),
+        }
+    };
+    let mut request = format!("ws://127.0.0.1:{port}").into_client_request()?;
+    request
+        .headers_mut()
+        .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse()?);
+    let (mut ws, _) = tungstenite::client(request, stream).map_err(|e| anyhow::anyhow!("handshake: {e}"))?;
+    ws.get_ref()
+        .set_read_timeout(Some(std::time::Duration::from_millis(100)))?;
+    let (mut received, mut next_id) = (0u64, 1u32);
+    while !stop.load(Ordering::Relaxed) {
+        match ws.read() {
+            Ok(Message::Text(t)) => {
+                let msg: Value = serde_json::from_str(t.as_str())?;
+                if msg["op"] == "advertise" {
+                    let subscriptions: Vec<Value> = msg["channels"]
+                        .as_array()
+                        .into_iter()
+                        .flatten()
+                        .map(|c| {
+                            next_id += 1;
+                            json!({"id": next_id, "channelId": c["id"]})
+                        })
+                        .collect();
+                    let sub = json!({"op": "subscribe", "subscriptions": subscriptions});
+                    ws.send(Message::Text(sub.to_string().into()))?;
+                }
+            }
+            Ok(Message::Binary(_)) => received += 1,
+            Ok(_) => {}
+            Err(Error::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(e) => return Err(e).context("foxglove client"),
+        }
+    }
+    Ok(received)
 }
 
 fn f(v: &Value) -> f64 {
@@ -263,6 +429,7 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         1.0,
         None,
         rt_seconds + 10.0,
+        Extras::default(),
     )?;
     latency_table(
         "pipeline, replay at recorded pace (100 fps), policy extrapolate",
@@ -277,11 +444,19 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         1.0,
         None,
         rt_seconds + 10.0,
+        Extras::default(),
     )?;
     latency_table(
         "pipeline, replay at recorded pace (100 fps), policy estimate",
         &rt_est,
     );
+    let foxglove = foxglove_comparison(
+        &launch_dir,
+        &recording,
+        dir,
+        if args.quick { 1 } else { 3 },
+        rt_seconds,
+    )?;
     let max_frames = if args.quick { 1000 } else { 5000 };
     let (mx, rep) = replay_run(
         &launch_dir,
@@ -292,6 +467,7 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         0.0,
         Some(max_frames),
         120.0,
+        Extras::default(),
     )?;
     let fps = f(&rep["frames_per_s"]);
     latency_table(
@@ -331,6 +507,7 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
             "cpu_percent": rt_est["cpu_percent"],
             "fusion_cpu_percent": rt_est["cpu_percent"]["fusion"],
         },
+        "foxglove": foxglove,
         "replay_max_speed": {
             "frames_per_s": fps,
             "frames": rep["frames"],

@@ -16,6 +16,7 @@
 use crate::pose::{NoiseModel, SigmaLimits, pose_from_parts};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
+use std::ops::AddAssign;
 use tspose_ipc_types::{
     Pose, SpotCentroid, StationObservation, TiltSample, input, model_status, pose_flags, spot_flags, stage,
     station_flags, tilt_flags,
@@ -54,10 +55,13 @@ pub struct EstimatorConfig {
     /// for 2 and 3 DOF by default).
     pub gate_2dof: f64,
     pub gate_3dof: f64,
-    /// Consecutive gated measurements of one sensor that restart the estimator.
+    /// Consecutive gated measurements of the tilt or the spot that restart the estimator.
     pub reset_after_gated: u32,
-    /// Uncertainty of a station observation's mapped time (the clock mapping's residual
-    /// jitter): the prism's velocity times it counts as observation noise.
+    /// Consecutive gated station observations that restart it.
+    pub reset_after_gated_station: u32,
+    /// Uncertainty of the station's mapped times (the clock mapping's residual offset, common
+    /// to neighbouring samples: ≈ 0.4 ms on the simulated station): the track is off along
+    /// the velocity by it, added to the pose's covariance.
     pub station_time_sigma_ms: f64,
     /// Uncertainty of a frame's mapped time: the pose at a time off by δt is off by the
     /// velocity and the angular rate times δt (added to the pose's covariance).
@@ -93,7 +97,8 @@ impl Default for EstimatorConfig {
             gate_2dof: 13.82,
             gate_3dof: 16.27,
             reset_after_gated: 20,
-            station_time_sigma_ms: 0.5,
+            reset_after_gated_station: 4,
+            station_time_sigma_ms: 0.3,
             frame_time_sigma_ms: 0.0,
             track_adapt_max: 1.0,
             track_adapt_samples: 10.0,
@@ -162,8 +167,10 @@ impl EstimatorConfig {
                 self.station_time_sigma_ms
             ));
         }
-        if self.reset_after_gated == 0 {
-            return Err("estimator.reset_after_gated must be at least 1".into());
+        if self.reset_after_gated == 0 || self.reset_after_gated_station == 0 {
+            return Err(
+                "estimator.reset_after_gated and reset_after_gated_station must be at least 1".into(),
+            );
         }
         Ok(())
     }
@@ -469,7 +476,6 @@ struct Models<'a> {
     cal: &'a Calibration,
     noise: &'a NoiseModel,
     lever_arm_s: Vector3<f64>,
-    station_time_sigma_ms: f64,
 }
 
 impl Models<'_> {
@@ -492,8 +498,6 @@ impl Models<'_> {
         h.fixed_view_mut::<3, 3>(0, P).copy_from(&d);
         let sa = (self.noise.station_angle_arcsec / 3600.0).to_radians();
         let sd = self.noise.distance_mm * 1e-3 + self.noise.distance_ppm * 1e-6 * m.slope_distance_m;
-        // A time off by δt moves the observation by the velocity times δt.
-        let timing = d * b.x.v * (self.station_time_sigma_ms * 1e-3);
         Some(Linear {
             innovation: SVector::<f64, 3>::new(
                 wrap_pi(m.hz_rad - predicted.hz_rad),
@@ -501,8 +505,7 @@ impl Models<'_> {
                 m.slope_distance_m - predicted.slope_distance_m,
             ),
             h,
-            r: SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sa * sa, sa * sa, sd * sd))
-                + timing * timing.transpose(),
+            r: SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sa * sa, sa * sa, sd * sd)),
         })
     }
 
@@ -863,7 +866,6 @@ impl Estimator {
             cal: &self.cal,
             noise: &self.noise,
             lever_arm_s: self.cal.inclinometer().lever_arm(),
-            station_time_sigma_ms: self.cfg.station_time_sigma_ms,
         };
         let mut restart = false;
         for e in self.chain.range_mut(from..) {
@@ -907,7 +909,14 @@ impl Estimator {
                 }
             }
             let run = if gated { previous_run + 1 } else { 0 };
-            restart |= run >= self.cfg.reset_after_gated;
+            // The station anchors the track: a few of its samples rejected in a row mean the
+            // track is lost, not that they are all outliers.
+            let limit = if matches!(measurement, Measurement::Station(_)) {
+                self.cfg.reset_after_gated_station
+            } else {
+                self.cfg.reset_after_gated
+            };
+            restart |= run >= limit;
             let e = &mut self.chain[i];
             e.prior = prior;
             e.post = post;
@@ -1150,12 +1159,16 @@ impl Estimator {
         };
         pose.flags |= std::mem::take(&mut self.carried_flags);
         let mut b = self.belief_at(idx, smoothed);
-        // The frame's time is uncertain: the state moves by its rates times δt.
+        // The frame's time is uncertain: the state moves by its rates times δt; the station's
+        // times likewise: the track by the velocity.
         let st = self.cfg.frame_time_sigma_ms * 1e-3;
         let mut w = ErrorState::zeros();
         w.fixed_rows_mut::<3>(P).copy_from(&(b.x.v * st));
         w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.w * st));
         b.p += w * w.transpose();
+        let vs = b.x.v * (self.cfg.station_time_sigma_ms * 1e-3);
+        b.p.fixed_view_mut::<3, 3>(P, P)
+            .add_assign(&(vs * vs.transpose()));
         crate::pose::fill_pose(
             &mut pose,
             &b.x.p,
@@ -1180,7 +1193,6 @@ impl Estimator {
             cal: &self.cal,
             noise: &self.noise,
             lever_arm_s: self.cal.inclinometer().lever_arm(),
-            station_time_sigma_ms: self.cfg.station_time_sigma_ms,
         }
         .specific_force(x);
         crate::pose::calibration_attitude_covariance(&self.cal, u, &self.noise, &x.r, &x.p, &f)
@@ -1214,8 +1226,12 @@ mod tests {
             spot_sigma_px: 0.05,
             ..NoiseModel::default()
         };
+        // The harness's times are exact.
         let mut est = Estimator::new(
-            EstimatorConfig::default(),
+            EstimatorConfig {
+                station_time_sigma_ms: 0.0,
+                ..EstimatorConfig::default()
+            },
             cal.clone(),
             noise,
             SigmaLimits::default(),
