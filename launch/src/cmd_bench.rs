@@ -364,6 +364,8 @@ fn foxglove_client(port: u16, stop: &std::sync::atomic::AtomicBool) -> Result<u6
                     e.kind(),
                     std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
                 ) => {}
+            // The service stops with the pipeline at the end of the run.
+            Err(Error::ConnectionClosed | Error::AlreadyClosed) => break,
             Err(e) => return Err(e).context("foxglove client"),
         }
     }
