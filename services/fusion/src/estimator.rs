@@ -55,6 +55,10 @@ pub struct EstimatorConfig {
     /// for 2 and 3 DOF by default).
     pub gate_2dof: f64,
     pub gate_3dof: f64,
+    /// A disagreement is a manoeuvre only if a step up to these explains it (larger ones stay
+    /// rejected: a prism does not jump).
+    pub max_manoeuvre_acceleration_m_s2: f64,
+    pub max_manoeuvre_angular_acceleration_deg_s2: f64,
     /// Consecutive gated measurements of the tilt or the spot that restart the estimator.
     pub reset_after_gated: u32,
     /// Consecutive gated station observations that restart it.
@@ -96,6 +100,8 @@ impl Default for EstimatorConfig {
             angular_jerk_psd_rad2_s5: [0.003, 3.0, 3.0],
             gate_2dof: 13.82,
             gate_3dof: 16.27,
+            max_manoeuvre_acceleration_m_s2: 20.0,
+            max_manoeuvre_angular_acceleration_deg_s2: 2000.0,
             reset_after_gated: 20,
             reset_after_gated_station: 4,
             station_time_sigma_ms: 0.3,
@@ -125,6 +131,14 @@ impl EstimatorConfig {
             ("angular_jerk_psd_rad2_s5[2]", self.angular_jerk_psd_rad2_s5[2]),
             ("gate_2dof", self.gate_2dof),
             ("gate_3dof", self.gate_3dof),
+            (
+                "max_manoeuvre_acceleration_m_s2",
+                self.max_manoeuvre_acceleration_m_s2,
+            ),
+            (
+                "max_manoeuvre_angular_acceleration_deg_s2",
+                self.max_manoeuvre_angular_acceleration_deg_s2,
+            ),
             ("track_adapt_samples", self.track_adapt_samples),
             ("buffer_ms", self.buffer_ms),
             ("lag_ms", self.lag_ms),
@@ -556,18 +570,26 @@ impl Models<'_> {
     /// The prior with a manoeuvre that would explain `m` allowed for: the track for the
     /// station (from the position) and the tilt (from the acceleration), the attitude for the
     /// spot (from the angle).
-    fn allow_manoeuvre(&self, prior: &Belief, m: &Measurement, onset_s: f64) -> Option<Belief> {
-        Some(match m {
+    fn allow_manoeuvre(
+        &self,
+        prior: &Belief,
+        m: &Measurement,
+        onset_s: f64,
+        cfg: &EstimatorConfig,
+    ) -> Option<Belief> {
+        let track = |delta: Vector3<f64>| {
+            (delta.norm() <= cfg.max_manoeuvre_acceleration_m_s2).then(|| augment(prior, A, &delta, onset_s))
+        };
+        let attitude = |delta: Vector3<f64>| {
+            (delta.norm() <= cfg.max_manoeuvre_angular_acceleration_deg_s2.to_radians())
+                .then(|| augment(prior, AL, &delta, onset_s))
+        };
+        match m {
             // An acceleration step within the interval moves the position by δa·T²/6 on
             // average.
             Measurement::Station(s) => {
                 let l = self.station(prior, s)?;
-                augment(
-                    prior,
-                    A,
-                    &(explaining_change(&l, P)? * (6.0 / (onset_s * onset_s))),
-                    onset_s,
-                )
+                track(explaining_change(&l, P)? * (6.0 / (onset_s * onset_s)))
             }
             Measurement::Tilt(t) => {
                 // A horizontal change: the tilt does not see the specific force's magnitude,
@@ -576,19 +598,14 @@ impl Models<'_> {
                 l.h.column_mut(A + 2).fill(0.0);
                 let mut delta = explaining_change(&l, A)?;
                 delta.z = 0.0;
-                augment(prior, A, &delta, onset_s)
+                track(delta)
             }
             Measurement::Spot(s) => {
                 let l = self.spot(prior, s)?;
-                augment(
-                    prior,
-                    AL,
-                    &(explaining_change(&l, TH)? * (6.0 / (onset_s * onset_s))),
-                    onset_s,
-                )
+                attitude(explaining_change(&l, TH)? * (6.0 / (onset_s * onset_s)))
             }
-            Measurement::Frame => return None,
-        })
+            Measurement::Frame => None,
+        }
     }
 
     /// The belief after `m` (the prior when gated or not linearisable) and whether it was gated.
@@ -888,7 +905,9 @@ impl Estimator {
                 let onset_s = previous.map_or(dt, |j| {
                     (self.chain[i].time_ns - self.chain[j].time_ns) as f64 * 1e-9
                 });
-                if let Some(allowed) = models.allow_manoeuvre(&prior, &measurement, onset_s.max(1e-3)) {
+                if let Some(allowed) =
+                    models.allow_manoeuvre(&prior, &measurement, onset_s.max(1e-3), &self.cfg)
+                {
                     let (p, g) = models.fuse(&allowed, &measurement, &self.cfg);
                     if !g {
                         (prior, post, gated) = (allowed, p, g);
@@ -1130,11 +1149,16 @@ impl Estimator {
         let idx = self.chain.iter().position(|e| e.key() == key);
         let mut pose = pose_from_parts(spot, flags);
         let mut newest = [None::<(u64, u64)>; 3];
+        let mut newest_station = None;
+        let mut previous_station: Option<(u64, StationMeasurement)> = None;
         if let Some(idx) = idx {
             for e in self.chain.range(..=idx) {
                 let sensor = e.measurement.sensor();
                 if sensor != input::SPOT {
                     newest[sensor] = Some((e.time_ns, e.sequence));
+                }
+                if let Measurement::Station(m) = e.measurement {
+                    previous_station = newest_station.replace((e.time_ns, m));
                 }
             }
         }
@@ -1169,6 +1193,23 @@ impl Estimator {
         let vs = b.x.v * (self.cfg.station_time_sigma_ms * 1e-3);
         b.p.fixed_view_mut::<3, 3>(P, P)
             .add_assign(&(vs * vs.transpose()));
+        // A lost track is no pose: the prism must be where the newest station sample, carried
+        // forward by the velocity, puts it (within 10 cm + 10 σ of that sample).
+        if let Some((t, m)) = newest_station {
+            let age_s = (spot.time_ns as f64 - t as f64) * 1e-9;
+            // Carried forward by the velocity of the two newest samples, not the estimate's.
+            let velocity = previous_station
+                .map(|(t0, m0)| (m.position_m() - m0.position_m()) / ((t - t0).max(1) as f64 * 1e-9))
+                .unwrap_or_else(Vector3::zeros);
+            let expected = m.position_m() + velocity * age_s;
+            let sd = self.noise.distance_mm * 1e-3 + self.noise.distance_ppm * 1e-6 * m.slope_distance_m;
+            let lateral = (self.noise.station_angle_arcsec / 3600.0).to_radians() * m.slope_distance_m;
+            if !((b.x.p - expected).norm() <= 0.1 + 10.0 * sd.max(lateral)) {
+                pose.model_status = model_status::NO_CONVERGENCE;
+                pose.flags |= pose_flags::MODEL_ERROR;
+                return pose;
+            }
+        }
         crate::pose::fill_pose(
             &mut pose,
             &b.x.p,
@@ -1635,6 +1676,83 @@ mod tests {
         assert!(
             after.iter().all(|(x, y)| bits(x) == bits(y)),
             "poses after the late stations are in differ"
+        );
+    }
+
+    #[test]
+    fn a_track_the_station_contradicts_gives_no_valid_pose() {
+        // The prism is still; from 2 s on the station reports it 1 m further: the estimator
+        // never publishes a valid pose 1 m off what the station says.
+        let scene = Scene::from_toml_str(&launch_scene("demo"), "t", Path::new(".")).unwrap();
+        let cal = Calibration::paper();
+        let mut e = estimator();
+        let ns = |t: f64| 1_000_000_000 + (t * 1e9) as u64;
+        let mut poses = Vec::new();
+        for k in 0..400u64 {
+            let t = k as f64 * 0.01;
+            if k % 5 == 0 {
+                let mut m = scene.station_sample(k / 5, t).measurement;
+                if k >= 200 {
+                    m.slope_distance_m += 1.0;
+                }
+                e.push_station(&StationObservation {
+                    sequence: k / 5,
+                    time_ns: ns(t),
+                    receive_time_ns: ns(t),
+                    hz_rad: m.hz_rad,
+                    zenith_rad: m.zenith_rad,
+                    slope_distance_m: m.slope_distance_m,
+                    flags: station_flags::VALID,
+                    ..Default::default()
+                });
+            }
+            let r = scene.tilt_sample(k, t).reading;
+            e.push_tilt(&TiltSample {
+                sequence: k,
+                time_ns: ns(t),
+                receive_time_ns: ns(t),
+                eta_rad: r.eta_rad,
+                theta_rad: r.theta_rad,
+                flags: tilt_flags::VALID,
+                ..Default::default()
+            });
+            let o = observe_with(
+                &scene.truth(t + 0.003).pose,
+                &cal,
+                tspose_model::ModelChecks::ANALYSIS,
+            )
+            .unwrap();
+            e.push_spot(
+                &SpotCentroid {
+                    sequence: k,
+                    frame_sequence: k,
+                    time_ns: ns(t + 0.003),
+                    u_px: o.spot.u_px,
+                    v_px: o.spot.v_px,
+                    flags: spot_flags::VALID,
+                    ..Default::default()
+                },
+                ns(t + 0.004),
+            );
+            while let Some(p) = e.pop_ready(0) {
+                poses.push(p);
+            }
+        }
+        let d0 = scene.station_sample(0, 0.0).measurement.slope_distance_m;
+        for p in &poses[200..] {
+            if p.flags & pose_flags::VALID != 0 {
+                let d = (p.position_m[0].powi(2) + p.position_m[1].powi(2) + p.position_m[2].powi(2)).sqrt();
+                assert!(
+                    (d - (d0 + 1.0)).abs() < 0.05,
+                    "frame {}: a valid pose at {d} m",
+                    p.frame_sequence
+                );
+            }
+        }
+        assert!(e.resets >= 1);
+        assert!(
+            poses[390].flags & pose_flags::VALID != 0,
+            "the restarted track gives poses again"
         );
     }
 
