@@ -1462,44 +1462,6 @@ mod tests {
         (e, z, n, counts)
     }
 
-    #[test]
-    #[ignore]
-    fn scene_trace() {
-        let name = std::env::var("SCENE").unwrap_or("braking".into());
-        let mut doc: toml::Table = launch_scene(&name).parse().unwrap();
-        if let Ok(seed) = std::env::var("SEED") {
-            doc.insert("seed".into(), toml::Value::Integer(seed.parse().unwrap()));
-        }
-        let poses = run_scene(&toml::to_string(&doc).unwrap(), 10.0, false);
-        for (k, p) in poses.iter().enumerate().step_by(20) {
-            eprintln!(
-                "{k} {:#06x} e=[{:.2} {:.2} {:.2}]mm [{:.4} {:.4} {:.4}]° σ=[{:.2} {:.2} {:.2}]mm [{:.4} {:.4} {:.4}]°",
-                p.2,
-                p.0[0] * 1e3,
-                p.0[1] * 1e3,
-                p.0[2] * 1e3,
-                p.0[3].to_degrees(),
-                p.0[4].to_degrees(),
-                p.0[5].to_degrees(),
-                p.1[0] * 1e3,
-                p.1[1] * 1e3,
-                p.1[2] * 1e3,
-                p.1[3].to_degrees(),
-                p.1[4].to_degrees(),
-                p.1[5].to_degrees(),
-            );
-        }
-    }
-
-    #[test]
-    #[ignore]
-    fn scenes_report() {
-        let smoothed = std::env::var("SMOOTHED").is_ok_and(|v| v == "1");
-        for name in ["demo", "dynamic", "turn", "braking", "vibration", "dynamic-fast"] {
-            report(name, 3, 10.0, smoothed);
-        }
-    }
-
     /// The scene tests' accuracy and consistency bounds: unflagged share, position (mm),
     /// roll, pitch, yaw (deg): the targets for `estimate`.
     fn check(name: &str, share: f64, limits: [f64; 4]) {
