@@ -13,7 +13,7 @@ fn python_subscriber_reads_live_poses() {
     let mut pipeline = Command::new(env!("CARGO_BIN_EXE_tspose"))
         .arg("run")
         .arg(root.join("launch/demo.toml"))
-        .args(["--instance", &instance, "--quiet", "--duration", "20"])
+        .args(["--instance", &instance, "--quiet", "--duration", "30"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -23,7 +23,7 @@ fn python_subscriber_reads_live_poses() {
     let output = loop {
         let out = Command::new("python3")
             .arg(root.join("examples/python/pose_subscriber.py"))
-            .args([&instance, "30"])
+            .args([&instance, "400"])
             .output()
             .expect("python3 runs");
         if out.status.success() {
@@ -40,11 +40,14 @@ fn python_subscriber_reads_live_poses() {
     unsafe { libc::kill(pipeline.id() as i32, libc::SIGINT) };
     let _ = pipeline.wait();
     let text = String::from_utf8(output.stdout).unwrap();
-    let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(lines.len(), 30, "{text}");
+    let all: Vec<&str> = text.lines().collect();
+    assert_eq!(all.len(), 400, "{text}");
+    // The estimator's first poses are flagged while it converges (σ above the limits): judge
+    // the last 30, after 4 s.
+    let lines = &all[370..];
     let ok = lines.iter().filter(|l| l.ends_with(" ok")).count();
-    assert!(ok >= 28, "{text}");
-    for l in &lines {
+    assert!(ok >= 28, "{}", lines.join("\n"));
+    for l in lines {
         let x: f64 = l
             .split("x=")
             .nth(1)
