@@ -12,6 +12,10 @@ mod common;
 use common::{launch, spawn_run, tspose};
 
 fn record(instance: &str, out: &Path, topics: &str, duration: f64) -> Child {
+    record_with(instance, out, topics, duration, &[])
+}
+
+fn record_with(instance: &str, out: &Path, topics: &str, duration: f64, extra: &[&str]) -> Child {
     // The topics exist once the pipeline is up: retry until the recorder attaches.
     let t0 = Instant::now();
     loop {
@@ -27,6 +31,7 @@ fn record(instance: &str, out: &Path, topics: &str, duration: f64) -> Child {
                 "--output",
             ])
             .arg(out)
+            .args(extra)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
@@ -170,7 +175,14 @@ fn replayed_estimate_poses_converge_to_the_live_ones() {
     let (live, rep) = (format!("t-live-e-{pid}"), format!("t-rep-e-{pid}"));
     let live_file = dir.join("live.mcap");
     let mut run = spawn_run("turn.toml", &live, 12.0);
-    let mut rec = record(&live, &live_file, "frames,tilt,station,pose", 10.0);
+    // Windowed frames (the detector's own window: the same centroids) keep the file small.
+    let mut rec = record_with(
+        &live,
+        &live_file,
+        "frames,tilt,station,pose",
+        10.0,
+        &["--full-frame-every", "10", "--window-px", "64"],
+    );
     assert!(rec.wait().unwrap().success());
     assert!(run.0.wait().unwrap().success());
 
