@@ -7,9 +7,9 @@ use std::hint::black_box;
 use std::path::Path;
 use std::time::Instant;
 use tspose_fusion::{Estimator, EstimatorConfig, NoiseModel, SigmaLimits};
-use tspose_ipc_types::{SpotCentroid, StationObservation, TiltSample, spot_flags, station_flags, tilt_flags};
-use tspose_model::{Calibration, ModelChecks, observe_with};
+use tspose_model::Calibration;
 use tspose_sim::Scene;
+use tspose_sim::stream::{Received, StreamTiming, received_messages};
 
 /// The scene: dynamic.toml's line with oscillating attitude.
 const SCENE: &str = r#"
@@ -65,69 +65,12 @@ impl EstimatorBenchResult {
     }
 }
 
-enum Msg {
-    Station(StationObservation),
-    Tilt(TiltSample),
-    Spot(SpotCentroid),
-}
-
 /// Runs `seconds` of the scene through the estimator.
 pub fn run(seconds: f64, smoothed: bool) -> EstimatorBenchResult {
     let scene = Scene::from_toml_str(SCENE, "bench", Path::new("."))
         .unwrap_or_else(|e| unreachable!("the built-in scene parses: {e}"));
     let cal = Calibration::paper();
-    let ns = |t: f64| 1_000_000_000 + (t * 1e9).round() as u64;
-    let mut msgs: Vec<(u64, Msg)> = Vec::new();
-    let frames = (seconds * 100.0) as u64;
-    for k in 0..frames / 5 {
-        let t = k as f64 * 0.05;
-        let m = scene.station_sample(k, t).measurement;
-        msgs.push((
-            ns(t + 0.036),
-            Msg::Station(StationObservation {
-                sequence: k,
-                time_ns: ns(t),
-                receive_time_ns: ns(t + 0.036),
-                hz_rad: m.hz_rad,
-                zenith_rad: m.zenith_rad,
-                slope_distance_m: m.slope_distance_m,
-                flags: station_flags::VALID,
-                ..Default::default()
-            }),
-        ));
-    }
-    for k in 0..frames {
-        let t = k as f64 * 0.01;
-        let r = scene.tilt_sample(k, t).reading;
-        msgs.push((
-            ns(t + 0.005),
-            Msg::Tilt(TiltSample {
-                sequence: k,
-                time_ns: ns(t),
-                receive_time_ns: ns(t + 0.005),
-                eta_rad: r.eta_rad,
-                theta_rad: r.theta_rad,
-                flags: tilt_flags::VALID,
-                ..Default::default()
-            }),
-        ));
-        let tf = t + 0.003;
-        if let Ok(o) = observe_with(&scene.truth(tf).pose, &cal, ModelChecks::ANALYSIS) {
-            msgs.push((
-                ns(tf + 0.003),
-                Msg::Spot(SpotCentroid {
-                    sequence: k,
-                    frame_sequence: k,
-                    time_ns: ns(tf),
-                    u_px: o.spot.u_px,
-                    v_px: o.spot.v_px,
-                    flags: spot_flags::VALID,
-                    ..Default::default()
-                }),
-            ));
-        }
-    }
-    msgs.sort_by_key(|m| m.0);
+    let msgs = received_messages(&scene, &cal, seconds, StreamTiming::default());
     let mut est = Estimator::new(
         EstimatorConfig::default(),
         cal,
@@ -148,12 +91,12 @@ pub fn run(seconds: f64, smoothed: bool) -> EstimatorBenchResult {
             open = true;
         }
         match m {
-            Msg::Station(s) => {
+            Received::Station(s) => {
                 est.push_station(&s);
                 station_pending = true;
             }
-            Msg::Tilt(t) => est.push_tilt(&t),
-            Msg::Spot(s) => {
+            Received::Tilt(t) => est.push_tilt(&t),
+            Received::Spot(s) => {
                 est.push_spot(&s, at);
                 while let Some(p) = est.pop_ready(at) {
                     valid += usize::from(p.flags & tspose_ipc_types::pose_flags::VALID != 0);

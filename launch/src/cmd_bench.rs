@@ -193,10 +193,14 @@ fn replay_run(
         wait_for_topics(&instance)?;
         if let (Some(port), true) = (extras.foxglove_port, extras.foxglove_client) {
             let stop = stop.clone();
-            let c = std::thread::spawn(move || foxglove_client(port, &stop));
-            client = Some(c);
+            let (subscribed, ready) = std::sync::mpsc::channel();
+            client = Some(std::thread::spawn(move || {
+                foxglove_client(port, &stop, &subscribed)
+            }));
             // Connected and subscribed before the replay starts.
-            std::thread::sleep(std::time::Duration::from_millis(1500));
+            ready
+                .recv_timeout(Duration::from_secs(15))
+                .context("the foxglove client did not subscribe")?;
         }
         let mut args = vec![
             "replay".to_string(),
@@ -315,8 +319,12 @@ fn foxglove_comparison(
 }
 
 /// A Foxglove WebSocket client (subprotocol `foxglove.sdk.v1`) subscribed to every advertised
-/// channel, reading until `stop`; the number of messages it received.
-fn foxglove_client(port: u16, stop: &std::sync::atomic::AtomicBool) -> Result<u64> {
+/// channel (said on `subscribed`), reading until `stop`; the number of messages it received.
+fn foxglove_client(
+    port: u16,
+    stop: &std::sync::atomic::AtomicBool,
+    subscribed: &std::sync::mpsc::Sender<()>,
+) -> Result<u64> {
     use std::sync::atomic::Ordering;
     use tungstenite::client::IntoClientRequest;
     use tungstenite::{Error, Message};
@@ -355,6 +363,7 @@ fn foxglove_client(port: u16, stop: &std::sync::atomic::AtomicBool) -> Result<u6
                         .collect();
                     let sub = json!({"op": "subscribe", "subscriptions": subscriptions});
                     ws.send(Message::Text(sub.to_string().into()))?;
+                    let _ = subscribed.send(());
                 }
             }
             Ok(Message::Binary(_)) => received += 1,

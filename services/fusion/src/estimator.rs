@@ -679,6 +679,8 @@ pub struct Estimator {
     pub resets: u64,
     /// Measurements released before the chain starts, by key.
     prestart: Vec<((u64, u8, u64), Measurement)>,
+    /// Scratch: the measurements a frame releases.
+    released: Vec<Pending>,
 }
 
 fn release_ns(receive_time_ns: u64, trail_acquired_ns: u64, time_ns: u64) -> u64 {
@@ -715,6 +717,7 @@ impl Estimator {
             late_dropped: 0,
             resets: 0,
             prestart: Vec::new(),
+            released: Vec::new(),
         }
     }
 
@@ -767,7 +770,9 @@ impl Estimator {
         } else if !usable {
             flags |= pose_flags::SPOT_SUSPECT;
         }
-        let mut released: Vec<Pending> = Vec::new();
+        // The scratch vector is kept: no allocation per frame.
+        let mut released = std::mem::take(&mut self.released);
+        released.clear();
         self.pending.retain(|p| {
             let go = p.release_ns <= t;
             if go {
@@ -776,9 +781,10 @@ impl Estimator {
             !go
         });
         released.sort_by_key(|p| (p.time_ns, p.rank, p.sequence));
-        for p in released {
+        for p in &released {
             self.insert(p.time_ns, p.rank, p.sequence, p.measurement);
         }
+        self.released = released;
         let measurement = if usable {
             Measurement::Spot(PixelPoint {
                 u_px: spot.u_px,
@@ -1243,10 +1249,10 @@ impl Estimator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand_distr::{Distribution, Normal};
     use std::path::Path;
     use tspose_model::{Pose as ModelPose, observe_with};
     use tspose_sim::Scene;
+    use tspose_sim::stream::{Received, StreamTiming, host_ns, received_messages};
 
     /// Errors (x, y, z m; roll, pitch, yaw rad) and σ of the unflagged poses of a scene fed to
     /// the estimator at exact times: station 20 Hz received 36 ms late, tilt 100 Hz received
@@ -1279,79 +1285,8 @@ mod tests {
             500.0,
             smoothed,
         );
-        let t0: u64 = 1_000_000_000;
-        let ns = |t_s: f64| t0 + (t_s * 1e9).round() as u64;
-        // (release time, message)
-        enum Msg {
-            Station(StationObservation),
-            Tilt(TiltSample),
-            Spot(SpotCentroid),
-        }
-        let mut msgs: Vec<(u64, Msg)> = Vec::new();
-        let n_frames = (seconds * 100.0) as u64;
-        let station_period = 1.0 / scene.station.rate_hz;
-        let tilt_period = 1.0 / scene.inclinometer.rate_hz;
-        for k in 0..(seconds / station_period) as u64 {
-            let t = k as f64 * station_period;
-            let m = scene.station_sample(k, t).measurement;
-            msgs.push((
-                ns(t + 0.036),
-                Msg::Station(StationObservation {
-                    sequence: k,
-                    time_ns: ns(t),
-                    receive_time_ns: ns(t + 0.036),
-                    hz_rad: m.hz_rad,
-                    zenith_rad: m.zenith_rad,
-                    slope_distance_m: m.slope_distance_m,
-                    flags: station_flags::VALID,
-                    ..Default::default()
-                }),
-            ));
-        }
-        let spot_noise = Normal::new(0.0, 0.05).unwrap();
-        let mut rng = tspose_sim::sensors::sample_rng(3, 99, 0);
-        for k in 0..(seconds / tilt_period) as u64 {
-            let t = k as f64 * tilt_period;
-            let tilt = scene.tilt_sample(k, t).reading;
-            // What the inclinometer service does: the reading describes the state one filter
-            // group delay earlier.
-            let bw = scene.inclinometer.bandwidth_hz;
-            let delay = if bw > 0.0 {
-                1.0 / (std::f64::consts::TAU * bw)
-            } else {
-                0.0
-            };
-            msgs.push((
-                ns(t + 0.005),
-                Msg::Tilt(TiltSample {
-                    sequence: k,
-                    time_ns: ns(t - delay),
-                    receive_time_ns: ns(t + 0.005),
-                    eta_rad: tilt.eta_rad,
-                    theta_rad: tilt.theta_rad,
-                    flags: tilt_flags::VALID,
-                    ..Default::default()
-                }),
-            ));
-        }
-        for k in 0..n_frames {
-            let tf = k as f64 * 0.01 + 0.003;
-            let truth = scene.truth(tf).pose;
-            let o = observe_with(&truth, &cal, tspose_model::ModelChecks::ANALYSIS).unwrap();
-            msgs.push((
-                ns(tf + 0.003),
-                Msg::Spot(SpotCentroid {
-                    sequence: k,
-                    frame_sequence: k,
-                    time_ns: ns(tf),
-                    u_px: o.spot.u_px + spot_noise.sample(&mut rng),
-                    v_px: o.spot.v_px + spot_noise.sample(&mut rng),
-                    flags: spot_flags::VALID,
-                    ..Default::default()
-                }),
-            ));
-        }
-        msgs.sort_by_key(|m| m.0);
+        let t0 = host_ns(0.0);
+        let msgs = received_messages(&scene, &cal, seconds, StreamTiming::default());
         let mut out = Vec::new();
         let take = |p: Pose, out: &mut Vec<([f64; 6], [f64; 6], u32)>| {
             if p.flags & pose_flags::VALID == 0 {
@@ -1371,9 +1306,9 @@ mod tests {
         };
         for (at, m) in msgs {
             match m {
-                Msg::Station(s) => est.push_station(&s),
-                Msg::Tilt(t) => est.push_tilt(&t),
-                Msg::Spot(s) => est.push_spot(&s, at),
+                Received::Station(s) => est.push_station(&s),
+                Received::Tilt(t) => est.push_tilt(&t),
+                Received::Spot(s) => est.push_spot(&s, at),
             }
             while let Some(p) = est.pop_ready(at) {
                 take(p, &mut out);
@@ -1641,65 +1576,45 @@ mod tests {
         );
     }
 
+    /// 4 s of the demo scene fed at once (no latency), the station's distance and the spot's u
+    /// altered per sample by `station_m` and `spot_px`: the estimator and its poses.
+    fn drive_demo(
+        station_m: impl Fn(u64) -> f64,
+        spot_px: impl Fn(u64) -> f64,
+    ) -> (Estimator, Vec<Pose>, Scene) {
+        let scene = Scene::from_toml_str(&launch_scene("demo"), "t", Path::new(".")).unwrap();
+        let timing = StreamTiming {
+            station_latency_s: 0.0,
+            tilt_latency_s: 0.0,
+            spot_noise_px: 0.0,
+            ..StreamTiming::default()
+        };
+        let mut e = estimator();
+        let mut poses = Vec::new();
+        for (at, m) in received_messages(&scene, &Calibration::paper(), 4.0, timing) {
+            match m {
+                Received::Station(mut s) => {
+                    s.slope_distance_m += station_m(s.sequence);
+                    e.push_station(&s);
+                }
+                Received::Tilt(t) => e.push_tilt(&t),
+                Received::Spot(mut s) => {
+                    s.u_px += spot_px(s.frame_sequence);
+                    e.push_spot(&s, at);
+                }
+            }
+            while let Some(p) = e.pop_ready(at) {
+                poses.push(p);
+            }
+        }
+        (e, poses, scene)
+    }
+
     #[test]
     fn a_track_the_station_contradicts_gives_no_valid_pose() {
         // The prism is still; from 2 s on the station reports it 1 m further: the estimator
         // never publishes a valid pose 1 m off what the station says.
-        let scene = Scene::from_toml_str(&launch_scene("demo"), "t", Path::new(".")).unwrap();
-        let cal = Calibration::paper();
-        let mut e = estimator();
-        let ns = |t: f64| 1_000_000_000 + (t * 1e9) as u64;
-        let mut poses = Vec::new();
-        for k in 0..400u64 {
-            let t = k as f64 * 0.01;
-            if k % 5 == 0 {
-                let mut m = scene.station_sample(k / 5, t).measurement;
-                if k >= 200 {
-                    m.slope_distance_m += 1.0;
-                }
-                e.push_station(&StationObservation {
-                    sequence: k / 5,
-                    time_ns: ns(t),
-                    receive_time_ns: ns(t),
-                    hz_rad: m.hz_rad,
-                    zenith_rad: m.zenith_rad,
-                    slope_distance_m: m.slope_distance_m,
-                    flags: station_flags::VALID,
-                    ..Default::default()
-                });
-            }
-            let r = scene.tilt_sample(k, t).reading;
-            e.push_tilt(&TiltSample {
-                sequence: k,
-                time_ns: ns(t),
-                receive_time_ns: ns(t),
-                eta_rad: r.eta_rad,
-                theta_rad: r.theta_rad,
-                flags: tilt_flags::VALID,
-                ..Default::default()
-            });
-            let o = observe_with(
-                &scene.truth(t + 0.003).pose,
-                &cal,
-                tspose_model::ModelChecks::ANALYSIS,
-            )
-            .unwrap();
-            e.push_spot(
-                &SpotCentroid {
-                    sequence: k,
-                    frame_sequence: k,
-                    time_ns: ns(t + 0.003),
-                    u_px: o.spot.u_px,
-                    v_px: o.spot.v_px,
-                    flags: spot_flags::VALID,
-                    ..Default::default()
-                },
-                ns(t + 0.004),
-            );
-            while let Some(p) = e.pop_ready(0) {
-                poses.push(p);
-            }
-        }
+        let (e, poses, scene) = drive_demo(|k| if k >= 40 { 1.0 } else { 0.0 }, |_| 0.0);
         let d0 = scene.station_sample(0, 0.0).measurement.slope_distance_m;
         for p in &poses[200..] {
             if p.flags & pose_flags::VALID != 0 {
@@ -1720,68 +1635,16 @@ mod tests {
 
     #[test]
     fn an_outlier_spot_is_gated_and_flagged_not_fused() {
-        let mut poses = Vec::new();
-        let text = launch_scene("demo");
-        let scene = Scene::from_toml_str(&text, "t", Path::new(".")).unwrap();
-        let cal = Calibration::paper();
-        let mut e = estimator();
-        let ns = |t: f64| 1_000_000_000 + (t * 1e9) as u64;
-        for k in 0..400u64 {
-            let t = k as f64 * 0.01;
-            if k % 5 == 0 {
-                let m = scene.station_sample(k / 5, t).measurement;
-                e.push_station(&StationObservation {
-                    sequence: k / 5,
-                    time_ns: ns(t),
-                    receive_time_ns: ns(t),
-                    hz_rad: m.hz_rad,
-                    zenith_rad: m.zenith_rad,
-                    slope_distance_m: m.slope_distance_m,
-                    flags: station_flags::VALID,
-                    ..Default::default()
-                });
-            }
-            let r = scene.tilt_sample(k, t).reading;
-            e.push_tilt(&TiltSample {
-                sequence: k,
-                time_ns: ns(t),
-                receive_time_ns: ns(t),
-                eta_rad: r.eta_rad,
-                theta_rad: r.theta_rad,
-                flags: tilt_flags::VALID,
-                ..Default::default()
-            });
-            let o = observe_with(
-                &scene.truth(t + 0.003).pose,
-                &cal,
-                tspose_model::ModelChecks::ANALYSIS,
-            )
-            .unwrap();
-            let outlier = if k == 300 { 5.0 } else { 0.0 };
-            e.push_spot(
-                &SpotCentroid {
-                    sequence: k,
-                    frame_sequence: k,
-                    time_ns: ns(t + 0.003),
-                    u_px: o.spot.u_px + outlier,
-                    v_px: o.spot.v_px,
-                    flags: spot_flags::VALID,
-                    ..Default::default()
-                },
-                ns(t + 0.004),
-            );
-            while let Some(p) = e.pop_ready(0) {
-                poses.push(p);
-            }
-        }
-        let p = &poses[300];
+        let (e, poses, scene) = drive_demo(|_| 0.0, |k| if k == 300 { 5.0 } else { 0.0 });
+        let p = poses.iter().find(|p| p.frame_sequence == 300).unwrap();
         assert_ne!(p.flags & pose_flags::MEASUREMENT_GATED, 0, "{:#x}", p.flags);
         let truth = scene.truth(3.003).pose;
         assert!(
             (p.yaw_rad - truth.yaw_rad).abs() < 5.0 * p.sigma[5],
             "the outlier was not fused"
         );
-        assert_eq!(poses[310].flags & pose_flags::MEASUREMENT_GATED, 0);
+        let later = poses.iter().find(|p| p.frame_sequence == 310).unwrap();
+        assert_eq!(later.flags & pose_flags::MEASUREMENT_GATED, 0);
         assert_eq!(e.resets, 0);
     }
 }

@@ -8,6 +8,7 @@ pub mod render;
 pub mod scene;
 pub mod sensors;
 pub mod sources;
+pub mod stream;
 pub mod trajectory;
 
 pub use render::{FrameRenderer, RenderedSpot};

@@ -1,0 +1,123 @@
+//! The scene's measurements as messages in the order a host receives them, at exact times:
+//! the station at its rate received `station_latency_s` late, the inclinometer at its rate
+//! (its time one low-pass group delay back, as the inclinometer service stamps it), and
+//! frames at 100 fps whose spot is the model's projection plus Gaussian noise. For driving the
+//! estimator without processes (its tests, its benchmark).
+
+use crate::scene::Scene;
+use crate::sensors::sample_rng;
+use rand_distr::{Distribution, Normal};
+use tspose_ipc_types::{SpotCentroid, StationObservation, TiltSample, spot_flags, station_flags, tilt_flags};
+use tspose_model::{Calibration, ModelChecks, observe_with};
+
+/// One received message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Received {
+    Station(StationObservation),
+    Tilt(TiltSample),
+    Spot(SpotCentroid),
+}
+
+/// Latencies and noise of [`received_messages`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StreamTiming {
+    pub station_latency_s: f64,
+    pub tilt_latency_s: f64,
+    /// Frame time after the tilt sample of the same index, and its reception after that.
+    pub frame_offset_s: f64,
+    pub frame_latency_s: f64,
+    pub spot_noise_px: f64,
+}
+
+impl Default for StreamTiming {
+    fn default() -> Self {
+        Self {
+            station_latency_s: 0.036,
+            tilt_latency_s: 0.005,
+            frame_offset_s: 0.003,
+            frame_latency_s: 0.003,
+            spot_noise_px: 0.05,
+        }
+    }
+}
+
+/// Host time of scene time `t_s` (the scene starts at 1 s of host time).
+pub fn host_ns(t_s: f64) -> u64 {
+    1_000_000_000 + (t_s * 1e9).round() as u64
+}
+
+/// `seconds` of the scene's messages as (host receive time ns, message), in receive order;
+/// spots of beams the camera does not see are left out.
+pub fn received_messages(
+    scene: &Scene,
+    cal: &Calibration,
+    seconds: f64,
+    timing: StreamTiming,
+) -> Vec<(u64, Received)> {
+    let mut msgs = Vec::new();
+    let station_period = 1.0 / scene.station.rate_hz;
+    for k in 0..(seconds / station_period) as u64 {
+        let t = k as f64 * station_period;
+        let m = scene.station_sample(k, t).measurement;
+        let rx = host_ns(t + timing.station_latency_s);
+        msgs.push((
+            rx,
+            Received::Station(StationObservation {
+                sequence: k,
+                time_ns: host_ns(t),
+                receive_time_ns: rx,
+                hz_rad: m.hz_rad,
+                zenith_rad: m.zenith_rad,
+                slope_distance_m: m.slope_distance_m,
+                flags: station_flags::VALID,
+                ..Default::default()
+            }),
+        ));
+    }
+    let tilt_period = 1.0 / scene.inclinometer.rate_hz;
+    let bandwidth = scene.inclinometer.bandwidth_hz;
+    let group_delay_s = if bandwidth > 0.0 {
+        1.0 / (std::f64::consts::TAU * bandwidth)
+    } else {
+        0.0
+    };
+    for k in 0..(seconds / tilt_period) as u64 {
+        let t = k as f64 * tilt_period;
+        let r = scene.tilt_sample(k, t).reading;
+        let rx = host_ns(t + timing.tilt_latency_s);
+        msgs.push((
+            rx,
+            Received::Tilt(TiltSample {
+                sequence: k,
+                time_ns: host_ns(t - group_delay_s),
+                receive_time_ns: rx,
+                eta_rad: r.eta_rad,
+                theta_rad: r.theta_rad,
+                flags: tilt_flags::VALID,
+                ..Default::default()
+            }),
+        ));
+    }
+    let noise = Normal::new(0.0, timing.spot_noise_px.abs()).unwrap_or_else(|_| unreachable!("σ is finite"));
+    let mut rng = sample_rng(scene.seed, 99, 0);
+    for k in 0..(seconds * 100.0) as u64 {
+        let tf = k as f64 * 0.01 + timing.frame_offset_s;
+        let Ok(o) = observe_with(&scene.truth(tf).pose, cal, ModelChecks::ANALYSIS) else {
+            continue;
+        };
+        msgs.push((
+            host_ns(tf + timing.frame_latency_s),
+            Received::Spot(SpotCentroid {
+                sequence: k,
+                frame_sequence: k,
+                time_ns: host_ns(tf),
+                u_px: o.spot.u_px + noise.sample(&mut rng),
+                v_px: o.spot.v_px + noise.sample(&mut rng),
+                flags: spot_flags::VALID,
+                ..Default::default()
+            }),
+        ));
+    }
+    msgs.sort_by_key(|m| m.0);
+    msgs
+}
