@@ -24,6 +24,10 @@ pub enum PipelineError {
     },
     #[error(transparent)]
     Scene(#[from] tspose_sim::SceneError),
+    #[error(
+        "run directory {path} exists and is not a directory of ours (owner uid {owner}, mode {mode:o}): refusing to use it"
+    )]
+    ForeignRunDir { path: PathBuf, owner: u32, mode: u32 },
     /// A service's config failed the registry's check (the message names file, service, key).
     #[error("{0:#}")]
     Check(anyhow::Error),
@@ -43,8 +47,7 @@ impl Pipeline {
     /// Writes the scene and the service specs to a fresh run directory (the scene is
     /// validated now: a bad scene is the launch file's error, not a crash loop).
     pub fn prepare(lf: &LaunchFile, instance: &str) -> Result<Self, PipelineError> {
-        let run_dir = std::env::temp_dir().join(format!("tspose-{instance}-{}", std::process::id()));
-        std::fs::create_dir_all(&run_dir).map_err(write_error(&run_dir))?;
+        let run_dir = private_run_dir(&run_dir_base(), instance, std::process::id())?;
         let mut pipeline = Self {
             instance: instance.to_string(),
             run_dir,
@@ -130,6 +133,42 @@ impl Drop for Pipeline {
     }
 }
 
+/// Where run directories go: `$XDG_RUNTIME_DIR` (private to the user) when set to an
+/// absolute directory, else the temp dir.
+fn run_dir_base() -> PathBuf {
+    match std::env::var_os("XDG_RUNTIME_DIR").map(PathBuf::from) {
+        Some(d) if d.is_absolute() && d.is_dir() => d,
+        _ => std::env::temp_dir(),
+    }
+}
+
+/// A fresh run directory `base/tspose-<instance>-<pid>` of mode 0700. The services read their
+/// specs back from it, so one that already exists is used only when it is a real directory of
+/// ours (then emptied: a stale run of the same pid); anything else (a symlink, another user's
+/// directory) is refused.
+fn private_run_dir(base: &Path, instance: &str, pid: u32) -> Result<PathBuf, PipelineError> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    let path = base.join(format!("tspose-{instance}-{pid}"));
+    if let Ok(meta) = std::fs::symlink_metadata(&path) {
+        let ours = meta.is_dir() && meta.uid() == rustix::process::geteuid().as_raw();
+        if !ours {
+            return Err(PipelineError::ForeignRunDir {
+                path,
+                owner: meta.uid(),
+                mode: meta.mode() & 0o7777,
+            });
+        }
+        std::fs::remove_dir_all(&path).map_err(write_error(&path))?;
+    }
+    std::fs::DirBuilder::new()
+        .mode(0o700)
+        .create(&path)
+        .map_err(write_error(&path))?;
+    // The umask cannot widen 0700, but say it outright.
+    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o700)).map_err(write_error(&path))?;
+    Ok(path)
+}
+
 fn write_error(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError {
     let path = path.to_path_buf();
     move |source| PipelineError::Write { path, source }
@@ -165,5 +204,60 @@ fn cpu_latency_request(us: i32) -> Option<CpuLatencyRequest> {
             tracing::warn!("cpu_dma_latency_us ignored: {e}");
             None
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    fn base(tag: &str) -> PathBuf {
+        let b = std::env::temp_dir().join(format!("tspose-rundir-test-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&b);
+        std::fs::create_dir_all(&b).unwrap();
+        b
+    }
+
+    #[test]
+    fn run_dir_is_private_and_fresh() {
+        let b = base("fresh");
+        let d = private_run_dir(&b, "demo", 42).unwrap();
+        assert_eq!(d, b.join("tspose-demo-42"));
+        assert_eq!(std::fs::metadata(&d).unwrap().permissions().mode() & 0o777, 0o700);
+        // A stale directory of ours (same pid) is emptied, not trusted.
+        std::fs::write(d.join("fusion.spec.toml"), "planted").unwrap();
+        let again = private_run_dir(&b, "demo", 42).unwrap();
+        assert!(!again.join("fusion.spec.toml").exists());
+        let _ = std::fs::remove_dir_all(&b);
+    }
+
+    #[test]
+    fn a_planted_symlink_or_foreign_directory_is_refused() {
+        let b = base("planted");
+        let elsewhere = b.join("elsewhere");
+        std::fs::create_dir(&elsewhere).unwrap();
+        std::os::unix::fs::symlink(&elsewhere, b.join("tspose-demo-7")).unwrap();
+        let e = private_run_dir(&b, "demo", 7).unwrap_err();
+        assert!(matches!(e, PipelineError::ForeignRunDir { .. }), "{e}");
+        assert!(elsewhere.exists(), "the symlink's target is left alone");
+        // Another user's directory (as root here, a real chown; otherwise a file stands in for
+        // what is not a directory of ours).
+        let planted = b.join("tspose-demo-8");
+        std::fs::create_dir(&planted).unwrap();
+        let is_root = rustix::process::geteuid().is_root();
+        if is_root {
+            std::os::unix::fs::chown(&planted, Some(65534), Some(65534)).unwrap();
+        } else {
+            std::fs::remove_dir(&planted).unwrap();
+            std::fs::write(&planted, "").unwrap();
+        }
+        let e = private_run_dir(&b, "demo", 8).unwrap_err();
+        match e {
+            PipelineError::ForeignRunDir { owner, .. } if is_root => assert_eq!(owner, 65534),
+            PipelineError::ForeignRunDir { .. } => {}
+            e => panic!("{e}"),
+        }
+        let _ = std::fs::remove_dir_all(&b);
     }
 }

@@ -71,6 +71,8 @@ pub struct ClockMapper {
     /// Line h = a + b·(d − d_ref) of the lower envelope (before subtracting the min delay).
     line: Option<(f64, f64, f64)>,
     since_reset: usize,
+    /// Consecutive samples earlier than the envelope allows.
+    impossible_run: usize,
     resets: u64,
     outliers: u64,
     /// Reference times, subtracted to keep the arithmetic in f64 precise.
@@ -86,6 +88,7 @@ impl ClockMapper {
             hull: Vec::new(),
             line: None,
             since_reset: 0,
+            impossible_run: 0,
             resets: 0,
             outliers: 0,
             d0: None,
@@ -128,16 +131,35 @@ impl ClockMapper {
                     p = self.point(device_ns, receive_ns);
                 }
             } else if gap < -0.25 * threshold {
-                // Impossible (earlier than the envelope allows) but not a reset: ignore it.
+                // Earlier than the envelope allows. One such sample is an outlier: ignore it.
+                // A run of them means the envelope is wrong: its anchor arrived late (while
+                // re-locking: 2 in a row), or the device clock stepped forward (`min_samples`
+                // in a row): start over from this sample.
                 self.outliers += 1;
-                let host = self.host_of(pred - min_delay);
-                return Mapped {
-                    host_ns: host,
-                    relocking: self.since_reset < self.config.min_samples,
-                    reset,
+                self.impossible_run += 1;
+                let relocking = self.since_reset < self.config.min_samples;
+                let run_needed = if relocking {
+                    2
+                } else {
+                    self.config.min_samples.max(2)
                 };
+                if self.impossible_run < run_needed {
+                    let host = self.host_of(pred - min_delay);
+                    return Mapped {
+                        host_ns: host,
+                        relocking,
+                        reset,
+                    };
+                }
+                if !relocking {
+                    self.resets += 1;
+                    reset = true;
+                }
+                self.start(device_ns, receive_ns);
+                p = self.point(device_ns, receive_ns);
             }
         }
+        self.impossible_run = 0;
         self.push(p);
         let env = self.envelope_at(p.d).unwrap_or(p.h);
         Mapped {
@@ -393,6 +415,64 @@ mod tests {
         assert!(m.outliers() >= 5, "{}", m.outliers());
         assert_eq!(m.resets(), 0);
         assert!(worst < 0.5e6, "{:.3} ms", worst / 1e6);
+    }
+
+    /// RMS mapped-time error over samples 500…999 of a 100 Hz device whose samples are
+    /// altered by `alter(k, device_ns, receive_ns)`, with the device clock stepping forward by
+    /// `step_ns` at sample 300.
+    fn rms_after_trouble(alter: impl Fn(usize, &mut u64, &mut u64), step_ns: f64) -> (f64, u64) {
+        let mut dev = Device {
+            rng: ChaCha8Rng::seed_from_u64(5),
+            offset_ns: 1e9,
+            drift: 20e-6,
+        };
+        let mut m = ClockMapper::new(config());
+        let mut t = 1e9;
+        let mut sum2 = 0.0;
+        for k in 0..1000 {
+            if k == 300 {
+                dev.offset_ns += step_ns;
+            }
+            let (mut d, mut h) = dev.sample(t);
+            alter(k, &mut d, &mut h);
+            let r = m.map(d, h);
+            if k >= 500 {
+                sum2 += (r.host_ns as f64 - t).powi(2);
+            }
+            t += 10e6;
+        }
+        ((sum2 / 500.0).sqrt(), m.resets())
+    }
+
+    #[test]
+    fn a_late_first_sample_does_not_lock_the_mapping_late() {
+        // 125–500 ms late: below the reset threshold, above the outlier bound.
+        for late_ms in [150.0, 300.0, 480.0] {
+            let (rms, resets) = rms_after_trouble(
+                |k, _, h| {
+                    if k == 0 {
+                        *h += (late_ms * 1e6) as u64;
+                    }
+                },
+                0.0,
+            );
+            assert!(
+                rms < 0.5e6,
+                "first sample {late_ms} ms late: {:.3} ms RMS",
+                rms / 1e6
+            );
+            assert_eq!(resets, 0);
+        }
+    }
+
+    #[test]
+    fn a_forward_clock_step_below_the_reset_threshold_re_locks() {
+        // (The jitter is 0–35 ms: from 160 ms on every later sample is impossible.)
+        for step_ms in [200.0, 300.0, 480.0] {
+            let (rms, resets) = rms_after_trouble(|_, _, _| {}, step_ms * 1e6);
+            assert!(rms < 0.5e6, "step {step_ms} ms: {:.3} ms RMS", rms / 1e6);
+            assert_eq!(resets, 1, "step {step_ms} ms");
+        }
     }
 
     #[test]
