@@ -36,6 +36,7 @@ use tspose_node::{
     Counters, EventHandler, Flow, FrameSubscriber, NodeError, Runtime, ServiceContext, Subscriber,
     monotonic_ns,
 };
+use tspose_time::WallClock;
 
 /// The service's config (`[[service]] kind = "foxglove"`).
 #[derive(Debug, Clone, Deserialize)]
@@ -339,33 +340,6 @@ fn timestamp(wall_ns: u64) -> Timestamp {
     Timestamp::new((wall_ns / 1_000_000_000) as u32, (wall_ns % 1_000_000_000) as u32)
 }
 
-/// Maps host monotonic times onto the wall clock (Foxglove shows wall-clock time).
-pub struct WallClock {
-    offset_ns: i128,
-}
-
-impl WallClock {
-    pub fn new() -> Self {
-        let mono = monotonic_ns();
-        let wall = tspose_time::realtime_ns();
-        Self {
-            offset_ns: wall as i128 - mono as i128,
-        }
-    }
-    pub fn wall_ns(&self, monotonic_ns: u64) -> u64 {
-        (monotonic_ns as i128 + self.offset_ns).max(0) as u64
-    }
-    pub fn now_wall_ns(&self) -> u64 {
-        tspose_time::realtime_ns()
-    }
-}
-
-impl Default for WallClock {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
 /// A mono8 frame down-scaled by `scale` (block mean; partial blocks at the right and bottom
 /// edges dropped) with a cross at the spot (full-sensor pixel coordinates), if any.
 pub fn downscale(
@@ -449,6 +423,7 @@ const IDLE_DRAIN_NS: u64 = 100_000_000;
 
 impl ViewLoop<'_> {
     fn drain_all(&mut self) {
+        self.clock.refresh();
         // Spots before poses (the image's cross), frames last; the other topics' wake-ups are
         // consumed unseen, so that their listeners never fill.
         for t in [

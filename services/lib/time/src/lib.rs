@@ -4,5 +4,5 @@
 pub mod host;
 pub mod mapping;
 
-pub use host::{monotonic_ns, process_cpu_ns, realtime_ns, thread_cpu_ns};
+pub use host::{WallClock, monotonic_ns, process_cpu_ns, realtime_ns, thread_cpu_ns, wall_offset_ns};
 pub use mapping::{ClockConfig, ClockMapper, Mapped};
