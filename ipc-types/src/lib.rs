@@ -644,6 +644,7 @@ impl Wire for TiltSample {}
 impl Wire for StationObservation {}
 impl Wire for Pose {}
 impl Wire for Truth {}
+impl Wire for ServiceStats {}
 
 macro_rules! stamped {
     ($($t:ty),*) => {$(

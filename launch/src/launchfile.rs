@@ -19,7 +19,7 @@ pub enum RestartPolicy {
 pub struct ServiceEntry {
     pub name: String,
     /// A kind of the service registry (`camera`, `spot`, `inclinometer`, `station`, `fusion`,
-    /// `emulator`).
+    /// `foxglove`, `zenoh`, `ros2`, `emulator`).
     pub kind: String,
     #[serde(default)]
     pub restart: RestartPolicy,

@@ -86,9 +86,11 @@ use tspose_camera::{CameraConfig, CameraSourceKind};
 use tspose_foxglove::FoxgloveConfig;
 use tspose_fusion::FusionConfig;
 use tspose_inclinometer::{InclinometerConfig, TiltSourceKind};
+use tspose_ros2::Ros2Config;
 use tspose_sim::emulators::service::EmulatorConfig;
 use tspose_spot::SpotServiceConfig;
 use tspose_station::{StationConfig, StationSourceKind};
+use tspose_zenoh::ZenohConfig;
 
 static CAMERA: Kind<CameraConfig> = Kind {
     name: "camera",
@@ -211,6 +213,33 @@ static FOXGLOVE: Kind<FoxgloveConfig> = Kind {
     run: |rt, ctx, c| Ok(tspose_foxglove::run(rt, ctx, c)?),
 };
 
+static ZENOH: Kind<ZenohConfig> = Kind {
+    name: "zenoh",
+    // Publishing: a consumer, up before the producers; subscribing: a source of its own.
+    start_rank: 1,
+    check: |c, ctx| {
+        c.validate(ctx)?;
+        let topics: Vec<&str> = c.topics.iter().map(String::as_str).collect();
+        Ok(match c.direction {
+            tspose_zenoh::Direction::Publish => Ports::new(&[], &topics),
+            // Into another instance: nothing of this one's graph.
+            tspose_zenoh::Direction::Subscribe if c.local_instance(ctx) != ctx.instance => Ports::default(),
+            tspose_zenoh::Direction::Subscribe => Ports::new(&topics, &[]),
+        })
+    },
+    run: |rt, ctx, c| Ok(tspose_zenoh::run(rt, ctx, c)?),
+};
+
+static ROS2: Kind<Ros2Config> = Kind {
+    name: "ros2",
+    start_rank: 1,
+    check: |c, ctx| {
+        c.validate(ctx)?;
+        Ok(Ports::new(&[], &[c.input_topic.as_str()]))
+    },
+    run: |rt, ctx, c| Ok(tspose_ros2::run(rt, ctx, c)?),
+};
+
 static EMULATOR: Kind<EmulatorConfig> = Kind {
     name: "emulator",
     start_rank: 0,
@@ -223,13 +252,15 @@ static EMULATOR: Kind<EmulatorConfig> = Kind {
 };
 
 /// Every kind of service.
-pub static KINDS: [&dyn ServiceKind; 7] = [
+pub static KINDS: [&dyn ServiceKind; 9] = [
     &CAMERA,
     &SPOT,
     &INCLINOMETER,
     &STATION,
     &FUSION,
     &FOXGLOVE,
+    &ZENOH,
+    &ROS2,
     &EMULATOR,
 ];
 

@@ -29,12 +29,13 @@ pub use topics::{TopicSettings, TopicsConfig};
 pub use tspose_time::monotonic_ns;
 pub use wake::{WakeReceiver, Waker};
 
-/// Logs to stderr with `RUST_LOG` (default `info`), iceoryx2's own chatter kept at warnings;
-/// colour codes only on a terminal.
+/// Logs to stderr with `RUST_LOG` (default `info`), the chatter of iceoryx2 and RustDDS kept at
+/// warnings; colour codes only on a terminal.
 pub fn init_tracing() {
     use std::io::IsTerminal;
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=error"));
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=error,rustdds=warn")
+    });
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
