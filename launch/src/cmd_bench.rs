@@ -144,6 +144,8 @@ struct Extras {
     foxglove_port: Option<u16>,
     /// And a client subscribed to every channel it advertises.
     foxglove_client: bool,
+    /// `zenoh` and `ros2` services, a receiving instance and probes.
+    bridges: Option<crate::bench_bridges::BridgeSetup>,
 }
 
 /// The processing pipeline (spot + fusion with `policy`) fed by a replay.
@@ -173,6 +175,9 @@ fn replay_run(
             "\n[[service]]\nname = \"foxglove\"\nkind = \"foxglove\"\nconfig = {{ port = {port} }}\n"
         ));
     }
+    if let Some(b) = extras.bridges {
+        text.push_str(&b.services_toml());
+    }
     std::fs::write(&file, text)?;
     let summary = dir.join(format!("{tag}.summary.json"));
     let report = dir.join(format!("{tag}.replay.json"));
@@ -189,8 +194,12 @@ fn replay_run(
     ])?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut client = None;
+    let mut probe = None;
     let result = (|| -> Result<()> {
         wait_for_topics(&instance)?;
+        if let Some(b) = extras.bridges {
+            probe = Some(crate::bench_bridges::Probe::start(&exe()?, &instance, b, dir)?);
+        }
         if let (Some(port), true) = (extras.foxglove_port, extras.foxglove_client) {
             let stop = stop.clone();
             let (subscribed, ready) = std::sync::mpsc::channel();
@@ -240,6 +249,12 @@ fn replay_run(
     if let (Some(n), Value::Object(m)) = (received, &mut s) {
         m.insert("foxglove_messages_received".into(), json!(n));
     }
+    if let Some(p) = probe {
+        let row = p.finish(&s)?;
+        if let Value::Object(m) = &mut s {
+            m.insert("bridges".into(), row);
+        }
+    }
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&report)?)?;
     Ok((s, r))
 }
@@ -277,6 +292,7 @@ fn foxglove_comparison(
                 Extras {
                     foxglove_port: Some(port),
                     foxglove_client: client,
+                    bridges: None,
                 },
             )?;
             let e2e = &s["latency_us"]["end_to_end"];
@@ -468,6 +484,25 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         if args.quick { 1 } else { 3 },
         rt_seconds,
     )?;
+    let (bridged, _) = replay_run(
+        &launch_dir,
+        &recording,
+        dir,
+        "bridges",
+        "estimate",
+        1.0,
+        None,
+        rt_seconds + 15.0,
+        Extras {
+            bridges: Some(crate::bench_bridges::BridgeSetup {
+                zenoh_port: 17447 + (std::process::id() % 1000) as u16,
+                dds_domain: 150 + (std::process::id() % 80) as u16,
+            }),
+            ..Extras::default()
+        },
+    )?;
+    let bridges = bridged["bridges"].clone();
+    crate::bench_bridges::print(&bridges);
     let max_frames = if args.quick { 1000 } else { 5000 };
     let (mx, rep) = replay_run(
         &launch_dir,
@@ -519,6 +554,7 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
             "fusion_cpu_percent": rt_est["cpu_percent"]["fusion"],
         },
         "foxglove": foxglove,
+        "bridges": bridges,
         "replay_max_speed": {
             "frames_per_s": fps,
             "frames": rep["frames"],

@@ -2,6 +2,7 @@
 //! [`supervisor`], the [`monitor`], the [`status`] line and the run [`summary`]) and the
 //! sub-commands of the `tspose` binary, each a module with its arguments and entry point.
 
+pub mod bench_bridges;
 pub mod bench_micro;
 pub mod cmd_bench;
 pub mod cmd_calibrate;
