@@ -3,8 +3,10 @@
 //! PoseInFrame messages, the demo's sensor 20 m north of the station, so ENU y ≈ 20. Needs
 //! `pip install websockets`; enabled by the `python` feature (`.ci/run` installs and runs it).
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 #[test]
@@ -12,32 +14,13 @@ fn python_client_decodes_live_poses() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let pid = std::process::id();
     let instance = format!("t-foxglove-{pid}");
-    // A free port (closed again before the service binds it).
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let text = std::fs::read_to_string(root.join("launch/foxglove.toml")).unwrap();
-    let launch = text.replace("port = 8765", &format!("port = {port}"));
-    assert_ne!(launch, text, "launch/foxglove.toml sets port 8765");
-    let dir = std::env::temp_dir().join(format!("tspose-foxglove-{pid}"));
-    std::fs::create_dir_all(dir.join("calibration")).unwrap();
-    std::fs::copy(
-        root.join("launch/calibration/paper.toml"),
-        dir.join("calibration/paper.toml"),
-    )
-    .unwrap();
-    let file = dir.join("foxglove.toml");
-    std::fs::write(&file, launch).unwrap();
-    let mut pipeline = Command::new(env!("CARGO_BIN_EXE_tspose"))
-        .arg("run")
-        .arg(&file)
-        .args(["--instance", &instance, "--quiet", "--duration", "30"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let port = common::free_port();
+    let file = common::launch_variant(
+        "foxglove.toml",
+        "foxglove",
+        &[("port = 8765", &format!("port = {port}"))],
+    );
+    let mut pipeline = common::spawn_run_file(&file, &instance, 30.0);
     // The server is up once the foxglove service is; retry the client until then.
     let t0 = Instant::now();
     let output = loop {
@@ -51,16 +34,16 @@ fn python_client_decodes_live_poses() {
         }
         if t0.elapsed() > Duration::from_secs(30) {
             // SAFETY: SIGINT to our child.
-            unsafe { libc::kill(pipeline.id() as i32, libc::SIGINT) };
-            let _ = pipeline.wait();
+            unsafe { libc::kill(pipeline.0.id() as i32, libc::SIGINT) };
+            let _ = pipeline.0.wait();
             panic!("foxglove client failed: {}", String::from_utf8_lossy(&out.stderr));
         }
         std::thread::sleep(Duration::from_millis(300));
     };
     // SAFETY: SIGINT to our child.
-    unsafe { libc::kill(pipeline.id() as i32, libc::SIGINT) };
-    let status = pipeline.wait().unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
+    unsafe { libc::kill(pipeline.0.id() as i32, libc::SIGINT) };
+    let status = pipeline.0.wait().unwrap();
+    let _ = std::fs::remove_dir_all(file.parent().unwrap());
     let text = String::from_utf8(output.stdout).unwrap();
     eprintln!("{}{text}", String::from_utf8_lossy(&output.stderr));
     assert!(status.success(), "tspose run: {status}");

@@ -2,6 +2,8 @@
 //! proof that the ctypes layout in ipc-types/README.md matches. Needs `pip install
 //! iceoryx2==0.10.0`; enabled by the `python` feature (`.ci/run` installs and runs it).
 
+mod common;
+
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -48,15 +50,7 @@ fn python_subscriber_reads_live_poses() {
     let ok = lines.iter().filter(|l| l.ends_with(" ok")).count();
     assert!(ok >= 28, "{}", lines.join("\n"));
     for l in lines {
-        let x: f64 = l
-            .split("x=")
-            .nth(1)
-            .unwrap()
-            .split(' ')
-            .next()
-            .unwrap()
-            .parse()
-            .unwrap();
+        let x = common::field(l, "x=");
         assert!((x - 20.0).abs() < 0.01, "{l}");
     }
 }

@@ -58,10 +58,42 @@ impl Drop for Guard {
 }
 
 pub fn spawn_run(file: &str, instance: &str, duration: f64) -> Guard {
+    spawn_run_file(&launch(file), instance, duration)
+}
+
+/// A free loopback TCP port (closed again before a service binds it).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// `launch/<file>` with each `(from, to)` replaced (each must occur), written to a directory
+/// of its own under the temp dir with the launch directory's calibration files beside it.
+pub fn launch_variant(file: &str, tag: &str, edits: &[(&str, &str)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(launch(file)).unwrap();
+    for (from, to) in edits {
+        assert!(text.contains(from), "launch/{file} has no `{from}`");
+        text = text.replace(from, to);
+    }
+    let dir = std::env::temp_dir().join(format!("tspose-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("calibration")).unwrap();
+    for entry in std::fs::read_dir(launch("calibration")).unwrap().flatten() {
+        std::fs::copy(entry.path(), dir.join("calibration").join(entry.file_name())).unwrap();
+    }
+    let path = dir.join(file);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// `tspose run FILE` (any path) under `instance` for `duration` s, output discarded.
+pub fn spawn_run_file(file: &Path, instance: &str, duration: f64) -> Guard {
     Guard(
         tspose()
             .arg("run")
-            .arg(launch(file))
+            .arg(file)
             .args([
                 "--instance",
                 instance,
@@ -74,4 +106,17 @@ pub fn spawn_run(file: &str, instance: &str, duration: f64) -> Guard {
             .spawn()
             .unwrap(),
     )
+}
+
+/// The number after `key` in a line of `key=value` words (`x=20.0001 …`, `age=3.1ms`).
+pub fn field(line: &str, key: &str) -> f64 {
+    let rest = line
+        .split(key)
+        .nth(1)
+        .unwrap_or_else(|| panic!("no `{key}` in {line}"));
+    let number: String = rest
+        .chars()
+        .take_while(|c| c.is_ascii_digit() || matches!(c, '.' | '-' | '+' | 'e'))
+        .collect();
+    number.parse().unwrap_or_else(|_| panic!("`{key}` in {line}"))
 }
