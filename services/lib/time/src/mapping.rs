@@ -73,6 +73,8 @@ pub struct ClockMapper {
     since_reset: usize,
     /// Consecutive samples earlier than the envelope allows.
     impossible_run: usize,
+    /// Samples whose device time had not moved since the previous one.
+    frozen: u64,
     resets: u64,
     outliers: u64,
     /// Reference times, subtracted to keep the arithmetic in f64 precise.
@@ -89,6 +91,7 @@ impl ClockMapper {
             line: None,
             since_reset: 0,
             impossible_run: 0,
+            frozen: 0,
             resets: 0,
             outliers: 0,
             d0: None,
@@ -101,6 +104,10 @@ impl ClockMapper {
     }
     pub fn outliers(&self) -> u64 {
         self.outliers
+    }
+    /// Samples whose device time had not moved since the previous one (a frozen clock).
+    pub fn frozen(&self) -> u64 {
+        self.frozen
     }
 
     /// Host time of a device instant from this sample's (device time, host receive time).
@@ -118,6 +125,20 @@ impl ClockMapper {
             self.start(device_ns, receive_ns);
         }
         let mut p = self.point(device_ns, receive_ns);
+        if self
+            .window
+            .back()
+            .is_some_and(|last| p.d == last.d && p.h > last.h)
+        {
+            // The device clock did not move while the host's did (a frozen or zero timestamp):
+            // its times say nothing; the receive time is the best there is, not trusted.
+            self.frozen += 1;
+            return Mapped {
+                host_ns: (receive_ns as f64 - min_delay).max(0.0) as u64,
+                relocking: true,
+                reset: false,
+            };
+        }
         if let Some(pred) = self.envelope_at(p.d) {
             let gap = p.h - pred; // ≥ 0 up to estimation error for a consistent sample
             let threshold = self.config.reset_threshold_ms * 1e6;
@@ -442,6 +463,38 @@ mod tests {
             t += 10e6;
         }
         ((sum2 / 500.0).sqrt(), m.resets())
+    }
+
+    #[test]
+    fn a_frozen_device_clock_is_never_trusted() {
+        for frozen_at in [0, u64::MAX] {
+            let mut dev = Device {
+                rng: ChaCha8Rng::seed_from_u64(9),
+                offset_ns: 1e9,
+                drift: 20e-6,
+            };
+            let mut m = ClockMapper::new(config());
+            let mut t = 1e9;
+            let mut trusted_after = 0;
+            for k in 0..300 {
+                let (d, h) = dev.sample(t);
+                // From sample 100 on the device reports one time only (0, or stuck).
+                let d = if k < 100 {
+                    d
+                } else if frozen_at == 0 {
+                    0
+                } else {
+                    dev.device_time(1e9 + 99.0 * 10e6)
+                };
+                let r = m.map(d, h);
+                if k > 101 && !r.relocking {
+                    trusted_after += 1;
+                }
+                t += 10e6;
+            }
+            assert_eq!(trusted_after, 0, "frozen at {frozen_at}");
+            assert!(m.frozen() > 150);
+        }
     }
 
     #[test]
