@@ -46,7 +46,7 @@ class Pose(ctypes.Structure):
 assert ctypes.sizeof(Pose) == 584, ctypes.sizeof(Pose)
 LAYOUT_VERSION = 2
 VALID = 1
-QUALITY_MASK = 0x7FFC  # tilt_degraded … estimator_reset, see ipc-types/README.md
+QUALITY_MASK = 0xFFFC  # tilt_degraded … clock_unsettled, see ipc-types/README.md
 
 
 def describe(p: Pose) -> str:

@@ -301,6 +301,8 @@ flag_set! {
         MEASUREMENT_GATED = 13;
         /// The estimator (re)started from the measurements alone since the last pose.
         ESTIMATOR_RESET = 14;
+        /// An input's clock mapping was (re-)locking: its times are not yet trusted.
+        CLOCK_UNSETTLED = 15;
     }
 
     /// Flags that make a pose unfit for use and for error statistics.
@@ -316,7 +318,8 @@ flag_set! {
         | POSITION_DEGRADED
         | YAW_DEGRADED
         | MEASUREMENT_GATED
-        | ESTIMATOR_RESET;
+        | ESTIMATOR_RESET
+        | CLOCK_UNSETTLED;
 }
 
 /// Alignment policies of [`Pose::policy`].
@@ -720,7 +723,7 @@ mod tests {
 
     #[test]
     fn quality_mask_as_documented() {
-        assert_eq!(pose_flags::QUALITY_MASK, 0x7FFC);
+        assert_eq!(pose_flags::QUALITY_MASK, 0xFFFC);
     }
 
     #[test]
@@ -790,8 +793,9 @@ mod flag_tests {
         let names: Vec<String> = pose_flags::all().into_iter().map(|(n, _)| n).collect();
         assert_eq!(names[0], "valid");
         assert_eq!(names[2], "tilt_degraded");
-        assert_eq!(names.len(), 15);
+        assert_eq!(names.len(), 16);
         assert_eq!(names[14], "estimator_reset");
+        assert_eq!(names[15], "clock_unsettled");
         assert_eq!(pose_flags::MEASUREMENT_GATED, 1 << 13);
         assert_eq!(
             pose_flags::names(pose_flags::VALID | pose_flags::EXTRAPOLATED),

@@ -9,7 +9,7 @@
 use crate::history::{Derivation, History};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
-use tspose_ipc_types::{SpotCentroid, StationObservation, TiltSample, policy, pose_flags, stage};
+use tspose_ipc_types::{SpotCentroid, StationObservation, TiltSample, input, policy, pose_flags, stage};
 use tspose_model::nalgebra::Vector3;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -80,6 +80,9 @@ pub struct AlignConfig {
     pub tilt_fit_samples: usize,
     /// Half-width of the window of the acceleration estimate (tilt degradation check).
     pub acceleration_half_window_s: f64,
+    /// An interpolation between samples further apart than this is flagged `stale_input`
+    /// (raise it for a slow sensor, e.g. a 1 Hz Nivel).
+    pub max_gap_ms: f64,
 }
 
 impl Default for AlignConfig {
@@ -90,6 +93,7 @@ impl Default for AlignConfig {
             station_fit_samples: 6,
             tilt_fit_samples: 5,
             acceleration_half_window_s: 1.0,
+            max_gap_ms: 250.0,
         }
     }
 }
@@ -117,12 +121,17 @@ pub struct AlignedInputs {
     /// tilt (its rate × age).
     pub position_bias_m: Vector3<f64>,
     pub tilt_bias_rad: [f64; 2],
+    /// Age of each input (spot, tilt, station) to its nearest real sample, as
+    /// [`tspose_ipc_types::Pose::input_age_ns`] reports it.
+    pub input_age_ns: [i64; 3],
 }
 
 impl AlignedInputs {
     /// The inputs as they are, nothing derived.
     pub fn raw(spot: SpotCentroid, tilt: Option<TiltSample>, station: Option<StationObservation>) -> Self {
+        let age = |time_ns: Option<u64>| time_ns.map_or(0, |t| age_ns(spot.time_ns, t));
         Self {
+            input_age_ns: [0, age(tilt.map(|t| t.time_ns)), age(station.map(|s| s.time_ns))],
             spot,
             tilt,
             station,
@@ -134,6 +143,11 @@ impl AlignedInputs {
             tilt_bias_rad: [0.0; 2],
         }
     }
+}
+
+/// `pose_time − input_time`, saturated.
+pub(crate) fn age_ns(pose_time: u64, input_time: u64) -> i64 {
+    (pose_time as i128 - input_time as i128).clamp(i64::MIN as i128, i64::MAX as i128) as i64
 }
 
 pub trait Aligner {
@@ -228,6 +242,19 @@ impl HistoryAligner {
             }
         }
         let mut inputs = AlignedInputs::raw(spot, tilt.map(|s| s.0), station.map(|s| s.0));
+        // Ages to the nearest real sample; a wide bracket is a gap bridged, not a measurement.
+        let max_gap_ns = (c.max_gap_ms * 1e6) as u64;
+        for (k, how) in [
+            (input::TILT, tilt.map(|s| s.1)),
+            (input::STATION, station.map(|s| s.1)),
+        ] {
+            if let Some(how) = how {
+                inputs.input_age_ns[k] = how.age_ns(t);
+                if matches!(how, Derivation::Interpolated { gap_ns, .. } if gap_ns > max_gap_ns) {
+                    flags |= pose_flags::STALE_INPUT;
+                }
+            }
+        }
         inputs.flags = flags;
         inputs.acceleration_m_s2 = self.history.acceleration_at(t, c.acceleration_half_window_s);
         if let Some((_, Derivation::Extrapolated { beyond_ns })) = station {
@@ -380,6 +407,50 @@ mod tests {
         let r = a.pop_ready(352_000_000).unwrap();
         assert_ne!(r.flags & pose_flags::TIMEOUT_FALLBACK, 0);
         assert_ne!(r.flags & pose_flags::EXTRAPOLATED, 0);
+    }
+
+    #[test]
+    fn a_bridged_gap_is_flagged_and_ages_count_to_the_nearest_sample() {
+        let config = AlignConfig::default();
+        let mut a = Policy::Interpolate.aligner(&config).unwrap();
+        for t in (0..=1000).step_by(10) {
+            a.push_tilt(tilt(t));
+        }
+        // Station samples every 50 ms, then a 400 ms gap (a lock loss) from 100 to 500 ms.
+        for t in [0, 50, 100, 500, 550] {
+            a.push_station(station(t));
+        }
+        a.push_spot(spot(60, 61));
+        let r = a.pop_ready(70_000_000).unwrap();
+        assert_eq!(r.flags & pose_flags::STALE_INPUT, 0);
+        assert_eq!(
+            r.input_age_ns[input::STATION],
+            10_000_000,
+            "50 ms is the nearer sample"
+        );
+        assert_eq!(r.input_age_ns[input::TILT], 0);
+        a.push_spot(spot(300, 301));
+        let r = a.pop_ready(600_000_000).unwrap();
+        assert_ne!(
+            r.flags & pose_flags::STALE_INPUT,
+            0,
+            "a 400 ms bracket > max_gap_ms"
+        );
+        assert_eq!(r.input_age_ns[input::STATION], 200_000_000);
+        a.push_spot(spot(520, 521));
+        let r = a.pop_ready(600_000_000).unwrap();
+        assert_eq!(r.flags & pose_flags::STALE_INPUT, 0);
+        assert_eq!(r.input_age_ns[input::STATION], 20_000_000);
+        // Beyond the newest sample: the age is how far beyond it.
+        let mut e = Policy::Extrapolate.aligner(&config).unwrap();
+        for t in [0, 50, 100] {
+            e.push_station(station(t));
+            e.push_tilt(tilt(t));
+        }
+        e.push_spot(spot(130, 131));
+        let r = e.pop_ready(131_000_000).unwrap();
+        assert_eq!(r.input_age_ns[input::STATION], 30_000_000);
+        assert_eq!(r.input_age_ns[input::TILT], 30_000_000);
     }
 
     #[test]

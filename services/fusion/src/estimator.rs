@@ -255,6 +255,11 @@ enum Measurement {
     Tilt(TiltReading),
     /// A frame without a usable spot: the belief at its time, nothing fused.
     Frame,
+    /// A sample its sensor reported unusable (out of range, lock lost, angles only): nothing
+    /// fused, but no pose after it counts that sensor as present until it reports again.
+    Rejected {
+        sensor: usize,
+    },
 }
 
 impl Measurement {
@@ -263,6 +268,7 @@ impl Measurement {
             Self::Spot(_) | Self::Frame => input::SPOT,
             Self::Tilt(_) => input::TILT,
             Self::Station(_) => input::STATION,
+            Self::Rejected { sensor } => *sensor,
         }
     }
 }
@@ -283,6 +289,8 @@ struct Entry {
     gated_run: u32,
     /// A manoeuvre began between the previous measurement of this sensor and this one.
     onset: bool,
+    /// Its time came from a clock mapping that was (re-)locking.
+    unsettled: bool,
 }
 
 impl Entry {
@@ -604,14 +612,14 @@ impl Models<'_> {
                 let l = self.spot(prior, s)?;
                 attitude(explaining_change(&l, TH)? * (6.0 / (onset_s * onset_s)))
             }
-            Measurement::Frame => None,
+            Measurement::Frame | Measurement::Rejected { .. } => None,
         }
     }
 
     /// The belief after `m` (the prior when gated or not linearisable) and whether it was gated.
     fn fuse(&self, prior: &Belief, m: &Measurement, cfg: &EstimatorConfig) -> (Belief, bool) {
         let post = match m {
-            Measurement::Frame => return (*prior, false),
+            Measurement::Frame | Measurement::Rejected { .. } => return (*prior, false),
             Measurement::Station(s) => self.station(prior, s).and_then(|l| {
                 let (mut b, nis) = update(prior, &l, cfg.gate_3dof)?;
                 // The track's process noise follows the station's innovations.
@@ -649,6 +657,7 @@ struct Pending {
     rank: u8,
     sequence: u64,
     measurement: Measurement,
+    unsettled: bool,
 }
 
 /// A frame whose smoothed pose is due.
@@ -678,7 +687,7 @@ pub struct Estimator {
     pub late_dropped: u64,
     pub resets: u64,
     /// Measurements released before the chain starts, by key.
-    prestart: Vec<((u64, u8, u64), Measurement)>,
+    prestart: Vec<((u64, u8, u64), Measurement, bool)>,
     /// Scratch: the measurements a frame releases.
     released: Vec<Pending>,
 }
@@ -722,18 +731,21 @@ impl Estimator {
     }
 
     pub fn push_tilt(&mut self, t: &TiltSample) {
-        if t.flags & tilt_flags::VALID == 0 || !(t.eta_rad.is_finite() && t.theta_rad.is_finite()) {
-            return;
-        }
+        let usable = t.flags & tilt_flags::VALID != 0 && t.eta_rad.is_finite() && t.theta_rad.is_finite();
         self.pending.push(Pending {
             release_ns: release_ns(t.receive_time_ns, t.trail.stamps_ns[stage::ACQUIRED], t.time_ns),
             time_ns: t.time_ns,
             rank: 1,
             sequence: t.sequence,
-            measurement: Measurement::Tilt(TiltReading {
-                eta_rad: t.eta_rad,
-                theta_rad: t.theta_rad,
-            }),
+            measurement: if usable {
+                Measurement::Tilt(TiltReading {
+                    eta_rad: t.eta_rad,
+                    theta_rad: t.theta_rad,
+                })
+            } else {
+                Measurement::Rejected { sensor: input::TILT }
+            },
+            unsettled: t.flags & tilt_flags::CLOCK_RELOCKED != 0,
         });
     }
 
@@ -743,16 +755,23 @@ impl Estimator {
             zenith_rad: s.zenith_rad,
             slope_distance_m: s.slope_distance_m,
         };
-        let usable = s.flags & station_flags::VALID != 0 && s.flags & station_flags::ANGLES_ONLY == 0;
-        if !usable || !m.is_finite() || !(m.slope_distance_m > 0.0) {
-            return;
-        }
+        let usable = s.flags & station_flags::VALID != 0
+            && s.flags & station_flags::ANGLES_ONLY == 0
+            && m.is_finite()
+            && m.slope_distance_m > 0.0;
         self.pending.push(Pending {
             release_ns: release_ns(s.receive_time_ns, s.trail.stamps_ns[stage::ACQUIRED], s.time_ns),
             time_ns: s.time_ns,
             rank: 0,
             sequence: s.sequence,
-            measurement: Measurement::Station(m),
+            measurement: if usable {
+                Measurement::Station(m)
+            } else {
+                Measurement::Rejected {
+                    sensor: input::STATION,
+                }
+            },
+            unsettled: s.flags & station_flags::CLOCK_RELOCKED != 0,
         });
     }
 
@@ -782,7 +801,7 @@ impl Estimator {
         });
         released.sort_by_key(|p| (p.time_ns, p.rank, p.sequence));
         for p in &released {
-            self.insert(p.time_ns, p.rank, p.sequence, p.measurement);
+            self.insert(p.time_ns, p.rank, p.sequence, p.measurement, p.unsettled);
         }
         self.released = released;
         let measurement = if usable {
@@ -793,7 +812,7 @@ impl Estimator {
         } else {
             Measurement::Frame
         };
-        self.insert(t, 2, spot.sequence, measurement);
+        self.insert(t, 2, spot.sequence, measurement, false);
         self.prune(t);
         if self.smoothed {
             self.waiting.push_back(Waiting {
@@ -846,10 +865,12 @@ impl Estimator {
     }
 
     /// Inserts a measurement at its time and re-filters the chain after it.
-    fn insert(&mut self, time_ns: u64, rank: u8, sequence: u64, measurement: Measurement) {
+    fn insert(&mut self, time_ns: u64, rank: u8, sequence: u64, measurement: Measurement, unsettled: bool) {
         let key = (time_ns, rank, sequence);
         let Some(first) = self.chain.front() else {
-            self.start(time_ns, rank, sequence, measurement);
+            if !matches!(measurement, Measurement::Rejected { .. }) {
+                self.start(time_ns, rank, sequence, measurement, unsettled);
+            }
             return;
         };
         if key <= first.key() {
@@ -879,6 +900,7 @@ impl Estimator {
                 gated: false,
                 gated_run: 0,
                 onset: false,
+                unsettled,
             },
         );
         self.refilter(idx);
@@ -971,11 +993,11 @@ impl Estimator {
 
     /// Starts the chain: at a station observation, with the attitude from the newest tilt and
     /// spot by the paper's model once both are there. Until then nothing is kept.
-    fn start(&mut self, time_ns: u64, rank: u8, sequence: u64, measurement: Measurement) {
+    fn start(&mut self, time_ns: u64, rank: u8, sequence: u64, measurement: Measurement, unsettled: bool) {
         let key = (time_ns, rank, sequence);
         let at = self.prestart.partition_point(|p| p.0 < key);
         if self.prestart.get(at).is_none_or(|p| p.0 != key) {
-            self.prestart.insert(at, (key, measurement));
+            self.prestart.insert(at, (key, measurement, unsettled));
         }
         // Two seconds of measurements at most wait for a start.
         let newest = self.prestart.last().map_or(0, |p| p.0.0);
@@ -983,7 +1005,7 @@ impl Estimator {
         // The first station with a station before it (≤ 0.5 s: the velocity) and a tilt and a
         // spot at most 0.1 s before it (the attitude), all by measurement time.
         let window_ns = 100_000_000;
-        let found = self.prestart.iter().enumerate().find_map(|(i, (k, m))| {
+        let found = self.prestart.iter().enumerate().find_map(|(i, (k, m, _))| {
             let Measurement::Station(m1) = m else { return None };
             let before = &self.prestart[..i];
             let latest = |f: &dyn Fn(&Measurement) -> bool| {
@@ -1014,8 +1036,8 @@ impl Estimator {
         if !self.begin_chain(time_ns, rank, sequence, measurement, m, m0, dt, tilt, spot) {
             return;
         }
-        for ((t, r, q), m) in later {
-            self.insert(t, r, q, m);
+        for ((t, r, q), m, u) in later {
+            self.insert(t, r, q, m, u);
         }
     }
 
@@ -1087,6 +1109,7 @@ impl Estimator {
             gated: false,
             gated_run: 0,
             onset: false,
+            unsettled: false,
         });
         self.carried_flags |= pose_flags::ESTIMATOR_RESET;
         true
@@ -1114,7 +1137,8 @@ impl Estimator {
         let sensor = self.chain[i].measurement.sensor();
         (i.saturating_sub(256)..i).rev().find(|&j| {
             let e = &self.chain[j];
-            e.measurement.sensor() == sensor && !matches!(e.measurement, Measurement::Frame)
+            e.measurement.sensor() == sensor
+                && !matches!(e.measurement, Measurement::Frame | Measurement::Rejected { .. })
         })
     }
 
@@ -1155,13 +1179,22 @@ impl Estimator {
         let idx = self.chain.iter().position(|e| e.key() == key);
         let mut pose = pose_from_parts(spot, flags);
         let mut newest = [None::<(u64, u64)>; 3];
+        // Per sensor: its newest sample was rejected by the sensor; its newest usable one has
+        // an unsettled time.
+        let mut rejected = [false; 3];
+        let mut unsettled = [false; 3];
         let mut newest_station = None;
         let mut previous_station: Option<(u64, StationMeasurement)> = None;
         if let Some(idx) = idx {
             for e in self.chain.range(..=idx) {
                 let sensor = e.measurement.sensor();
-                if sensor != input::SPOT {
+                if sensor == input::SPOT {
+                    continue;
+                }
+                rejected[sensor] = matches!(e.measurement, Measurement::Rejected { .. });
+                if !rejected[sensor] {
                     newest[sensor] = Some((e.time_ns, e.sequence));
+                    unsettled[sensor] = e.unsettled;
                 }
                 if let Measurement::Station(m) = e.measurement {
                     previous_station = newest_station.replace((e.time_ns, m));
@@ -1172,6 +1205,12 @@ impl Estimator {
             (input::TILT, pose_flags::MISSING_TILT),
             (input::STATION, pose_flags::MISSING_STATION),
         ] {
+            if rejected[sensor] {
+                pose.flags |= missing;
+            }
+            if unsettled[sensor] {
+                pose.flags |= pose_flags::CLOCK_UNSETTLED;
+            }
             match newest[sensor] {
                 Some((time_ns, sequence)) => {
                     let age = (spot.time_ns as i128 - time_ns as i128) as i64;
@@ -1582,6 +1621,15 @@ mod tests {
         station_m: impl Fn(u64) -> f64,
         spot_px: impl Fn(u64) -> f64,
     ) -> (Estimator, Vec<Pose>, Scene) {
+        drive_demo_messages(|m| match m {
+            Received::Station(s) => s.slope_distance_m += station_m(s.sequence),
+            Received::Spot(s) => s.u_px += spot_px(s.frame_sequence),
+            Received::Tilt(_) => {}
+        })
+    }
+
+    /// The demo scene's messages, each altered by `alter`, through the estimator.
+    fn drive_demo_messages(mut alter: impl FnMut(&mut Received)) -> (Estimator, Vec<Pose>, Scene) {
         let scene = Scene::from_toml_str(&launch_scene("demo"), "t", Path::new(".")).unwrap();
         let timing = StreamTiming {
             station_latency_s: 0.0,
@@ -1591,17 +1639,12 @@ mod tests {
         };
         let mut e = estimator();
         let mut poses = Vec::new();
-        for (at, m) in received_messages(&scene, &Calibration::paper(), 4.0, timing) {
+        for (at, mut m) in received_messages(&scene, &Calibration::paper(), 4.0, timing) {
+            alter(&mut m);
             match m {
-                Received::Station(mut s) => {
-                    s.slope_distance_m += station_m(s.sequence);
-                    e.push_station(&s);
-                }
+                Received::Station(s) => e.push_station(&s),
                 Received::Tilt(t) => e.push_tilt(&t),
-                Received::Spot(mut s) => {
-                    s.u_px += spot_px(s.frame_sequence);
-                    e.push_spot(&s, at);
-                }
+                Received::Spot(s) => e.push_spot(&s, at),
             }
             while let Some(p) = e.pop_ready(at) {
                 poses.push(p);
@@ -1646,5 +1689,42 @@ mod tests {
         let later = poses.iter().find(|p| p.frame_sequence == 310).unwrap();
         assert_eq!(later.flags & pose_flags::MEASUREMENT_GATED, 0);
         assert_eq!(e.resets, 0);
+    }
+
+    #[test]
+    fn unusable_and_unsettled_samples_flag_the_poses_until_the_sensor_recovers() {
+        // Station times re-locking 1.0–1.2 s, the tilt out of range 2.0–2.5 s, the station's
+        // lock lost 3.0–3.3 s.
+        let secs = |t: u64| (t - host_ns(0.0)) as f64 * 1e-9;
+        let (_, poses, _) = drive_demo_messages(|m| match m {
+            Received::Station(s) if (1.0..1.2).contains(&secs(s.time_ns)) => {
+                s.flags |= station_flags::CLOCK_RELOCKED;
+            }
+            Received::Tilt(t) if (2.0..2.5).contains(&secs(t.time_ns)) => {
+                t.flags = tilt_flags::OUT_OF_RANGE;
+            }
+            Received::Station(s) if (3.0..3.3).contains(&secs(s.time_ns)) => {
+                s.flags = station_flags::LOCK_LOST;
+            }
+            _ => {}
+        });
+        let flags_in = |from: f64, to: f64| {
+            let f: Vec<u32> = poses
+                .iter()
+                .filter(|p| (from..to).contains(&secs(p.time_ns)))
+                .map(|p| p.flags)
+                .collect();
+            assert!(f.len() > 10, "{from}…{to} s: {} poses", f.len());
+            f
+        };
+        let every = |from, to, flag: u32| flags_in(from, to).iter().all(|f| f & flag != 0);
+        let none = |from, to, flag: u32| flags_in(from, to).iter().all(|f| f & flag == 0);
+        assert!(every(1.01, 1.19, pose_flags::CLOCK_UNSETTLED));
+        assert!(none(1.3, 1.9, pose_flags::CLOCK_UNSETTLED));
+        assert!(every(2.01, 2.49, pose_flags::MISSING_TILT));
+        assert!(none(2.6, 2.9, pose_flags::MISSING_TILT));
+        assert!(every(3.01, 3.29, pose_flags::MISSING_STATION));
+        assert!(none(3.4, 3.9, pose_flags::MISSING_STATION));
+        assert!(none(3.4, 3.9, pose_flags::QUALITY_MASK), "the pose recovers");
     }
 }

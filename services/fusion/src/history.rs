@@ -13,16 +13,48 @@ const MAX_TILT: usize = 1024;
 /// How a value at an instant was obtained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Derivation {
-    /// Between two samples.
-    Interpolated,
+    /// Between two samples `gap_ns` apart (0: at a sample), the nearer one at `nearest_ns`.
+    Interpolated { nearest_ns: u64, gap_ns: u64 },
     /// Beyond the newest sample, by this many nanoseconds.
     Extrapolated { beyond_ns: u64 },
+}
+
+impl Derivation {
+    /// How far the value at `t_ns` is from the nearest real sample (positive: the sample is
+    /// older), as [`tspose_ipc_types::Pose::input_age_ns`] counts it.
+    pub fn age_ns(&self, t_ns: u64) -> i64 {
+        match *self {
+            Self::Interpolated { nearest_ns, .. } => (t_ns as i128 - nearest_ns as i128) as i64,
+            Self::Extrapolated { beyond_ns } => beyond_ns as i64,
+        }
+    }
+}
+
+/// The derived sample's flags: the clock re-lock of any sample it came from, and, when the
+/// sensor reported an unusable sample (out of range, lock lost …) after the first of them,
+/// that sample's reason with `VALID` cleared: a value bridged over, or projected past, what
+/// the sensor itself rejected is no value.
+fn derived_flags(
+    template: u32,
+    used: impl Iterator<Item = u32>,
+    relocked: u32,
+    valid: u32,
+    rejected: Option<u32>,
+) -> u32 {
+    let relock = used.fold(0, |f, u| f | u) & relocked;
+    match rejected {
+        Some(r) => (r & !valid) | relock,
+        None => template | relock,
+    }
 }
 
 #[derive(Debug, Default)]
 pub struct History {
     station: VecDeque<(StationObservation, Vector3<f64>)>,
     tilt: VecDeque<TiltSample>,
+    /// The newest sample each sensor reported unusable.
+    rejected_station: Option<StationObservation>,
+    rejected_tilt: Option<TiltSample>,
 }
 
 fn insert_sorted<T>(q: &mut VecDeque<T>, item: T, time: impl Fn(&T) -> u64, cap: usize) {
@@ -136,7 +168,12 @@ impl History {
     pub fn push_station(&mut self, s: StationObservation) {
         let usable = s.flags & station_flags::VALID != 0 && s.flags & station_flags::ANGLES_ONLY == 0;
         if !usable || !(s.slope_distance_m > 0.0) {
-            return; // kept out of interpolation; `latest` still sees it
+            // Kept out of interpolation (`latest` still sees it); remembered, so that nothing
+            // is bridged over or projected past it.
+            if self.rejected_station.is_none_or(|r| s.time_ns >= r.time_ns) {
+                self.rejected_station = Some(s);
+            }
+            return;
         }
         let p = StationMeasurement {
             hz_rad: s.hz_rad,
@@ -148,7 +185,10 @@ impl History {
     }
 
     pub fn push_tilt(&mut self, t: TiltSample) {
-        if t.flags & tilt_flags::VALID == 0 {
+        if t.flags & tilt_flags::VALID == 0 || !(t.eta_rad.is_finite() && t.theta_rad.is_finite()) {
+            if self.rejected_tilt.is_none_or(|r| t.time_ns >= r.time_ns) {
+                self.rejected_tilt = Some(t);
+            }
             return;
         }
         insert_sorted(&mut self.tilt, t, |x| x.time_ns, MAX_TILT);
@@ -178,8 +218,30 @@ impl History {
     ) -> Option<(StationObservation, Derivation)> {
         let q = &self.station;
         let i = q.iter().position(|s| s.0.time_ns >= t_ns);
-        let (p, template, how) = match i {
-            Some(0) if q[0].0.time_ns == t_ns => (q[0].1, q[0].0, Derivation::Interpolated),
+        let rejected_after = |from_ns: u64, until_ns: u64| {
+            self.rejected_station
+                .filter(|r| r.time_ns > from_ns && r.time_ns < until_ns)
+                .map(|r| r.flags)
+        };
+        let flags = |template: u32, used: &mut dyn Iterator<Item = u32>, rejected| {
+            derived_flags(
+                template,
+                used,
+                station_flags::CLOCK_RELOCKED,
+                station_flags::VALID,
+                rejected,
+            )
+        };
+        let (p, template, how, flags) = match i {
+            Some(0) if q[0].0.time_ns == t_ns => (
+                q[0].1,
+                q[0].0,
+                Derivation::Interpolated {
+                    nearest_ns: t_ns,
+                    gap_ns: 0,
+                },
+                q[0].0.flags,
+            ),
             Some(0) => return None,
             Some(i) => {
                 let (a, b) = (&q[i - 1], &q[i]);
@@ -202,7 +264,21 @@ impl History {
                     + (s3 - 2.0 * s2 + s) * m0
                     + (-2.0 * s3 + 3.0 * s2) * b.1
                     + (s3 - s2) * m1;
-                (p, b.0, Derivation::Interpolated)
+                let nearest_ns = if t_ns - a.0.time_ns <= b.0.time_ns - t_ns {
+                    a.0.time_ns
+                } else {
+                    b.0.time_ns
+                };
+                let how = Derivation::Interpolated {
+                    nearest_ns,
+                    gap_ns: b.0.time_ns - a.0.time_ns,
+                };
+                let f = flags(
+                    b.0.flags,
+                    &mut [a.0.flags, b.0.flags].into_iter(),
+                    rejected_after(a.0.time_ns, b.0.time_ns),
+                );
+                (p, b.0, how, f)
             }
             None => {
                 if !allow_extrapolation || q.is_empty() {
@@ -218,12 +294,18 @@ impl History {
                         .collect();
                     line_at(&xy)
                 });
+                let f = flags(
+                    newest.flags,
+                    &mut pts.iter().map(|s| s.0.flags),
+                    rejected_after(newest.time_ns, u64::MAX),
+                );
                 (
                     p,
                     newest,
                     Derivation::Extrapolated {
                         beyond_ns: t_ns - newest.time_ns,
                     },
+                    f,
                 )
             }
         };
@@ -233,6 +315,7 @@ impl History {
             hz_rad: m.hz_rad,
             zenith_rad: m.zenith_rad,
             slope_distance_m: m.slope_distance_m,
+            flags,
             ..template
         };
         Some((obs, how))
@@ -247,20 +330,49 @@ impl History {
         fit_samples: usize,
     ) -> Option<(TiltSample, Derivation)> {
         let q = &self.tilt;
+        let rejected_after = |from_ns: u64, until_ns: u64| {
+            self.rejected_tilt
+                .filter(|r| r.time_ns > from_ns && r.time_ns < until_ns)
+                .map(|r| r.flags)
+        };
+        let flags = |template: u32, used: &mut dyn Iterator<Item = u32>, rejected| {
+            derived_flags(
+                template,
+                used,
+                tilt_flags::CLOCK_RELOCKED,
+                tilt_flags::VALID,
+                rejected,
+            )
+        };
         match q.iter().position(|s| s.time_ns >= t_ns) {
-            Some(0) if q[0].time_ns == t_ns => Some((q[0], Derivation::Interpolated)),
+            Some(0) if q[0].time_ns == t_ns => Some((
+                q[0],
+                Derivation::Interpolated {
+                    nearest_ns: t_ns,
+                    gap_ns: 0,
+                },
+            )),
             Some(0) => None,
             Some(i) => {
                 let (a, b) = (&q[i - 1], &q[i]);
                 let w = (t_ns - a.time_ns) as f64 / (b.time_ns - a.time_ns) as f64;
+                let nearest_ns = if w <= 0.5 { a.time_ns } else { b.time_ns };
                 Some((
                     TiltSample {
                         time_ns: t_ns,
                         eta_rad: a.eta_rad + w * (b.eta_rad - a.eta_rad),
                         theta_rad: a.theta_rad + w * (b.theta_rad - a.theta_rad),
+                        flags: flags(
+                            b.flags,
+                            &mut [a.flags, b.flags].into_iter(),
+                            rejected_after(a.time_ns, b.time_ns),
+                        ),
                         ..*b
                     },
-                    Derivation::Interpolated,
+                    Derivation::Interpolated {
+                        nearest_ns,
+                        gap_ns: b.time_ns - a.time_ns,
+                    },
                 ))
             }
             None if allow_extrapolation && !q.is_empty() => {
@@ -274,6 +386,11 @@ impl History {
                         time_ns: t_ns,
                         eta_rad: line_at(&eta),
                         theta_rad: line_at(&theta),
+                        flags: flags(
+                            newest.flags,
+                            &mut q.range(from..).map(|s| s.flags),
+                            rejected_after(newest.time_ns, u64::MAX),
+                        ),
                         ..newest
                     },
                     Derivation::Extrapolated {
@@ -354,7 +471,14 @@ mod tests {
             h.push_station(station(k, 1.0)); // out of order arrival is sorted
         }
         let (o, how) = h.station_at(123_000_000, false, 6).unwrap();
-        assert_eq!(how, Derivation::Interpolated);
+        assert_eq!(
+            how,
+            Derivation::Interpolated {
+                nearest_ns: 100_000_000,
+                gap_ns: 50_000_000
+            }
+        );
+        assert_eq!(how.age_ns(123_000_000), 23_000_000);
         let expected = Vector3::new(12.0 + 0.123, 0.2 * 0.123, 0.5);
         assert!(
             (position(&o) - expected).norm() < 1e-9,
@@ -397,6 +521,67 @@ mod tests {
             line.push_station(station(k, 1.0));
         }
         assert!(line.acceleration_at(500_000_000, 0.5).unwrap().norm() < 1e-6);
+    }
+
+    fn tilt(k: u64, flags: u32) -> TiltSample {
+        TiltSample {
+            time_ns: k * 10_000_000,
+            eta_rad: k as f64 * 0.001,
+            flags,
+            ..TiltSample::default()
+        }
+    }
+
+    #[test]
+    fn what_the_sensor_rejected_is_neither_bridged_nor_projected_past() {
+        let mut h = History::default();
+        for k in 0..5 {
+            h.push_tilt(tilt(k, tilt_flags::VALID));
+        }
+        // Out of range at 50 ms: nothing is predicted beyond it from the good samples before.
+        h.push_tilt(tilt(5, tilt_flags::OUT_OF_RANGE));
+        let (t, _) = h.tilt_at(55_000_000, true, 5).unwrap();
+        assert_eq!(t.flags & tilt_flags::VALID, 0);
+        assert_ne!(t.flags & tilt_flags::OUT_OF_RANGE, 0);
+        // Back in range at 60 ms: the bracket 40…60 ms spans the rejected sample, 60…70 not.
+        h.push_tilt(tilt(6, tilt_flags::VALID));
+        h.push_tilt(tilt(7, tilt_flags::VALID));
+        assert_eq!(
+            h.tilt_at(55_000_000, true, 5).unwrap().0.flags & tilt_flags::VALID,
+            0
+        );
+        assert_eq!(h.tilt_at(65_000_000, true, 5).unwrap().0.flags, tilt_flags::VALID);
+        assert_eq!(h.tilt_at(75_000_000, true, 5).unwrap().0.flags, tilt_flags::VALID);
+        // The station losing its lock likewise.
+        let mut h = History::default();
+        for k in 0..4 {
+            h.push_station(station(k, 1.0));
+        }
+        h.push_station(StationObservation {
+            flags: station_flags::LOCK_LOST,
+            ..station(4, 1.0)
+        });
+        let (s, _) = h.station_at(230_000_000, true, 6).unwrap();
+        assert_eq!(s.flags & station_flags::VALID, 0);
+        assert_ne!(s.flags & station_flags::LOCK_LOST, 0);
+        assert_eq!(
+            h.station_at(120_000_000, true, 6).unwrap().0.flags,
+            station_flags::VALID
+        );
+    }
+
+    #[test]
+    fn a_value_from_a_relocking_sample_says_so() {
+        let mut h = History::default();
+        for k in 0..4 {
+            h.push_tilt(tilt(k, tilt_flags::VALID));
+        }
+        h.push_tilt(tilt(4, tilt_flags::VALID | tilt_flags::CLOCK_RELOCKED));
+        let relocked =
+            |t: u64, h: &History| h.tilt_at(t, true, 5).unwrap().0.flags & tilt_flags::CLOCK_RELOCKED;
+        assert_eq!(relocked(15_000_000, &h), 0);
+        assert_ne!(relocked(35_000_000, &h), 0, "interpolated towards it");
+        assert_ne!(relocked(45_000_000, &h), 0, "extrapolated from it");
     }
 
     #[test]

@@ -78,6 +78,7 @@ impl FusionConfig {
         positive("max_input_age_ms", self.max_input_age_ms)?;
         positive("align.timeout_ms", self.align.timeout_ms)?;
         positive("align.horizon_ms", self.align.horizon_ms)?;
+        positive("align.max_gap_ms", self.align.max_gap_ms)?;
         positive(
             "align.acceleration_half_window_s",
             self.align.acceleration_half_window_s,

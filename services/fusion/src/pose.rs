@@ -273,14 +273,23 @@ pub fn compute_pose(
     {
         pose.flags |= pose_flags::SPOT_SUSPECT;
     }
+    if inputs
+        .tilt
+        .is_some_and(|t| t.flags & tilt_flags::CLOCK_RELOCKED != 0)
+        || inputs
+            .station
+            .is_some_and(|s| s.flags & station_flags::CLOCK_RELOCKED != 0)
+    {
+        pose.flags |= pose_flags::CLOCK_UNSETTLED;
+    }
     match &inputs.tilt {
         Some(t) if t.flags & tilt_flags::VALID != 0 => {
             pose.input_sequence[input::TILT] = t.sequence;
-            pose.input_age_ns[input::TILT] = age_ns(spot.time_ns, t.time_ns);
+            pose.input_age_ns[input::TILT] = inputs.input_age_ns[input::TILT];
         }
         Some(t) => {
             pose.input_sequence[input::TILT] = t.sequence;
-            pose.input_age_ns[input::TILT] = age_ns(spot.time_ns, t.time_ns);
+            pose.input_age_ns[input::TILT] = inputs.input_age_ns[input::TILT];
             pose.flags |= pose_flags::MISSING_TILT;
             if t.flags & tilt_flags::OUT_OF_RANGE != 0 {
                 pose.model_status = model_status::TILT_OUT_OF_RANGE;
@@ -291,11 +300,11 @@ pub fn compute_pose(
     match &inputs.station {
         Some(s) if s.flags & station_flags::VALID != 0 && s.flags & station_flags::ANGLES_ONLY == 0 => {
             pose.input_sequence[input::STATION] = s.sequence;
-            pose.input_age_ns[input::STATION] = age_ns(spot.time_ns, s.time_ns);
+            pose.input_age_ns[input::STATION] = inputs.input_age_ns[input::STATION];
         }
         Some(s) => {
             pose.input_sequence[input::STATION] = s.sequence;
-            pose.input_age_ns[input::STATION] = age_ns(spot.time_ns, s.time_ns);
+            pose.input_age_ns[input::STATION] = inputs.input_age_ns[input::STATION];
             pose.flags |= pose_flags::MISSING_STATION;
         }
         None => pose.flags |= pose_flags::MISSING_STATION,
@@ -451,10 +460,6 @@ fn numeric_jacobian(obs: &RawObservation, cal: &Calibration, pose: &ModelPose) -
     Some(j)
 }
 
-fn age_ns(pose_time: u64, input_time: u64) -> i64 {
-    (pose_time as i128 - input_time as i128).clamp(i64::MIN as i128, i64::MAX as i128) as i64
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -484,8 +489,8 @@ mod tests {
             yaw_rad: (1.0f64).atan2(20.0) + 0.01,
         };
         let o = observe(&truth, &cal).unwrap();
-        AlignedInputs {
-            spot: SpotCentroid {
+        AlignedInputs::raw(
+            SpotCentroid {
                 sequence: 7,
                 time_ns: 1_000_000_000,
                 u_px: o.spot.u_px,
@@ -493,7 +498,7 @@ mod tests {
                 flags: spot_flags::VALID,
                 ..SpotCentroid::default()
             },
-            tilt: Some(TiltSample {
+            Some(TiltSample {
                 sequence: 3,
                 time_ns: 990_000_000,
                 eta_rad: o.tilt.eta_rad,
@@ -501,7 +506,7 @@ mod tests {
                 flags: tilt_flags::VALID,
                 ..TiltSample::default()
             }),
-            station: Some(StationObservation {
+            Some(StationObservation {
                 sequence: 2,
                 time_ns: 950_000_000,
                 hz_rad: o.station.hz_rad,
@@ -510,13 +515,7 @@ mod tests {
                 flags: station_flags::VALID,
                 ..StationObservation::default()
             }),
-            flags: 0,
-            acceleration_m_s2: None,
-            station_variance_scale: 1.0,
-            tilt_variance_scale: 1.0,
-            position_bias_m: Vector3::zeros(),
-            tilt_bias_rad: [0.0; 2],
-        }
+        )
     }
 
     #[test]
@@ -571,12 +570,32 @@ mod tests {
         assert_eq!(p.model_status, model_status::BEAM_OUTSIDE_FOV);
         assert_ne!(p.flags & pose_flags::MODEL_ERROR, 0);
 
-        let mut i = inputs();
-        i.station.as_mut().unwrap().time_ns = 100;
+        let i = inputs();
+        let old_station = StationObservation {
+            time_ns: 100,
+            ..i.station.unwrap()
+        };
+        let i = AlignedInputs::raw(i.spot, i.tilt, Some(old_station));
         assert_ne!(
             compute_pose(&i, &cal, &config(), &NoiseModel::default()).flags & pose_flags::STALE_INPUT,
             0
         );
+    }
+
+    #[test]
+    fn an_input_on_a_relocking_clock_flags_the_pose() {
+        let cal = Calibration::paper();
+        for relock in [0, 1] {
+            let mut i = inputs();
+            if relock == 0 {
+                i.tilt.as_mut().unwrap().flags |= tilt_flags::CLOCK_RELOCKED;
+            } else {
+                i.station.as_mut().unwrap().flags |= station_flags::CLOCK_RELOCKED;
+            }
+            let p = compute_pose(&i, &cal, &config(), &NoiseModel::default());
+            assert_ne!(p.flags & pose_flags::CLOCK_UNSETTLED, 0, "{relock}");
+            assert_ne!(p.flags & pose_flags::QUALITY_MASK, 0);
+        }
     }
 
     #[test]
