@@ -98,6 +98,13 @@ pub fn run(args: &RunArgs) -> Result<()> {
             summary.truth_error.position_rms_mm,
             summary.truth_error.yaw_rms_deg
         );
+        let e = &summary.truth_error;
+        if e.poses_time_off_50ms > 0 {
+            println!(
+                "{} of {} compared poses more than 50 ms from their frame's true instant (a timing failure)",
+                e.poses_time_off_50ms, e.poses_compared
+            );
+        }
         print!("{}", observed.latencies.table());
     }
     match outcome.failure {

@@ -152,7 +152,11 @@ pub struct TruthError {
     sum_pitch2: f64,
     sum_yaw2: f64,
     pub spot: SpotNoise,
+    /// Clean poses whose frame's truth never came.
     pub unmatched: u64,
+    /// Compared poses whose time is more than 50 ms from their frame's true instant (a clock
+    /// mapping failure: their errors count, and so do they).
+    pub time_off: u64,
 }
 
 const TRUTH_WINDOW: usize = 4096;
@@ -199,10 +203,10 @@ impl TruthError {
     }
 
     fn accumulate(&mut self, p: &Pose, t: &Truth) {
-        // Same frame; the pose's time is the mapped one, the truth's the true instant.
+        // Same frame; the pose's time is the mapped one, the truth's the true instant: a pose
+        // far from it is a timing failure, compared like any other and counted.
         if (t.time_ns as i128 - p.time_ns as i128).abs() > 50_000_000 {
-            self.unmatched += 1;
-            return;
+            self.time_off += 1;
         }
         let d2: f64 = (0..3).map(|i| (p.position_m[i] - t.position_m[i]).powi(2)).sum();
         self.n += 1;
@@ -285,6 +289,25 @@ mod tests {
         e.push_pose(&p2);
         assert_eq!(e.n, 2);
         assert!((e.rms().position_mm - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_pose_far_from_its_truth_time_counts_in_the_error_and_is_counted() {
+        let mut e = TruthError::default();
+        e.push_truth(Truth {
+            frame_sequence: 1,
+            time_ns: 1_000_000_000,
+            position_m: [20.0, 0.0, 0.0],
+            ..Truth::default()
+        });
+        e.push_pose(&Pose {
+            frame_sequence: 1,
+            time_ns: 1_060_000_000,
+            position_m: [20.003, 0.0, 0.0],
+            ..Pose::default()
+        });
+        assert_eq!((e.n, e.time_off), (1, 1));
+        assert!((e.rms().position_mm - 3.0).abs() < 1e-9);
     }
 
     #[test]

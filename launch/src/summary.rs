@@ -58,6 +58,10 @@ pub struct TruthErrorSummary {
     pub pitch_rms_deg: f64,
     pub yaw_rms_deg: f64,
     pub poses_compared: u64,
+    /// Compared poses more than 50 ms from their frame's true instant (a timing failure).
+    pub poses_time_off_50ms: u64,
+    /// Clean poses whose frame's truth never came (not compared).
+    pub poses_without_truth: u64,
     pub spot_rms_px: SpotRms,
     /// What `tspose montecarlo spot` predicts for the measured spot noise (fig 7 set-up).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -176,6 +180,8 @@ fn truth_error(observed: &Observed) -> TruthErrorSummary {
         pitch_rms_deg: rms.pitch_deg,
         yaw_rms_deg: rms.yaw_deg,
         poses_compared: e.n,
+        poses_time_off_50ms: e.time_off,
+        poses_without_truth: e.unmatched,
         spot_rms_px: SpotRms { u, v, n: e.spot.n },
         montecarlo_yaw_sigma_deg,
     }
@@ -189,8 +195,8 @@ mod tests {
     use std::path::PathBuf;
     use tspose_ipc_types::{Pose, SpotCentroid, Truth, stage};
 
-    /// The key paths of `tspose run launch/demo.toml --summary-json` before the launcher
-    /// became a library (scripts read them; new keys may be added, none may go).
+    /// The key paths of `tspose run launch/demo.toml --summary-json` (scripts read them; new
+    /// keys are added here, none may go).
     const DEMO_KEYS: &str = "
         clean_poses cpu_percent.camera cpu_percent.fusion cpu_percent.inclinometer
         cpu_percent.spot cpu_percent.station device_errors.camera device_errors.inclinometer
@@ -201,7 +207,8 @@ mod tests {
         restarts.inclinometer.count restarts.inclinometer.ready_ms restarts.spot.count
         restarts.spot.ready_ms restarts.station.count restarts.station.ready_ms
         truth_error.montecarlo_yaw_sigma_deg truth_error.pitch_rms_deg
-        truth_error.poses_compared truth_error.position_rms_mm truth_error.roll_rms_deg
+        truth_error.poses_compared truth_error.poses_time_off_50ms truth_error.poses_without_truth
+        truth_error.position_rms_mm truth_error.roll_rms_deg
         truth_error.spot_rms_px.n truth_error.spot_rms_px.u truth_error.spot_rms_px.v
         truth_error.yaw_rms_deg";
 
