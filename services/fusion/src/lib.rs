@@ -86,6 +86,7 @@ impl FusionConfig {
         positive("limits.position_mm", self.limits.position_mm)?;
         positive("limits.tilt_deg", self.limits.tilt_deg)?;
         positive("limits.yaw_deg", self.limits.yaw_deg)?;
+        positive("limits.beam_mismatch_sigma", self.limits.beam_mismatch_sigma)?;
         self.estimator.validate().map_err(FusionError::Config)?;
         let n = &self.noise;
         for (key, v) in [

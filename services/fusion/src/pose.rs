@@ -8,7 +8,7 @@ use tspose_ipc_types::{
     Pose, SpotCentroid, input, model_status, pose_flags, spot_flags, station_flags, tilt_flags,
 };
 use tspose_model::nalgebra::{
-    self, Matrix2, Matrix3, Matrix6, Rotation3, SMatrix, UnitQuaternion, Vector2, Vector3, Vector6,
+    self, Matrix2, Matrix3, Matrix6, Rotation3, SMatrix, SVector, UnitQuaternion, Vector2, Vector3,
 };
 use tspose_model::{
     Calibration, NoiseSection, PixelPoint, Pose as ModelPose, RawObservation, StationMeasurement,
@@ -71,6 +71,9 @@ pub struct SigmaLimits {
     pub tilt_deg: f64,
     /// Yaw σ (`yaw_degraded`).
     pub yaw_deg: f64,
+    /// `interpolate`, `extrapolate`, `latest`: a beam elevation mismatch (camera and tilt
+    /// against the station) beyond this many of its σ flags `tilt_degraded`.
+    pub beam_mismatch_sigma: f64,
 }
 
 impl Default for SigmaLimits {
@@ -79,6 +82,7 @@ impl Default for SigmaLimits {
             position_mm: 2.0,
             tilt_deg: 0.01,
             yaw_deg: 0.005,
+            beam_mismatch_sigma: 4.0,
         }
     }
 }
@@ -339,7 +343,7 @@ pub fn compute_pose(
             let p = sol.pose;
             pose.beam_elevation_mismatch_rad = sol.beam_elevation_mismatch_rad();
             pose.model_status = model_status::OK;
-            let (noise_cov, cal_cov) = aligned_covariance(&obs, &p, inputs, cal, noise);
+            let (noise_cov, cal_cov, mismatch_var) = aligned_covariance(&obs, &p, inputs, cal, noise);
             set_pose_values(
                 &mut pose,
                 &p.position_m,
@@ -348,6 +352,12 @@ pub fn compute_pose(
                 &cal_cov,
                 &config.limits,
             );
+            // The redundancy of eq 8: camera and tilt against the station's beam elevation. A
+            // tilt that acceleration moved (or a wrong spot) fails it before any σ says so.
+            let m = pose.beam_elevation_mismatch_rad;
+            if !(m.abs() <= config.limits.beam_mismatch_sigma * mismatch_var.sqrt()) {
+                pose.flags |= pose_flags::TILT_DEGRADED;
+            }
         }
         Err(e) => {
             pose.model_status = model_status::from_short_name(e.short_name());
@@ -357,29 +367,31 @@ pub fn compute_pose(
     pose
 }
 
-/// (x, y, z, roll, pitch, yaw) of eqs 6–10 as a vector, angles unwrapped around `reference`.
-fn pose_vector(obs: &RawObservation, cal: &Calibration, reference: &ModelPose) -> Option<Vector6<f64>> {
-    let p = solve_pose_with(obs, cal, tspose_model::ModelChecks::ANALYSIS)
-        .ok()?
-        .pose;
-    Some(Vector6::new(
+/// (x, y, z, roll, pitch, yaw) of eqs 6–10, angles unwrapped around `reference`, and the beam
+/// elevation mismatch (eq 8's unused row) as a vector.
+fn pose_vector(obs: &RawObservation, cal: &Calibration, reference: &ModelPose) -> Option<SVector<f64, 7>> {
+    let sol = solve_pose_with(obs, cal, tspose_model::ModelChecks::ANALYSIS).ok()?;
+    let p = sol.pose;
+    Some(SVector::<f64, 7>::from([
         p.position_m.x,
         p.position_m.y,
         p.position_m.z,
         p.roll_rad,
         p.pitch_rad,
         reference.yaw_rad + wrap_pi(p.yaw_rad - reference.yaw_rad),
-    ))
+        sol.beam_elevation_mismatch_rad(),
+    ]))
 }
 
-/// The covariance of an aligned policy's pose: (noise-driven, calibration) parts.
+/// The covariance of an aligned policy's pose: (noise-driven, calibration) parts, and the
+/// variance of the beam elevation mismatch (the noise's, plus the calibration's pitch).
 fn aligned_covariance(
     obs: &RawObservation,
     pose: &ModelPose,
     inputs: &AlignedInputs,
     cal: &Calibration,
     noise: &NoiseModel,
-) -> (Matrix6<f64>, Matrix6<f64>) {
+) -> (Matrix6<f64>, Matrix6<f64>, f64) {
     // Inputs (Hz, V, d, η, θ, u, v) and their covariance.
     let sa = (noise.station_angle_arcsec / 3600.0).to_radians();
     let sd = noise.distance_mm * 1e-3 + noise.distance_ppm * 1e-6 * obs.station.slope_distance_m;
@@ -417,8 +429,11 @@ fn aligned_covariance(
     sz[(3, 3)] += inputs.tilt_bias_rad[0].powi(2);
     sz[(4, 4)] += inputs.tilt_bias_rad[1].powi(2);
     let mut noise_cov = Matrix6::zeros();
+    let mut mismatch_var = f64::INFINITY;
     if let Some(j) = numeric_jacobian(obs, cal, pose) {
-        noise_cov = j * sz * j.transpose();
+        let full = j * sz * j.transpose();
+        noise_cov = full.fixed_view::<6, 6>(0, 0).into_owned();
+        mismatch_var = full[(6, 6)];
     }
     let b = inputs.position_bias_m;
     noise_cov
@@ -433,13 +448,14 @@ fn aligned_covariance(
         }
         None => Matrix6::zeros(),
     };
-    (noise_cov, cal_cov)
+    (noise_cov, cal_cov, mismatch_var + cal_cov[(4, 4)])
 }
 
-/// ∂(x, y, z, roll, pitch, yaw)/∂(Hz, V, d, η, θ, u, v) of eqs 6–10 by central differences.
-fn numeric_jacobian(obs: &RawObservation, cal: &Calibration, pose: &ModelPose) -> Option<SMatrix<f64, 6, 7>> {
+/// ∂(x, y, z, roll, pitch, yaw, beam elevation mismatch)/∂(Hz, V, d, η, θ, u, v) of eqs 6–10
+/// by central differences.
+fn numeric_jacobian(obs: &RawObservation, cal: &Calibration, pose: &ModelPose) -> Option<Matrix7<f64>> {
     let steps = [1e-7, 1e-7, 1e-5, 1e-7, 1e-7, 1e-3, 1e-3];
-    let mut j = SMatrix::<f64, 6, 7>::zeros();
+    let mut j = Matrix7::<f64>::zeros();
     for (k, h) in steps.into_iter().enumerate() {
         let shifted = |d: f64| {
             let mut o = *obs;
@@ -580,6 +596,31 @@ mod tests {
             compute_pose(&i, &cal, &config(), &NoiseModel::default()).flags & pose_flags::STALE_INPUT,
             0
         );
+    }
+
+    #[test]
+    fn a_tilt_the_camera_and_station_contradict_is_flagged() {
+        // Braking along the beam at 0.2 m/s² moves η by ≈ 1.2° while the camera and the
+        // station still see the same beam: the covariance alone (a lagging acceleration
+        // estimate) would not say so.
+        let cal = Calibration::paper();
+        let clean = compute_pose(&inputs(), &cal, &config(), &NoiseModel::default());
+        assert_eq!(clean.flags & pose_flags::TILT_DEGRADED, 0);
+        for eta_error_deg in [0.05, -0.05, 1.2] {
+            let mut i = inputs();
+            i.tilt.as_mut().unwrap().eta_rad += f64::to_radians(eta_error_deg);
+            let p = compute_pose(&i, &cal, &config(), &NoiseModel::default());
+            assert_ne!(
+                p.flags & pose_flags::TILT_DEGRADED,
+                0,
+                "η off by {eta_error_deg}°"
+            );
+        }
+        // Within the noise: not flagged.
+        let mut i = inputs();
+        i.tilt.as_mut().unwrap().eta_rad += f64::to_radians(0.005);
+        let p = compute_pose(&i, &cal, &config(), &NoiseModel::default());
+        assert_eq!(p.flags & pose_flags::TILT_DEGRADED, 0);
     }
 
     #[test]
