@@ -101,6 +101,9 @@ impl Default for AlignConfig {
 /// Samples needed before a rate fit counts as a prediction.
 const MIN_FIT_SAMPLES: usize = 3;
 
+/// Tilt samples whose spread about a line judges the sensor's unfollowed motion.
+const TILT_RESIDUAL_SAMPLES: usize = 10;
+
 /// The inputs of one pose: the spot, and tilt/station values at the spot's time (raw
 /// samples, or values the policy derived from several samples).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -121,6 +124,9 @@ pub struct AlignedInputs {
     /// tilt (its rate × age).
     pub position_bias_m: Vector3<f64>,
     pub tilt_bias_rad: [f64; 2],
+    /// The tilt's residual variance about a line through the samples around the instant (η, θ;
+    /// rad²): the sensor's motion beyond what the policy follows.
+    pub tilt_residual_variance_rad2: Option<[f64; 2]>,
     /// Age of each input (spot, tilt, station) to its nearest real sample, as
     /// [`tspose_ipc_types::Pose::input_age_ns`] reports it.
     pub input_age_ns: [i64; 3],
@@ -132,6 +138,7 @@ impl AlignedInputs {
         let age = |time_ns: Option<u64>| time_ns.map_or(0, |t| age_ns(spot.time_ns, t));
         Self {
             input_age_ns: [0, age(tilt.map(|t| t.time_ns)), age(station.map(|s| s.time_ns))],
+            tilt_residual_variance_rad2: None,
             spot,
             tilt,
             station,
@@ -206,6 +213,9 @@ impl Aligner for LatestAligner {
             inputs.tilt_bias_rad = [rate[0] * age_s(t.time_ns), rate[1] * age_s(t.time_ns)];
         }
         inputs.acceleration_m_s2 = self.history.acceleration_at(spot.time_ns, 1.0);
+        inputs.tilt_residual_variance_rad2 = self
+            .history
+            .tilt_residual_variance(spot.time_ns, TILT_RESIDUAL_SAMPLES);
         Some(inputs)
     }
 }
@@ -257,6 +267,7 @@ impl HistoryAligner {
         }
         inputs.flags = flags;
         inputs.acceleration_m_s2 = self.history.acceleration_at(t, c.acceleration_half_window_s);
+        inputs.tilt_residual_variance_rad2 = self.history.tilt_residual_variance(t, TILT_RESIDUAL_SAMPLES);
         if let Some((_, Derivation::Extrapolated { beyond_ns })) = station {
             let (scale, _) = self
                 .history

@@ -402,6 +402,39 @@ impl History {
         }
     }
 
+    /// The tilt's residual variance (η, θ; rad²) about a straight line through the `n` samples
+    /// ending at the first one at or after `t_ns` (the newest when none is): what a vibrating
+    /// or accelerating sensor shows that neither interpolation nor a rate fit follows. `None`
+    /// with fewer than 3 samples.
+    pub fn tilt_residual_variance(&self, t_ns: u64, n: usize) -> Option<[f64; 2]> {
+        let q = &self.tilt;
+        let end = q
+            .iter()
+            .position(|s| s.time_ns >= t_ns)
+            .map_or(q.len(), |i| i + 1);
+        let from = end.saturating_sub(n);
+        if end - from < 3 {
+            return None;
+        }
+        let t0 = q[from].time_ns;
+        let rel = |s: &TiltSample| (s.time_ns - t0) as f64 * 1e-9;
+        let mut out = [0.0; 2];
+        for (axis, v) in out.iter_mut().enumerate() {
+            let pts: Vec<(f64, f64)> = q
+                .range(from..end)
+                .map(|s| (rel(s), if axis == 0 { s.eta_rad } else { s.theta_rad }))
+                .collect();
+            let slope = line_slope(&pts)?;
+            let (mt, my) = (
+                pts.iter().map(|p| p.0).sum::<f64>() / pts.len() as f64,
+                pts.iter().map(|p| p.1).sum::<f64>() / pts.len() as f64,
+            );
+            let rss: f64 = pts.iter().map(|p| (p.1 - my - slope * (p.0 - mt)).powi(2)).sum();
+            *v = rss / (pts.len() - 2) as f64;
+        }
+        Some(out)
+    }
+
     /// The prism's acceleration around `t_ns` from a quadratic least-squares fit to the
     /// station positions within ±`half_window_s`, using no sample later than the first one at
     /// or after `t_ns` (so that the answer does not depend on arrival timing); ≥ 5 samples.
@@ -582,6 +615,39 @@ mod tests {
         assert_eq!(relocked(15_000_000, &h), 0);
         assert_ne!(relocked(35_000_000, &h), 0, "interpolated towards it");
         assert_ne!(relocked(45_000_000, &h), 0, "extrapolated from it");
+    }
+
+    #[test]
+    fn a_tilt_that_moves_faster_than_a_line_shows_its_residual() {
+        let mut h = History::default();
+        let mut v = History::default();
+        for k in 0..40u64 {
+            // A straight ramp, and a 0.1° vibration at 5 Hz (100 Hz samples).
+            h.push_tilt(TiltSample {
+                time_ns: k * 10_000_000,
+                eta_rad: k as f64 * 1e-4,
+                theta_rad: 0.0,
+                flags: tilt_flags::VALID,
+                ..TiltSample::default()
+            });
+            let s = (std::f64::consts::TAU * 5.0 * k as f64 * 0.01).sin();
+            v.push_tilt(TiltSample {
+                time_ns: k * 10_000_000,
+                eta_rad: 0.0,
+                theta_rad: 0.1f64.to_radians() * s,
+                flags: tilt_flags::VALID,
+                ..TiltSample::default()
+            });
+        }
+        let [eta, theta] = h.tilt_residual_variance(205_000_000, 10).unwrap();
+        assert!(eta < 1e-20 && theta < 1e-20);
+        let [eta, theta] = v.tilt_residual_variance(205_000_000, 10).unwrap();
+        assert!(
+            eta < 1e-20 && theta.sqrt() > 0.02f64.to_radians(),
+            "{}",
+            theta.sqrt().to_degrees()
+        );
+        assert!(v.tilt_residual_variance(5_000_000, 10).is_none(), "two samples");
     }
 
     #[test]

@@ -428,6 +428,12 @@ fn aligned_covariance(
     }
     sz[(3, 3)] += inputs.tilt_bias_rad[0].powi(2);
     sz[(4, 4)] += inputs.tilt_bias_rad[1].powi(2);
+    // A tilt that moves about a line by more than twice its noise allows (a vibration, the
+    // lever arm's α × r) is uncertain by that excess.
+    if let Some(r) = inputs.tilt_residual_variance_rad2 {
+        sz[(3, 3)] += (r[0] - 2.0 * st * st).max(0.0);
+        sz[(4, 4)] += (r[1] - 2.0 * st * st).max(0.0);
+    }
     let mut noise_cov = Matrix6::zeros();
     let mut mismatch_var = f64::INFINITY;
     if let Some(j) = numeric_jacobian(obs, cal, pose) {
