@@ -503,20 +503,9 @@ struct Models<'a> {
 impl Models<'_> {
     fn station(&self, b: &Belief, m: &StationMeasurement) -> Option<Linear<3>> {
         let p = b.x.p;
-        let rho2 = p.x * p.x + p.y * p.y;
-        let r2 = rho2 + p.z * p.z;
-        if !(rho2 > 1e-12) {
-            return None;
-        }
-        let (rho, r) = (rho2.sqrt(), r2.sqrt());
+        let d = StationMeasurement::jacobian_of_position(&p)?;
         let predicted = StationMeasurement::from_position_m(&p);
         let mut h = SMatrix::<f64, 3, N>::zeros();
-        #[rustfmt::skip]
-        let d = Matrix3::new(
-            -p.y / rho2, p.x / rho2, 0.0,
-            p.z * p.x / (rho * r2), p.z * p.y / (rho * r2), -rho / r2,
-            p.x / r, p.y / r, p.z / r,
-        );
         h.fixed_view_mut::<3, 3>(0, P).copy_from(&d);
         let sa = (self.noise.station_angle_arcsec / 3600.0).to_radians();
         let sd = self.noise.distance_mm * 1e-3 + self.noise.distance_ppm * 1e-6 * m.slope_distance_m;

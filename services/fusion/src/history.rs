@@ -248,17 +248,24 @@ impl History {
                 let (ta, tb) = (a.0.time_ns as f64, b.0.time_ns as f64);
                 let h = (tb - ta) * 1e-9;
                 let s = (t_ns as f64 - ta) / (tb - ta);
-                // Tangents from the bracket and the samples before it only: the result must
-                // not depend on whether a later sample happened to arrive already (replays).
-                let tangent = |lo: usize, hi: usize| -> Vector3<f64> {
-                    let dt = (q[hi].0.time_ns as f64 - q[lo].0.time_ns as f64) * 1e-9;
-                    if dt > 0.0 {
-                        (q[hi].1 - q[lo].1) / dt
-                    } else {
-                        Vector3::zeros()
+                // Tangents from the bracket and the sample before it only (the result must not
+                // depend on whether a later sample happened to arrive already: replays): the
+                // derivatives of the quadratic through the three, exact under a constant
+                // acceleration; the chord when there is no sample before.
+                let chord = (b.1 - a.1) / h;
+                let (d0, d1) = match i {
+                    1 => (chord, chord),
+                    _ => {
+                        let z = &q[i - 2];
+                        let h0 = (ta - z.0.time_ns as f64) * 1e-9;
+                        let before = (a.1 - z.1) / h0;
+                        (
+                            (before * h + chord * h0) / (h0 + h),
+                            chord + (chord - before) * (h / (h0 + h)),
+                        )
                     }
                 };
-                let (m0, m1) = (tangent((i - 1).saturating_sub(1), i) * h, tangent(i - 1, i) * h);
+                let (m0, m1) = (d0 * h, d1 * h);
                 let (s2, s3) = (s * s, s * s * s);
                 let p = (2.0 * s3 - 3.0 * s2 + 1.0) * a.1
                     + (s3 - 2.0 * s2 + s) * m0
@@ -528,6 +535,30 @@ mod tests {
         );
         assert!((position(&o) - Vector3::new(12.3, 0.06, 0.5)).norm() < 1e-9);
         assert!(h.station_at(0, false, 6).is_some());
+    }
+
+    #[test]
+    fn interpolation_is_exact_for_constant_acceleration() {
+        // Braking at 0.5 m/s² along x, samples at uneven times (station jitter).
+        let mut h = History::default();
+        let at = |t: f64| Vector3::new(12.0 + 2.0 * t - 0.25 * t * t, 0.1 * t, 0.5);
+        for (k, t) in [0.0, 0.048, 0.103, 0.149, 0.205, 0.251].into_iter().enumerate() {
+            let m = StationMeasurement::from_position_m(&at(t));
+            h.push_station(StationObservation {
+                sequence: k as u64,
+                time_ns: (t * 1e9) as u64,
+                hz_rad: m.hz_rad,
+                zenith_rad: m.zenith_rad,
+                slope_distance_m: m.slope_distance_m,
+                flags: station_flags::VALID,
+                ..StationObservation::default()
+            });
+        }
+        for t in [0.12, 0.135, 0.18, 0.23] {
+            let (o, _) = h.station_at((t * 1e9) as u64, false, 6).unwrap();
+            let e = (position(&o) - at(t)).norm();
+            assert!(e < 1e-9, "{t} s: {e} m");
+        }
     }
 
     #[test]

@@ -434,6 +434,17 @@ fn aligned_covariance(
         sz[(3, 3)] += (r[0] - 2.0 * st * st).max(0.0);
         sz[(4, 4)] += (r[1] - 2.0 * st * st).max(0.0);
     }
+    // A systematic position error of the alignment (staleness, a fit's or an interpolation's
+    // unmodelled acceleration) enters as the station inputs' error it amounts to, so that it
+    // reaches the yaw (the beam direction) as well as the position.
+    let b = inputs.position_bias_m;
+    if let Some(d) = StationMeasurement::jacobian_of_position(&obs.station.position_m())
+        && b.norm() > 0.0
+    {
+        let db = d * b;
+        let polar = db * db.transpose();
+        sz.fixed_view_mut::<3, 3>(0, 0).add_assign(&polar);
+    }
     let mut noise_cov = Matrix6::zeros();
     let mut mismatch_var = f64::INFINITY;
     if let Some(j) = numeric_jacobian(obs, cal, pose) {
@@ -441,10 +452,6 @@ fn aligned_covariance(
         noise_cov = full.fixed_view::<6, 6>(0, 0).into_owned();
         mismatch_var = full[(6, 6)];
     }
-    let b = inputs.position_bias_m;
-    noise_cov
-        .fixed_view_mut::<3, 3>(0, 0)
-        .add_assign(&(b * b.transpose()));
     let cal_cov = match cal.uncertainty() {
         Some(u) => {
             let aa = calibration_attitude_covariance(cal, u, noise, &r, &pose.position_m, &g);
