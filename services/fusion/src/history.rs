@@ -30,20 +30,37 @@ impl Derivation {
     }
 }
 
-/// The derived sample's flags: the clock re-lock of any sample it came from, and, when the
-/// sensor reported an unusable sample (out of range, lock lost …) after the first of them,
-/// that sample's reason with `VALID` cleared: a value bridged over, or projected past, what
-/// the sensor itself rejected is no value.
+/// A sensor's flag bits that derived samples carry.
+#[derive(Clone, Copy)]
+struct Bits {
+    valid: u32,
+    relocked: u32,
+}
+
+const STATION_BITS: Bits = Bits {
+    valid: station_flags::VALID,
+    relocked: station_flags::CLOCK_RELOCKED,
+};
+const TILT_BITS: Bits = Bits {
+    valid: tilt_flags::VALID,
+    relocked: tilt_flags::CLOCK_RELOCKED,
+};
+
+/// The flags of a sample derived from the samples whose flags are `used` (the template's
+/// otherwise): the clock re-lock of any of them, and, when the sensor's newest unusable sample
+/// (`rejected`: time, flags) lies after `after_ns` and before `before_ns`, its reason with
+/// `VALID` cleared: a value bridged over, or projected past, what the sensor itself rejected is
+/// no value.
 fn derived_flags(
+    bits: Bits,
     template: u32,
     used: impl Iterator<Item = u32>,
-    relocked: u32,
-    valid: u32,
-    rejected: Option<u32>,
+    rejected: Option<(u64, u32)>,
+    (after_ns, before_ns): (u64, u64),
 ) -> u32 {
-    let relock = used.fold(0, |f, u| f | u) & relocked;
-    match rejected {
-        Some(r) => (r & !valid) | relock,
+    let relock = used.fold(0, |f, u| f | u) & bits.relocked;
+    match rejected.filter(|r| r.0 > after_ns && r.0 < before_ns) {
+        Some((_, r)) => (r & !bits.valid) | relock,
         None => template | relock,
     }
 }
@@ -218,20 +235,7 @@ impl History {
     ) -> Option<(StationObservation, Derivation)> {
         let q = &self.station;
         let i = q.iter().position(|s| s.0.time_ns >= t_ns);
-        let rejected_after = |from_ns: u64, until_ns: u64| {
-            self.rejected_station
-                .filter(|r| r.time_ns > from_ns && r.time_ns < until_ns)
-                .map(|r| r.flags)
-        };
-        let flags = |template: u32, used: &mut dyn Iterator<Item = u32>, rejected| {
-            derived_flags(
-                template,
-                used,
-                station_flags::CLOCK_RELOCKED,
-                station_flags::VALID,
-                rejected,
-            )
-        };
+        let rejected = self.rejected_station.map(|r| (r.time_ns, r.flags));
         let (p, template, how, flags) = match i {
             Some(0) if q[0].0.time_ns == t_ns => (
                 q[0].1,
@@ -280,10 +284,12 @@ impl History {
                     nearest_ns,
                     gap_ns: b.0.time_ns - a.0.time_ns,
                 };
-                let f = flags(
+                let f = derived_flags(
+                    STATION_BITS,
                     b.0.flags,
-                    &mut [a.0.flags, b.0.flags].into_iter(),
-                    rejected_after(a.0.time_ns, b.0.time_ns),
+                    [a.0.flags, b.0.flags].into_iter(),
+                    rejected,
+                    (a.0.time_ns, b.0.time_ns),
                 );
                 (p, b.0, how, f)
             }
@@ -301,10 +307,12 @@ impl History {
                         .collect();
                     line_at(&xy)
                 });
-                let f = flags(
+                let f = derived_flags(
+                    STATION_BITS,
                     newest.flags,
-                    &mut pts.iter().map(|s| s.0.flags),
-                    rejected_after(newest.time_ns, u64::MAX),
+                    pts.iter().map(|s| s.0.flags),
+                    rejected,
+                    (newest.time_ns, u64::MAX),
                 );
                 (
                     p,
@@ -337,20 +345,7 @@ impl History {
         fit_samples: usize,
     ) -> Option<(TiltSample, Derivation)> {
         let q = &self.tilt;
-        let rejected_after = |from_ns: u64, until_ns: u64| {
-            self.rejected_tilt
-                .filter(|r| r.time_ns > from_ns && r.time_ns < until_ns)
-                .map(|r| r.flags)
-        };
-        let flags = |template: u32, used: &mut dyn Iterator<Item = u32>, rejected| {
-            derived_flags(
-                template,
-                used,
-                tilt_flags::CLOCK_RELOCKED,
-                tilt_flags::VALID,
-                rejected,
-            )
-        };
+        let rejected = self.rejected_tilt.map(|r| (r.time_ns, r.flags));
         match q.iter().position(|s| s.time_ns >= t_ns) {
             Some(0) if q[0].time_ns == t_ns => Some((
                 q[0],
@@ -369,10 +364,12 @@ impl History {
                         time_ns: t_ns,
                         eta_rad: a.eta_rad + w * (b.eta_rad - a.eta_rad),
                         theta_rad: a.theta_rad + w * (b.theta_rad - a.theta_rad),
-                        flags: flags(
+                        flags: derived_flags(
+                            TILT_BITS,
                             b.flags,
-                            &mut [a.flags, b.flags].into_iter(),
-                            rejected_after(a.time_ns, b.time_ns),
+                            [a.flags, b.flags].into_iter(),
+                            rejected,
+                            (a.time_ns, b.time_ns),
                         ),
                         ..*b
                     },
@@ -393,10 +390,12 @@ impl History {
                         time_ns: t_ns,
                         eta_rad: line_at(&eta),
                         theta_rad: line_at(&theta),
-                        flags: flags(
+                        flags: derived_flags(
+                            TILT_BITS,
                             newest.flags,
-                            &mut q.range(from..).map(|s| s.flags),
-                            rejected_after(newest.time_ns, u64::MAX),
+                            q.range(from..).map(|s| s.flags),
+                            rejected,
+                            (newest.time_ns, u64::MAX),
                         ),
                         ..newest
                     },
