@@ -118,20 +118,23 @@ fn replayed_poses_equal_the_live_ones() {
         b.len()
     );
     let mut compared = 0;
+    let mut timed_out = 0;
     let first = *a.keys().next().unwrap();
+    let last = *a.keys().next_back().unwrap();
     for (frame, (flags_a, va)) in &a {
         let Some((flags_b, vb)) = b.get(frame) else {
             continue;
         };
-        // The recording's edges: the replay's first frames have no earlier station sample
-        // (missing_station, 0x20) and its history windows are shorter; time-outs (0x40) end
-        // the live run. Compare every pose both computed.
-        // The first second of the recording: its first station samples lack the predecessors
-        // the live run had (tangents, history windows).
-        let edge = 0x20 | 0x10 | 0x40;
-        if (flags_a | flags_b) & edge != 0 || flags_a & 1 == 0 || frame - first < 100 {
+        // The recording's edges: its first second lacks the samples before it that the live
+        // run had (missing_station 0x20 or missing_tilt 0x10 at first, shorter tangents and
+        // history windows); its last 0.3 s of frames wait for samples after its end (time-out
+        // and slack, 270 ms). Time-outs (0x40) between are decided by the data's receive times
+        // and compared like every other pose.
+        let edge = 0x20 | 0x10;
+        if (flags_a | flags_b) & edge != 0 || flags_a & 1 == 0 || frame - first < 100 || last - frame < 30 {
             continue;
         }
+        timed_out += usize::from(flags_a & 0x40 != 0);
         assert_eq!(flags_a, flags_b, "frame {frame}");
         for i in 0..6 {
             assert!(
@@ -144,7 +147,7 @@ fn replayed_poses_equal_the_live_ones() {
         compared += 1;
     }
     assert!(compared > 150, "only {compared} poses compared");
-    eprintln!("{compared} replayed poses equal to the live ones within 1e-12");
+    eprintln!("{compared} replayed poses equal to the live ones within 1e-12 ({timed_out} timed out live)");
     std::fs::remove_dir_all(&dir).ok();
 }
 

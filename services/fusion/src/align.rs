@@ -6,7 +6,7 @@
 //! - `extrapolate`: predict from the newest samples at once (lowest latency), flagged
 //!   `extrapolated`, and `beyond_horizon` past the configured horizon.
 
-use crate::history::{Derivation, History};
+use crate::history::{Derivation, History, station_received_ns, tilt_received_ns};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use tspose_ipc_types::{SpotCentroid, StationObservation, TiltSample, input, policy, pose_flags, stage};
@@ -60,6 +60,7 @@ impl Policy {
                 config: *config,
                 history: History::default(),
                 pending: VecDeque::new(),
+                data_now_ns: 0,
             })),
             Self::Estimate | Self::EstimateSmoothed => None,
         }
@@ -226,7 +227,13 @@ pub struct HistoryAligner {
     config: AlignConfig,
     history: History,
     pending: VecDeque<SpotCentroid>,
+    /// The newest receive time any input carried: how far the data has come.
+    data_now_ns: u64,
 }
+
+/// `interpolate` times a spot out once the data has come this far past its deadline (inputs
+/// received before the deadline may still be on their way through other topics).
+const TIMEOUT_SLACK_NS: u64 = 20_000_000;
 
 impl HistoryAligner {
     fn received_ns(spot: &SpotCentroid) -> u64 {
@@ -234,14 +241,14 @@ impl HistoryAligner {
         if t == 0 { spot.time_ns } else { t }
     }
 
-    fn predict(&self, spot: SpotCentroid, extra_flags: u32) -> AlignedInputs {
+    fn predict(&self, history: &History, spot: SpotCentroid, extra_flags: u32) -> AlignedInputs {
         let t = spot.time_ns;
         let c = &self.config;
-        let station = self.history.station_at(t, true, c.station_fit_samples);
-        let tilt = self.history.tilt_at(t, true, c.tilt_fit_samples);
+        let station = history.station_at(t, true, c.station_fit_samples);
+        let tilt = history.tilt_at(t, true, c.tilt_fit_samples);
         let horizon_ns = (c.horizon_ms * 1e6) as u64;
         let mut flags = extra_flags;
-        let (n_station, n_tilt) = self.history.sample_counts();
+        let (n_station, n_tilt) = history.sample_counts();
         for (how, n) in [(station.map(|s| s.1), n_station), (tilt.map(|s| s.1), n_tilt)] {
             if let Some(Derivation::Extrapolated { beyond_ns }) = how {
                 flags |= pose_flags::EXTRAPOLATED;
@@ -266,12 +273,10 @@ impl HistoryAligner {
             }
         }
         inputs.flags = flags;
-        inputs.acceleration_m_s2 = self.history.acceleration_at(t, c.acceleration_half_window_s);
-        inputs.tilt_residual_variance_rad2 = self.history.tilt_residual_variance(t, TILT_RESIDUAL_SAMPLES);
+        inputs.acceleration_m_s2 = history.acceleration_at(t, c.acceleration_half_window_s);
+        inputs.tilt_residual_variance_rad2 = history.tilt_residual_variance(t, TILT_RESIDUAL_SAMPLES);
         if let Some((_, Derivation::Extrapolated { beyond_ns })) = station {
-            let (scale, _) = self
-                .history
-                .fit_variance_scales(t, c.station_fit_samples, c.tilt_fit_samples);
+            let (scale, _) = history.fit_variance_scales(t, c.station_fit_samples, c.tilt_fit_samples);
             inputs.station_variance_scale = scale;
             let _ = beyond_ns;
             if let Some(a) = inputs.acceleration_m_s2 {
@@ -281,9 +286,7 @@ impl HistoryAligner {
             }
         }
         if let Some((_, Derivation::Extrapolated { .. })) = tilt {
-            let (_, scale) = self
-                .history
-                .fit_variance_scales(t, c.station_fit_samples, c.tilt_fit_samples);
+            let (_, scale) = history.fit_variance_scales(t, c.station_fit_samples, c.tilt_fit_samples);
             inputs.tilt_variance_scale = scale;
         }
         inputs
@@ -295,29 +298,44 @@ impl Aligner for HistoryAligner {
         self.policy
     }
     fn push_spot(&mut self, spot: SpotCentroid) {
+        self.data_now_ns = self.data_now_ns.max(spot.time_ns);
         self.pending.push_back(spot);
     }
     fn push_tilt(&mut self, tilt: TiltSample) {
+        self.data_now_ns = self.data_now_ns.max(tilt_received_ns(&tilt));
         self.history.push_tilt(tilt);
     }
     fn push_station(&mut self, station: StationObservation) {
+        self.data_now_ns = self.data_now_ns.max(station_received_ns(&station));
         self.history.push_station(station);
     }
 
+    /// `interpolate` decides by the data's own receive times, so that a replay at any speed
+    /// decides as the live run did: a spot at `t` is interpolated from the history as it stood
+    /// when `t` became bracketed, if that was by `t + timeout_ms`; otherwise it falls back to the
+    /// history as it stood at that deadline, once the data (or, with every input stalled, the
+    /// wall clock) has passed it.
     fn pop_ready(&mut self, now_ns: u64) -> Option<AlignedInputs> {
         let spot = *self.pending.front()?;
         let t = spot.time_ns;
-        let bracketed = self.history.newest_station_ns().is_some_and(|s| s >= t)
-            && self.history.newest_tilt_ns().is_some_and(|s| s >= t);
+        let timeout_ns = (self.config.timeout_ms * 1e6) as u64;
+        let deadline_ns = t.saturating_add(timeout_ns);
         let inputs = match self.policy {
-            Policy::Extrapolate => self.predict(spot, 0),
-            _ if bracketed => self.predict(spot, 0),
+            Policy::Extrapolate => self.predict(&self.history, spot, 0),
+            _ if let Some(since) = self.history.bracketed_since_ns(t)
+                && since <= deadline_ns =>
+            {
+                self.predict(&self.history.received_by(since), spot, 0)
+            }
             _ => {
+                let by_data = self.data_now_ns >= deadline_ns.saturating_add(TIMEOUT_SLACK_NS);
                 let waited_ns = now_ns.saturating_sub(Self::received_ns(&spot));
-                if (waited_ns as f64) < self.config.timeout_ms * 1e6 {
+                let by_wall = waited_ns >= timeout_ns.saturating_add(TIMEOUT_SLACK_NS);
+                if !(by_data || by_wall) {
                     return None;
                 }
-                self.predict(spot, pose_flags::TIMEOUT_FALLBACK)
+                let then = self.history.received_by(deadline_ns);
+                self.predict(&then, spot, pose_flags::TIMEOUT_FALLBACK)
             }
         };
         self.pending.pop_front();
@@ -330,7 +348,7 @@ impl Aligner for HistoryAligner {
         }
         self.pending
             .front()
-            .map(|s| Self::received_ns(s) + (self.config.timeout_ms * 1e6) as u64)
+            .map(|s| Self::received_ns(s) + (self.config.timeout_ms * 1e6) as u64 + TIMEOUT_SLACK_NS)
     }
 }
 
@@ -405,7 +423,11 @@ mod tests {
             a.pop_ready(30_000_000).is_none(),
             "no station sample after 25 ms yet"
         );
-        assert_eq!(a.next_deadline_ns(), Some(277_000_000));
+        assert_eq!(
+            a.next_deadline_ns(),
+            Some(297_000_000),
+            "timeout and slack after receipt"
+        );
         a.push_station(station(50));
         let r = a.pop_ready(80_000_000).unwrap();
         assert_eq!(r.flags, 0);
@@ -415,9 +437,69 @@ mod tests {
         // A spot whose samples never come: predicted after the timeout, flagged.
         a.push_spot(spot(100, 102));
         assert!(a.pop_ready(200_000_000).is_none());
-        let r = a.pop_ready(352_000_000).unwrap();
+        assert!(a.pop_ready(352_000_000).is_none(), "within the slack");
+        let r = a.pop_ready(372_000_000).unwrap();
         assert_ne!(r.flags & pose_flags::TIMEOUT_FALLBACK, 0);
         assert_ne!(r.flags & pose_flags::EXTRAPOLATED, 0);
+    }
+
+    #[test]
+    fn interpolate_decides_time_outs_by_the_data_so_a_replay_decides_as_live() {
+        // Tilt every 10 ms received 5 ms late; the station every 50 ms received 30 ms late,
+        // except those measured from 300 to 550 ms, which a stalled link delivers at 900 ms: the
+        // spots after 250 ms whose deadline comes first time out live. Live: each message at its receive time,
+        // the loop woken then. Replay at speed 0: everything pushed at once.
+        let mut messages: Vec<(u64, u8, u64)> = Vec::new(); // (receive ms, kind, time ms)
+        for t in (0..=1000).step_by(10) {
+            messages.push((t + 5, 0, t));
+            messages.push((t + 2, 2, t));
+        }
+        for t in (0..=1000).step_by(50) {
+            let rx = if (300..=550).contains(&t) { 900 } else { t + 30 };
+            messages.push((rx, 1, t));
+        }
+        messages.sort();
+        let push = |a: &mut Box<dyn Aligner>, (rx, kind, t): (u64, u8, u64)| match kind {
+            0 => a.push_tilt(TiltSample {
+                receive_time_ns: rx * 1_000_000,
+                ..tilt(t)
+            }),
+            1 => a.push_station(StationObservation {
+                receive_time_ns: rx * 1_000_000,
+                ..station(t)
+            }),
+            _ => a.push_spot(spot(t, rx)),
+        };
+        let config = AlignConfig::default();
+        let mut live = Policy::Interpolate.aligner(&config).unwrap();
+        let mut live_out = Vec::new();
+        for m in &messages {
+            push(&mut live, *m);
+            while let Some(r) = live.pop_ready(m.0 * 1_000_000) {
+                live_out.push(r);
+            }
+        }
+        let mut replay = Policy::Interpolate.aligner(&config).unwrap();
+        let mut replay_out = Vec::new();
+        for m in &messages {
+            push(&mut replay, *m);
+        }
+        while let Some(r) = replay.pop_ready(0) {
+            replay_out.push(r);
+        }
+        let timed_out = live_out
+            .iter()
+            .filter(|r| r.flags & pose_flags::TIMEOUT_FALLBACK != 0)
+            .count();
+        assert!(timed_out >= 4, "{timed_out} time-outs live");
+        let n = live_out.len().min(replay_out.len());
+        assert!(n > 90, "{} live, {} replayed", live_out.len(), replay_out.len());
+        for (l, r) in live_out[..n].iter().zip(&replay_out[..n]) {
+            assert_eq!(l.spot.time_ns, r.spot.time_ns);
+            assert_eq!(l.flags, r.flags, "spot at {} ns", l.spot.time_ns);
+            assert_eq!(l.station, r.station, "spot at {} ns", l.spot.time_ns);
+            assert_eq!(l.tilt, r.tilt);
+        }
     }
 
     #[test]

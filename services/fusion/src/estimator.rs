@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::ops::AddAssign;
 use tspose_ipc_types::{
-    Pose, SpotCentroid, StationObservation, TiltSample, input, model_status, pose_flags, spot_flags, stage,
+    Pose, SpotCentroid, StationObservation, TiltSample, input, model_status, pose_flags, spot_flags,
     station_flags, tilt_flags,
 };
 use tspose_model::nalgebra::{Matrix2, Matrix3, SMatrix, SVector, Vector2, Vector3};
@@ -681,16 +681,6 @@ pub struct Estimator {
     released: Vec<Pending>,
 }
 
-fn release_ns(receive_time_ns: u64, trail_acquired_ns: u64, time_ns: u64) -> u64 {
-    if receive_time_ns > 0 {
-        receive_time_ns
-    } else if trail_acquired_ns > 0 {
-        trail_acquired_ns
-    } else {
-        time_ns
-    }
-}
-
 impl Estimator {
     pub fn new(
         cfg: EstimatorConfig,
@@ -722,7 +712,7 @@ impl Estimator {
     pub fn push_tilt(&mut self, t: &TiltSample) {
         let usable = t.flags & tilt_flags::VALID != 0 && t.eta_rad.is_finite() && t.theta_rad.is_finite();
         self.pending.push(Pending {
-            release_ns: release_ns(t.receive_time_ns, t.trail.stamps_ns[stage::ACQUIRED], t.time_ns),
+            release_ns: crate::history::tilt_received_ns(t),
             time_ns: t.time_ns,
             rank: 1,
             sequence: t.sequence,
@@ -749,7 +739,7 @@ impl Estimator {
             && m.is_finite()
             && m.slope_distance_m > 0.0;
         self.pending.push(Pending {
-            release_ns: release_ns(s.receive_time_ns, s.trail.stamps_ns[stage::ACQUIRED], s.time_ns),
+            release_ns: crate::history::station_received_ns(s),
             time_ns: s.time_ns,
             rank: 0,
             sequence: s.sequence,

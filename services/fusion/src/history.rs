@@ -3,7 +3,7 @@
 //! constant-rate fit over the last few samples).
 
 use std::collections::VecDeque;
-use tspose_ipc_types::{StationObservation, TiltSample, station_flags, tilt_flags};
+use tspose_ipc_types::{StationObservation, TiltSample, stage, station_flags, tilt_flags};
 use tspose_model::StationMeasurement;
 use tspose_model::nalgebra::{Matrix3, Vector3};
 
@@ -65,7 +65,27 @@ fn derived_flags(
     }
 }
 
-#[derive(Debug, Default)]
+/// When the host received a sample: its receive time, else its acquisition stamp, else its
+/// measurement time (what decides, by the data alone, which samples a frame can have).
+fn received_ns(receive_time_ns: u64, acquired_ns: u64, time_ns: u64) -> u64 {
+    if receive_time_ns > 0 {
+        receive_time_ns
+    } else if acquired_ns > 0 {
+        acquired_ns
+    } else {
+        time_ns
+    }
+}
+
+pub fn station_received_ns(s: &StationObservation) -> u64 {
+    received_ns(s.receive_time_ns, s.trail.stamps_ns[stage::ACQUIRED], s.time_ns)
+}
+
+pub fn tilt_received_ns(t: &TiltSample) -> u64 {
+    received_ns(t.receive_time_ns, t.trail.stamps_ns[stage::ACQUIRED], t.time_ns)
+}
+
+#[derive(Debug, Default, Clone)]
 pub struct History {
     station: VecDeque<(StationObservation, Vector3<f64>)>,
     tilt: VecDeque<TiltSample>,
@@ -209,6 +229,48 @@ impl History {
             return;
         }
         insert_sorted(&mut self.tilt, t, |x| x.time_ns, MAX_TILT);
+    }
+
+    /// When the host first held a station and a tilt sample at or after `t_ns` (the instant
+    /// `t_ns` became bracketed), if it has.
+    pub fn bracketed_since_ns(&self, t_ns: u64) -> Option<u64> {
+        let station = self
+            .station
+            .iter()
+            .rev()
+            .take_while(|s| s.0.time_ns >= t_ns)
+            .map(|s| station_received_ns(&s.0))
+            .min()?;
+        let tilt = self
+            .tilt
+            .iter()
+            .rev()
+            .take_while(|s| s.time_ns >= t_ns)
+            .map(tilt_received_ns)
+            .min()?;
+        Some(station.max(tilt))
+    }
+
+    /// The history as it stood when the host had received everything up to `deadline_ns`.
+    pub fn received_by(&self, deadline_ns: u64) -> History {
+        History {
+            station: self
+                .station
+                .iter()
+                .filter(|s| station_received_ns(&s.0) <= deadline_ns)
+                .copied()
+                .collect(),
+            tilt: self
+                .tilt
+                .iter()
+                .filter(|t| tilt_received_ns(t) <= deadline_ns)
+                .copied()
+                .collect(),
+            rejected_station: self
+                .rejected_station
+                .filter(|s| station_received_ns(s) <= deadline_ns),
+            rejected_tilt: self.rejected_tilt.filter(|t| tilt_received_ns(t) <= deadline_ns),
+        }
     }
 
     /// Station and tilt samples held.
