@@ -251,9 +251,24 @@ impl History {
         Some(station.max(tilt))
     }
 
-    /// The history as it stood when the host had received everything up to `deadline_ns`.
-    pub fn received_by(&self, deadline_ns: u64) -> History {
-        History {
+    /// The history as it stood when the host had received everything up to `deadline_ns`:
+    /// itself when it holds nothing received later (live, the common case), else a copy.
+    pub fn received_by(&self, deadline_ns: u64) -> std::borrow::Cow<'_, History> {
+        let later = self
+            .station
+            .iter()
+            .any(|s| station_received_ns(&s.0) > deadline_ns)
+            || self.tilt.iter().any(|t| tilt_received_ns(t) > deadline_ns)
+            || self
+                .rejected_station
+                .is_some_and(|s| station_received_ns(&s) > deadline_ns)
+            || self
+                .rejected_tilt
+                .is_some_and(|t| tilt_received_ns(&t) > deadline_ns);
+        if !later {
+            return std::borrow::Cow::Borrowed(self);
+        }
+        std::borrow::Cow::Owned(History {
             station: self
                 .station
                 .iter()
@@ -270,7 +285,7 @@ impl History {
                 .rejected_station
                 .filter(|s| station_received_ns(s) <= deadline_ns),
             rejected_tilt: self.rejected_tilt.filter(|t| tilt_received_ns(t) <= deadline_ns),
-        }
+        })
     }
 
     /// Station and tilt samples held.
