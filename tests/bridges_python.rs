@@ -143,8 +143,18 @@ fn cyclonedds_reader_receives_every_pose_as_ros2_message() {
         for (i, c) in cov.iter().enumerate() {
             assert!(same(f("covariance", i), *c), "covariance[{i}]: {line}");
         }
-        // ENU: the sensor 20 m north is y ≈ 20; the covariance is a real one.
-        assert!((e.position_m[1] - 20.0).abs() < 0.01);
+        // ENU: the sensor 20 m north is y ≈ 20 (a clean pose: the estimator's first ones, flagged
+        // while it converges, may be centimetres off, as their covariance says); the
+        // covariance is a real one.
+        if p.flags & pose_flags::QUALITY_MASK == 0 {
+            assert!(
+                (e.position_m[1] - 20.0).abs() < 0.01,
+                "{:?} flags {:#x} frame {}",
+                e.position_m,
+                p.flags,
+                p.frame_sequence
+            );
+        }
         assert!(cov[0] > 0.0 && cov[35] > 0.0);
     }
     assert!(matched >= 190, "only {matched} of 200 DDS samples matched a pose");
