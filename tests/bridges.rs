@@ -11,14 +11,7 @@ use tspose_ipc_types::client::PoseSubscriber;
 use tspose_ipc_types::{Pose, Wire};
 
 fn connect(instance: &str) -> PoseSubscriber {
-    let t0 = Instant::now();
-    loop {
-        match PoseSubscriber::connect(instance) {
-            Ok(s) => return s,
-            Err(e) if t0.elapsed() > Duration::from_secs(30) => panic!("{instance}: {e}"),
-            Err(_) => std::thread::sleep(Duration::from_millis(100)),
-        }
-    }
+    PoseSubscriber::connect_within(instance, Duration::from_secs(30)).unwrap()
 }
 
 /// Poses of both instances for `span`, by sequence.

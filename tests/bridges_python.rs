@@ -79,13 +79,7 @@ fn cyclonedds_reader_receives_every_pose_as_ros2_message() {
     let file = common::launch_variant("bridges.toml", "ros2-py", &[("tcp/127.0.0.1:7447", &endpoint)]);
     let _run = common::spawn_run_file(&file, &instance, 40.0);
     let t0 = Instant::now();
-    let poses = loop {
-        match PoseSubscriber::connect(&instance) {
-            Ok(s) => break s,
-            Err(e) => assert!(t0.elapsed() < Duration::from_secs(30), "{e}"),
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let poses = PoseSubscriber::connect_within(&instance, Duration::from_secs(30)).unwrap();
     let topic = format!("/tspose/{}/pose", instance.replace('-', "_"));
     // Its output goes to a file: 200 lines would fill a pipe nobody reads before it exits.
     let out_path = file.with_extension("dds.jsonl");

@@ -66,6 +66,18 @@ impl PoseSubscriber {
         })
     }
 
+    /// [`Self::connect`], retried every 50 ms for up to `within` while the pipeline starts
+    /// (iceoryx2 announces no service creation to wait on); the last error after that.
+    pub fn connect_within(instance: &str, within: Duration) -> Result<Self, ClientError> {
+        let t0 = std::time::Instant::now();
+        loop {
+            match Self::connect(instance) {
+                Err(_) if t0.elapsed() < within => std::thread::sleep(Duration::from_millis(50)),
+                r => return r,
+            }
+        }
+    }
+
     fn try_receive(&self) -> Result<Option<Pose>, ClientError> {
         Ok(self
             .subscriber

@@ -2,14 +2,14 @@
 //! bridge over loopback TCP into a second instance's iceoryx2 topic, and through its `ros2`
 //! service to a DDS reader; latency from the pose's `pose_published` stamp to each receipt.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use serde_json::{Value, json};
 use std::path::Path;
 use std::process::Child;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use tspose_ipc_types::client::PoseSubscriber;
 use tspose_ipc_types::stage;
 use tspose_time::{WallClock, monotonic_ns};
@@ -43,14 +43,7 @@ pub struct Probe {
 }
 
 fn connect(instance: &str) -> Result<PoseSubscriber> {
-    let t0 = Instant::now();
-    loop {
-        match PoseSubscriber::connect(instance) {
-            Ok(s) => return Ok(s),
-            Err(e) if t0.elapsed() > Duration::from_secs(30) => bail!("{instance}: {e}"),
-            Err(_) => std::thread::sleep(Duration::from_millis(50)),
-        }
-    }
+    Ok(PoseSubscriber::connect_within(instance, Duration::from_secs(30))?)
 }
 
 /// A thread that says `ready` once it is subscribed, then runs `body` until `stop`.

@@ -500,22 +500,29 @@ impl History {
             return None;
         }
         let t0 = q[from].time_ns;
-        let rel = |s: &TiltSample| (s.time_ns - t0) as f64 * 1e-9;
-        let mut out = [0.0; 2];
-        for (axis, v) in out.iter_mut().enumerate() {
-            let pts: Vec<(f64, f64)> = q
-                .range(from..end)
-                .map(|s| (rel(s), if axis == 0 { s.eta_rad } else { s.theta_rad }))
-                .collect();
-            let slope = line_slope(&pts)?;
-            let (mt, my) = (
-                pts.iter().map(|p| p.0).sum::<f64>() / pts.len() as f64,
-                pts.iter().map(|p| p.1).sum::<f64>() / pts.len() as f64,
-            );
-            let rss: f64 = pts.iter().map(|p| (p.1 - my - slope * (p.0 - mt)).powi(2)).sum();
-            *v = rss / (pts.len() - 2) as f64;
+        let n = (end - from) as f64;
+        // Sums for the line fits of η and θ against t, without collecting the points.
+        let (mut st, mut stt) = (0.0, 0.0);
+        let (mut sy, mut sty, mut syy) = ([0.0; 2], [0.0; 2], [0.0; 2]);
+        for s in q.range(from..end) {
+            let t = (s.time_ns - t0) as f64 * 1e-9;
+            st += t;
+            stt += t * t;
+            for (k, y) in [s.eta_rad, s.theta_rad].into_iter().enumerate() {
+                sy[k] += y;
+                sty[k] += t * y;
+                syy[k] += y * y;
+            }
         }
-        Some(out)
+        let ctt = stt - st * st / n;
+        if !(ctt > 0.0) {
+            return None;
+        }
+        // RSS of the least-squares line = Syy − Sty²/Stt (centred sums).
+        Some([0, 1].map(|k| {
+            let (cyy, cty) = (syy[k] - sy[k] * sy[k] / n, sty[k] - st * sy[k] / n);
+            (cyy - cty * cty / ctt).max(0.0) / (n - 2.0)
+        }))
     }
 
     /// The prism's acceleration around `t_ns` from a quadratic least-squares fit to the
