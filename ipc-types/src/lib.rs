@@ -46,6 +46,9 @@ pub mod stage {
     pub const FUSION_RECEIVED: usize = 4;
     /// The fusion service sent the pose.
     pub const POSE_PUBLISHED: usize = 5;
+    /// A frame copy began (a replay's, or a camera's that could not write into shared memory);
+    /// `acquired` is stamped after it. Not among [`NAMES`]: zero for a zero-copy camera.
+    pub const COPY_STARTED: usize = 6;
     pub const NAMES: [&str; 6] = [
         "acquired",
         "source_published",

@@ -146,6 +146,8 @@ struct Extras {
     foxglove_client: bool,
     /// `zenoh` and `ros2` services, a receiving instance and probes.
     bridges: Option<crate::bench_bridges::BridgeSetup>,
+    /// Spot and fusion with `wait = "predictive"`.
+    predictive: bool,
 }
 
 /// The processing pipeline (spot + fusion with `policy`) fed by a replay.
@@ -166,6 +168,15 @@ fn replay_run(
     // Beside the original, so that its relative paths (calibration) still resolve.
     let file = launch_dir.join(format!(".bench-{tag}-{}.toml", std::process::id()));
     let mut text = template.replace("policy = \"interpolate\"", &format!("policy = \"{policy}\""));
+    if extras.predictive {
+        for kind in ["spot", "fusion"] {
+            let entry = format!("kind = \"{kind}\"\n");
+            if !text.contains(&entry) {
+                bail!("replay.toml has no `{}` service to make predictive", kind);
+            }
+            text = text.replace(&entry, &format!("{entry}wait = \"predictive\"\n"));
+        }
+    }
     if let Some(port) = extras.foxglove_port {
         text = text.replace(
             "frames = { max_subscribers = 3, buffer = 4 }",
@@ -219,6 +230,10 @@ fn replay_run(
             "--lossless".into(),
             "--speed".into(),
             speed.to_string(),
+            // Frames at the pace of their exposure clock, as a camera delivers them (the
+            // simulated camera's render time and the recorder's lag left out).
+            "--pace".into(),
+            "exposure".into(),
             "--report-json".into(),
             report.to_string_lossy().into_owned(),
         ];
@@ -292,7 +307,7 @@ fn foxglove_comparison(
                 Extras {
                     foxglove_port: Some(port),
                     foxglove_client: client,
-                    bridges: None,
+                    ..Extras::default()
                 },
             )?;
             let e2e = &s["latency_us"]["end_to_end"];
@@ -397,6 +412,20 @@ fn foxglove_client(
     Ok(received)
 }
 
+/// A replay's end-to-end latency, losses and CPU per service.
+fn realtime_row(s: &Value) -> Value {
+    json!({
+        "end_to_end_p50_us": s["latency_us"]["end_to_end"]["p50"],
+        "end_to_end_p99_us": s["latency_us"]["end_to_end"]["p99"],
+        "end_to_end_p999_us": s["latency_us"]["end_to_end"]["p999"],
+        "end_to_end_max_us": s["latency_us"]["end_to_end"]["max"],
+        "latency_us": s["latency_us"],
+        "poses_per_s": s["pose_rate_hz"],
+        "dropped": s["dropped"],
+        "cpu_percent": s["cpu_percent"],
+    })
+}
+
 fn f(v: &Value) -> f64 {
     v.as_f64().unwrap_or(f64::NAN)
 }
@@ -477,6 +506,47 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         "pipeline, replay at recorded pace (100 fps), policy estimate",
         &rt_est,
     );
+    let predictive = Extras {
+        predictive: true,
+        ..Extras::default()
+    };
+    let (rt_pred, _) = replay_run(
+        &launch_dir,
+        &recording,
+        dir,
+        "realtime-predictive",
+        "extrapolate",
+        1.0,
+        None,
+        rt_seconds + 10.0,
+        predictive,
+    )?;
+    latency_table(
+        "pipeline, replay at recorded pace (100 fps), policy extrapolate, spot and fusion wait = predictive",
+        &rt_pred,
+    );
+    let (rt_est_pred, _) = replay_run(
+        &launch_dir,
+        &recording,
+        dir,
+        "realtime-estimate-predictive",
+        "estimate",
+        1.0,
+        None,
+        rt_seconds + 10.0,
+        predictive,
+    )?;
+    latency_table(
+        "pipeline, replay at recorded pace (100 fps), policy estimate, spot and fusion wait = predictive",
+        &rt_est_pred,
+    );
+    println!(
+        "predictive against event wait (policy extrapolate): end-to-end p50 {:.1} / {:.1} µs, p99 {:.1} / {:.1} µs",
+        f(&rt_pred["latency_us"]["end_to_end"]["p50"]),
+        f(&rt["latency_us"]["end_to_end"]["p50"]),
+        f(&rt_pred["latency_us"]["end_to_end"]["p99"]),
+        f(&rt["latency_us"]["end_to_end"]["p99"]),
+    );
     let foxglove = foxglove_comparison(
         &launch_dir,
         &recording,
@@ -533,16 +603,9 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
     let mut out = json!({
         "machine": machine,
         "quick": args.quick,
-        "realtime_100fps": {
-            "end_to_end_p50_us": rt["latency_us"]["end_to_end"]["p50"],
-            "end_to_end_p99_us": rt["latency_us"]["end_to_end"]["p99"],
-            "end_to_end_p999_us": rt["latency_us"]["end_to_end"]["p999"],
-            "end_to_end_max_us": rt["latency_us"]["end_to_end"]["max"],
-            "latency_us": rt["latency_us"],
-            "poses_per_s": rt["pose_rate_hz"],
-            "dropped": rt["dropped"],
-            "cpu_percent": rt["cpu_percent"],
-        },
+        "realtime_100fps": realtime_row(&rt),
+        "realtime_100fps_predictive": realtime_row(&rt_pred),
+        "realtime_100fps_estimate_predictive": realtime_row(&rt_est_pred),
         "realtime_100fps_estimate": {
             "end_to_end_p50_us": rt_est["latency_us"]["end_to_end"]["p50"],
             "end_to_end_p99_us": rt_est["latency_us"]["end_to_end"]["p99"],

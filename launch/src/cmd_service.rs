@@ -32,6 +32,7 @@ pub fn run(args: &ServiceArgs) -> Result<()> {
     let kind = crate::registry::kind(&spec.kind)?;
     let rt = Runtime::new(&spec.instance, &spec.name, spec.topics.clone())?;
     rt.set_restarts(args.restarts);
+    rt.set_wait_mode(spec.wait);
     let result = kind.run(&rt, &ctx);
     if let Err(e) = &result {
         rt.report_failure(&format!("{e:#}"));

@@ -4,7 +4,7 @@
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use tspose_node::{ServiceContext, TopicsConfig};
+use tspose_node::{ServiceContext, TopicsConfig, WaitMode};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -23,6 +23,9 @@ pub struct ServiceEntry {
     pub kind: String,
     #[serde(default)]
     pub restart: RestartPolicy,
+    /// `event`, or `predictive` for a service with a paced input (spot, fusion).
+    #[serde(default)]
+    pub wait: WaitMode,
     #[serde(default)]
     pub config: toml::Table,
 }
@@ -123,7 +126,14 @@ impl LaunchFile {
                 bail!("service name `{}` appears twice", s.name);
             }
             check_instance(&s.name).with_context(|| format!("service name `{}`", s.name))?;
-            crate::registry::kind(&s.kind).with_context(|| format!("service `{}`", s.name))?;
+            let kind = crate::registry::kind(&s.kind).with_context(|| format!("service `{}`", s.name))?;
+            if s.wait == WaitMode::Predictive && kind.paced_by().is_none() {
+                bail!(
+                    "service `{}` (kind {}): wait = \"predictive\" needs a paced input (kinds spot and fusion have one)",
+                    s.name,
+                    s.kind
+                );
+            }
         }
         Ok(())
     }
@@ -208,6 +218,8 @@ pub struct ServiceSpec {
     pub scene: Option<PathBuf>,
     pub base_dir: PathBuf,
     pub topics: TopicsConfig,
+    #[serde(default)]
+    pub wait: WaitMode,
     pub config: toml::Table,
 }
 
@@ -267,6 +279,17 @@ mod tests {
             toml::from_str::<LaunchFile>("[[service]]\nname = \"a\"\nkind = \"spot\"\nrestrt = \"never\"\n")
                 .unwrap_err();
         assert!(e.to_string().contains("restrt"), "{e}");
+        std::fs::write(
+            &path,
+            "[[service]]\nname = \"cam\"\nkind = \"camera\"\nwait = \"predictive\"\n",
+        )
+        .unwrap();
+        let e = format!("{:#}", LaunchFile::load(&path).unwrap_err());
+        assert!(e.contains("paced input") && e.contains("service `cam`"), "{e}");
+        let e = toml::from_str::<LaunchFile>("[[service]]\nname = \"a\"\nkind = \"spot\"\nwait = \"poll\"\n")
+            .unwrap_err();
+        assert!(e.to_string().contains("poll"), "{e}");
+        let _ = std::fs::remove_file(&path);
         assert!(check_instance("a/b").is_err());
         assert!(check_instance("demo-1_x").is_ok());
     }

@@ -87,6 +87,7 @@ impl Pipeline {
                 scene: scene.clone(),
                 base_dir: base_dir.clone(),
                 topics: lf.topics.clone(),
+                wait: entry.wait,
                 config: ctx.config.clone(),
             };
             let spec_path = self.run_dir.join(format!("{}.spec.toml", entry.name));

@@ -676,6 +676,55 @@ pub struct ReplayArgs {
     /// Write `{"frames": …, "seconds": …, "frames_per_s": …}` here at the end.
     #[arg(long)]
     report_json: Option<PathBuf>,
+    /// What paces the messages at `--speed` > 0.
+    #[arg(long, value_enum, default_value_t = Pace::Log)]
+    pace: Pace,
+}
+
+/// The times a replay publishes at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Pace {
+    /// The recorder's log times (when it received each message).
+    Log,
+    /// When each source published the message live (its `source_published` stamp).
+    Source,
+    /// Frames at their exposure time plus the recording's median exposure → publish delay, as
+    /// a camera's clock paces them; tilt and station samples as with `source`.
+    Exposure,
+}
+
+/// Replaces each item's log time by its pacing time; `log` where a message lacks the stamp.
+fn pace_items(items: &mut [(u64, Replayed<'_>)], pace: Pace) {
+    if pace == Pace::Log {
+        return;
+    }
+    let published = |r: &Replayed<'_>| match r {
+        Replayed::Frame(h, _) => h.trail.stamps_ns[stage::SOURCE_PUBLISHED],
+        Replayed::Tilt(t) => t.trail.stamps_ns[stage::SOURCE_PUBLISHED],
+        Replayed::Station(s) => s.trail.stamps_ns[stage::SOURCE_PUBLISHED],
+    };
+    if items.iter().any(|(_, r)| published(r) == 0) {
+        tracing::warn!("--pace {pace:?}: some messages carry no source_published stamp; pacing by log times");
+        return;
+    }
+    let mut delays: Vec<u64> = items
+        .iter()
+        .filter_map(|(_, r)| match r {
+            Replayed::Frame(h, _) => Some(published(r).saturating_sub(h.exposure_mid_time_ns)),
+            _ => None,
+        })
+        .collect();
+    delays.sort_unstable();
+    let delay = delays.get(delays.len() / 2).copied().unwrap_or(0);
+    for (t, r) in items.iter_mut() {
+        *t = match (pace, &*r) {
+            (Pace::Exposure, Replayed::Frame(h, _)) => h.exposure_mid_time_ns + delay,
+            _ => published(r),
+        };
+    }
+    // Published in the order of their new times (a sample logged before a frame may now be due
+    // after it).
+    items.sort_by_key(|i| i.0);
 }
 
 /// One acquisition message of a recording (pixels borrowed from the mapped file when the
@@ -781,11 +830,13 @@ impl Player<'_> {
                 h.exposure_mid_time_ns += dt;
                 let r = self.frames.publish(counters, px.len(), |header, pixels| {
                     *header = h;
+                    let copy_started_ns = monotonic_ns();
                     if pixels.write_from(px).is_none() {
                         return false;
                     }
-                    // Complete in (shared) host memory now, as a camera frame would be.
+                    // Complete in (shared) host memory now, as a zero-copy camera's frame would be.
                     header.trail = Default::default();
+                    header.trail.stamp(stage::COPY_STARTED, copy_started_ns);
                     header.trail.stamp(stage::ACQUIRED, monotonic_ns());
                     true
                 });
@@ -845,9 +896,12 @@ pub fn replay(args: &ReplayArgs) -> Result<()> {
         std::fs::File::open(&args.file).with_context(|| format!("cannot open {}", args.file.display()))?;
     // SAFETY: the recording is only read; a file truncated while mapped would fault, which a
     // replay of a finished recording does not meet.
-    let map = unsafe { memmap2::Mmap::map(&file) }
+    // Populated: the page tables are set up front, so that a frame's copy at its due time does
+    // not fault in its pages one by one.
+    let map = unsafe { memmap2::MmapOptions::new().populate().map(&file) }
         .with_context(|| format!("cannot map {}", args.file.display()))?;
-    let items = read_acquisition(&map).with_context(|| format!("reading {}", args.file.display()))?;
+    let mut items = read_acquisition(&map).with_context(|| format!("reading {}", args.file.display()))?;
+    pace_items(&mut items, args.pace);
     if items.is_empty() {
         bail!("{}: no frames, tilt or station messages", args.file.display());
     }
@@ -862,7 +916,8 @@ pub fn replay(args: &ReplayArgs) -> Result<()> {
         })
         .max()
         .unwrap_or(1);
-    let (first_log, last_log) = (items[0].0, items[items.len() - 1].0);
+    let first_log = items.iter().map(|i| i.0).min().unwrap_or(0);
+    let last_log = items.iter().map(|i| i.0).max().unwrap_or(0);
     let mut ranges = [(u64::MAX, 0u64); 3];
     for (_, r) in &items {
         let (i, seq) = match r {

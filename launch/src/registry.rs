@@ -33,6 +33,8 @@ pub struct Kind<C> {
     /// Start order: lower starts first (emulators, then consumers before producers, so that
     /// no early sample is lost); stopping goes the other way.
     pub start_rank: u8,
+    /// The input that paces the service, which `wait = "predictive"` polls for.
+    pub paced_by: Option<&'static str>,
     /// Checks a parsed config against its context; the ports it will open.
     pub check: fn(&C, &ServiceContext) -> Result<Ports>,
     pub run: fn(&Runtime, &ServiceContext, C) -> Result<()>,
@@ -42,6 +44,7 @@ pub struct Kind<C> {
 pub trait ServiceKind: Sync {
     fn name(&self) -> &'static str;
     fn start_rank(&self) -> u8;
+    fn paced_by(&self) -> Option<&'static str>;
     /// Parses (unknown keys are errors) and checks the service's config.
     fn check(&self, ctx: &ServiceContext) -> Result<Ports>;
     fn run(&self, rt: &Runtime, ctx: &ServiceContext) -> Result<()>;
@@ -57,6 +60,9 @@ impl<C: DeserializeOwned + Sync> ServiceKind for Kind<C> {
     }
     fn start_rank(&self) -> u8 {
         self.start_rank
+    }
+    fn paced_by(&self) -> Option<&'static str> {
+        self.paced_by
     }
     fn check(&self, ctx: &ServiceContext) -> Result<Ports> {
         let config = parse::<C>(ctx)?;
@@ -95,6 +101,7 @@ use tspose_zenoh::ZenohConfig;
 static CAMERA: Kind<CameraConfig> = Kind {
     name: "camera",
     start_rank: 4,
+    paced_by: None,
     check: |c, ctx| {
         c.validate().map_err(anyhow::Error::msg)?;
         Ok(match c.source {
@@ -127,6 +134,7 @@ static CAMERA: Kind<CameraConfig> = Kind {
 static SPOT: Kind<SpotServiceConfig> = Kind {
     name: "spot",
     start_rank: 2,
+    paced_by: Some(topic::FRAMES),
     check: |c, _| {
         c.detector.validate().map_err(anyhow::Error::msg)?;
         Ok(Ports::new(&[topic::SPOT], &[topic::FRAMES]))
@@ -137,6 +145,7 @@ static SPOT: Kind<SpotServiceConfig> = Kind {
 static INCLINOMETER: Kind<InclinometerConfig> = Kind {
     name: "inclinometer",
     start_rank: 3,
+    paced_by: None,
     check: |c, ctx| {
         c.validate().map_err(anyhow::Error::msg)?;
         if c.source == TiltSourceKind::Sim {
@@ -163,6 +172,7 @@ static INCLINOMETER: Kind<InclinometerConfig> = Kind {
 static STATION: Kind<StationConfig> = Kind {
     name: "station",
     start_rank: 3,
+    paced_by: None,
     check: |c, ctx| {
         c.validate().map_err(anyhow::Error::msg)?;
         if c.source == StationSourceKind::Sim {
@@ -189,6 +199,7 @@ static STATION: Kind<StationConfig> = Kind {
 static FUSION: Kind<FusionConfig> = Kind {
     name: "fusion",
     start_rank: 1,
+    paced_by: Some(topic::SPOT),
     check: |c, ctx| {
         c.validate(ctx)?;
         ctx.topics.get(&c.output_topic)?;
@@ -206,6 +217,7 @@ static FOXGLOVE: Kind<FoxgloveConfig> = Kind {
     name: "foxglove",
     // A consumer: up before the producers, like fusion.
     start_rank: 1,
+    paced_by: None,
     check: |c, _| {
         c.validate().map_err(anyhow::Error::msg)?;
         Ok(Ports::new(&[], &tspose_foxglove::SUBSCRIBES))
@@ -217,6 +229,7 @@ static ZENOH: Kind<ZenohConfig> = Kind {
     name: "zenoh",
     // Publishing: a consumer, up before the producers; subscribing: a source of its own.
     start_rank: 1,
+    paced_by: None,
     check: |c, ctx| {
         c.validate(ctx)?;
         let topics: Vec<&str> = c.topics.iter().map(String::as_str).collect();
@@ -233,6 +246,7 @@ static ZENOH: Kind<ZenohConfig> = Kind {
 static ROS2: Kind<Ros2Config> = Kind {
     name: "ros2",
     start_rank: 1,
+    paced_by: None,
     check: |c, ctx| {
         c.validate(ctx)?;
         Ok(Ports::new(&[], &[c.input_topic.as_str()]))
@@ -243,6 +257,7 @@ static ROS2: Kind<Ros2Config> = Kind {
 static EMULATOR: Kind<EmulatorConfig> = Kind {
     name: "emulator",
     start_rank: 0,
+    paced_by: None,
     check: |c, ctx| {
         c.validate().map_err(anyhow::Error::msg)?;
         needs_scene(ctx)?;

@@ -255,7 +255,7 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: FusionConfig) -> Result<(
     let stations = rt.subscriber::<StationObservation>(topic::STATION)?;
     let poses = rt.publisher::<Pose>(&config.output_topic)?;
     rt.signal_ready();
-    let listeners = [spots.input(), tilts.input(), stations.input()];
+    let listeners = [spots.paced_input(), tilts.input(), stations.input()];
     let noise = NoiseModel::resolve(&config.noise, calibration.noise());
     tracing::info!(?noise, "pose σ from this instrument noise");
     let maker = PoseMaker::new(&config, calibration);

@@ -99,7 +99,7 @@ pub fn run(rt: &Runtime, config: &SpotServiceConfig) -> Result<(), NodeError> {
     rt.signal_ready();
     let counters: &Counters = rt.counters();
     rt.run(
-        &[frames.input()],
+        &[frames.paced_input()],
         &mut OnInput(|_| {
             let lost = frames.drain(|header, pixels| {
                 let msg = centroid_message(&mut detector, header, pixels, monotonic_ns());

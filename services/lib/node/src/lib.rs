@@ -8,6 +8,7 @@
 pub mod context;
 pub mod error;
 pub mod ports;
+pub mod predict;
 pub mod source;
 pub mod topics;
 pub mod wake;
@@ -25,6 +26,7 @@ use tspose_ipc_types::{ServiceHealth, ServiceStats, clock_state, health_state, s
 pub use context::ServiceContext;
 pub use error::{NodeError, SendError};
 pub use ports::{FrameBuf, FramePublisher, FrameSubscriber, Publisher, Sequenced, SetSequence, Subscriber};
+pub use predict::WaitMode;
 pub use topics::{TopicSettings, TopicsConfig};
 pub use tspose_time::monotonic_ns;
 pub use wake::{WakeReceiver, Waker};
@@ -118,6 +120,7 @@ pub struct Runtime {
     health: Option<Publisher<ServiceHealth>>,
     health_state: RefCell<HealthState>,
     started_ns: u64,
+    wait: Cell<WaitMode>,
 }
 
 impl Runtime {
@@ -163,7 +166,17 @@ impl Runtime {
                 producer: false,
             }),
             started_ns: monotonic_ns(),
+            wait: Cell::new(WaitMode::Event),
         })
+    }
+
+    /// How [`Self::run`] waits for the paced inputs (the `[[service]]` entry's `wait`).
+    pub fn set_wait_mode(&self, mode: WaitMode) {
+        self.wait.set(mode);
+    }
+
+    pub fn wait_mode(&self) -> WaitMode {
+        self.wait.get()
     }
 
     pub fn instance(&self) -> &str {
@@ -370,6 +383,8 @@ impl Runtime {
 
     /// The event loop: waits on the inputs and the handler's next deadline without polling,
     /// drains each woken input's notifications, and calls the handler with the input's name.
+    /// With [`WaitMode::Predictive`] it sleeps until shortly before a paced input's next sample
+    /// is expected and polls for it until it arrives or the window ends ([`predict`]).
     /// Stats go out once a second. Returns on SIGINT/SIGTERM or when the handler says
     /// [`Flow::Stop`].
     pub fn run(&self, inputs: &[Input<'_>], handler: &mut dyn EventHandler) -> Result<(), NodeError> {
@@ -387,8 +402,17 @@ impl Runtime {
         let stats_guard = waitset
             .attach_interval(Duration::from_secs(1))
             .map_err(NodeError::WaitSetAttach)?;
+        let predictive = self.wait.get() == WaitMode::Predictive;
+        let mut predictors: Vec<Option<predict::ArrivalPredictor>> = inputs
+            .iter()
+            .map(|i| (predictive && i.paced.is_some()).then(predict::ArrivalPredictor::default))
+            .collect();
+        if predictive || inputs.is_empty() {
+            predict::sharpen_timers();
+        }
         self.publish_stats();
         let mut stop = false;
+        let mut tally = predict::Tally::default();
         while !stop {
             let deadline = handler.next_deadline_ns();
             let now = monotonic_ns();
@@ -398,17 +422,84 @@ impl Runtime {
                 stop = handler.on_deadline(now) == Flow::Stop;
                 continue;
             }
-            let timeout = deadline.map_or(Duration::from_secs(1), |d| Duration::from_nanos(d - now));
+            let window = predictors
+                .iter()
+                .flatten()
+                .filter_map(|p| p.window(now))
+                .min_by_key(|w| w.start_ns);
+            let polling = window.is_some_and(|w| w.start_ns <= now);
+            tally.polling(polling, now);
+            if polling {
+                for (input, p) in inputs.iter().zip(&mut predictors) {
+                    if let (Some(p), Some(probe)) = (p, input.paced)
+                        && probe.has_data()
+                    {
+                        p.arrived(monotonic_ns(), true);
+                        tracing::trace!(name = input.name, "polled");
+                        tally.polled += 1;
+                        if handler.on_input(input.name) == Flow::Stop {
+                            stop = true;
+                            break;
+                        }
+                    }
+                }
+                if stop {
+                    break;
+                }
+            }
+            // The WaitSet's epoll rounds its timeout up to whole milliseconds: the last stretch
+            // before a polling window (or a deadline of a loop without inputs, a replay's) is
+            // slept precisely, without watching the inputs.
+            let precise = match window {
+                Some(w) if !polling => Some(deadline.map_or(w.start_ns, |d| d.min(w.start_ns))),
+                None if inputs.is_empty() => deadline,
+                _ => None,
+            };
+            let mut until = deadline;
+            if let Some(t) = precise {
+                let left = t - now;
+                if left <= predict::PRECISE_SLEEP_NS {
+                    std::thread::sleep(Duration::from_nanos(left));
+                    continue;
+                }
+                // Wakes between 1.5 and 0.5 ms before `t`.
+                until = Some(t - predict::PRECISE_SLEEP_NS);
+            }
+            let timeout = if polling {
+                Duration::ZERO
+            } else {
+                until.map_or(Duration::from_secs(1), |d| {
+                    Duration::from_nanos(d - now).max(Duration::from_micros(1))
+                })
+            };
+            tracing::trace!(?timeout, polling, ?window, "wait");
+            let mut woken = false;
             let result = waitset
                 .wait_and_process_once_with_timeout(
                     |id: WaitSetAttachmentId<ipc::Service>| {
-                        for (input, g) in inputs.iter().zip(&guards) {
-                            if id.has_event_from(g) {
-                                input.wake.drain();
-                                if handler.on_input(input.name) == Flow::Stop {
-                                    stop = true;
-                                    return CallbackProgression::Stop;
+                        for ((input, g), p) in inputs.iter().zip(&guards).zip(&mut predictors) {
+                            if !id.has_event_from(g) {
+                                continue;
+                            }
+                            input.wake.drain();
+                            if let (Some(p), Some(probe)) = (p, input.paced) {
+                                // Taken by polling before its notification came.
+                                if !probe.has_data() {
+                                    tracing::trace!(name = input.name, "event after poll");
+                                    continue;
                                 }
+                                tracing::trace!(name = input.name, polling, "event");
+                                p.arrived(monotonic_ns(), polling);
+                                if polling {
+                                    tally.polled += 1;
+                                } else {
+                                    tally.woken += 1;
+                                }
+                            }
+                            woken = true;
+                            if handler.on_input(input.name) == Flow::Stop {
+                                stop = true;
+                                return CallbackProgression::Stop;
                             }
                         }
                         if id.has_event_from(&stats_guard) {
@@ -416,7 +507,7 @@ impl Runtime {
                         }
                         CallbackProgression::Continue
                     },
-                    timeout.max(Duration::from_micros(1)),
+                    timeout,
                 )
                 .map_err(NodeError::WaitSetRun)?;
             if matches!(
@@ -426,8 +517,24 @@ impl Runtime {
                 tracing::info!("{}: termination requested", self.service);
                 break;
             }
+            if polling && !woken {
+                // Two cores, three busy processes at a frame's arrival: let the others run.
+                std::thread::yield_now();
+            }
         }
         self.publish_stats();
+        if predictive {
+            let p = predictors.iter().flatten().next();
+            tracing::info!(
+                caught_polling = tally.polled,
+                woken_by_event = tally.woken,
+                polling_s = tally.polling_ns as f64 * 1e-9,
+                period_us = p.and_then(|p| p.period_ns()).map(|x| x * 1e-3),
+                spread_us = p.and_then(|p| p.spread_ns()).map(|x| x * 1e-3),
+                "{}: predictive wait",
+                self.service
+            );
+        }
         tracing::info!(
             processed = self.counters.processed.get(),
             published = self.counters.published.get(),
@@ -490,11 +597,29 @@ impl InputWake<'_> {
     }
 }
 
+/// Whether an input holds a message (for polling it).
+pub trait HasData {
+    fn has_data(&self) -> bool;
+}
+
 /// A named input of the event loop.
 #[derive(Clone, Copy)]
 pub struct Input<'a> {
     pub name: &'a str,
     pub wake: InputWake<'a>,
+    /// The input that paces the service (its samples come at a rate): with
+    /// [`WaitMode::Predictive`] the runtime polls it around its expected arrivals.
+    pub paced: Option<&'a dyn HasData>,
+}
+
+impl<'a> Input<'a> {
+    /// This input as the one pacing the service.
+    pub fn paced(self, probe: &'a dyn HasData) -> Self {
+        Self {
+            paced: Some(probe),
+            ..self
+        }
+    }
 }
 
 /// The line a service prints on stdout when its ports are open.

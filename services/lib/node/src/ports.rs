@@ -256,7 +256,13 @@ impl<T: ZeroCopySend + Debug + Copy + Sequenced + 'static> Subscriber<T> {
         Input {
             name: &self.topic,
             wake: InputWake::Listener(&self.listener),
+            paced: None,
         }
+    }
+
+    /// This subscriber as the input pacing the service ([`Input::paced`]).
+    pub fn paced_input(&self) -> Input<'_> {
+        self.input().paced(self)
     }
 
     /// Calls `f` with every queued message, oldest first; returns how many were lost before them.
@@ -275,6 +281,18 @@ impl<T: ZeroCopySend + Debug + Copy + Sequenced + 'static> Subscriber<T> {
     /// Messages lost so far (sequence gaps).
     pub fn lost(&self) -> u64 {
         self.gaps.lost.get()
+    }
+}
+
+impl<T: ZeroCopySend + Debug + Copy + 'static> crate::HasData for Subscriber<T> {
+    fn has_data(&self) -> bool {
+        self.subscriber.has_samples().unwrap_or(false)
+    }
+}
+
+impl crate::HasData for FrameSubscriber {
+    fn has_data(&self) -> bool {
+        self.subscriber.has_samples().unwrap_or(false)
     }
 }
 
@@ -430,7 +448,13 @@ impl FrameSubscriber {
         Input {
             name: topic::FRAMES,
             wake: InputWake::Listener(&self.listener),
+            paced: None,
         }
+    }
+
+    /// This subscriber as the input pacing the service ([`Input::paced`]).
+    pub fn paced_input(&self) -> Input<'_> {
+        self.input().paced(self)
     }
 
     fn receive(

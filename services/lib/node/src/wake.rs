@@ -48,6 +48,7 @@ impl WakeReceiver {
         crate::Input {
             name: &self.label,
             wake: crate::InputWake::Thread(self),
+            paced: None,
         }
     }
 
