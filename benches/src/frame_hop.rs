@@ -1,23 +1,27 @@
-//! One 1280×1024 Mono8 frame (1.3 MB) from one thread to another, one-way latency:
+//! One 1280×1024 Mono8 frame (1.3 MB) from one thread to another, one-way latency. Every
+//! receiver reads every byte (a checksum over the frame, checked against the sender's) before
+//! it stamps the arrival, so no transport is credited for bytes it never had to move:
 //!
 //! - iceoryx2: our frame topic ([`Runtime::frame_publisher`] / [`Runtime::frame_subscriber`]);
 //!   the sender's `FramePublisher::publish` stamps the header just before `send()`, the
-//!   receiver sleeps in its WaitSet ([`Runtime::run`], as every service does) and stamps when
-//!   it holds the sample (zero copy: no byte is copied or read beyond the first and last).
+//!   receiver sleeps in its WaitSet ([`Runtime::run`], as every service does), holds the
+//!   sample in shared memory (zero copy) and sums it.
 //! - busy polling: the same, the receiver spinning on `receive()` instead of waiting.
+//! - Zenoh with its shared-memory transport (what a user would pick instead): two peer sessions
+//!   on loopback TCP, the sender allocating the frame in Zenoh's POSIX shared memory, the
+//!   receiver summing the buffer it is handed (counted: received in shared memory or not).
 //! - Unix domain socket: the sender writes the whole buffer (stamp in its first 8 bytes),
-//!   the receiver reads it into its own buffer; both blocking; stamp after the last byte.
+//!   the receiver reads it into its own buffer; both blocking.
 //! - The machine's wake-up floor: an 8-byte Unix datagram to a thread blocked in `recv()`,
 //!   the sender doing the same 1.3 MB copy between hops as the iceoryx2 sender's fill (so the
 //!   receiver sleeps as long). On a virtual machine whose idle vCPUs halt this alone can be
-//!   tens of µs; iceoryx2's own cost is its figure minus this one. With
-//!   [`FrameHopConfig::cpu_latency_zero`] the run holds a 0 µs PM QoS request
+//!   tens of µs. With [`FrameHopConfig::cpu_latency_zero`] the run holds a 0 µs PM QoS request
 //!   (`/dev/cpu_dma_latency`), so that idle cores poll instead of sleeping.
 //!
-//! Each hop is acknowledged (an iceoryx2 event, a byte on the socket) before the next one
-//! (after an optional gap), so no frame queues behind another. The transports take turns in
-//! rounds so that they share the machine's conditions. Ports are created in the thread that
-//! uses them.
+//! Each hop is acknowledged (an iceoryx2 event, a byte on the socket, a channel) before the
+//! next one (after an optional gap), so no frame queues behind another. The transports take
+//! turns in rounds so that they share the machine's conditions. Ports are created in the
+//! thread that uses them.
 
 use std::hint::black_box;
 use std::io::{Read, Write};
@@ -135,6 +139,10 @@ pub struct FrameHopResult {
     pub iceoryx2: Latency,
     pub busy_poll: Latency,
     pub uds_copy: Latency,
+    /// Zenoh over its shared-memory transport, and how many measured frames arrived in
+    /// shared memory (the rest were copied over TCP).
+    pub zenoh_shm: Latency,
+    pub zenoh_frames_in_shm: usize,
     /// Sender side, for reference: `publish()` after the pixels are written (stamp,
     /// `send()`, `notify()`), WaitSet run.
     pub send_call: Latency,
@@ -159,6 +167,11 @@ impl FrameHopResult {
             "uds_copy_p99_us": self.uds_copy.p99_us,
             "busy_poll_p50_us": self.busy_poll.p50_us,
             "busy_poll_p99_us": self.busy_poll.p99_us,
+            "zenoh_shm_p50_us": self.zenoh_shm.p50_us,
+            "zenoh_shm_p99_us": self.zenoh_shm.p99_us,
+            "zenoh_shm": self.zenoh_shm.to_json(),
+            "zenoh_frames_in_shm": self.zenoh_frames_in_shm,
+            "receivers_read_every_byte": true,
             "ratio": self.ratio(),
             "frame_bytes": self.config.frame_bytes(),
             "hops": self.config.hops,
@@ -180,7 +193,7 @@ impl FrameHopResult {
     pub fn table(&self) -> String {
         let c = &self.config;
         let mut s = format!(
-            "frame hop, {}×{} Mono8 ({} bytes), thread to thread, one-way, {} hops each in {} rounds, gap {} µs{}\n",
+            "frame hop, {}×{} Mono8 ({} bytes), thread to thread, one-way, every byte summed by the receiver, {} hops each in {} rounds, gap {} µs{}\n",
             c.width_px,
             c.height_px,
             c.frame_bytes(),
@@ -200,6 +213,7 @@ impl FrameHopResult {
         for (name, l) in [
             ("iceoryx2, WaitSet wake-up", &self.iceoryx2),
             ("iceoryx2, busy-polling receive()", &self.busy_poll),
+            ("Zenoh, shared-memory transport", &self.zenoh_shm),
             ("Unix socket, copy on each side", &self.uds_copy),
             ("wake-up floor: 8-byte Unix datagram", &self.wake_floor),
             ("(sender: publish() after the fill)", &self.send_call),
@@ -209,6 +223,12 @@ impl FrameHopResult {
                 l.p50_us, l.p99_us, l.min_us, l.max_us
             );
         }
+        s += &format!(
+            "Zenoh: {} of {} frames arrived in shared memory; Zenoh / iceoryx2 p50: {:.1}×\n",
+            self.zenoh_frames_in_shm,
+            self.zenoh_shm.samples,
+            self.zenoh_shm.p50_us / self.iceoryx2.p50_us
+        );
         s += &format!(
             "UDS / iceoryx2 p50: {:.1}× (target ≥ 10): {}; load average {} → {}\n",
             self.ratio(),
@@ -236,17 +256,53 @@ fn unique_instance(tag: &str) -> String {
     )
 }
 
-/// Keeps receive − send of one frame.
-fn record(latencies: &mut Vec<u64>, header: &tspose_ipc_types::FrameHeader, pixels: &[u8]) {
-    let now = monotonic_ns();
-    black_box((pixels.first(), pixels.last()));
-    let sent = header.trail.stamps_ns[stage::SOURCE_PUBLISHED];
-    latencies.push(now.saturating_sub(sent));
+/// The frames' pattern (every transport sends the same bytes).
+fn pattern(bytes: usize) -> Vec<u8> {
+    (0..bytes).map(|i| (i % 251) as u8).collect()
+}
+
+/// A sum over every byte after the first 8 (where the socket transports carry their stamp), as
+/// little-endian u64 words: reads the whole frame at memory speed.
+pub fn checksum(frame: &[u8]) -> u64 {
+    let body = frame.get(8..).unwrap_or_default();
+    let words = body.chunks_exact(8);
+    let tail = words
+        .remainder()
+        .iter()
+        .fold(0u64, |a, &b| a.rotate_left(8) ^ u64::from(b));
+    words
+        .map(|w| u64::from_le_bytes(w.try_into().unwrap_or_default()))
+        .fold(0u64, u64::wrapping_add)
+        .wrapping_add(tail)
+}
+
+/// Checks a received frame's sum, then keeps receive − send.
+fn record_frame(latencies: &mut Vec<u64>, expected: u64, frame: &[u8], sent_ns: u64) -> Result<(), HopError> {
+    if checksum(black_box(frame)) != expected {
+        return Err(failed("a frame arrived with the wrong checksum"));
+    }
+    latencies.push(monotonic_ns().saturating_sub(sent_ns));
+    Ok(())
+}
+
+fn record(
+    latencies: &mut Vec<u64>,
+    expected: u64,
+    header: &tspose_ipc_types::FrameHeader,
+    pixels: &[u8],
+) -> Result<(), HopError> {
+    record_frame(
+        latencies,
+        expected,
+        pixels,
+        header.trail.stamps_ns[stage::SOURCE_PUBLISHED],
+    )
 }
 
 /// The blocking receiver's event handler: frames until `total`, or a timeout.
 struct Receive<'a> {
     frames: &'a FrameSubscriber,
+    expected: u64,
     ack: &'a Waker,
     latencies: Vec<u64>,
     total: usize,
@@ -257,9 +313,18 @@ struct Receive<'a> {
 
 impl EventHandler for Receive<'_> {
     fn on_input(&mut self, _input: &str) -> Flow {
-        let latencies = &mut self.latencies;
-        if let Err(e) = self.frames.drain(|h, p| record(latencies, h, p)) {
+        let (latencies, expected) = (&mut self.latencies, self.expected);
+        let mut bad = None;
+        if let Err(e) = self.frames.drain(|h, p| {
+            if let Err(e) = record(latencies, expected, h, p) {
+                bad = Some(e);
+            }
+        }) {
             self.error = Some(e.into());
+            return Flow::Stop;
+        }
+        if let Some(e) = bad {
+            self.error = Some(e);
             return Flow::Stop;
         }
         self.last_ns = monotonic_ns();
@@ -282,6 +347,7 @@ impl EventHandler for Receive<'_> {
 /// The receiving side of the iceoryx2 hop; returns receive − send per frame.
 fn iceoryx2_receiver(
     instance: &str,
+    expected: u64,
     busy_poll: bool,
     total: usize,
     timeout: Duration,
@@ -293,12 +359,20 @@ fn iceoryx2_receiver(
     let _ = ready.send(());
     if busy_poll {
         let mut latencies = Vec::with_capacity(total);
+        let mut bad = None;
         while latencies.len() < total {
             let before = latencies.len();
             let t0 = Instant::now();
             let mut spins = 0u64;
             while latencies.len() == before {
-                frames.drain(|h, p| record(&mut latencies, h, p))?;
+                frames.drain(|h, p| {
+                    if let Err(e) = record(&mut latencies, expected, h, p) {
+                        bad = Some(e);
+                    }
+                })?;
+                if let Some(e) = bad.take() {
+                    return Err(e);
+                }
                 spins += 1;
                 if spins.is_multiple_of(4096) && t0.elapsed() > timeout {
                     return Err(failed("busy poll: no frame"));
@@ -313,6 +387,7 @@ fn iceoryx2_receiver(
     }
     let mut handler = Receive {
         frames: &frames,
+        expected,
         ack: &ack,
         latencies: Vec::with_capacity(total),
         total,
@@ -341,14 +416,15 @@ fn iceoryx2_hops(cfg: &FrameHopConfig, busy_poll: bool) -> Result<(Vec<u64>, Vec
     // `spec`: the receiver thread's end of the acknowledgement channel.
     let (ready_tx, ready_rx) = mpsc::channel();
     let rx_instance = instance.clone();
-    let receiver = std::thread::Builder::new()
-        .name("hop-rx".into())
-        .spawn(move || iceoryx2_receiver(&rx_instance, busy_poll, total, timeout, spec, ready_tx))?;
+    let source = pattern(bytes);
+    let expected = checksum(&source);
+    let receiver = std::thread::Builder::new().name("hop-rx".into()).spawn(move || {
+        iceoryx2_receiver(&rx_instance, expected, busy_poll, total, timeout, spec, ready_tx)
+    })?;
     let sent = (|| {
         ready_rx
             .recv_timeout(Duration::from_secs(10))
             .map_err(|_| failed("receiver did not start"))?;
-        let source: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
         let counters = Counters::default();
         let mut send_ns = Vec::with_capacity(total);
         for _ in 0..total {
@@ -390,24 +466,22 @@ fn uds_hops(cfg: &FrameHopConfig) -> Result<Vec<u64>, HopError> {
     let (mut tx, mut rx) = UnixStream::pair()?;
     tx.set_read_timeout(timeout)?;
     rx.set_read_timeout(timeout)?;
+    let mut frame = pattern(bytes);
+    let expected = checksum(&frame);
     let receiver =
         std::thread::Builder::new()
             .name("uds-rx".into())
-            .spawn(move || -> std::io::Result<Vec<u64>> {
+            .spawn(move || -> Result<Vec<u64>, HopError> {
                 let mut buf = vec![0u8; bytes];
                 let mut latencies = Vec::with_capacity(total);
                 for _ in 0..total {
                     rx.read_exact(&mut buf)?;
-                    let now = monotonic_ns();
-                    let mut stamp = [0u8; 8];
-                    stamp.copy_from_slice(&buf[..8]);
-                    latencies.push(now.saturating_sub(u64::from_le_bytes(stamp)));
+                    record_frame(&mut latencies, expected, &buf, stamp_of(&buf))?;
                     rx.write_all(&[1])?;
                 }
                 Ok(latencies)
             })?;
     let sent = (|| -> std::io::Result<()> {
-        let mut frame: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
         let mut ack = [0u8; 1];
         for _ in 0..total {
             frame[..8].copy_from_slice(&monotonic_ns().to_le_bytes());
@@ -427,6 +501,119 @@ fn uds_hops(cfg: &FrameHopConfig) -> Result<Vec<u64>, HopError> {
     let mut latencies = received?;
     latencies.drain(..cfg.warmup_hops.min(latencies.len()));
     Ok(latencies)
+}
+
+/// The send stamp in a frame's first 8 bytes.
+fn stamp_of(frame: &[u8]) -> u64 {
+    frame
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .map_or(0, u64::from_le_bytes)
+}
+
+/// Zenoh one-way latencies (ns) over its shared-memory transport, and how many frames arrived
+/// in shared memory: two peer sessions on loopback TCP, the frame allocated in the sender's
+/// POSIX shared-memory provider.
+fn zenoh_hops(cfg: &FrameHopConfig) -> Result<(Vec<u64>, usize), HopError> {
+    use zenoh::Wait;
+    use zenoh::shm::{BlockOn, GarbageCollect, ShmProviderBuilder};
+    let zerr = |what: &'static str| move |e: zenoh::Error| failed(format!("zenoh {what}: {e}"));
+    let bytes = cfg.frame_bytes().max(16);
+    let total = cfg.warmup_hops + cfg.hops;
+    let timeout = Duration::from_millis(cfg.timeout_ms);
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0")?;
+        l.local_addr()?.port()
+    };
+    let config = |listen: bool| -> Result<zenoh::Config, HopError> {
+        let mut c = zenoh::Config::default();
+        let endpoint = format!("[\"tcp/127.0.0.1:{port}\"]");
+        let set = |c: &mut zenoh::Config, k: &str, v: &str| {
+            c.insert_json5(k, v)
+                .map_err(|e| failed(format!("zenoh config {k}: {e}")))
+        };
+        set(&mut c, "mode", "\"peer\"")?;
+        set(&mut c, "scouting/multicast/enabled", "false")?;
+        set(&mut c, "transport/shared_memory/enabled", "true")?;
+        set(
+            &mut c,
+            if listen {
+                "listen/endpoints"
+            } else {
+                "connect/endpoints"
+            },
+            &endpoint,
+        )?;
+        if !listen {
+            set(&mut c, "listen/endpoints", "[]")?;
+        }
+        Ok(c)
+    };
+    let tx = zenoh::open(config(true)?).wait().map_err(zerr("open"))?;
+    let rx = zenoh::open(config(false)?).wait().map_err(zerr("open"))?;
+    let key = format!("tspose/bench/hop{}", unique_instance("z"));
+    let (ack_tx, ack_rx) = mpsc::channel::<()>();
+    let subscriber = rx.declare_subscriber(&key).wait().map_err(zerr("subscriber"))?;
+    let publisher = tx.declare_publisher(&key).wait().map_err(zerr("publisher"))?;
+    let source = pattern(bytes);
+    let expected = checksum(&source);
+    let receiver = std::thread::Builder::new().name("zenoh-rx".into()).spawn(
+        move || -> Result<(Vec<u64>, usize), HopError> {
+            let mut latencies = Vec::with_capacity(total);
+            let mut in_shm = 0;
+            while latencies.len() < total {
+                let sample = subscriber
+                    .recv_timeout(timeout)
+                    .map_err(|e| failed(format!("zenoh receive: {e}")))?
+                    .ok_or_else(|| failed("zenoh: no frame"))?;
+                let payload = sample.payload();
+                match payload.as_shm() {
+                    Some(shm) => {
+                        in_shm += 1;
+                        record_frame(&mut latencies, expected, shm, stamp_of(shm))?;
+                    }
+                    None => {
+                        let b = payload.to_bytes();
+                        record_frame(&mut latencies, expected, &b, stamp_of(&b))?;
+                    }
+                }
+                let _ = ack_tx.send(());
+            }
+            Ok((latencies, in_shm))
+        },
+    )?;
+    // The subscriber's declaration reaches the other session first.
+    std::thread::sleep(Duration::from_millis(300));
+    let provider = ShmProviderBuilder::default_backend(bytes * 8)
+        .wait()
+        .map_err(zerr("shared-memory provider"))?;
+    let sent = (|| -> Result<(), HopError> {
+        for _ in 0..total {
+            let mut buf = provider
+                .alloc(bytes)
+                .with_policy::<BlockOn<GarbageCollect>>()
+                .wait()
+                .map_err(|e| failed(format!("zenoh shared-memory allocation: {e:?}")))?;
+            buf[8..].copy_from_slice(&source[8..]);
+            buf[..8].copy_from_slice(&monotonic_ns().to_le_bytes());
+            publisher.put(buf).wait().map_err(zerr("put"))?;
+            ack_rx
+                .recv_timeout(timeout)
+                .map_err(|_| failed("no ack from the zenoh receiver"))?;
+            if cfg.gap_us > 0 {
+                std::thread::sleep(Duration::from_micros(cfg.gap_us));
+            }
+        }
+        Ok(())
+    })();
+    drop(publisher);
+    let received = receiver.join().map_err(|_| failed("receiver panicked"))?;
+    let _ = tx.close().wait();
+    let _ = rx.close().wait();
+    sent?;
+    let (mut latencies, in_shm) = received?;
+    latencies.drain(..cfg.warmup_hops.min(latencies.len()));
+    Ok((latencies, in_shm))
 }
 
 /// Wake-up floor (ns): an 8-byte datagram to a thread blocked in `recv()`; the sender copies
@@ -455,7 +642,7 @@ fn datagram_hops(cfg: &FrameHopConfig) -> Result<Vec<u64>, HopError> {
                 Ok(latencies)
             })?;
     let sent = (|| -> std::io::Result<()> {
-        let source: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
+        let source = pattern(bytes);
         let mut scratch = vec![0u8; bytes];
         let mut ack = [0u8; 1];
         for _ in 0..total {
@@ -503,6 +690,7 @@ pub fn run(cfg: &FrameHopConfig) -> Result<FrameHopResult, HopError> {
     let rounds = cfg.rounds.max(1);
     let (mut iceoryx2, mut send_call, mut uds, mut busy, mut floor) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut zenoh, mut zenoh_in_shm) = (Vec::new(), 0);
     for round in 0..rounds {
         // The hops split over the rounds, the remainder in the first.
         let hops = cfg.hops / rounds + if round == 0 { cfg.hops % rounds } else { 0 };
@@ -511,6 +699,9 @@ pub fn run(cfg: &FrameHopConfig) -> Result<FrameHopResult, HopError> {
         iceoryx2.extend(latencies);
         send_call.extend(send);
         uds.extend(uds_hops(&part)?);
+        let (z, in_shm) = zenoh_hops(&part)?;
+        zenoh.extend(z);
+        zenoh_in_shm += in_shm.min(hops);
         busy.extend(iceoryx2_hops(&part, true)?.0);
         floor.extend(datagram_hops(&part)?);
     }
@@ -519,6 +710,8 @@ pub fn run(cfg: &FrameHopConfig) -> Result<FrameHopResult, HopError> {
         iceoryx2: Latency::from_ns(iceoryx2),
         busy_poll: Latency::from_ns(busy),
         uds_copy: Latency::from_ns(uds),
+        zenoh_shm: Latency::from_ns(zenoh),
+        zenoh_frames_in_shm: zenoh_in_shm,
         send_call: Latency::from_ns(send_call),
         wake_floor: Latency::from_ns(floor),
         load_avg_1min: [load_before, crate::load_average_1min()],
@@ -542,7 +735,7 @@ mod tests {
             cpu_latency_zero: false,
         };
         let r = run(&cfg).unwrap();
-        for l in [r.iceoryx2, r.busy_poll, r.uds_copy, r.wake_floor] {
+        for l in [r.iceoryx2, r.busy_poll, r.uds_copy, r.zenoh_shm, r.wake_floor] {
             assert_eq!(l.samples, 21);
             assert!(l.p50_us > 0.0 && l.p50_us <= l.p99_us, "{l:?}");
         }
@@ -553,9 +746,24 @@ mod tests {
             "uds_copy_p50_us",
             "uds_copy_p99_us",
             "busy_poll_p50_us",
+            "zenoh_shm_p50_us",
             "ratio",
         ] {
             assert!(json[key].as_f64().is_some(), "{key}: {json}");
+        }
+        assert_eq!(r.zenoh_frames_in_shm, 21, "Zenoh fell back to copying over TCP");
+    }
+
+    #[test]
+    fn the_checksum_reads_every_byte_after_the_stamp() {
+        let mut f = pattern(1001);
+        let sum = checksum(&f);
+        f[..8].copy_from_slice(&[9; 8]);
+        assert_eq!(checksum(&f), sum);
+        for i in [8, 500, 1000] {
+            let mut g = f.clone();
+            g[i] ^= 1;
+            assert_ne!(checksum(&g), sum, "byte {i}");
         }
     }
 }
