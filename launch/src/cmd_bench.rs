@@ -7,8 +7,17 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+#[derive(clap::Subcommand)]
+pub enum BenchCommand {
+    /// How cost grows with the frame rate and the number of pose subscribers.
+    Scaling(crate::bench_scaling::ScalingArgs),
+}
+
 #[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct BenchArgs {
+    #[command(subcommand)]
+    command: Option<BenchCommand>,
     /// A short run (under a minute) for CI smoke tests.
     #[arg(long)]
     quick: bool,
@@ -30,7 +39,7 @@ fn exe() -> Result<PathBuf> {
 
 /// The launch files ship with the sources, not inside the binary: from `--launch-dir`, or
 /// found relative to the current directory.
-fn launch_dir(given: Option<&Path>) -> Result<PathBuf> {
+pub(crate) fn find_launch_dir(given: Option<&Path>) -> Result<PathBuf> {
     let holds_them = |d: &Path| d.join("demo.toml").is_file() && d.join("replay.toml").is_file();
     if let Some(d) = given {
         if !holds_them(d) {
@@ -457,6 +466,10 @@ fn latency_table(title: &str, s: &Value) {
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
+    match &args.command {
+        Some(BenchCommand::Scaling(a)) => return crate::bench_scaling::run(a),
+        None => {}
+    }
     let dir = std::env::temp_dir().join(format!("tspose-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let result = run_in(args, &dir);
@@ -470,7 +483,7 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         "tspose bench on {machine}{}",
         if args.quick { " (quick)" } else { "" }
     );
-    let launch_dir = launch_dir(args.launch_dir.as_deref())?;
+    let launch_dir = find_launch_dir(args.launch_dir.as_deref())?;
     let recording = match &args.recording {
         Some(r) => r.clone(),
         None => record_demo(&launch_dir, dir, if args.quick { 3.0 } else { 10.0 })?,

@@ -4,6 +4,7 @@
 
 pub mod bench_bridges;
 pub mod bench_micro;
+pub mod bench_scaling;
 pub mod cmd_bench;
 pub mod cmd_calibrate;
 pub mod cmd_doctor;

@@ -621,7 +621,9 @@ fn run_publish(rt: &Runtime, ctx: &ServiceContext, config: &ZenohConfig) -> Resu
 // ---------------------------------------------------------------------------------------------
 // subscribe
 
-/// What the Zenoh thread hands the loop.
+/// What the Zenoh thread hands the loop (by value through a bounded queue: no allocation per
+/// sample; the rare `Peer` message is as large as a sample).
+#[allow(clippy::large_enum_variant)]
 enum Received {
     Sample {
         topic: usize,

@@ -456,16 +456,19 @@ impl Runtime {
                 _ => None,
             };
             let mut until = deadline;
+            let mut slept = false;
             if let Some(t) = precise {
                 let left = t - now;
                 if left <= predict::PRECISE_SLEEP_NS {
                     std::thread::sleep(Duration::from_nanos(left));
-                    continue;
+                    // The WaitSet is still looked at (without waiting): stats, signals, inputs.
+                    slept = true;
+                } else {
+                    // Wakes between 1.5 and 0.5 ms before `t`.
+                    until = Some(t - predict::PRECISE_SLEEP_NS);
                 }
-                // Wakes between 1.5 and 0.5 ms before `t`.
-                until = Some(t - predict::PRECISE_SLEEP_NS);
             }
-            let timeout = if polling {
+            let timeout = if polling || slept {
                 Duration::ZERO
             } else {
                 until.map_or(Duration::from_secs(1), |d| {
@@ -669,4 +672,50 @@ pub fn list_nodes(instance: &str, cleanup: bool) -> Result<Vec<(String, NodeLive
 fn topic_service_name(rt: &Runtime, topic: &str) -> Result<ServiceName, NodeError> {
     let name = service_name(&rt.instance, topic);
     name.as_str().try_into().map_err(invalid_name(&name))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A loop without inputs whose deadlines come faster than the precise-sleep stretch (a
+    /// 2 kHz source) still looks at its WaitSet: the stats go out every second.
+    #[test]
+    fn fast_deadlines_without_inputs_still_publish_stats() {
+        let instance = format!("fastdl{}", std::process::id());
+        let rt = Runtime::new(&instance, "src", TopicsConfig::default()).unwrap();
+        let tool = Runtime::new_tool(&instance, "probe", TopicsConfig::default()).unwrap();
+        let stats = tool.subscriber::<ServiceStats>(topic::STATS).unwrap();
+        struct Fast {
+            next_ns: u64,
+            until_ns: u64,
+            ticks: u64,
+        }
+        impl EventHandler for Fast {
+            fn next_deadline_ns(&mut self) -> Option<u64> {
+                Some(self.next_ns)
+            }
+            fn on_deadline(&mut self, now_ns: u64) -> Flow {
+                self.ticks += 1;
+                self.next_ns += 500_000;
+                if now_ns >= self.until_ns {
+                    Flow::Stop
+                } else {
+                    Flow::Continue
+                }
+            }
+        }
+        let t0 = monotonic_ns();
+        let mut h = Fast {
+            next_ns: t0,
+            until_ns: t0 + 2_500_000_000,
+            ticks: 0,
+        };
+        rt.run(&[], &mut h).unwrap();
+        let mut n = 0;
+        stats.drain(|_| n += 1).unwrap();
+        // At the start, at 1 s and 2 s, at the end.
+        assert!(n >= 4, "{n} stats messages");
+        assert!(h.ticks > 4000, "{} ticks", h.ticks);
+    }
 }

@@ -20,11 +20,17 @@ use tspose_ipc_types::{
 };
 
 pub(crate) fn event_service(rt: &Runtime, topic: &str) -> Result<EventFactory<ipc::Service>, NodeError> {
+    // A listener per subscriber, and room for tools attaching.
+    let listeners = rt
+        .topics()
+        .get(topic)
+        .map_or(16, |s| s.max_subscribers + 8)
+        .max(16);
     rt.node()
         .service_builder(&topic_service_name(rt, topic)?)
         .event()
         .max_notifiers(16)
-        .max_listeners(16)
+        .max_listeners(listeners)
         .open_or_create()
         .map_err(|source| NodeError::Event {
             topic: topic.into(),

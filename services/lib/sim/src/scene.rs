@@ -106,6 +106,9 @@ pub struct CameraSim {
     /// The camera's timestamp counter (stamps the exposure start).
     pub clock: DeviceClockSim,
     pub transport: TransportSim,
+    /// A region of interest `[offset_x, offset_y, width, height]` (px) read out instead of the
+    /// whole sensor.
+    pub roi_px: Option<[u32; 4]>,
 }
 
 impl Default for CameraSim {
@@ -122,6 +125,7 @@ impl Default for CameraSim {
             stray_light: Vec::new(),
             clock: DeviceClockSim::default(),
             transport: TransportSim::default(),
+            roi_px: None,
         }
     }
 }
@@ -320,6 +324,11 @@ impl Scene {
         self.trajectory
             .validate()
             .map_err(|e| format!("trajectory: {e}"))?;
+        if let Some([_, _, w, h]) = self.camera.roi_px
+            && (w == 0 || h == 0)
+        {
+            return Err("`camera.roi_px`: width and height must be positive".into());
+        }
         let positive = [
             ("camera.fps", self.camera.fps),
             ("camera.spot_psf_sigma_px", self.camera.spot_psf_sigma_px),

@@ -143,18 +143,32 @@ pub struct SimFrameSource {
     schedule: Schedule,
     next_k: u64,
     render_cpu_ns: u64,
+    /// The region read out: offset x, y, width, height (px).
+    roi: [u32; 4],
 }
 
 impl SimFrameSource {
     pub fn new(scene: Scene, epoch_ns: u64, now_ns: u64) -> Result<Self, SceneError> {
         let calibration = scene.true_calibration()?;
         let c = calibration.camera();
-        let renderer = FrameRenderer::new(
-            c.width_px as usize,
-            c.height_px as usize,
-            &scene.camera,
-            scene.seed,
-        );
+        let roi = match scene.camera.roi_px {
+            Some([x, y, w, h]) => {
+                if x.saturating_add(w) > c.width_px || y.saturating_add(h) > c.height_px {
+                    return Err(SceneError::Invalid {
+                        origin: "scene".into(),
+                        message: format!(
+                            "camera.roi_px {:?} reaches beyond the {}×{} px sensor",
+                            [x, y, w, h],
+                            c.width_px,
+                            c.height_px
+                        ),
+                    });
+                }
+                [x, y, w, h]
+            }
+            None => [0, 0, c.width_px, c.height_px],
+        };
+        let renderer = FrameRenderer::new(roi[2] as usize, roi[3] as usize, &scene.camera, scene.seed);
         let latency_s = scene.camera.exposure_us * 0.5e-6 + scene.camera.readout_latency_ms * 1e-3;
         let schedule = Schedule::new(epoch_ns, scene.camera.fps, latency_s);
         let next_k = schedule.next_after(now_ns);
@@ -165,6 +179,7 @@ impl SimFrameSource {
             schedule,
             next_k,
             render_cpu_ns: 0,
+            roi,
         })
     }
 }
@@ -192,8 +207,7 @@ impl Acquisition for SimFrameSource {
 
 impl FrameSource for SimFrameSource {
     fn size(&self) -> (u32, u32) {
-        let c = self.calibration.camera();
-        (c.width_px, c.height_px)
+        (self.roi[2], self.roi[3])
     }
 
     fn fill(&mut self, header: &mut FrameHeader, pixels: &mut FrameBuf<'_>) -> Option<Truth> {
@@ -201,9 +215,10 @@ impl FrameSource for SimFrameSource {
         self.next_k += 1;
         let t_s = self.schedule.scene_time_s(k);
         let truth = self.scene.truth(t_s);
+        let [ox, oy, _, _] = self.roi;
         let spot = observe(&truth.pose, &self.calibration)
             .ok()
-            .map(|o| (o.spot.u_px, o.spot.v_px));
+            .map(|o| (o.spot.u_px - f64::from(ox), o.spot.v_px - f64::from(oy)));
         let cpu0 = thread_cpu_ns();
         self.renderer.render_into(k, spot, pixels);
         self.render_cpu_ns += thread_cpu_ns().saturating_sub(cpu0);
@@ -219,6 +234,8 @@ impl FrameSource for SimFrameSource {
             height_px: h,
             stride_bytes: w,
             pixel_format: pixel_format::MONO8,
+            offset_x_px: ox,
+            offset_y_px: oy,
             exposure_us: self.scene.camera.exposure_us as f32,
             ..FrameHeader::default()
         };
@@ -231,8 +248,8 @@ impl FrameSource for SimFrameSource {
             roll_rad: p.roll_rad,
             pitch_rad: p.pitch_rad,
             yaw_rad: p.yaw_rad,
-            spot_u_px: spot.map_or(f64::NAN, |s| s.0),
-            spot_v_px: spot.map_or(f64::NAN, |s| s.1),
+            spot_u_px: spot.map_or(f64::NAN, |s| s.0 + f64::from(ox)),
+            spot_v_px: spot.map_or(f64::NAN, |s| s.1 + f64::from(oy)),
         })
     }
 }
@@ -298,5 +315,35 @@ mod tests {
         assert!(pixels[v * 1280 + u] > 80, "spot drawn at the truth pixel");
         assert_eq!(src.next_due_ns(), Some(1_000_000_000 + 12_000_000));
         assert!(src.take_simulation_cpu_ns() > 0 || cfg!(miri));
+    }
+
+    #[test]
+    fn a_region_of_interest_is_read_out_with_its_offset() {
+        let s = scene(
+            "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[camera]\nroi_px = [512, 384, 256, 256]\n",
+        );
+        let mut src = SimFrameSource::new(s, 1_000_000_000, 1_000_000_000).unwrap();
+        assert_eq!(src.size(), (256, 256));
+        let mut header = FrameHeader::default();
+        let mut memory = vec![std::mem::MaybeUninit::<u8>::uninit(); 256 * 256];
+        let mut frame = FrameBuf::new(&mut memory);
+        let truth = src.fill(&mut header, &mut frame).unwrap();
+        assert_eq!(
+            (header.width_px, header.offset_x_px, header.offset_y_px),
+            (256, 512, 384)
+        );
+        let pixels = frame.pixels_mut().expect("every byte written");
+        let (u, v) = (
+            truth.spot_u_px.round() as usize - 512,
+            truth.spot_v_px.round() as usize - 384,
+        );
+        assert!(
+            pixels[v * 256 + u] > 80,
+            "spot drawn at the truth pixel, in the region"
+        );
+        let outside = scene(
+            "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[camera]\nroi_px = [1200, 0, 256, 256]\n",
+        );
+        assert!(SimFrameSource::new(outside, 0, 0).is_err());
     }
 }
