@@ -11,6 +11,10 @@ use std::time::{Duration, Instant};
 pub enum BenchCommand {
     /// How cost grows with the frame rate and the number of pose subscribers.
     Scaling(crate::bench_scaling::ScalingArgs),
+    /// The GenICam camera service against Aravis's fake camera: copy against zero copy
+    /// (cargo feature `genicam`).
+    #[cfg(feature = "genicam")]
+    Genicam(crate::bench_genicam::GenicamBenchArgs),
 }
 
 #[derive(clap::Args)]
@@ -468,6 +472,8 @@ fn latency_table(title: &str, s: &Value) {
 pub fn run(args: &BenchArgs) -> Result<()> {
     match &args.command {
         Some(BenchCommand::Scaling(a)) => return crate::bench_scaling::run(a),
+        #[cfg(feature = "genicam")]
+        Some(BenchCommand::Genicam(a)) => return crate::bench_genicam::run(a),
         None => {}
     }
     let dir = std::env::temp_dir().join(format!("tspose-bench-{}", std::process::id()));

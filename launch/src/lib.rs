@@ -3,6 +3,8 @@
 //! sub-commands of the `tspose` binary, each a module with its arguments and entry point.
 
 pub mod bench_bridges;
+#[cfg(feature = "genicam")]
+pub mod bench_genicam;
 pub mod bench_micro;
 pub mod bench_scaling;
 pub mod cmd_bench;

@@ -6,8 +6,12 @@
 //! Data path: Aravis's stream thread fills a pool of `buffers` Aravis buffers; the source
 //! runtime's device thread pops them, counts incomplete or failed ones (and frames lost for
 //! want of a free buffer) as errors and gives those straight back, and hands complete ones
-//! over its ring to the service loop, waking it. The loop copies the pixels once into the
-//! loaned shared-memory slice and gives the buffer back to the stream.
+//! over its ring to the service loop, waking it. With `zero_copy` (the default) every Aravis
+//! buffer is made over a frame loaned from the iceoryx2 frame topic, so the camera's data lands
+//! in shared memory: the loop sends the frame its buffer completed and lends the stream a new
+//! one. Where no frame can be loaned (every one held by subscribers) the stream gets a buffer
+//! of its own (logged once) whose frames the loop copies into a loaned slice, stamping the
+//! copy's start (`copy_started`).
 //!
 //! Times: the buffer timestamp (the camera's clock, in ns: Aravis converts GigE Vision ticks
 //! with the device's tick frequency) goes into `FrameHeader::device_time_ns`, the instant the
@@ -51,6 +55,9 @@ pub struct GenicamConfig {
     /// Frame rate: AcquisitionFrameRate in `free_run`, the trigger rate in `software`.
     pub fps: Option<f64>,
     pub trigger: Trigger,
+    /// Aravis writes frames straight into shared memory (see the module notes); `false`: every
+    /// frame is copied once from Aravis's own buffers.
+    pub zero_copy: bool,
     /// Aravis buffers in the pool (frames in flight between the camera and the loop).
     pub buffers: usize,
 }
@@ -67,6 +74,7 @@ impl Default for GenicamConfig {
             gain_db: None,
             fps: None,
             trigger: Trigger::FreeRun,
+            zero_copy: true,
             buffers: 8,
         }
     }
@@ -124,7 +132,9 @@ mod source {
     use tspose_node::source::{
         Acquisition, Backoff, Connect, DeviceError, DeviceSession, DeviceThread, FrameSource,
     };
-    use tspose_node::{FrameBuf, Runtime, WakeReceiver, monotonic_ns};
+    use tspose_node::{
+        FrameBuf, FramePublisher, LoanedFrame, Runtime, WakeReceiver, WrittenFrame, monotonic_ns,
+    };
 
     /// The fixed receive socket buffer of a GigE Vision stream: with the default (auto-sized)
     /// buffer nearly every frame arrives with missing packets.
@@ -179,7 +189,9 @@ mod source {
     /// An open camera streaming into the buffer pool.
     pub struct GenicamFrameSource {
         camera: Camera,
-        stream: Stream,
+        /// Dropped at `stop` (which joins Aravis's stream thread and frees its buffers).
+        stream: Option<Stream>,
+        final_statistics: (u64, u64, u64),
         thread: DeviceThread<Pending>,
         geometry: Geometry,
         offset: (u32, u32),
@@ -187,6 +199,18 @@ mod source {
         gain_db: f32,
         model: String,
         stopped: bool,
+        /// Aravis buffers over loaned frames (see the module notes).
+        zero_copy: bool,
+        payload_bytes: usize,
+        buffers: usize,
+        acquiring: bool,
+        /// The frames lent to the stream, by the address Aravis writes to.
+        lent: Vec<(usize, LoanedFrame)>,
+        /// A popped buffer of Aravis's own, waiting for `fill`.
+        to_copy: Option<Pending>,
+        copied: u64,
+        zero_copied: u64,
+        fallback_logged: bool,
     }
 
     /// Opens the camera and sets Mono8 and the configured region (read back and compared):
@@ -292,15 +316,23 @@ mod source {
                     geometry.width, geometry.height
                 )));
             }
-            // The pool: Aravis allocates each buffer. It could fill memory of ours
-            // (`Buffer::new_preallocated_*`), but a buffer must stay with the stream until it
-            // is popped, while a loaned iceoryx2 slice exists only inside one
-            // `FramePublisher::publish` call (loan, fill, send): so the loop copies each frame
-            // once from the Aravis buffer into the loaned slice.
-            for _ in 0..config.buffers {
-                stream.push_buffer(Buffer::new_allocate(payload));
+            let frame_bytes = geometry.width as usize * geometry.height as usize;
+            let zero_copy = config.zero_copy && payload == frame_bytes;
+            if config.zero_copy && !zero_copy {
+                tracing::warn!(
+                    payload,
+                    frame_bytes,
+                    "genicam: the payload is not the bare Mono8 frame (chunk data?); frames are copied"
+                );
             }
-            camera.start_acquisition().map_err(arv("start acquisition"))?;
+            // Zero copy: the buffers come with the frame publisher (`lend`), and so does the
+            // start of the acquisition.
+            if !zero_copy {
+                for _ in 0..config.buffers {
+                    stream.push_buffer(Buffer::new_allocate(payload));
+                }
+                camera.start_acquisition().map_err(arv("start acquisition"))?;
+            }
             let period = match config.trigger {
                 Trigger::Software => config.fps.map(|f| Duration::from_secs_f64(1.0 / f)),
                 _ => None,
@@ -341,15 +373,90 @@ mod source {
             );
             Ok(Self {
                 camera,
-                stream,
+                stream: Some(stream),
                 thread,
+                final_statistics: (0, 0, 0),
                 geometry,
                 offset: (got.0, got.1),
                 exposure_us,
                 gain_db,
                 model,
                 stopped: false,
+                zero_copy,
+                payload_bytes: payload,
+                buffers: config.buffers,
+                acquiring: !zero_copy,
+                lent: Vec::with_capacity(config.buffers),
+                to_copy: None,
+                copied: 0,
+                zero_copied: 0,
+                fallback_logged: false,
             })
+        }
+
+        /// Frames copied from Aravis's own buffers, and frames sent from the buffer the camera
+        /// wrote (zero copy).
+        pub fn frames_copied(&self) -> u64 {
+            self.copied
+        }
+
+        pub fn frames_zero_copy(&self) -> u64 {
+            self.zero_copied
+        }
+
+        /// Lends the stream one buffer over a loaned frame, or one of Aravis's own where no
+        /// frame can be loaned.
+        fn lend_one(&mut self, frames: &FramePublisher) {
+            match frames.loan_frame(self.payload_bytes) {
+                Ok(mut frame) => {
+                    let data = frame.as_mut_ptr();
+                    // SAFETY: `data` points to `payload_bytes` writable bytes of shared memory
+                    // that stay allocated while `frame` is kept in `self.lent`: until the stream
+                    // hands this buffer back (`take_written`) or is stopped with its buffers
+                    // deleted (`stop`). Aravis does not free preallocated data.
+                    let buffer: Buffer = unsafe {
+                        use aravis::glib::translate::FromGlibPtrFull;
+                        Buffer::from_glib_full(aravis_sys::arv_buffer_new_full(
+                            self.payload_bytes,
+                            data.cast(),
+                            std::ptr::null_mut(),
+                            None,
+                        ))
+                    };
+                    self.lent.push((data as usize, frame));
+                    if let Some(stream) = &self.stream {
+                        stream.push_buffer(buffer);
+                    }
+                }
+                Err(e) => {
+                    if !std::mem::replace(&mut self.fallback_logged, true) {
+                        tracing::warn!(
+                            "genicam: no frame to loan ({e}); the stream gets a buffer of its own, whose frames are copied"
+                        );
+                    }
+                    if let Some(stream) = &self.stream {
+                        stream.push_buffer(Buffer::new_allocate(self.payload_bytes));
+                    }
+                }
+            }
+        }
+
+        fn header_of(&self, buffer: &Buffer, acquired_ns: u64) -> FrameHeader {
+            let (w, h) = (self.geometry.width, self.geometry.height);
+            let mut header = FrameHeader {
+                device_time_ns: buffer.timestamp(),
+                width_px: w,
+                height_px: h,
+                stride_bytes: w,
+                pixel_format: pixel_format::MONO8,
+                offset_x_px: self.offset.0,
+                offset_y_px: self.offset.1,
+                exposure_us: self.exposure_us,
+                gain_db: self.gain_db,
+                ..FrameHeader::default()
+            };
+            header.trail.stamp(stage::ACQUIRED, acquired_ns);
+            header
         }
 
         /// Vendor, model and id of the camera.
@@ -369,7 +476,9 @@ mod source {
 
         /// Aravis's stream statistics: (completed buffers, failures, underruns).
         pub fn statistics(&self) -> (u64, u64, u64) {
-            self.stream.statistics()
+            self.stream
+                .as_ref()
+                .map_or(self.final_statistics, |s| s.statistics())
         }
     }
 
@@ -405,6 +514,13 @@ mod source {
                 tracing::warn!("genicam: stop acquisition: {e}");
             }
             let (completed, failures, underruns) = self.statistics();
+            self.final_statistics = (completed, failures, underruns);
+            // No buffer stays with Aravis once its frame's memory goes back to the pool: the
+            // last reference to the stream goes (the reader thread, which held the other, was
+            // joined above), which joins Aravis's stream thread and frees its buffers.
+            self.to_copy = None;
+            self.stream = None;
+            self.lent.clear();
             tracing::info!(
                 camera = %self.model,
                 frames = self.produced(),
@@ -412,6 +528,8 @@ mod source {
                 completed,
                 failures,
                 underruns,
+                zero_copy = self.zero_copied,
+                copied = self.copied,
                 "genicam source stopped"
             );
         }
@@ -429,11 +547,67 @@ mod source {
         }
 
         fn ready(&mut self) -> bool {
-            !self.thread.is_empty()
+            self.to_copy.is_some() || !self.thread.is_empty()
+        }
+
+        fn loaned_frames(&self) -> usize {
+            if self.zero_copy { self.buffers } else { 0 }
+        }
+
+        fn lend(&mut self, frames: &FramePublisher) {
+            if !self.zero_copy || self.acquiring {
+                return;
+            }
+            for _ in 0..self.buffers {
+                self.lend_one(frames);
+            }
+            match self.camera.start_acquisition() {
+                Ok(()) => self.acquiring = true,
+                Err(e) => tracing::error!("genicam: start acquisition: {e}"),
+            }
+        }
+
+        fn take_written(&mut self, frames: &FramePublisher) -> Option<WrittenFrame> {
+            if !self.zero_copy {
+                return None;
+            }
+            let p = self.to_copy.take().or_else(|| self.thread.pop())?;
+            let mut size = 0usize;
+            // SAFETY: `p.buffer` is a live ArvBuffer the stream handed back; the pointer and
+            // size describe its image part.
+            let data = unsafe {
+                use aravis::glib::translate::ToGlibPtr;
+                aravis_sys::arv_buffer_get_image_data(p.buffer.to_glib_none().0, &mut size)
+            };
+            let Some(i) = self.lent.iter().position(|(a, _)| *a == data as usize) else {
+                // One of Aravis's own buffers: `fill` copies it.
+                self.to_copy = Some(p);
+                return None;
+            };
+            let (_, frame) = self.lent.swap_remove(i);
+            let header = self.header_of(&p.buffer, p.acquired_ns);
+            let complete = size == frame.len();
+            // The ArvBuffer goes; its data is the frame, which Aravis does not free.
+            drop(p);
+            self.lend_one(frames);
+            if !complete {
+                tracing::warn!(
+                    size,
+                    len = frame.len(),
+                    "genicam: image shorter than the frame, dropped"
+                );
+                return None;
+            }
+            self.zero_copied += 1;
+            // SAFETY: the reader accepted this buffer (`Geometry::accepts`: status Success, a
+            // Mono8 image of the frame's width and height, no padding), and its image data is
+            // the whole loaned frame (same start, same length): the camera wrote every byte.
+            Some(unsafe { frame.assume_written(header) })
         }
 
         fn fill(&mut self, header: &mut FrameHeader, pixels: &mut FrameBuf<'_>) -> Option<Truth> {
-            let Some(Pending { buffer, acquired_ns }) = self.thread.pop() else {
+            let Some(Pending { buffer, acquired_ns }) = self.to_copy.take().or_else(|| self.thread.pop())
+            else {
                 // `ready()` said there is one; never send unwritten memory.
                 pixels.fill(0);
                 return None;
@@ -446,28 +620,20 @@ mod source {
                 aravis_sys::arv_buffer_get_image_data(buffer.to_glib_none().0, &mut size)
             };
             let len = pixels.len();
+            let copy_started_ns = monotonic_ns();
             if data.is_null() || size < len {
                 pixels.fill(0);
                 tracing::warn!(size, len, "genicam: image data shorter than the frame");
             } else {
                 // SAFETY: `data` points to `size >= len` readable bytes (see above).
                 pixels.write_from(unsafe { std::slice::from_raw_parts(data, len) });
+                self.copied += 1;
             }
-            let (w, h) = self.size();
-            *header = FrameHeader {
-                device_time_ns: buffer.timestamp(),
-                width_px: w,
-                height_px: h,
-                stride_bytes: w,
-                pixel_format: pixel_format::MONO8,
-                offset_x_px: self.offset.0,
-                offset_y_px: self.offset.1,
-                exposure_us: self.exposure_us,
-                gain_db: self.gain_db,
-                ..FrameHeader::default()
-            };
-            header.trail.stamp(stage::ACQUIRED, acquired_ns);
-            self.stream.push_buffer(buffer);
+            *header = self.header_of(&buffer, acquired_ns);
+            header.trail.stamp(stage::COPY_STARTED, copy_started_ns);
+            if let Some(stream) = &self.stream {
+                stream.push_buffer(buffer);
+            }
             None
         }
     }

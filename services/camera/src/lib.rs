@@ -51,7 +51,8 @@ impl CameraConfig {
 pub fn run(rt: &Runtime, config: &CameraConfig, source: &mut dyn FrameSource) -> Result<(), SourceError> {
     let (w, h) = source.size();
     let len = w as usize * h as usize;
-    let frames = rt.frame_publisher(len)?;
+    let frames = rt.frame_publisher_with_loans(len, source.loaned_frames() + 2)?;
+    source.lend(&frames);
     let mut truth_publisher = None;
     let mut mapper = ClockMapper::new(config.clock);
     run_acquisition(rt, source, |rt, source, _now_ns| {
@@ -61,14 +62,20 @@ pub fn run(rt: &Runtime, config: &CameraConfig, source: &mut dyn FrameSource) ->
         }
         let mut truth = None;
         let mut relocking = None;
-        let sent = frames.publish(counters, len, |header, pixels| {
-            truth = source.fill(header, pixels);
-            // The device stamps the exposure start; the frame measures its middle.
+        // The device stamps the exposure start; the frame measures its middle.
+        let mut map_time = |header: &mut tspose_ipc_types::FrameHeader| {
             let start = mapper.map(header.device_time_ns, header.trail.stamps_ns[stage::ACQUIRED]);
             relocking = Some(start.relocking);
             header.exposure_mid_time_ns = start.host_ns + (f64::from(header.exposure_us) * 500.0) as u64;
-            true
-        });
+        };
+        let sent = match source.take_written(&frames) {
+            Some(written) => frames.send_written(counters, written, map_time).map(Some),
+            None => frames.publish(counters, len, |header, pixels| {
+                truth = source.fill(header, pixels);
+                map_time(header);
+                true
+            }),
+        };
         match sent {
             Ok(_) => Counters::add(&counters.processed, 1),
             Err(e) => {

@@ -192,6 +192,8 @@ fn free_run_frames_arrive_with_plausible_headers() {
         fps: Some(20.0),
         trigger: Trigger::FreeRun,
         buffers: 8,
+        // `fill` (the copy) directly; the zero-copy path is tested below.
+        zero_copy: false,
         ..GenicamConfig::default()
     };
     let rt = runtime("free-run");
@@ -223,6 +225,7 @@ fn software_trigger_and_roi() {
         fps: Some(10.0),
         trigger: Trigger::Software,
         buffers: 4,
+        zero_copy: false,
         ..GenicamConfig::default()
     };
     let rt = runtime("software");
@@ -230,6 +233,65 @@ fn software_trigger_and_roi() {
     let fps = check_headers(&r, 320, 240, (64, 32));
     assert!((fps - 10.0).abs() < 1.5, "{fps} fps, triggered at 10");
     assert!(r.errors <= 2, "{} errors", r.errors);
+}
+
+/// Zero copy: every frame is the shared memory the camera's stream wrote (the subscriber sees
+/// the pixels at the address Aravis filled), no frame is copied, and stopping gives every
+/// loaned frame back.
+#[test]
+fn zero_copy_frames_are_written_by_the_stream_into_shared_memory() {
+    let _port = FAKE_CAMERA_PORT.lock().unwrap_or_else(|e| e.into_inner());
+    let fake = FakeCamera::start("TSPOSE4");
+    let config = GenicamConfig {
+        device_id: Some(fake.device_id.clone()),
+        width_px: Some(640),
+        height_px: Some(480),
+        fps: Some(30.0),
+        buffers: 4,
+        ..GenicamConfig::default()
+    };
+    assert!(config.zero_copy, "the default");
+    let rt = runtime("zero-copy");
+    let mut source = open(&rt, &config);
+    assert_eq!(source.loaned_frames(), 4);
+    let frames = rt
+        .frame_publisher_with_loans(640 * 480, source.loaned_frames() + 2)
+        .unwrap();
+    let subscriber = rt.frame_subscriber().unwrap();
+    source.lend(&frames);
+    let counters = tspose_node::Counters::default();
+    let (mut sent, mut received, mut levels) = (0, 0, 0);
+    let t0 = Instant::now();
+    while sent < 30 && t0.elapsed() < Duration::from_secs(10) {
+        if !source.ready() {
+            std::thread::sleep(Duration::from_millis(2));
+            continue;
+        }
+        let written = source
+            .take_written(&frames)
+            .expect("a zero-copy frame, not one to copy");
+        frames.send_written(&counters, written, |_| {}).unwrap();
+        sent += 1;
+        subscriber
+            .drain(|h, px| {
+                received += 1;
+                assert_eq!((h.width_px, h.height_px, px.len()), (640, 480, 640 * 480));
+                assert!(h.trail.stamps_ns[stage::ACQUIRED] > 0);
+                assert_eq!(h.trail.stamps_ns[stage::COPY_STARTED], 0, "no copy");
+                let mut seen = [false; 256];
+                px.iter().for_each(|&p| seen[p as usize] = true);
+                levels = levels.max(seen.iter().filter(|&&s| s).count());
+            })
+            .unwrap();
+    }
+    assert_eq!(sent, 30, "30 frames within 10 s");
+    assert_eq!(received, 30);
+    assert!(levels > 8, "the camera's test pattern arrived, not a flat frame");
+    assert_eq!((source.frames_zero_copy(), source.frames_copied()), (30, 0));
+    source.stop();
+    // Every loaned frame came back: the publisher can loan its whole pool again.
+    let again: Vec<_> = (0..6).map(|_| frames.loan_frame(640 * 480).unwrap()).collect();
+    assert_eq!(again.len(), 6);
 }
 
 #[test]

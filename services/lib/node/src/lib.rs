@@ -25,7 +25,10 @@ use tspose_ipc_types::{ServiceHealth, ServiceStats, clock_state, health_state, s
 
 pub use context::ServiceContext;
 pub use error::{NodeError, SendError};
-pub use ports::{FrameBuf, FramePublisher, FrameSubscriber, Publisher, Sequenced, SetSequence, Subscriber};
+pub use ports::{
+    FrameBuf, FramePublisher, FrameSubscriber, LoanedFrame, Publisher, Sequenced, SetSequence, Subscriber,
+    WrittenFrame,
+};
 pub use predict::WaitMode;
 pub use topics::{TopicSettings, TopicsConfig};
 pub use tspose_time::monotonic_ns;
@@ -242,7 +245,17 @@ impl Runtime {
 
     /// The frame topic's publisher: `[u8]` slices of up to `max_frame_bytes` with a [`FrameHeader`].
     pub fn frame_publisher(&self, max_frame_bytes: usize) -> Result<FramePublisher, NodeError> {
-        FramePublisher::create(self, max_frame_bytes)
+        FramePublisher::create(self, max_frame_bytes, 2)
+    }
+
+    /// A frame publisher that can hold `max_loaned` frames loaned at once (a zero-copy camera
+    /// keeps one per device buffer, plus one for copies).
+    pub fn frame_publisher_with_loans(
+        &self,
+        max_frame_bytes: usize,
+        max_loaned: usize,
+    ) -> Result<FramePublisher, NodeError> {
+        FramePublisher::create(self, max_frame_bytes, max_loaned)
     }
 
     pub fn frame_subscriber(&self) -> Result<FrameSubscriber, NodeError> {

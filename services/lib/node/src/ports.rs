@@ -370,11 +370,47 @@ pub struct FramePublisher {
     max_frame_bytes: usize,
 }
 
+/// A frame sample loaned ahead of its frame, for a device to write into (zero-copy
+/// acquisition): uninitialised until [`FramePublisher::send_loaned`] says it was written.
+pub struct LoanedFrame {
+    sample: iceoryx2::sample_mut_uninit::SampleMutUninit<ipc::Service, [MaybeUninit<u8>], FrameHeader>,
+}
+
+impl LoanedFrame {
+    /// Where the device writes the frame (valid while `self` lives).
+    pub fn as_mut_ptr(&mut self) -> *mut u8 {
+        self.sample.payload_mut().as_mut_ptr().cast::<u8>()
+    }
+
+    pub fn len(&self) -> usize {
+        self.sample.payload().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The frame as written, with its header.
+    ///
+    /// # Safety
+    /// Every byte of the frame was written (the device reported it complete).
+    pub unsafe fn assume_written(self, header: FrameHeader) -> WrittenFrame {
+        WrittenFrame { frame: self, header }
+    }
+}
+
+/// A loaned frame its device wrote whole ([`LoanedFrame::assume_written`]), ready to send.
+pub struct WrittenFrame {
+    frame: LoanedFrame,
+    header: FrameHeader,
+}
+
 impl FramePublisher {
-    pub(crate) fn create(rt: &Runtime, max_frame_bytes: usize) -> Result<Self, NodeError> {
+    pub(crate) fn create(rt: &Runtime, max_frame_bytes: usize, max_loaned: usize) -> Result<Self, NodeError> {
         let publisher = frame_service(rt, Sizing::Instance)?
             .publisher_builder()
             .initial_max_slice_len(max_frame_bytes)
+            .max_loaned_samples(max_loaned.max(2))
             .create()
             .map_err(|source| NodeError::Publisher {
                 topic: topic::FRAMES.into(),
@@ -390,6 +426,39 @@ impl FramePublisher {
 
     pub fn max_frame_bytes(&self) -> usize {
         self.max_frame_bytes
+    }
+
+    /// Loans a frame of `len` bytes to be written later (by a device, straight into shared
+    /// memory) and sent with [`Self::send_loaned`].
+    pub fn loan_frame(&self, len: usize) -> Result<LoanedFrame, SendError> {
+        let sample = self.publisher.loan_slice_uninit(len).map_err(SendError::Loan)?;
+        Ok(LoanedFrame { sample })
+    }
+
+    /// Sends a written frame, its header edited by `finish` (clock mapping), stamped and
+    /// numbered as [`Self::publish`] does.
+    pub fn send_written(
+        &self,
+        counters: &Counters,
+        written: WrittenFrame,
+        finish: impl FnOnce(&mut FrameHeader),
+    ) -> Result<u64, SendError> {
+        let WrittenFrame {
+            mut frame,
+            mut header,
+        } = written;
+        finish(&mut header);
+        let seq = self.numbering.assign(header.sequence);
+        header.sequence = seq;
+        header.trail.stamp(stage::SOURCE_PUBLISHED, crate::monotonic_ns());
+        *frame.sample.user_header_mut() = header;
+        // SAFETY: a `WrittenFrame` is made only by `assume_written`, whose caller guarantees
+        // that every byte of the payload was written.
+        let sample = unsafe { frame.sample.assume_init() };
+        sample.send().map_err(SendError::Send)?;
+        self.notifier.notify().map_err(SendError::Notify)?;
+        Counters::add(&counters.published, 1);
+        Ok(seq)
     }
 
     /// Loans `len` bytes, calls `fill(header, pixels)` to write every byte and the header,

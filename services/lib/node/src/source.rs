@@ -80,6 +80,17 @@ pub trait FrameSource: Acquisition {
         header: &mut tspose_ipc_types::FrameHeader,
         pixels: &mut crate::FrameBuf<'_>,
     ) -> Option<tspose_ipc_types::Truth>;
+    /// Frames the source keeps loaned at once for its device to write into (zero copy).
+    fn loaned_frames(&self) -> usize {
+        0
+    }
+    /// Loans the device's buffers from `frames` (called once, before the first frame).
+    fn lend(&mut self, _frames: &crate::FramePublisher) {}
+    /// The next frame when the device wrote it into a frame loaned from `frames`; `None`:
+    /// [`Self::fill`] (a copy) is called instead.
+    fn take_written(&mut self, _frames: &crate::FramePublisher) -> Option<crate::WrittenFrame> {
+        None
+    }
 }
 
 /// A message whose measurement time the source runtime maps from its (device, receive) pair.
