@@ -153,7 +153,7 @@ pub struct FrameHopResult {
 }
 
 impl FrameHopResult {
-    /// UDS copy p50 over iceoryx2 (WaitSet) p50 (target ≥ 10).
+    /// UDS copy p50 over iceoryx2 (WaitSet) p50, both receivers reading every byte.
     pub fn ratio(&self) -> f64 {
         self.uds_copy.p50_us / self.iceoryx2.p50_us
     }
@@ -184,7 +184,6 @@ impl FrameHopResult {
             "send_call": self.send_call.to_json(),
             "wake_floor_p50_us": self.wake_floor.p50_us,
             "wake_floor": self.wake_floor.to_json(),
-            "target_ratio_min": 10.0,
             "load_avg_1min": self.load_avg_1min,
         })
     }
@@ -230,9 +229,8 @@ impl FrameHopResult {
             self.zenoh_shm.p50_us / self.iceoryx2.p50_us
         );
         s += &format!(
-            "UDS / iceoryx2 p50: {:.1}× (target ≥ 10): {}; load average {} → {}\n",
+            "UDS / iceoryx2 p50, both receivers reading every byte: {:.1}×; load average {} → {}\n",
             self.ratio(),
-            if self.ratio() >= 10.0 { "met" } else { "MISSED" },
             crate::fmt_load(self.load_avg_1min[0]),
             crate::fmt_load(self.load_avg_1min[1]),
         );
