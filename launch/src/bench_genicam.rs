@@ -66,7 +66,9 @@ fn round(args: &GenicamBenchArgs, serial: &str, zero_copy: bool, seconds: f64, n
             "instance = \"{instance}\"\n\n[[service]]\nname = \"camera\"\nkind = \"camera\"\n\n\
              [service.config]\nsource = \"genicam\"\nclock = {{ device_clock = true, min_delay_ms = 3.0 }}\n\n\
              [service.config.genicam]\ndevice_id = \"Aravis-Fake-{serial}\"\nwidth_px = {}\nheight_px = {}\n\
-             fps = {}\nbuffers = 8\nzero_copy = {zero_copy}\n",
+             fps = {}\nbuffers = 8\nzero_copy = {zero_copy}\n\n\
+             # As the replay pipeline runs: idle cores poll, so a wake-up is not a vCPU's exit.\n\
+             [realtime]\ncpu_dma_latency_us = 0\n",
             args.width_px, args.height_px, args.fps
         ),
     )?;
