@@ -4,6 +4,7 @@
 //! in alternating rounds of one run: completion (the buffer popped, `acquired`) → published
 //! latency at the frame topic, and the camera service's CPU per frame.
 
+use crate::bench_scaling::quantile;
 use anyhow::{Context, Result, bail};
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -45,13 +46,6 @@ struct Round {
     copies: usize,
     cpu_percent: f64,
     frames_per_s: f64,
-}
-
-fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 fn round(args: &GenicamBenchArgs, serial: &str, zero_copy: bool, seconds: f64, n: usize) -> Result<Round> {

@@ -619,22 +619,15 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         f(&rep["seconds"]),
         mx["poses"]
     );
+    let mut est_row = realtime_row(&rt_est);
+    est_row["fusion_cpu_percent"] = rt_est["cpu_percent"]["fusion"].clone();
     let mut out = json!({
         "machine": machine,
         "quick": args.quick,
         "realtime_100fps": realtime_row(&rt),
         "realtime_100fps_predictive": realtime_row(&rt_pred),
         "realtime_100fps_estimate_predictive": realtime_row(&rt_est_pred),
-        "realtime_100fps_estimate": {
-            "end_to_end_p50_us": rt_est["latency_us"]["end_to_end"]["p50"],
-            "end_to_end_p99_us": rt_est["latency_us"]["end_to_end"]["p99"],
-            "end_to_end_p999_us": rt_est["latency_us"]["end_to_end"]["p999"],
-            "latency_us": rt_est["latency_us"],
-            "poses_per_s": rt_est["pose_rate_hz"],
-            "dropped": rt_est["dropped"],
-            "cpu_percent": rt_est["cpu_percent"],
-            "fusion_cpu_percent": rt_est["cpu_percent"]["fusion"],
-        },
+        "realtime_100fps_estimate": est_row,
         "foxglove": foxglove,
         "bridges": bridges,
         "replay_max_speed": {
