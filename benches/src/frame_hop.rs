@@ -580,8 +580,19 @@ fn zenoh_hops(cfg: &FrameHopConfig) -> Result<(Vec<u64>, usize), HopError> {
             Ok((latencies, in_shm))
         },
     )?;
-    // The subscriber's declaration reaches the other session first.
-    std::thread::sleep(Duration::from_millis(300));
+    // The subscriber's declaration reaches the publisher's session first.
+    let t0 = Instant::now();
+    while !publisher
+        .matching_status()
+        .wait()
+        .map_err(zerr("matching status"))?
+        .matching()
+    {
+        if t0.elapsed() > timeout {
+            return Err(failed("zenoh: the subscriber never matched"));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
     let provider = ShmProviderBuilder::default_backend(bytes * 8)
         .wait()
         .map_err(zerr("shared-memory provider"))?;

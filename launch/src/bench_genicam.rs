@@ -94,12 +94,16 @@ fn round(args: &GenicamBenchArgs, serial: &str, zero_copy: bool, seconds: f64, n
     let (mut latencies_us, mut copies) = (Vec::new(), 0);
     let t0 = Instant::now();
     while t0.elapsed().as_secs_f64() < seconds {
+        // Woken by the frame topic's event (the stamps are the camera's, not this wait's).
+        frames
+            .listener()
+            .timed_wait(|_| {}, Duration::from_millis(100))
+            .map_err(|e| anyhow::anyhow!("frame listener: {e:?}"))?;
         frames.drain(|h, _| {
             let t = &h.trail.stamps_ns;
             latencies_us.push(t[stage::SOURCE_PUBLISHED].saturating_sub(t[stage::ACQUIRED]) as f64 * 1e-3);
             copies += usize::from(t[stage::COPY_STARTED] != 0);
         })?;
-        std::thread::sleep(Duration::from_millis(2));
     }
     drop(frames);
     let status = run.wait()?;

@@ -495,70 +495,37 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         None => record_demo(&launch_dir, dir, if args.quick { 3.0 } else { 10.0 })?,
     };
     let rt_seconds = if args.quick { 4.0 } else { 12.0 };
-    let (rt, _) = replay_run(
-        &launch_dir,
-        &recording,
-        dir,
-        "realtime",
-        "extrapolate",
-        1.0,
-        None,
-        rt_seconds + 10.0,
-        Extras::default(),
-    )?;
-    latency_table(
-        "pipeline, replay at recorded pace (100 fps), policy extrapolate",
-        &rt,
-    );
-    let (rt_est, _) = replay_run(
-        &launch_dir,
-        &recording,
-        dir,
-        "realtime-estimate",
-        "estimate",
-        1.0,
-        None,
-        rt_seconds + 10.0,
-        Extras::default(),
-    )?;
-    latency_table(
-        "pipeline, replay at recorded pace (100 fps), policy estimate",
-        &rt_est,
-    );
-    let predictive = Extras {
-        predictive: true,
-        ..Extras::default()
+    // The replay at its recorded pace: policy extrapolate and estimate, event and predictive wait.
+    let realtime = |tag: &str, policy: &str, predictive: bool| -> Result<Value> {
+        let (s, _) = replay_run(
+            &launch_dir,
+            &recording,
+            dir,
+            tag,
+            policy,
+            1.0,
+            None,
+            rt_seconds + 10.0,
+            Extras {
+                predictive,
+                ..Extras::default()
+            },
+        )?;
+        let wait = if predictive {
+            ", spot and fusion wait = predictive"
+        } else {
+            ""
+        };
+        latency_table(
+            &format!("pipeline, replay at recorded pace (100 fps), policy {policy}{wait}"),
+            &s,
+        );
+        Ok(s)
     };
-    let (rt_pred, _) = replay_run(
-        &launch_dir,
-        &recording,
-        dir,
-        "realtime-predictive",
-        "extrapolate",
-        1.0,
-        None,
-        rt_seconds + 10.0,
-        predictive,
-    )?;
-    latency_table(
-        "pipeline, replay at recorded pace (100 fps), policy extrapolate, spot and fusion wait = predictive",
-        &rt_pred,
-    );
-    let (rt_est_pred, _) = replay_run(
-        &launch_dir,
-        &recording,
-        dir,
-        "realtime-estimate-predictive",
-        "estimate",
-        1.0,
-        None,
-        rt_seconds + 10.0,
-        predictive,
-    )?;
-    latency_table(
-        "pipeline, replay at recorded pace (100 fps), policy estimate, spot and fusion wait = predictive",
-        &rt_est_pred,
-    );
+    let rt = realtime("realtime", "extrapolate", false)?;
+    let rt_est = realtime("realtime-estimate", "estimate", false)?;
+    let rt_pred = realtime("realtime-predictive", "extrapolate", true)?;
+    let rt_est_pred = realtime("realtime-estimate-predictive", "estimate", true)?;
     println!(
         "predictive against event wait (policy extrapolate): end-to-end p50 {:.1} / {:.1} µs, p99 {:.1} / {:.1} µs",
         f(&rt_pred["latency_us"]["end_to_end"]["p50"]),
