@@ -224,7 +224,8 @@ fn windowed_frames_replay_into_the_spot_service_with_the_full_frame_centroids() 
     let msgs = messages(&red);
     let live = spots(&msgs);
     let mut windowed = Vec::new();
-    let mut whole = 0;
+    // Whole frames, and those once a spot is known (before it, every frame is whole by design).
+    let (mut whole, mut whole_after_window) = (0, 0);
     for (t, d) in &msgs {
         if t != "/frames" {
             continue;
@@ -239,11 +240,12 @@ fn windowed_frames_replay_into_the_spot_service_with_the_full_frame_centroids() 
                 (1280, 1024, 0, 0)
             );
             whole += 1;
+            whole_after_window += usize::from(!windowed.is_empty());
         }
     }
     assert!(
-        whole >= 5 && windowed.len() >= 7 * whole,
-        "{whole} whole, {} windowed",
+        whole_after_window >= 5 && windowed.len() >= 7 * whole_after_window,
+        "{whole_after_window} whole after the first windowed frame, {} windowed",
         windowed.len()
     );
 
