@@ -161,6 +161,35 @@ struct Extras {
     bridges: Option<crate::bench_bridges::BridgeSetup>,
     /// Spot and fusion with `wait = "predictive"`.
     predictive: bool,
+    /// The replay on one core, spot and fusion together on another.
+    cpus: Option<CpuSplit>,
+}
+
+/// Where a replay row's processes run: the replay (standing in for the camera's reader) on
+/// one core, the frame's processing path (spot, then fusion) together on another, so that it
+/// keeps its caches and never waits for the replay's frame copy.
+#[derive(Clone, Copy, Debug)]
+struct CpuSplit {
+    source: usize,
+    processing: usize,
+}
+
+impl CpuSplit {
+    /// The first and the last CPU this process may use; `None` on a single CPU.
+    fn of_this_machine() -> Option<Self> {
+        let cpus = tspose_node::affinity::allowed_cpus().ok()?;
+        match (cpus.first(), cpus.last()) {
+            (Some(&source), Some(&processing)) if source != processing => Some(Self { source, processing }),
+            _ => None,
+        }
+    }
+
+    fn to_json(split: Option<Self>) -> Value {
+        split.map_or(
+            Value::Null,
+            |c| json!({"replay": [c.source], "spot": [c.processing], "fusion": [c.processing]}),
+        )
+    }
 }
 
 /// The processing pipeline (spot + fusion with `policy`) fed by a replay.
@@ -181,13 +210,24 @@ fn replay_run(
     // Beside the original, so that its relative paths (calibration) still resolve.
     let file = launch_dir.join(format!(".bench-{tag}-{}.toml", std::process::id()));
     let mut text = template.replace("policy = \"interpolate\"", &format!("policy = \"{policy}\""));
+    let mut settings = String::new();
     if extras.predictive {
+        settings.push_str("wait = \"predictive\"\n");
+    }
+    if let Some(c) = extras.cpus {
+        settings.push_str(&format!("cpus = [{}]\n", c.processing));
+    }
+    if !settings.is_empty() {
         for kind in ["spot", "fusion"] {
             let entry = format!("kind = \"{kind}\"\n");
             if !text.contains(&entry) {
-                bail!("replay.toml has no `{}` service to make predictive", kind);
+                bail!(
+                    "replay.toml has no `{}` service to set `{}` on",
+                    kind,
+                    settings.trim()
+                );
             }
-            text = text.replace(&entry, &format!("{entry}wait = \"predictive\"\n"));
+            text = text.replace(&entry, &format!("{entry}{settings}"));
         }
     }
     if let Some(port) = extras.foxglove_port {
@@ -252,6 +292,9 @@ fn replay_run(
         ];
         if let Some(n) = frames {
             args.extend(["--loop".into(), "--frames".into(), n.to_string()]);
+        }
+        if let Some(c) = extras.cpus {
+            args.extend(["--cpus".into(), c.source.to_string()]);
         }
         let a: Vec<&str> = args.iter().map(String::as_str).collect();
         run_ok(&a)
@@ -436,6 +479,7 @@ fn realtime_row(s: &Value) -> Value {
         "poses_per_s": s["pose_rate_hz"],
         "dropped": s["dropped"],
         "cpu_percent": s["cpu_percent"],
+        "cpus": s["cpus"],
     })
 }
 
@@ -495,9 +539,11 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         None => record_demo(&launch_dir, dir, if args.quick { 3.0 } else { 10.0 })?,
     };
     let rt_seconds = if args.quick { 4.0 } else { 12.0 };
-    // The replay at its recorded pace: policy extrapolate and estimate, event and predictive wait.
+    // The replay at its recorded pace: policy extrapolate and estimate, event and predictive wait,
+    // every row with the same CPU split.
+    let cpus = CpuSplit::of_this_machine();
     let realtime = |tag: &str, policy: &str, predictive: bool| -> Result<Value> {
-        let (s, _) = replay_run(
+        let (mut s, _) = replay_run(
             &launch_dir,
             &recording,
             dir,
@@ -508,6 +554,7 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
             rt_seconds + 10.0,
             Extras {
                 predictive,
+                cpus,
                 ..Extras::default()
             },
         )?;
@@ -516,10 +563,19 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         } else {
             ""
         };
+        let pinned = cpus.map_or_else(String::new, |c| {
+            format!(
+                ", replay on CPU {}, spot and fusion on CPU {}",
+                c.source, c.processing
+            )
+        });
         latency_table(
-            &format!("pipeline, replay at recorded pace (100 fps), policy {policy}{wait}"),
+            &format!("pipeline, replay at recorded pace (100 fps), policy {policy}{wait}{pinned}"),
             &s,
         );
+        if let Value::Object(m) = &mut s {
+            m.insert("cpus".into(), CpuSplit::to_json(cpus));
+        }
         Ok(s)
     };
     let rt = realtime("realtime", "extrapolate", false)?;

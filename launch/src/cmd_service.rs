@@ -30,6 +30,10 @@ pub fn run(args: &ServiceArgs) -> Result<()> {
         config: spec.config.clone(),
     };
     let kind = crate::registry::kind(&spec.kind)?;
+    // Before any thread starts: they all inherit it.
+    if let Some(cpus) = &spec.cpus {
+        tspose_node::affinity::pin_to(cpus).with_context(|| format!("service {}", spec.name))?;
+    }
     let rt = Runtime::new(&spec.instance, &spec.name, spec.topics.clone())?;
     rt.set_restarts(args.restarts);
     rt.set_wait_mode(spec.wait);

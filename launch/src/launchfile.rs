@@ -26,6 +26,9 @@ pub struct ServiceEntry {
     /// `event`, or `predictive` for a service with a paced input (spot, fusion).
     #[serde(default)]
     pub wait: WaitMode,
+    /// The CPUs the service's process is kept to (all its threads); default: any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpus: Option<Vec<usize>>,
     #[serde(default)]
     pub config: toml::Table,
 }
@@ -134,6 +137,10 @@ impl LaunchFile {
                     s.kind
                 );
             }
+            if let Some(cpus) = &s.cpus {
+                tspose_node::affinity::check_cpus(cpus)
+                    .with_context(|| format!("service `{}`: cpus = {cpus:?}", s.name))?;
+            }
         }
         Ok(())
     }
@@ -220,6 +227,8 @@ pub struct ServiceSpec {
     pub topics: TopicsConfig,
     #[serde(default)]
     pub wait: WaitMode,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpus: Option<Vec<usize>>,
     pub config: toml::Table,
 }
 
@@ -289,6 +298,16 @@ mod tests {
         let e = toml::from_str::<LaunchFile>("[[service]]\nname = \"a\"\nkind = \"spot\"\nwait = \"poll\"\n")
             .unwrap_err();
         assert!(e.to_string().contains("poll"), "{e}");
+        std::fs::write(
+            &path,
+            "[[service]]\nname = \"s\"\nkind = \"spot\"\ncpus = [4095]\n",
+        )
+        .unwrap();
+        let e = format!("{:#}", LaunchFile::load(&path).unwrap_err());
+        assert!(e.contains("service `s`") && e.contains("CPU 4095"), "{e}");
+        std::fs::write(&path, "[[service]]\nname = \"s\"\nkind = \"spot\"\ncpus = []\n").unwrap();
+        let e = format!("{:#}", LaunchFile::load(&path).unwrap_err());
+        assert!(e.contains("no CPUs"), "{e}");
         let _ = std::fs::remove_file(&path);
         assert!(check_instance("a/b").is_err());
         assert!(check_instance("demo-1_x").is_ok());

@@ -88,6 +88,7 @@ impl Pipeline {
                 base_dir: base_dir.clone(),
                 topics: lf.topics.clone(),
                 wait: entry.wait,
+                cpus: entry.cpus.clone(),
                 config: ctx.config.clone(),
             };
             let spec_path = self.run_dir.join(format!("{}.spec.toml", entry.name));

@@ -679,6 +679,9 @@ pub struct ReplayArgs {
     /// What paces the messages at `--speed` > 0.
     #[arg(long, value_enum, default_value_t = Pace::Log)]
     pace: Pace,
+    /// Keep the replay to these CPUs (`0` or `0,1`), as a camera's reader thread would be.
+    #[arg(long, value_delimiter = ',')]
+    cpus: Vec<usize>,
 }
 
 /// The times a replay publishes at.
@@ -891,6 +894,9 @@ impl EventHandler for Player<'_> {
 
 pub fn replay(args: &ReplayArgs) -> Result<()> {
     crate::launchfile::check_instance(&args.instance)?;
+    if !args.cpus.is_empty() {
+        tspose_node::affinity::pin_to(&args.cpus).context("--cpus")?;
+    }
     anyhow::ensure!(args.speed >= 0.0 && args.speed.is_finite(), "--speed must be ≥ 0");
     let file =
         std::fs::File::open(&args.file).with_context(|| format!("cannot open {}", args.file.display()))?;

@@ -61,6 +61,7 @@ impl Policy {
                 history: History::default(),
                 pending: VecDeque::new(),
                 data_now_ns: 0,
+                last_spot: None,
             })),
             Self::Estimate | Self::EstimateSmoothed => None,
         }
@@ -169,6 +170,11 @@ pub trait Aligner {
     fn next_deadline_ns(&self) -> Option<u64> {
         None
     }
+    /// The inputs a spot arriving at `now_ns` would get, computed without changing anything:
+    /// a rehearsal that warms the caches just before the next spot (predictive wait).
+    fn rehearse(&self, _now_ns: u64) -> Option<AlignedInputs> {
+        None
+    }
 }
 
 /// The naive baseline: each spot with the newest tilt and station sample received. A short
@@ -229,6 +235,8 @@ pub struct HistoryAligner {
     pending: VecDeque<SpotCentroid>,
     /// The newest receive time any input carried: how far the data has come.
     data_now_ns: u64,
+    /// The last spot aligned (the template of a rehearsal).
+    last_spot: Option<SpotCentroid>,
 }
 
 /// `interpolate` times a spot out once the data has come this far past its deadline (inputs
@@ -339,7 +347,14 @@ impl Aligner for HistoryAligner {
             }
         };
         self.pending.pop_front();
+        self.last_spot = Some(spot);
         Some(inputs)
+    }
+
+    fn rehearse(&self, now_ns: u64) -> Option<AlignedInputs> {
+        let mut spot = self.last_spot?;
+        spot.time_ns += now_ns.saturating_sub(Self::received_ns(&spot));
+        Some(self.predict(&self.history, spot, 0))
     }
 
     fn next_deadline_ns(&self) -> Option<u64> {

@@ -107,6 +107,12 @@ fn insert_sorted<T>(q: &mut VecDeque<T>, item: T, time: impl Fn(&T) -> u64, cap:
     }
 }
 
+/// The index of the first sample at or after `t_ns`, `q.len()` if none is (the queues are
+/// sorted by time; a binary search, so that a frame's lookup does not walk a cold history).
+fn first_at_or_after<T>(q: &VecDeque<T>, t_ns: u64, time: impl Fn(&T) -> u64) -> usize {
+    q.partition_point(|x| time(x) < t_ns)
+}
+
 /// Least-squares line through (t, y) evaluated at `at` (times in seconds relative to `at`).
 fn line_at(points: &[(f64, f64)]) -> f64 {
     let n = points.len() as f64;
@@ -311,7 +317,7 @@ impl History {
         fit_samples: usize,
     ) -> Option<(StationObservation, Derivation)> {
         let q = &self.station;
-        let i = q.iter().position(|s| s.0.time_ns >= t_ns);
+        let i = Some(first_at_or_after(q, t_ns, |s| s.0.time_ns)).filter(|&i| i < q.len());
         let rejected = self.rejected_station.map(|r| (r.time_ns, r.flags));
         let (p, template, how, flags) = match i {
             Some(0) if q[0].0.time_ns == t_ns => (
@@ -423,7 +429,7 @@ impl History {
     ) -> Option<(TiltSample, Derivation)> {
         let q = &self.tilt;
         let rejected = self.rejected_tilt.map(|r| (r.time_ns, r.flags));
-        match q.iter().position(|s| s.time_ns >= t_ns) {
+        match Some(first_at_or_after(q, t_ns, |s| s.time_ns)).filter(|&i| i < q.len()) {
             Some(0) if q[0].time_ns == t_ns => Some((
                 q[0],
                 Derivation::Interpolated {
@@ -491,10 +497,7 @@ impl History {
     /// with fewer than 3 samples.
     pub fn tilt_residual_variance(&self, t_ns: u64, n: usize) -> Option<[f64; 2]> {
         let q = &self.tilt;
-        let end = q
-            .iter()
-            .position(|s| s.time_ns >= t_ns)
-            .map_or(q.len(), |i| i + 1);
+        let end = (first_at_or_after(q, t_ns, |s| s.time_ns) + 1).min(q.len());
         let from = end.saturating_sub(n);
         if end - from < 3 {
             return None;
@@ -530,15 +533,12 @@ impl History {
     /// or after `t_ns` (so that the answer does not depend on arrival timing); ≥ 5 samples.
     pub fn acceleration_at(&self, t_ns: u64, half_window_s: f64) -> Option<Vector3<f64>> {
         let half = (half_window_s * 1e9) as i128;
-        let until = self
-            .station
-            .iter()
-            .find(|s| s.0.time_ns >= t_ns)
-            .map_or(u64::MAX, |s| s.0.time_ns);
-        let pts: Vec<(f64, Vector3<f64>)> = self
-            .station
-            .iter()
-            .filter(|s| s.0.time_ns <= until && (s.0.time_ns as i128 - t_ns as i128).abs() <= half)
+        let q = &self.station;
+        let end = (first_at_or_after(q, t_ns, |s| s.0.time_ns) + 1).min(q.len());
+        let start = first_at_or_after(q, (t_ns as i128 - half).max(0) as u64, |s| s.0.time_ns).min(end);
+        let pts: Vec<(f64, Vector3<f64>)> = q
+            .range(start..end)
+            .filter(|s| (s.0.time_ns as i128 - t_ns as i128).abs() <= half)
             .map(|s| ((s.0.time_ns as f64 - t_ns as f64) * 1e-9, s.1))
             .collect();
         if pts.len() < 5 {

@@ -246,6 +246,20 @@ impl EventHandler for FusionLoop<'_> {
         self.emit_ready(now_ns);
         Flow::Continue
     }
+
+    /// The aligned policies rehearse the coming spot's alignment and pose (the estimator's
+    /// state is not to be touched).
+    fn on_window(&mut self, now_ns: u64) {
+        if let PoseMaker::Aligned {
+            aligner,
+            calibration,
+            noise,
+        } = &self.maker
+            && let Some(inputs) = aligner.rehearse(now_ns)
+        {
+            std::hint::black_box(compute_pose(&inputs, calibration, &self.config, noise));
+        }
+    }
 }
 
 pub fn run(rt: &Runtime, ctx: &ServiceContext, config: FusionConfig) -> Result<(), FusionError> {

@@ -5,6 +5,7 @@
 //! [`source`] is the lifecycle every acquisition service shares (device thread → ring →
 //! wake-up → clock mapping → publish).
 
+pub mod affinity;
 pub mod context;
 pub mod error;
 pub mod ports;
@@ -441,7 +442,9 @@ impl Runtime {
                 .filter_map(|p| p.window(now))
                 .min_by_key(|w| w.start_ns);
             let polling = window.is_some_and(|w| w.start_ns <= now);
-            tally.polling(polling, now);
+            if tally.polling(polling, now) {
+                handler.on_window(now);
+            }
             if polling {
                 for (input, p) in inputs.iter().zip(&mut predictors) {
                     if let (Some(p), Some(probe)) = (p, input.paced)
@@ -462,7 +465,8 @@ impl Runtime {
             }
             // The WaitSet's epoll rounds its timeout up to whole milliseconds: the last stretch
             // before a polling window (or a deadline of a loop without inputs, a replay's) is
-            // slept precisely, without watching the inputs.
+            // waited with `ppoll` on the inputs' descriptors, to the nanosecond; a sample that
+            // comes early ends it and is served by the WaitSet pass below.
             let precise = match window {
                 Some(w) if !polling => Some(deadline.map_or(w.start_ns, |d| d.min(w.start_ns))),
                 None if inputs.is_empty() => deadline,
@@ -473,7 +477,7 @@ impl Runtime {
             if let Some(t) = precise {
                 let left = t - now;
                 if left <= predict::PRECISE_SLEEP_NS {
-                    std::thread::sleep(Duration::from_nanos(left));
+                    wait_precisely(inputs, left);
                     // The WaitSet is still looked at (without waiting): stats, signals, inputs.
                     slept = true;
                 } else {
@@ -505,12 +509,13 @@ impl Runtime {
                                     continue;
                                 }
                                 tracing::trace!(name = input.name, polling, "event");
-                                p.arrived(monotonic_ns(), polling);
+                                let t = monotonic_ns();
                                 if polling {
                                     tally.polled += 1;
                                 } else {
-                                    tally.woken += 1;
+                                    tally.woken(t, window);
                                 }
+                                p.arrived(t, polling);
                             }
                             woken = true;
                             if handler.on_input(input.name) == Flow::Stop {
@@ -526,10 +531,9 @@ impl Runtime {
                     timeout,
                 )
                 .map_err(NodeError::WaitSetRun)?;
-            if matches!(
-                result,
-                WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest
-            ) {
+            // `Interrupt` is any signal that ended the wait (EINTR); a SIGINT among them is
+            // reported as `TerminationRequest` by the next pass.
+            if result == WaitSetRunResult::TerminationRequest {
                 tracing::info!("{}: termination requested", self.service);
                 break;
             }
@@ -544,6 +548,10 @@ impl Runtime {
             tracing::info!(
                 caught_polling = tally.polled,
                 woken_by_event = tally.woken,
+                woken_early = tally.early,
+                woken_in_window = tally.in_window,
+                woken_late = tally.late,
+                woken_unpredicted = tally.unpredicted,
                 polling_s = tally.polling_ns as f64 * 1e-9,
                 period_us = p.and_then(|p| p.period_ns()).map(|x| x * 1e-3),
                 spread_us = p.and_then(|p| p.spread_ns()).map(|x| x * 1e-3),
@@ -577,6 +585,10 @@ pub trait EventHandler {
     fn on_deadline(&mut self, _now_ns: u64) -> Flow {
         Flow::Continue
     }
+    /// A polling window opened ([`WaitMode::Predictive`]): the paced input is due. A handler
+    /// may rehearse what that input will need, without effect, so that it finds its code and
+    /// data in the caches.
+    fn on_window(&mut self, _now_ns: u64) {}
 }
 
 /// An [`EventHandler`] that only reacts to inputs.
@@ -601,6 +613,15 @@ pub enum InputWake<'a> {
 }
 
 impl InputWake<'_> {
+    /// The descriptor the WaitSet watches for this input.
+    fn file_descriptor(&self) -> &iceoryx2_bb_posix::file_descriptor::FileDescriptor {
+        use iceoryx2_bb_posix::file_descriptor::FileDescriptorBased;
+        match self {
+            Self::Listener(l) => l.file_descriptor(),
+            Self::Thread(w) => w.socket().file_descriptor(),
+        }
+    }
+
     fn drain(&self) {
         match self {
             Self::Listener(l) => {
@@ -609,6 +630,32 @@ impl InputWake<'_> {
                 }
             }
             Self::Thread(w) => w.drain(),
+        }
+    }
+}
+
+/// Waits until one of the inputs' descriptors is readable or `timeout_ns` has passed
+/// (`ppoll`, nanosecond timeout).
+fn wait_precisely(inputs: &[Input<'_>], timeout_ns: u64) {
+    // SAFETY: each descriptor is owned by its input's listener or socket, which `inputs`
+    // borrows for longer than this call; the borrowed descriptors do not escape it.
+    let fds: Vec<rustix::fd::BorrowedFd<'_>> = inputs
+        .iter()
+        .map(|i| unsafe { rustix::fd::BorrowedFd::borrow_raw(i.wake.file_descriptor().native_handle()) })
+        .collect();
+    let mut polled: Vec<rustix::event::PollFd<'_>> = fds
+        .iter()
+        .map(|fd| rustix::event::PollFd::new(fd, rustix::event::PollFlags::IN))
+        .collect();
+    let timeout = rustix::time::Timespec {
+        tv_sec: (timeout_ns / 1_000_000_000) as i64,
+        tv_nsec: (timeout_ns % 1_000_000_000) as i64,
+    };
+    match rustix::event::poll(&mut polled, Some(&timeout)) {
+        Ok(_) | Err(rustix::io::Errno::INTR) => {}
+        Err(e) => {
+            tracing::debug!("ppoll: {e}");
+            std::thread::sleep(Duration::from_nanos(timeout_ns));
         }
     }
 }
@@ -730,5 +777,47 @@ mod tests {
         // At the start, at 1 s and 2 s, at the end.
         assert!(n >= 4, "{n} stats messages");
         assert!(h.ticks > 4000, "{} ticks", h.ticks);
+    }
+    /// A signal that is no termination request (job control's SIGSTOP/SIGCONT, a debugger
+    /// attaching, a handled SIGUSR1) interrupts the WaitSet's wait; the loop goes on.
+    #[test]
+    fn an_interrupted_wait_is_no_stop() {
+        extern "C" fn ignore(_: libc::c_int) {}
+        // SAFETY: the handler does nothing, which is async-signal-safe.
+        unsafe { libc::signal(libc::SIGUSR1, ignore as *const () as libc::sighandler_t) };
+        struct Once {
+            at_ns: u64,
+            ticks: u32,
+        }
+        impl EventHandler for Once {
+            fn next_deadline_ns(&mut self) -> Option<u64> {
+                Some(self.at_ns)
+            }
+            fn on_deadline(&mut self, _now_ns: u64) -> Flow {
+                self.ticks += 1;
+                Flow::Stop
+            }
+        }
+        let instance = format!("eintr{}", std::process::id());
+        let looping = std::thread::spawn(move || {
+            let rt = Runtime::new(&instance, "svc", TopicsConfig::default()).unwrap();
+            let t0 = monotonic_ns();
+            let mut h = Once {
+                at_ns: t0 + 600_000_000,
+                ticks: 0,
+            };
+            rt.run(&[], &mut h).unwrap();
+            (h.ticks, monotonic_ns() - t0)
+        });
+        std::thread::sleep(Duration::from_millis(200));
+        use std::os::unix::thread::JoinHandleExt;
+        // SAFETY: the thread is alive (it is joined below, after its 600 ms deadline).
+        assert_eq!(
+            unsafe { libc::pthread_kill(looping.as_pthread_t(), libc::SIGUSR1) },
+            0
+        );
+        let (ticks, elapsed_ns) = looping.join().unwrap();
+        assert_eq!(ticks, 1, "the loop stopped before its deadline");
+        assert!(elapsed_ns >= 590_000_000, "{elapsed_ns} ns");
     }
 }

@@ -30,26 +30,49 @@ pub struct Tally {
     /// Paced samples taken while polling, and through an event outside any window.
     pub polled: u64,
     pub woken: u64,
+    /// Of `woken`: before the window the loop waited for, within it (the loop was off the
+    /// CPU), after it, or with no window.
+    pub early: u64,
+    pub in_window: u64,
+    pub late: u64,
+    pub unpredicted: u64,
     /// Time spent in polling windows.
     pub polling_ns: u64,
     since_ns: Option<u64>,
 }
 
 impl Tally {
-    pub fn polling(&mut self, polling: bool, now_ns: u64) {
+    /// A paced sample came through an event at `t_ns`, outside polling; `window`: the one the
+    /// loop was waiting for.
+    pub fn woken(&mut self, t_ns: u64, window: Option<PollWindow>) {
+        self.woken += 1;
+        match window {
+            None => self.unpredicted += 1,
+            Some(w) if t_ns < w.start_ns => self.early += 1,
+            Some(w) if t_ns <= w.end_ns => self.in_window += 1,
+            Some(_) => self.late += 1,
+        }
+    }
+
+    /// Whether a window opened now.
+    pub fn polling(&mut self, polling: bool, now_ns: u64) -> bool {
         match (polling, self.since_ns) {
-            (true, None) => self.since_ns = Some(now_ns),
+            (true, None) => {
+                self.since_ns = Some(now_ns);
+                return true;
+            }
             (false, Some(t)) => {
                 self.polling_ns += now_ns.saturating_sub(t);
                 self.since_ns = None;
             }
             _ => {}
         }
+        false
     }
 }
 
-/// Below this, the time to a window is slept with `nanosleep` (the WaitSet's epoll rounds up
-/// to milliseconds).
+/// Below this, the time to a window is waited with `ppoll` (the WaitSet's epoll rounds up to
+/// milliseconds).
 pub const PRECISE_SLEEP_NS: u64 = 1_500_000;
 
 /// Arrivals kept for the fit of the period, phase and spread.
@@ -74,7 +97,13 @@ pub struct ArrivalPredictor {
     /// (period index, arrival ns) of the recent arrivals, oldest first.
     ring: std::collections::VecDeque<(i64, u64)>,
     fit: Option<Fit>,
+    /// Arrivals in a row off the fitted grid (ignored, until they are too many).
+    off_grid: u32,
 }
+
+/// Arrivals in a row off the grid that make the predictor learn anew (fewer are a stall's
+/// delayed samples, and a catch-up burst).
+const MAX_OFF_GRID: u32 = 3;
 
 #[derive(Debug, Clone, Copy)]
 struct Fit {
@@ -114,6 +143,27 @@ impl ArrivalPredictor {
             self.ring.push_back((0, t_ns));
             return;
         };
+        if let Some(f) = self.fit {
+            // Against the fitted grid: on it within a quarter period, in a later period.
+            let index = ((t_ns as f64 - f.at(0)) / f.period_ns).round() as i64;
+            let on_grid = (t_ns as f64 - f.at(index)).abs() <= 0.25 * f.period_ns;
+            let gap = index - last_index;
+            if on_grid && (1..=MAX_PERIODS_PER_INTERVAL as i64).contains(&gap) {
+                self.off_grid = 0;
+                self.push(index, t_ns);
+                return;
+            }
+            // Past a pause the stream starts anew; off the grid, a few are a stall's stragglers.
+            self.off_grid += 1;
+            if gap <= MAX_PERIODS_PER_INTERVAL as i64 && self.off_grid < MAX_OFF_GRID {
+                return;
+            }
+            self.off_grid = 0;
+            self.ring.clear();
+            self.fit = None;
+            self.ring.push_back((0, t_ns));
+            return;
+        }
         let dt = t_ns.saturating_sub(last_ns) as f64;
         let period = match (self.fit, self.ring.front()) {
             (Some(f), _) => f.period_ns,
@@ -143,7 +193,10 @@ impl ArrivalPredictor {
             self.ring.push_back((0, t_ns));
             return;
         }
-        let index = last_index + periods as i64;
+        self.push(last_index + periods as i64, t_ns);
+    }
+
+    fn push(&mut self, index: i64, t_ns: u64) {
         self.ring.push_back((index, t_ns));
         if self.ring.len() > RING {
             self.ring.pop_front();
@@ -288,6 +341,30 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn an_arrival_off_the_grid_keeps_the_learning() {
+        // A stall delays one sample by 0.45 P and the next comes in the same period; then
+        // the grid goes on.
+        let mut p = learned(|_| 0, 20);
+        p.arrived(T0 + 20 * P + 45 * P / 100, true);
+        p.arrived(T0 + 20 * P + 47 * P / 100, true);
+        p.arrived(T0 + 21 * P, true);
+        assert!((p.period_ns().unwrap() - P as f64).abs() < 1_000.0, "{p:?}");
+        let w = p.window(T0 + 21 * P + 1_000).unwrap();
+        assert!(w.expected_ns.abs_diff(T0 + 22 * P) < 1_000, "{w:?}");
+        assert!(w.end_ns - w.start_ns < P / 10, "{w:?}");
+    }
+
+    #[test]
+    fn a_new_phase_is_learned_after_a_few_arrivals_off_the_old_grid() {
+        let mut p = learned(|_| 0, 20);
+        for i in 20..60 {
+            p.arrived(T0 + i * P + P / 2, true);
+        }
+        let w = p.window(T0 + 59 * P + P / 2 + 1_000).unwrap();
+        assert!(w.expected_ns.abs_diff(T0 + 60 * P + P / 2) < 1_000, "{w:?}");
     }
 
     #[test]
