@@ -47,7 +47,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let duration = run_duration(args.duration)?;
     let pipeline = Pipeline::prepare(&lf, &instance)?;
     let rt = pipeline.runtime()?;
-    let topics = MonitorTopics::open(&rt)?;
+    let topics = MonitorTopics::open(&rt, lf.scene.is_some())?;
     let status_poses = if args.quiet {
         None
     } else {

@@ -11,17 +11,24 @@ use tspose_node::{Input, NodeError, Runtime, Subscriber};
 /// The launcher's subscriptions.
 pub struct MonitorTopics {
     pub poses: Subscriber<Pose>,
-    pub truths: Subscriber<Truth>,
-    pub spots: Subscriber<SpotCentroid>,
+    /// With a simulated scene only: the truth, and the spots to compare with it.
+    pub truth: Option<(Subscriber<Truth>, Subscriber<SpotCentroid>)>,
     pub stats: Subscriber<ServiceStats>,
 }
 
 impl MonitorTopics {
-    pub fn open(rt: &Runtime) -> Result<Self, NodeError> {
+    /// `with_truth`: the run has a simulated scene. Without one the launcher does not
+    /// subscribe to the spots: it would wake between spot and fusion, on their cores, for
+    /// nothing.
+    pub fn open(rt: &Runtime, with_truth: bool) -> Result<Self, NodeError> {
+        let truth = if with_truth {
+            Some((rt.subscriber(topic::TRUTH)?, rt.subscriber(topic::SPOT)?))
+        } else {
+            None
+        };
         Ok(Self {
             poses: rt.subscriber(topic::POSE)?,
-            truths: rt.subscriber(topic::TRUTH)?,
-            spots: rt.subscriber(topic::SPOT)?,
+            truth,
             stats: rt.subscriber(topic::STATS)?,
         })
     }
@@ -105,12 +112,11 @@ impl<'s> Monitor<'s> {
 impl<'s> Observer<'s> for Monitor<'s> {
     fn inputs(&self) -> Vec<Input<'s>> {
         let t = self.topics;
-        vec![
-            t.poses.input(),
-            t.truths.input(),
-            t.spots.input(),
-            t.stats.input(),
-        ]
+        let mut inputs = vec![t.poses.input(), t.stats.input()];
+        if let Some((truths, spots)) = &t.truth {
+            inputs.extend([truths.input(), spots.input()]);
+        }
+        inputs
     }
 
     fn on_input(&mut self, input: &str) {
@@ -124,11 +130,15 @@ impl<'s> Observer<'s> for Monitor<'s> {
                     o.truth_error.push_pose(p);
                 }
             }),
-            topic::TRUTH => t.truths.drain(|truth| o.truth_error.push_truth(*truth)),
-            topic::SPOT => t.spots.drain(|s| {
-                if s.flags & spot_flags::VALID != 0 {
-                    o.truth_error.push_spot(s);
-                }
+            topic::TRUTH => t.truth.as_ref().map_or(Ok(0), |(truths, _)| {
+                truths.drain(|truth| o.truth_error.push_truth(*truth))
+            }),
+            topic::SPOT => t.truth.as_ref().map_or(Ok(0), |(_, spots)| {
+                spots.drain(|s| {
+                    if s.flags & spot_flags::VALID != 0 {
+                        o.truth_error.push_spot(s);
+                    }
+                })
             }),
             topic::STATS => t.stats.drain(|s| {
                 o.lives
@@ -161,6 +171,26 @@ impl<'s> Observer<'s> for Monitor<'s> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn without_a_scene_the_launcher_wakes_for_no_spot() {
+        let instance = format!("montopics{}", std::process::id());
+        let rt = Runtime::new_tool(&instance, "launcher", tspose_node::TopicsConfig::default()).unwrap();
+        let names = |t: &MonitorTopics| -> Vec<String> {
+            Monitor::new(t)
+                .inputs()
+                .iter()
+                .map(|i| i.name.to_string())
+                .collect()
+        };
+        let live = MonitorTopics::open(&rt, false).unwrap();
+        assert_eq!(names(&live), [topic::POSE, topic::STATS]);
+        let simulated = MonitorTopics::open(&rt, true).unwrap();
+        assert_eq!(
+            names(&simulated),
+            [topic::POSE, topic::STATS, topic::TRUTH, topic::SPOT]
+        );
+    }
 
     fn stats(time_ns: u64, published: u64) -> ServiceStats {
         ServiceStats {
