@@ -580,19 +580,28 @@ fn zenoh_hops(cfg: &FrameHopConfig) -> Result<(Vec<u64>, usize), HopError> {
             Ok((latencies, in_shm))
         },
     )?;
-    // The subscriber's declaration reaches the publisher's session first.
-    let t0 = Instant::now();
-    while !publisher
+    // The subscriber's declaration reaches the publisher's session first: wait for the match
+    // event (the listener is declared before the status is read, so none is missed).
+    let matches = publisher
+        .matching_listener()
+        .wait()
+        .map_err(zerr("matching listener"))?;
+    let mut matched = publisher
         .matching_status()
         .wait()
         .map_err(zerr("matching status"))?
-        .matching()
-    {
-        if t0.elapsed() > timeout {
-            return Err(failed("zenoh: the subscriber never matched"));
-        }
-        std::thread::sleep(Duration::from_millis(5));
+        .matching();
+    let t0 = Instant::now();
+    while !matched {
+        let left = timeout
+            .checked_sub(t0.elapsed())
+            .ok_or_else(|| failed("zenoh: the subscriber never matched"))?;
+        matched = matches
+            .recv_timeout(left)
+            .map_err(zerr("matching listener"))?
+            .is_some_and(|m| m.matching());
     }
+    drop(matches);
     let provider = ShmProviderBuilder::default_backend(bytes * 8)
         .wait()
         .map_err(zerr("shared-memory provider"))?;

@@ -62,7 +62,7 @@ fn probe_thread<T: Send + 'static>(
 impl Probe {
     /// Starts the receiving instance (a `zenoh` subscribe bridge from `instance`) and the
     /// probes; returns once all three are subscribed.
-    pub fn start(exe: &Path, instance: &str, setup: BridgeSetup, dir: &Path) -> Result<Self> {
+    pub fn start(instance: &str, setup: BridgeSetup, dir: &Path) -> Result<Self> {
         let rx = format!("{instance}-rx");
         let file = dir.join("bridge-rx.toml");
         std::fs::write(
@@ -74,14 +74,7 @@ impl Probe {
             ),
         )?;
         let receiver_summary = dir.join("bridge-rx.summary.json");
-        let receiver = std::process::Command::new(exe)
-            .arg("run")
-            .arg(&file)
-            .args(["--instance", &rx, "--quiet", "--summary-json"])
-            .arg(&receiver_summary)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
+        let receiver = crate::cmd_bench::spawn_run(&file, &rx, None, &receiver_summary)
             .context("spawn the receiving instance")?;
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready) = std::sync::mpsc::channel();

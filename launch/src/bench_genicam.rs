@@ -49,7 +49,6 @@ struct Round {
 }
 
 fn round(args: &GenicamBenchArgs, serial: &str, zero_copy: bool, seconds: f64, n: usize) -> Result<Round> {
-    let exe = std::env::current_exe().context("cannot find the tspose binary")?;
     let instance = format!("bench-genicam-{}-{n}", std::process::id());
     let dir = std::env::temp_dir().join(format!("tspose-bench-genicam-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
@@ -67,17 +66,7 @@ fn round(args: &GenicamBenchArgs, serial: &str, zero_copy: bool, seconds: f64, n
         ),
     )?;
     let summary = dir.join(format!("round{n}.summary.json"));
-    let mut run = Command::new(&exe)
-        .arg("run")
-        .arg(&file)
-        .args(["--instance", &instance, "--quiet", "--duration"])
-        .arg((seconds + 3.0).to_string())
-        .arg("--summary-json")
-        .arg(&summary)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .context("spawn tspose run")?;
+    let mut run = crate::cmd_bench::spawn_run(&file, &instance, Some(seconds + 3.0), &summary)?;
     let rt = tspose_node::Runtime::new_tool(
         &instance,
         &format!("bench-genicam-{}", std::process::id()),

@@ -137,7 +137,7 @@ fn launch_text(demo: &str, case: Case) -> Result<String> {
 }
 
 /// Runs one case for `seconds` with its subscribers attached.
-fn measure(exe: &Path, launch_dir: &Path, dir: &Path, case: Case, seconds: f64) -> Result<Measured> {
+fn measure(launch_dir: &Path, dir: &Path, case: Case, seconds: f64) -> Result<Measured> {
     let tag = format!(
         "scaling-{}fps-{}sub{}",
         case.fps,
@@ -150,17 +150,7 @@ fn measure(exe: &Path, launch_dir: &Path, dir: &Path, case: Case, seconds: f64) 
     let file = launch_dir.join(format!(".bench-{tag}-{}.toml", std::process::id()));
     std::fs::write(&file, launch_text(&demo, case)?)?;
     let summary = dir.join(format!("{tag}.summary.json"));
-    let mut run = std::process::Command::new(exe)
-        .arg("run")
-        .arg(&file)
-        .args(["--instance", &instance, "--quiet", "--duration"])
-        .arg((seconds + 4.0).to_string())
-        .arg("--summary-json")
-        .arg(&summary)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .context("spawn tspose run")?;
+    let mut run = crate::cmd_bench::spawn_run(&file, &instance, Some(seconds + 4.0), &summary)?;
     let stop = Arc::new(AtomicBool::new(false));
     let probes: Vec<_> = (0..case.subscribers)
         .map(|i| {
@@ -320,7 +310,6 @@ fn plot(
 }
 
 pub fn run(args: &ScalingArgs) -> Result<()> {
-    let exe = std::env::current_exe().context("cannot find the tspose binary")?;
     let launch_dir = crate::cmd_bench::find_launch_dir(args.launch_dir.as_deref())?;
     let dir = std::env::temp_dir().join(format!("tspose-scaling-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
@@ -337,7 +326,7 @@ pub fn run(args: &ScalingArgs) -> Result<()> {
                 roi,
                 subscribers: 1,
             };
-            by_fps.push(measure(&exe, &launch_dir, &dir, case, seconds)?);
+            by_fps.push(measure(&launch_dir, &dir, case, seconds)?);
         }
         let mut by_subscribers = Vec::new();
         for subscribers in [1, 4, 16] {
@@ -346,7 +335,7 @@ pub fn run(args: &ScalingArgs) -> Result<()> {
                 roi: false,
                 subscribers,
             };
-            by_subscribers.push(measure(&exe, &launch_dir, &dir, case, seconds)?);
+            by_subscribers.push(measure(&launch_dir, &dir, case, seconds)?);
         }
         Ok((by_fps, by_subscribers))
     })();

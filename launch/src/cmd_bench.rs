@@ -69,6 +69,30 @@ fn spawn(args: &[&str]) -> Result<Child> {
         .context("spawn tspose")
 }
 
+/// `tspose run FILE --instance I --quiet --summary-json F [--duration S]`, output dropped.
+pub(crate) fn spawn_run(
+    file: &Path,
+    instance: &str,
+    duration_s: Option<f64>,
+    summary: &Path,
+) -> Result<Child> {
+    let (file, summary) = (file.to_string_lossy(), summary.to_string_lossy());
+    let duration = duration_s.map(|s| s.to_string());
+    let mut args = vec![
+        "run",
+        &*file,
+        "--instance",
+        instance,
+        "--quiet",
+        "--summary-json",
+        &*summary,
+    ];
+    if let Some(d) = &duration {
+        args.extend(["--duration", d.as_str()]);
+    }
+    spawn(&args)
+}
+
 fn run_ok(args: &[&str]) -> Result<()> {
     let out = Command::new(exe()?)
         .args(args)
@@ -245,24 +269,14 @@ fn replay_run(
     std::fs::write(&file, text)?;
     let summary = dir.join(format!("{tag}.summary.json"));
     let report = dir.join(format!("{tag}.replay.json"));
-    let mut run = spawn(&[
-        "run",
-        &file.to_string_lossy(),
-        "--instance",
-        &instance,
-        "--quiet",
-        "--duration",
-        &seconds.to_string(),
-        "--summary-json",
-        &summary.to_string_lossy(),
-    ])?;
+    let mut run = spawn_run(&file, &instance, Some(seconds), &summary)?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut client = None;
     let mut probe = None;
     let result = (|| -> Result<()> {
         wait_for_topics(&instance)?;
         if let Some(b) = extras.bridges {
-            probe = Some(crate::bench_bridges::Probe::start(&exe()?, &instance, b, dir)?);
+            probe = Some(crate::bench_bridges::Probe::start(&instance, b, dir)?);
         }
         if let (Some(port), true) = (extras.foxglove_port, extras.foxglove_client) {
             let stop = stop.clone();

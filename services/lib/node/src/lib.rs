@@ -413,6 +413,11 @@ impl Runtime {
             };
             guards.push(guard.map_err(NodeError::WaitSetAttach)?);
         }
+        let descriptors = input_descriptors(inputs);
+        let mut watched: Vec<rustix::event::PollFd<'_>> = descriptors
+            .iter()
+            .map(|fd| rustix::event::PollFd::new(fd, rustix::event::PollFlags::IN))
+            .collect();
         let stats_guard = waitset
             .attach_interval(Duration::from_secs(1))
             .map_err(NodeError::WaitSetAttach)?;
@@ -477,7 +482,7 @@ impl Runtime {
             if let Some(t) = precise {
                 let left = t - now;
                 if left <= predict::PRECISE_SLEEP_NS {
-                    wait_precisely(inputs, left);
+                    wait_precisely(&mut watched, left);
                     // The WaitSet is still looked at (without waiting): stats, signals, inputs.
                     slept = true;
                 } else {
@@ -634,24 +639,24 @@ impl InputWake<'_> {
     }
 }
 
+/// The inputs' descriptors, for [`wait_precisely`].
+fn input_descriptors<'a>(inputs: &'a [Input<'_>]) -> Vec<rustix::fd::BorrowedFd<'a>> {
+    inputs
+        .iter()
+        // SAFETY: each descriptor is owned by its input's listener or socket, which `inputs`
+        // borrows for as long as the borrowed descriptor lives.
+        .map(|i| unsafe { rustix::fd::BorrowedFd::borrow_raw(i.wake.file_descriptor().native_handle()) })
+        .collect()
+}
+
 /// Waits until one of the inputs' descriptors is readable or `timeout_ns` has passed
 /// (`ppoll`, nanosecond timeout).
-fn wait_precisely(inputs: &[Input<'_>], timeout_ns: u64) {
-    // SAFETY: each descriptor is owned by its input's listener or socket, which `inputs`
-    // borrows for longer than this call; the borrowed descriptors do not escape it.
-    let fds: Vec<rustix::fd::BorrowedFd<'_>> = inputs
-        .iter()
-        .map(|i| unsafe { rustix::fd::BorrowedFd::borrow_raw(i.wake.file_descriptor().native_handle()) })
-        .collect();
-    let mut polled: Vec<rustix::event::PollFd<'_>> = fds
-        .iter()
-        .map(|fd| rustix::event::PollFd::new(fd, rustix::event::PollFlags::IN))
-        .collect();
+fn wait_precisely(watched: &mut [rustix::event::PollFd<'_>], timeout_ns: u64) {
     let timeout = rustix::time::Timespec {
         tv_sec: (timeout_ns / 1_000_000_000) as i64,
         tv_nsec: (timeout_ns % 1_000_000_000) as i64,
     };
-    match rustix::event::poll(&mut polled, Some(&timeout)) {
+    match rustix::event::poll(watched, Some(&timeout)) {
         Ok(_) | Err(rustix::io::Errno::INTR) => {}
         Err(e) => {
             tracing::debug!("ppoll: {e}");
