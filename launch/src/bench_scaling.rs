@@ -40,32 +40,46 @@ struct Case {
     subscribers: usize,
 }
 
-/// One case's figures.
+/// One case's figures, pooled over its rounds.
 #[derive(Debug, Clone)]
 struct Measured {
     case: Case,
-    summary: Value,
+    /// The launcher's run summary of each round.
+    summaries: Vec<Value>,
+    /// `acquired` → `pose published` from the trails of the poses the first subscriber
+    /// received after each round's warm-up (µs): the pipeline's own end-to-end latency.
+    pipeline_p50_us: f64,
+    pipeline_p99_us: f64,
     /// Latency from `acquired` to each subscriber's receipt (µs), all subscribers pooled.
     at_subscribers_p50_us: f64,
     at_subscribers_p99_us: f64,
     /// Per subscriber: (p50, p99) µs.
     per_subscriber: Vec<(f64, f64)>,
+    /// Poses counted (after the warm-up) at the first subscriber.
+    poses_counted: usize,
     /// Poses a subscriber missed (sequence gaps), summed.
     subscriber_gaps: u64,
 }
 
 impl Measured {
-    fn e2e(&self, q: &str) -> f64 {
-        self.summary["latency_us"]["end_to_end"][q]
-            .as_f64()
-            .unwrap_or(f64::NAN)
+    /// The mean over the rounds of a number in the run summary.
+    fn summary_mean(&self, at: impl Fn(&Value) -> &Value) -> f64 {
+        let v: Vec<f64> = self.summaries.iter().filter_map(|s| at(s).as_f64()).collect();
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    }
+
+    fn cpu(&self, service: &str) -> f64 {
+        self.summary_mean(|s| &s["cpu_percent"][service])
     }
 
     fn losses(&self) -> u64 {
-        let d = &self.summary["dropped"];
-        ["frames", "spots", "poses"]
+        self.summaries
             .iter()
-            .map(|k| d[k].as_u64().unwrap_or(0))
+            .flat_map(|s| ["frames", "spots", "poses"].map(|k| s["dropped"][k].as_u64().unwrap_or(0)))
             .sum()
     }
 
@@ -75,22 +89,26 @@ impl Measured {
         } else {
             (1280, 1024)
         };
+        let cpu: serde_json::Map<String, Value> = ["camera", "spot", "inclinometer", "station", "fusion"]
+            .iter()
+            .map(|k| (k.to_string(), json!(self.cpu(k))))
+            .collect();
         json!({
             "fps": self.case.fps,
             "frame_px": [w, h],
             "subscribers": self.case.subscribers,
-            "end_to_end_p50_us": self.e2e("p50"),
-            "end_to_end_p99_us": self.e2e("p99"),
+            "rounds": self.summaries.len(),
+            "poses_counted": self.poses_counted,
+            "end_to_end_p50_us": self.pipeline_p50_us,
+            "end_to_end_p99_us": self.pipeline_p99_us,
             "at_subscribers_p50_us": self.at_subscribers_p50_us,
             "at_subscribers_p99_us": self.at_subscribers_p99_us,
             "per_subscriber_p50_p99_us": self.per_subscriber,
-            "latency_us": self.summary["latency_us"],
-            "cpu_percent": self.summary["cpu_percent"],
-            "render_cpu_percent": self.summary["render_cpu_percent"],
-            "poses": self.summary["poses"],
-            "dropped": self.summary["dropped"],
+            "cpu_percent": cpu,
+            "render_cpu_percent": self.summary_mean(|s| &s["render_cpu_percent"]),
             "losses": self.losses(),
             "subscriber_gaps": self.subscriber_gaps,
+            "summaries": self.summaries,
         })
     }
 }
@@ -131,15 +149,32 @@ fn launch_text(demo: &str, case: Case) -> Result<String> {
          pose = {{ max_subscribers = {}, buffer = 256 }}\n\n",
         case.subscribers + 8
     );
+    // Idle cores poll, as in the replayed real-time rows of `tspose bench`: what is measured
+    // is the pipeline, not how long a VM's idle vCPU takes to be scheduled again.
+    let topics = format!("[realtime]\ncpu_dma_latency_us = 0\n\n{topics}");
     let at = text.find("[[service]]").context("demo.toml has no [[service]]")?;
     text.insert_str(at, &topics);
     Ok(text)
 }
 
-/// Runs one case for `seconds` with its subscribers attached.
-fn measure(launch_dir: &Path, dir: &Path, case: Case, seconds: f64) -> Result<Measured> {
+/// Poses of the first second of each round are left out: the subscribers connect, the
+/// clock mappings settle and the pages fault in while the pipeline starts.
+const WARMUP_NS: u64 = 1_000_000_000;
+
+/// One round's raw figures of one case.
+struct Round {
+    summary: Value,
+    /// Per subscriber: latency at its receipt (µs), after the warm-up.
+    at_subscriber_us: Vec<Vec<f64>>,
+    /// The pipeline's `acquired` → `pose published` (µs) of the first subscriber's poses.
+    pipeline_us: Vec<f64>,
+    gaps: u64,
+}
+
+/// Runs one round of a case for `seconds` with its subscribers attached.
+fn run_round(launch_dir: &Path, dir: &Path, case: Case, seconds: f64, round: usize) -> Result<Round> {
     let tag = format!(
-        "scaling-{}fps-{}sub{}",
+        "scaling-{}fps-{}sub{}-r{round}",
         case.fps,
         case.subscribers,
         if case.roi { "-roi" } else { "" }
@@ -152,58 +187,99 @@ fn measure(launch_dir: &Path, dir: &Path, case: Case, seconds: f64) -> Result<Me
     let summary = dir.join(format!("{tag}.summary.json"));
     let mut run = crate::cmd_bench::spawn_run(&file, &instance, Some(seconds + 4.0), &summary)?;
     let stop = Arc::new(AtomicBool::new(false));
+    type Probe = (Vec<f64>, Vec<f64>, u64);
     let probes: Vec<_> = (0..case.subscribers)
         .map(|i| {
             let (instance, stop) = (instance.clone(), stop.clone());
-            std::thread::Builder::new().name(format!("pose-sub-{i}")).spawn(
-                move || -> Result<(Vec<f64>, u64)> {
+            std::thread::Builder::new()
+                .name(format!("pose-sub-{i}"))
+                .spawn(move || -> Result<Probe> {
                     let poses = PoseSubscriber::connect_within(&instance, Duration::from_secs(30))?;
-                    let (mut latencies, mut gaps, mut last) = (Vec::new(), 0u64, None::<u64>);
+                    let (mut at_receipt, mut pipeline) = (Vec::new(), Vec::new());
+                    let (mut gaps, mut last, mut first_ns) = (0u64, None::<u64>, None::<u64>);
                     while !stop.load(Ordering::Relaxed) {
                         while let Some(p) = poses.next_timeout(Duration::from_millis(100))? {
                             let now = tspose_node::monotonic_ns();
-                            latencies
-                                .push(now.saturating_sub(p.trail.stamps_ns[stage::ACQUIRED]) as f64 * 1e-3);
+                            let stamps = &p.trail.stamps_ns;
+                            let acquired = stamps[stage::ACQUIRED];
                             if let Some(l) = last
                                 && p.sequence > l + 1
                             {
                                 gaps += p.sequence - l - 1;
                             }
                             last = Some(p.sequence);
+                            let first = *first_ns.get_or_insert(acquired);
+                            if acquired < first.saturating_add(WARMUP_NS) {
+                                continue;
+                            }
+                            at_receipt.push(now.saturating_sub(acquired) as f64 * 1e-3);
+                            pipeline
+                                .push(stamps[stage::POSE_PUBLISHED].saturating_sub(acquired) as f64 * 1e-3);
                         }
                     }
-                    Ok((latencies, gaps))
-                },
-            )
+                    Ok((at_receipt, pipeline, gaps))
+                })
         })
         .collect::<Result<_, _>>()?;
     let status = run.wait()?;
     stop.store(true, Ordering::Relaxed);
     let _ = std::fs::remove_file(&file);
-    let mut pooled = Vec::new();
-    let (mut per_subscriber, mut subscriber_gaps) = (Vec::new(), 0);
-    for p in probes {
-        let (mut l, gaps) = p
+    let (mut at_subscriber_us, mut pipeline_us, mut gaps) = (Vec::new(), Vec::new(), 0);
+    for (i, p) in probes.into_iter().enumerate() {
+        let (at_receipt, pipeline, g) = p
             .join()
             .map_err(|_| anyhow::anyhow!("a subscriber thread panicked"))??;
-        l.sort_by(f64::total_cmp);
-        per_subscriber.push((quantile(&l, 0.5), quantile(&l, 0.99)));
-        subscriber_gaps += gaps;
-        pooled.extend(l);
+        if i == 0 {
+            pipeline_us = pipeline;
+        }
+        at_subscriber_us.push(at_receipt);
+        gaps += g;
     }
     if !status.success() {
         bail!("tspose run {} failed ({status})", file.display());
     }
-    pooled.sort_by(f64::total_cmp);
     let summary: Value = serde_json::from_str(&std::fs::read_to_string(&summary)?)?;
-    Ok(Measured {
-        case,
+    Ok(Round {
         summary,
+        at_subscriber_us,
+        pipeline_us,
+        gaps,
+    })
+}
+
+/// One case's rounds pooled.
+fn pool(case: Case, rounds: Vec<Round>) -> Measured {
+    let sorted = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let mut per_subscriber_us = vec![Vec::new(); case.subscribers];
+    let (mut pipeline, mut summaries, mut subscriber_gaps) = (Vec::new(), Vec::new(), 0);
+    for r in rounds {
+        for (all, one) in per_subscriber_us.iter_mut().zip(r.at_subscriber_us) {
+            all.extend(one);
+        }
+        pipeline.extend(r.pipeline_us);
+        summaries.push(r.summary);
+        subscriber_gaps += r.gaps;
+    }
+    let per_subscriber_us: Vec<Vec<f64>> = per_subscriber_us.into_iter().map(sorted).collect();
+    let pooled = sorted(per_subscriber_us.concat());
+    let pipeline = sorted(pipeline);
+    Measured {
+        case,
+        summaries,
+        pipeline_p50_us: quantile(&pipeline, 0.5),
+        pipeline_p99_us: quantile(&pipeline, 0.99),
         at_subscribers_p50_us: quantile(&pooled, 0.5),
         at_subscribers_p99_us: quantile(&pooled, 0.99),
-        per_subscriber,
+        per_subscriber: per_subscriber_us
+            .iter()
+            .map(|l| (quantile(l, 0.5), quantile(l, 0.99)))
+            .collect(),
+        poses_counted: pipeline.len(),
         subscriber_gaps,
-    })
+    }
 }
 
 fn table(title: &str, rows: &[Measured]) {
@@ -224,21 +300,20 @@ fn table(title: &str, rows: &[Measured]) {
         "losses"
     );
     for m in rows {
-        let cpu = |k: &str| m.summary["cpu_percent"][k].as_f64().unwrap_or(f64::NAN);
         let frame = if m.case.roi { "256×256" } else { "1280×1024" };
         println!(
             "{:>6.0} {:>10} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7}",
             m.case.fps,
             frame,
             m.case.subscribers,
-            m.e2e("p50"),
-            m.e2e("p99"),
+            m.pipeline_p50_us,
+            m.pipeline_p99_us,
             m.at_subscribers_p50_us,
             m.at_subscribers_p99_us,
-            cpu("camera"),
-            m.summary["render_cpu_percent"].as_f64().unwrap_or(f64::NAN),
-            cpu("spot"),
-            cpu("fusion"),
+            m.cpu("camera"),
+            m.summary_mean(|s| &s["render_cpu_percent"]),
+            m.cpu("spot"),
+            m.cpu("fusion"),
             m.losses() + m.subscriber_gaps
         );
     }
@@ -260,7 +335,7 @@ fn plot(
     );
     let y1 = rows
         .iter()
-        .map(|m| m.at_subscribers_p99_us.max(m.e2e("p99")))
+        .map(|m| m.at_subscribers_p99_us.max(m.pipeline_p99_us))
         .filter(|v| v.is_finite())
         .fold(1.0, f64::max)
         * 1.2;
@@ -281,8 +356,10 @@ fn plot(
         .map_err(|x| e(&x))?;
     type Series = (&'static str, RGBColor, fn(&Measured) -> f64);
     let series: [Series; 4] = [
-        ("fusion output p50", BLUE, |m| m.e2e("p50")),
-        ("fusion output p99", RGBColor(120, 120, 255), |m| m.e2e("p99")),
+        ("fusion output p50", BLUE, |m| m.pipeline_p50_us),
+        ("fusion output p99", RGBColor(120, 120, 255), |m| {
+            m.pipeline_p99_us
+        }),
         ("at subscribers p50", RED, |m| m.at_subscribers_p50_us),
         ("at subscribers p99", RGBColor(255, 140, 140), |m| {
             m.at_subscribers_p99_us
@@ -314,8 +391,12 @@ pub fn run(args: &ScalingArgs) -> Result<()> {
     let dir = std::env::temp_dir().join(format!("tspose-scaling-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let seconds = if args.quick { 3.0 } else { 8.0 };
+    // The subscriber counts alternate round by round, so that a spell of machine noise (a
+    // VM's stolen time) falls on all of them alike, and their rounds are pooled.
+    let rounds = if args.quick { 1 } else { 3 };
     println!(
-        "tspose bench scaling on {}: simulated demo scene (policy estimate), {seconds} s per case",
+        "tspose bench scaling on {}: simulated demo scene (policy estimate), {seconds} s per case, \
+         subscriber counts alternated over {rounds} rounds, the first second of each run left out",
         tspose_benches::machine_description()
     );
     let result = (|| -> Result<(Vec<Measured>, Vec<Measured>)> {
@@ -326,30 +407,40 @@ pub fn run(args: &ScalingArgs) -> Result<()> {
                 roi,
                 subscribers: 1,
             };
-            by_fps.push(measure(&launch_dir, &dir, case, seconds)?);
+            by_fps.push(pool(case, vec![run_round(&launch_dir, &dir, case, seconds, 0)?]));
         }
-        let mut by_subscribers = Vec::new();
-        for subscribers in [1, 4, 16] {
-            let case = Case {
-                fps: 100.0,
-                roi: false,
-                subscribers,
-            };
-            by_subscribers.push(measure(&launch_dir, &dir, case, seconds)?);
+        let cases = [1, 4, 16].map(|subscribers| Case {
+            fps: 100.0,
+            roi: false,
+            subscribers,
+        });
+        let mut by_round: Vec<Vec<Round>> = cases.iter().map(|_| Vec::new()).collect();
+        for round in 0..rounds {
+            for (case, all) in cases.iter().zip(&mut by_round) {
+                all.push(run_round(&launch_dir, &dir, *case, seconds, round)?);
+            }
         }
+        let by_subscribers = cases.into_iter().zip(by_round).map(|(c, r)| pool(c, r)).collect();
         Ok((by_fps, by_subscribers))
     })();
     let _ = std::fs::remove_dir_all(&dir);
     let (by_fps, by_subscribers) = result?;
     table("frame rate (1 pose subscriber)", &by_fps);
-    table("pose subscribers (100 fps, 1280×1024)", &by_subscribers);
-    let p99 = |m: &Measured| m.at_subscribers_p99_us;
-    let ratio = p99(&by_subscribers[2]) / p99(&by_subscribers[0]);
+    table(
+        &format!("pose subscribers (100 fps, 1280×1024, {rounds} rounds pooled)"),
+        &by_subscribers,
+    );
+    let (one, sixteen) = (&by_subscribers[0], &by_subscribers[2]);
+    let pipeline_ratio = sixteen.pipeline_p99_us / one.pipeline_p99_us;
+    let ratio = sixteen.at_subscribers_p99_us / one.at_subscribers_p99_us;
+    let verdict = |ok: bool| if ok { "met" } else { "MISSED" };
     let roi_losses = by_fps[2].losses() + by_fps[2].subscriber_gaps;
     println!(
-        "16 / 1 subscribers, p99 at the subscribers: {ratio:.3} (target ≤ 1.20): {}; 1000 fps with the ROI: {roi_losses} losses (target 0): {}",
-        if ratio <= 1.2 { "met" } else { "MISSED" },
-        if roi_losses == 0 { "met" } else { "MISSED" },
+        "16 / 1 subscribers, the pipeline's end-to-end p99 (at the fusion's output): {pipeline_ratio:.3} (target ≤ 1.20): {}; \
+         at the subscribers' receipt (with the fan-out to 16): {ratio:.3}: {}\n1000 fps with the ROI: {roi_losses} losses (target 0): {}",
+        verdict(pipeline_ratio <= 1.2),
+        verdict(ratio <= 1.2),
+        verdict(roi_losses == 0),
     );
     let plots = args
         .plots
@@ -383,9 +474,12 @@ pub fn run(args: &ScalingArgs) -> Result<()> {
         "machine": tspose_benches::machine_description(),
         "quick": args.quick,
         "seconds_per_case": seconds,
+        "subscriber_rounds": rounds,
+        "warmup_s": WARMUP_NS as f64 * 1e-9,
         "fps": by_fps.iter().map(Measured::to_json).collect::<Vec<_>>(),
         "subscribers": by_subscribers.iter().map(Measured::to_json).collect::<Vec<_>>(),
         "subscribers_16_over_1_p99_ratio": ratio,
+        "subscribers_16_over_1_pipeline_p99_ratio": pipeline_ratio,
         "roi_1000fps_losses": roi_losses,
         "plots": [fps_svg, subs_svg],
     });
@@ -419,5 +513,6 @@ mod tests {
         assert_eq!(scene["camera"]["roi_px"].as_array().map(|a| a.len()), Some(4));
         assert_eq!(lf.topics.pose.max_subscribers, 24);
         assert_eq!(lf.topics.frames.buffer, 16);
+        assert_eq!(lf.realtime.cpu_dma_latency_us, Some(0));
     }
 }

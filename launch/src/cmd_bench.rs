@@ -189,13 +189,16 @@ struct Extras {
     cpus: Option<CpuSplit>,
 }
 
-/// Where a replay row's processes run: the replay (standing in for the camera's reader) on
-/// one core, the frame's processing path (spot, then fusion) together on another, so that it
-/// keeps its caches and never waits for the replay's frame copy.
+/// Where a replay row's processes run: spot alone on one core, the replay (standing in for the
+/// camera's reader) and fusion on another. A service that polls for its input wants a core of
+/// its own: spot and fusion polling on one core pass it back and forth by yielding (measured
+/// here: end-to-end p50 ≈ 120 µs together, ≈ 50 µs apart); the replay's frame copy is over
+/// before fusion's window opens.
 #[derive(Clone, Copy, Debug)]
 struct CpuSplit {
     source: usize,
-    processing: usize,
+    spot: usize,
+    fusion: usize,
 }
 
 impl CpuSplit {
@@ -203,15 +206,23 @@ impl CpuSplit {
     fn of_this_machine() -> Option<Self> {
         let cpus = tspose_node::affinity::allowed_cpus().ok()?;
         match (cpus.first(), cpus.last()) {
-            (Some(&source), Some(&processing)) if source != processing => Some(Self { source, processing }),
+            (Some(&first), Some(&last)) if first != last => Some(Self {
+                source: first,
+                spot: last,
+                fusion: first,
+            }),
             _ => None,
         }
+    }
+
+    fn of(&self, kind: &str) -> usize {
+        if kind == "spot" { self.spot } else { self.fusion }
     }
 
     fn to_json(split: Option<Self>) -> Value {
         split.map_or(
             Value::Null,
-            |c| json!({"replay": [c.source], "spot": [c.processing], "fusion": [c.processing]}),
+            |c| json!({"replay": [c.source], "spot": [c.spot], "fusion": [c.fusion]}),
         )
     }
 }
@@ -234,25 +245,26 @@ fn replay_run(
     // Beside the original, so that its relative paths (calibration) still resolve.
     let file = launch_dir.join(format!(".bench-{tag}-{}.toml", std::process::id()));
     let mut text = template.replace("policy = \"interpolate\"", &format!("policy = \"{policy}\""));
-    let mut settings = String::new();
-    if extras.predictive {
-        settings.push_str("wait = \"predictive\"\n");
-    }
-    if let Some(c) = extras.cpus {
-        settings.push_str(&format!("cpus = [{}]\n", c.processing));
-    }
-    if !settings.is_empty() {
-        for kind in ["spot", "fusion"] {
-            let entry = format!("kind = \"{kind}\"\n");
-            if !text.contains(&entry) {
-                bail!(
-                    "replay.toml has no `{}` service to set `{}` on",
-                    kind,
-                    settings.trim()
-                );
-            }
-            text = text.replace(&entry, &format!("{entry}{settings}"));
+    for kind in ["spot", "fusion"] {
+        let mut settings = String::new();
+        if extras.predictive {
+            settings.push_str("wait = \"predictive\"\n");
         }
+        if let Some(c) = extras.cpus {
+            settings.push_str(&format!("cpus = [{}]\n", c.of(kind)));
+        }
+        if settings.is_empty() {
+            continue;
+        }
+        let entry = format!("kind = \"{kind}\"\n");
+        if !text.contains(&entry) {
+            bail!(
+                "replay.toml has no `{}` service to set `{}` on",
+                kind,
+                settings.trim()
+            );
+        }
+        text = text.replace(&entry, &format!("{entry}{settings}"));
     }
     if let Some(port) = extras.foxglove_port {
         text = text.replace(
@@ -269,6 +281,7 @@ fn replay_run(
     std::fs::write(&file, text)?;
     let summary = dir.join(format!("{tag}.summary.json"));
     let report = dir.join(format!("{tag}.replay.json"));
+    let cpu_before = tspose_benches::CpuTimes::now();
     let mut run = spawn_run(&file, &instance, Some(seconds), &summary)?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut client = None;
@@ -331,6 +344,9 @@ fn replay_run(
     let _ = std::fs::remove_file(&file);
     result?;
     let mut s: Value = serde_json::from_str(&std::fs::read_to_string(&summary)?)?;
+    if let (Some(a), Some(b), Value::Object(m)) = (cpu_before, tspose_benches::CpuTimes::now(), &mut s) {
+        m.insert("stolen_cpu_percent".into(), json!(a.stolen_percent_until(&b)));
+    }
     if let (Some(n), Value::Object(m)) = (received, &mut s) {
         m.insert("foxglove_messages_received".into(), json!(n));
     }
@@ -494,6 +510,85 @@ fn realtime_row(s: &Value) -> Value {
         "dropped": s["dropped"],
         "cpu_percent": s["cpu_percent"],
         "cpus": s["cpus"],
+        "stolen_cpu_percent": s["stolen_cpu_percent"],
+        "rounds": s["rounds"],
+    })
+}
+
+/// A real-time row's table title.
+fn realtime_title(policy: &str, predictive: bool, cpus: Option<CpuSplit>, round: &str) -> String {
+    let wait = if predictive {
+        ", spot and fusion wait = predictive"
+    } else {
+        ""
+    };
+    let pinned = cpus.map_or_else(String::new, |c| {
+        format!(
+            ", replay on CPU {}, spot on CPU {}, fusion on CPU {}",
+            c.source, c.spot, c.fusion
+        )
+    });
+    format!("pipeline, replay at recorded pace (100 fps), policy {policy}{wait}{pinned}, {round}")
+}
+
+/// The median of the numbers at `at` over the rounds' summaries (NaN for none).
+fn median_at(rounds: &[Value], at: impl Fn(&Value) -> &Value) -> Value {
+    let mut v: Vec<f64> = rounds.iter().filter_map(|s| at(s).as_f64()).collect();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => Value::Null,
+        n if n % 2 == 1 => json!(v[n / 2]),
+        n => json!(0.5 * (v[n / 2 - 1] + v[n / 2])),
+    }
+}
+
+/// One summary of a real-time row's rounds: each latency quantile, CPU share and rate the
+/// median over the rounds, drops summed, and each round's own figures under `rounds`.
+fn median_of_rounds(rounds: &[Value]) -> Value {
+    let Some(first) = rounds.first() else {
+        return Value::Null;
+    };
+    let keys = |v: &Value| {
+        v.as_object()
+            .map(|m| m.keys().cloned().collect::<Vec<_>>())
+            .unwrap_or_default()
+    };
+    let mut latency = serde_json::Map::new();
+    for span in keys(&first["latency_us"]) {
+        let mut q = serde_json::Map::new();
+        for k in keys(&first["latency_us"][&span]) {
+            q.insert(k.clone(), median_at(rounds, |s| &s["latency_us"][&span][&k]));
+        }
+        latency.insert(span, Value::Object(q));
+    }
+    let cpu: serde_json::Map<String, Value> = keys(&first["cpu_percent"])
+        .into_iter()
+        .map(|k| {
+            let m = median_at(rounds, |s| &s["cpu_percent"][&k]);
+            (k, m)
+        })
+        .collect();
+    let dropped: serde_json::Map<String, Value> = keys(&first["dropped"])
+        .into_iter()
+        .map(|k| {
+            let n: u64 = rounds.iter().filter_map(|s| s["dropped"][&k].as_u64()).sum();
+            (k, json!(n))
+        })
+        .collect();
+    json!({
+        "latency_us": latency,
+        "cpu_percent": cpu,
+        "dropped": dropped,
+        "poses": rounds.iter().filter_map(|s| s["poses"].as_u64()).sum::<u64>(),
+        "pose_rate_hz": median_at(rounds, |s| &s["pose_rate_hz"]),
+        "stolen_cpu_percent": median_at(rounds, |s| &s["stolen_cpu_percent"]),
+        "cpus": first["cpus"],
+        "rounds": rounds.iter().map(|s| json!({
+            "end_to_end_p50_us": s["latency_us"]["end_to_end"]["p50"],
+            "end_to_end_p99_us": s["latency_us"]["end_to_end"]["p99"],
+            "cpu_percent": s["cpu_percent"],
+            "stolen_cpu_percent": s["stolen_cpu_percent"],
+        })).collect::<Vec<_>>(),
     })
 }
 
@@ -519,11 +614,12 @@ fn latency_table(title: &str, s: &Value) {
     }
     let cpu = &s["cpu_percent"];
     println!(
-        "poses {} ({:.1}/s), dropped {}, CPU % of a core: {}",
+        "poses {} ({:.1}/s), dropped {}, CPU % of a core: {}, CPU time stolen by the hypervisor: {:.2} %",
         s["poses"],
         f(&s["pose_rate_hz"]),
         s["dropped"],
-        cpu
+        cpu,
+        f(&s["stolen_cpu_percent"])
     );
 }
 
@@ -556,7 +652,7 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
     // The replay at its recorded pace: policy extrapolate and estimate, event and predictive wait,
     // every row with the same CPU split.
     let cpus = CpuSplit::of_this_machine();
-    let realtime = |tag: &str, policy: &str, predictive: bool| -> Result<Value> {
+    let realtime = |tag: &str, policy: &str, predictive: bool, round: &str| -> Result<Value> {
         let (mut s, _) = replay_run(
             &launch_dir,
             &recording,
@@ -572,30 +668,38 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
                 ..Extras::default()
             },
         )?;
-        let wait = if predictive {
-            ", spot and fusion wait = predictive"
-        } else {
-            ""
-        };
-        let pinned = cpus.map_or_else(String::new, |c| {
-            format!(
-                ", replay on CPU {}, spot and fusion on CPU {}",
-                c.source, c.processing
-            )
-        });
-        latency_table(
-            &format!("pipeline, replay at recorded pace (100 fps), policy {policy}{wait}{pinned}"),
-            &s,
-        );
+        latency_table(&realtime_title(policy, predictive, cpus, round), &s);
         if let Value::Object(m) = &mut s {
             m.insert("cpus".into(), CpuSplit::to_json(cpus));
         }
         Ok(s)
     };
-    let rt = realtime("realtime", "extrapolate", false)?;
-    let rt_est = realtime("realtime-estimate", "estimate", false)?;
-    let rt_pred = realtime("realtime-predictive", "extrapolate", true)?;
-    let rt_est_pred = realtime("realtime-estimate-predictive", "estimate", true)?;
+    // The four rows take turns, round after round, each round in a rotated order, so that a
+    // spell of machine noise (a VM's stolen time) does not fall on one row; each figure is the
+    // median over the rounds.
+    let rounds = if args.quick { 1 } else { 3 };
+    const ROWS: [(&str, &str, bool); 4] = [
+        ("realtime", "extrapolate", false),
+        ("realtime-estimate", "estimate", false),
+        ("realtime-predictive", "extrapolate", true),
+        ("realtime-estimate-predictive", "estimate", true),
+    ];
+    let mut by_row: [Vec<Value>; 4] = Default::default();
+    for round in 0..rounds {
+        for k in 0..ROWS.len() {
+            let i = (k + round) % ROWS.len();
+            let (tag, policy, predictive) = ROWS[i];
+            let label = format!("round {} of {rounds}", round + 1);
+            by_row[i].push(realtime(&format!("{tag}-r{round}"), policy, predictive, &label)?);
+        }
+    }
+    let [rt, rt_est, rt_pred, rt_est_pred] = by_row.map(|r| median_of_rounds(&r));
+    if rounds > 1 {
+        for ((_, policy, predictive), s) in ROWS.iter().zip([&rt, &rt_est, &rt_pred, &rt_est_pred]) {
+            let label = format!("median of {rounds} rounds");
+            latency_table(&realtime_title(policy, *predictive, cpus, &label), s);
+        }
+    }
     println!(
         "predictive against event wait (policy extrapolate): end-to-end p50 {:.1} / {:.1} µs, p99 {:.1} / {:.1} µs",
         f(&rt_pred["latency_us"]["end_to_end"]["p50"]),
@@ -683,4 +787,51 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         println!("\nresults: {}", path.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn round(p50: f64, p99: f64, cpu: f64, frames_dropped: u64) -> Value {
+        json!({
+            "latency_us": {"end_to_end": {"p50": p50, "p99": p99}, "spot": {"p50": p50 / 10.0}},
+            "cpu_percent": {"spot": cpu, "fusion": 2.0 * cpu},
+            "dropped": {"frames": frames_dropped, "poses": 0},
+            "poses": 1000,
+            "pose_rate_hz": 100.0,
+            "stolen_cpu_percent": cpu / 10.0,
+            "cpus": {"replay": [0], "spot": [1], "fusion": [0]},
+        })
+    }
+
+    #[test]
+    fn a_row_over_rounds_takes_each_figure_s_median_and_keeps_the_rounds() {
+        let rounds = [
+            round(30.0, 900.0, 1.0, 0),
+            round(20.0, 150.0, 3.0, 2),
+            round(25.0, 180.0, 2.0, 1),
+        ];
+        let m = median_of_rounds(&rounds);
+        assert_eq!(m["latency_us"]["end_to_end"]["p50"], json!(25.0));
+        // One round's stall does not make the row's p99.
+        assert_eq!(m["latency_us"]["end_to_end"]["p99"], json!(180.0));
+        assert_eq!(m["latency_us"]["spot"]["p50"], json!(2.5));
+        assert_eq!(m["cpu_percent"]["fusion"], json!(4.0));
+        assert_eq!(m["dropped"]["frames"], json!(3));
+        assert_eq!(m["poses"], json!(3000));
+        assert_eq!(m["stolen_cpu_percent"], json!(0.2));
+        assert_eq!(m["rounds"].as_array().map(Vec::len), Some(3));
+        assert_eq!(m["rounds"][0]["end_to_end_p99_us"], json!(900.0));
+        let row = realtime_row(&m);
+        assert_eq!(row["end_to_end_p99_us"], json!(180.0));
+        assert_eq!(row["cpus"]["spot"], json!([1]));
+    }
+
+    #[test]
+    fn an_even_number_of_rounds_averages_the_middle_two() {
+        let m = median_of_rounds(&[round(10.0, 100.0, 1.0, 0), round(20.0, 300.0, 1.0, 0)]);
+        assert_eq!(m["latency_us"]["end_to_end"]["p99"], json!(200.0));
+        assert_eq!(median_of_rounds(&[]), Value::Null);
+    }
 }

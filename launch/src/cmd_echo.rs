@@ -35,9 +35,23 @@ pub struct MonitorArgs {
     duration: Option<f64>,
 }
 
+/// Each stage's stamp after `acquired` (µs), e.g. `source_published +12.0`.
+fn trail_after_acquired(p: &Pose) -> String {
+    let stamps = &p.trail.stamps_ns;
+    let acquired = stamps[tspose_ipc_types::stage::ACQUIRED];
+    tspose_ipc_types::stage::NAMES
+        .iter()
+        .zip(stamps)
+        .skip(1)
+        .filter(|(_, t)| **t != 0 && acquired != 0)
+        .map(|(name, t)| format!("{name} +{:.1}", (*t as i64 - acquired as i64) as f64 * 1e-3))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
 fn line_pose(p: &Pose) -> String {
     format!(
-        "pose seq {} frame {} t {} ns | x {:.5} y {:.5} z {:.5} m | roll {:.5} pitch {:.5} yaw {:.5}° | σ yaw {:.5}° | ages spot/tilt/station {:.1}/{:.1}/{:.1} ms | flags {:#06x} policy {} status {}",
+        "pose seq {} frame {} t {} ns | x {:.5} y {:.5} z {:.5} m | roll {:.5} pitch {:.5} yaw {:.5}° | σ yaw {:.5}° | ages spot/tilt/station {:.1}/{:.1}/{:.1} ms | flags {:#06x} policy {} status {} | µs after acquired: {}",
         p.sequence,
         p.frame_sequence,
         p.time_ns,
@@ -56,6 +70,7 @@ fn line_pose(p: &Pose) -> String {
         tspose_ipc_types::model_status::NAMES
             .get(p.model_status as usize)
             .unwrap_or(&"?"),
+        trail_after_acquired(p),
     )
 }
 
@@ -230,4 +245,27 @@ pub fn monitor(args: &MonitorArgs) -> Result<()> {
     };
     rt.run(&[poses.input(), stats.input()], &mut handler)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tspose_ipc_types::stage;
+
+    #[test]
+    fn a_pose_line_shows_each_stage_after_acquired() {
+        let mut p = Pose::default();
+        p.trail.stamp(stage::ACQUIRED, 1_000_000);
+        p.trail.stamp(stage::SOURCE_PUBLISHED, 1_012_000);
+        p.trail.stamp(stage::SPOT_RECEIVED, 1_020_500);
+        p.trail.stamp(stage::POSE_PUBLISHED, 1_060_000);
+        let line = line_pose(&p);
+        assert!(
+            line.ends_with(
+                "µs after acquired: source_published +12.0 spot_received +20.5 pose_published +60.0"
+            ),
+            "{line}"
+        );
+        assert!(trail_after_acquired(&Pose::default()).is_empty());
+    }
 }
