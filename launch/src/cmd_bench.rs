@@ -357,7 +357,22 @@ fn replay_run(
         }
     }
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&report)?)?;
+    if let Value::Object(m) = &mut s {
+        m.insert("recorded_frame_gaps".into(), r["recorded_frame_gaps"].clone());
+    }
     Ok((s, r))
+}
+
+/// What a replay lost in the pipeline: frames, spots and poses dropped, and frames without a
+/// pose; the frame sequence numbers the recording itself lacks (the live camera's losses,
+/// seen by spot as gaps) are not the replay's.
+fn replay_losses(summary: &Value, report: &Value) -> u64 {
+    let n = |v: &Value| v.as_u64().unwrap_or(0);
+    let d = &summary["dropped"];
+    n(&d["frames"]).saturating_sub(n(&report["recorded_frame_gaps"]))
+        + n(&d["spots"])
+        + n(&d["poses"])
+        + n(&report["frames"]).saturating_sub(n(&summary["poses"]))
 }
 
 /// End-to-end latency at 100 fps (policy estimate) with a `foxglove` service, with and without
@@ -511,6 +526,7 @@ fn realtime_row(s: &Value) -> Value {
         "cpu_percent": s["cpu_percent"],
         "cpus": s["cpus"],
         "stolen_cpu_percent": s["stolen_cpu_percent"],
+        "recorded_frame_gaps": s["recorded_frame_gaps"],
         "rounds": s["rounds"],
     })
 }
@@ -582,6 +598,7 @@ fn median_of_rounds(rounds: &[Value]) -> Value {
         "poses": rounds.iter().filter_map(|s| s["poses"].as_u64()).sum::<u64>(),
         "pose_rate_hz": median_at(rounds, |s| &s["pose_rate_hz"]),
         "stolen_cpu_percent": median_at(rounds, |s| &s["stolen_cpu_percent"]),
+        "recorded_frame_gaps": rounds.iter().filter_map(|s| s["recorded_frame_gaps"].as_u64()).sum::<u64>(),
         "cpus": first["cpus"],
         "rounds": rounds.iter().map(|s| json!({
             "end_to_end_p50_us": s["latency_us"]["end_to_end"]["p50"],
@@ -614,10 +631,11 @@ fn latency_table(title: &str, s: &Value) {
     }
     let cpu = &s["cpu_percent"];
     println!(
-        "poses {} ({:.1}/s), dropped {}, CPU % of a core: {}, CPU time stolen by the hypervisor: {:.2} %",
+        "poses {} ({:.1}/s), dropped {} (frames the recording lacks: {}), CPU % of a core: {}, CPU time stolen by the hypervisor: {:.2} %",
         s["poses"],
         f(&s["pose_rate_hz"]),
         s["dropped"],
+        s["recorded_frame_gaps"],
         cpu,
         f(&s["stolen_cpu_percent"])
     );
@@ -750,10 +768,7 @@ fn run_in(args: &BenchArgs, dir: &Path) -> Result<()> {
         "pipeline, replay as fast as possible, lossless, policy extrapolate",
         &mx,
     );
-    let losses = mx["dropped"]["frames"].as_u64().unwrap_or(0)
-        + mx["dropped"]["spots"].as_u64().unwrap_or(0)
-        + mx["dropped"]["poses"].as_u64().unwrap_or(0)
-        + (rep["frames"].as_u64().unwrap_or(0)).saturating_sub(mx["poses"].as_u64().unwrap_or(0));
+    let losses = replay_losses(&mx, &rep);
     println!(
         "max speed: {} frames in {:.2} s = {fps:.0} frames/s, poses {}, losses {losses}",
         rep["frames"],
@@ -826,6 +841,17 @@ mod tests {
         let row = realtime_row(&m);
         assert_eq!(row["end_to_end_p99_us"], json!(180.0));
         assert_eq!(row["cpus"]["spot"], json!([1]));
+    }
+
+    #[test]
+    fn frames_the_recording_lacks_are_no_loss_of_the_replay() {
+        let summary = json!({"dropped": {"frames": 5, "spots": 0, "poses": 0}, "poses": 5000});
+        let report = json!({"frames": 5000, "recorded_frame_gaps": 5});
+        assert_eq!(replay_losses(&summary, &report), 0);
+        let lossy = json!({"dropped": {"frames": 7, "spots": 1, "poses": 2}, "poses": 4990});
+        assert_eq!(replay_losses(&lossy, &report), 2 + 1 + 2 + 10);
+        // A report without the key (an older binary): every gap counts.
+        assert_eq!(replay_losses(&summary, &json!({"frames": 5000})), 5);
     }
 
     #[test]

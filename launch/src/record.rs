@@ -673,7 +673,8 @@ pub struct ReplayArgs {
     /// their subscribers instead of overwriting.
     #[arg(long)]
     lossless: bool,
-    /// Write `{"frames": …, "seconds": …, "frames_per_s": …}` here at the end.
+    /// Write `{"frames": …, "recorded_frame_gaps": …, "seconds": …, "frames_per_s": …}` here at
+    /// the end (`recorded_frame_gaps`: frame sequence numbers the recording itself lacks).
     #[arg(long)]
     report_json: Option<PathBuf>,
     /// What paces the messages at `--speed` > 0.
@@ -806,6 +807,8 @@ struct Player<'a> {
     tilts: tspose_node::Publisher<TiltSample>,
     stations: tspose_node::Publisher<StationObservation>,
     published_frames: u64,
+    /// Frame sequence numbers missing from the recording itself (the live camera's losses).
+    recorded_frame_gaps: tspose_node::ports::GapCounter,
 }
 
 impl Player<'_> {
@@ -847,6 +850,7 @@ impl Player<'_> {
                     tracing::warn!("{e}");
                 }
                 self.published_frames += 1;
+                self.recorded_frame_gaps.count(h.sequence);
                 self.frames_left = self.frames_left.saturating_sub(1);
             }
             Replayed::Tilt(t) => {
@@ -978,6 +982,7 @@ pub fn replay(args: &ReplayArgs) -> Result<()> {
         tilts,
         stations,
         published_frames: 0,
+        recorded_frame_gaps: Default::default(),
     };
     let t0 = std::time::Instant::now();
     rt.run(&[], &mut player)?;
@@ -988,7 +993,12 @@ pub fn replay(args: &ReplayArgs) -> Result<()> {
         player.published_frames
     );
     if let Some(path) = &args.report_json {
-        let j = serde_json::json!({"frames": player.published_frames, "seconds": s, "frames_per_s": fps});
+        let j = serde_json::json!({
+            "frames": player.published_frames,
+            "recorded_frame_gaps": player.recorded_frame_gaps.skipped(),
+            "seconds": s,
+            "frames_per_s": fps,
+        });
         std::fs::write(path, j.to_string()).with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())

@@ -144,16 +144,17 @@ macro_rules! set_sequence {
 }
 set_sequence!(SpotCentroid, TiltSample, StationObservation, Pose, FrameHeader);
 
-/// Sequence-gap counting on the receiving side; a restart of the publisher (sequence going
-/// back) starts a new count.
+/// Sequence-gap counting on the receiving side (and on a replay's, of what it was recorded
+/// with); a restart of the publisher (sequence going back) starts a new count.
 #[derive(Debug, Default)]
-struct GapCounter {
+pub struct GapCounter {
     last: Cell<Option<u64>>,
     lost: Cell<u64>,
 }
 
 impl GapCounter {
-    fn count(&self, seq: u64) -> u64 {
+    /// The sequence numbers skipped before `seq` (0 for the first).
+    pub fn count(&self, seq: u64) -> u64 {
         let gap = match self.last.get() {
             Some(prev) if seq > prev + 1 => seq - prev - 1,
             _ => 0,
@@ -161,6 +162,11 @@ impl GapCounter {
         self.lost.set(self.lost.get() + gap);
         self.last.set(Some(seq));
         gap
+    }
+
+    /// All the sequence numbers skipped so far.
+    pub fn skipped(&self) -> u64 {
+        self.lost.get()
     }
 }
 
