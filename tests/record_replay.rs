@@ -241,8 +241,11 @@ fn replayed_estimate_poses_converge_to_the_live_ones() {
     let mut tail: Vec<f64> = deltas[n - 200..].iter().map(|x| x.1).collect();
     tail.sort_by(f64::total_cmp);
     let p95 = tail[(tail.len() * 95) / 100];
+    // A recording that holds the live run's inputs from its very start reproduces it from the
+    // first pose: nothing is left to forget.
+    let reproduced = early < 1e-6 && late < 1e-6;
     assert!(
-        late < early / 3.0 && late < 0.2,
+        reproduced || (late < early / 3.0 && late < 0.2),
         "Δ/σ: median {early} early, {late} over the last 200 (p95 {p95})"
     );
     let compared = n;
