@@ -226,13 +226,11 @@ fn windowed_frames_replay_into_the_spot_service_with_the_full_frame_centroids() 
     let mut windowed = Vec::new();
     // Whole frames, and those once a spot is known (before it, every frame is whole by design).
     let (mut whole, mut whole_after_window) = (0, 0);
-    for (t, d) in &msgs {
-        if t != "/frames" {
-            continue;
-        }
+    for (k, (_, d)) in msgs.iter().filter(|(t, _)| t == "/frames").enumerate() {
         let h = FrameHeader::from_bytes(&d[..120]).unwrap();
         assert_eq!(d.len() - 120, (h.stride_bytes * h.height_px) as usize);
         if h.width_px == 64 && h.height_px == 64 {
+            assert_ne!(k % 10, 0, "frame {} (the {k}th) is due whole", h.sequence);
             windowed.push(h.sequence);
         } else {
             assert_eq!(
@@ -243,8 +241,10 @@ fn windowed_frames_replay_into_the_spot_service_with_the_full_frame_centroids() 
             whole_after_window += usize::from(!windowed.is_empty());
         }
     }
+    // Every 10th frame is whole by schedule; others are whole when the previous frame's spot
+    // had not reached the recorder yet, which depends on the machine's load (7–22 in 150 seen).
     assert!(
-        whole_after_window >= 5 && windowed.len() >= 7 * whole_after_window,
+        whole_after_window >= 5 && windowed.len() >= 3 * whole_after_window,
         "{whole_after_window} whole after the first windowed frame, {} windowed",
         windowed.len()
     );
