@@ -12,6 +12,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 use tspose_ipc_types::client::PoseSubscriber;
 use tspose_ipc_types::stage;
+use tspose_node::ports::GapCounter;
 
 #[derive(clap::Args)]
 pub struct ScalingArgs {
@@ -196,28 +197,27 @@ fn run_round(launch_dir: &Path, dir: &Path, case: Case, seconds: f64, round: usi
                 .spawn(move || -> Result<Probe> {
                     let poses = PoseSubscriber::connect_within(&instance, Duration::from_secs(30))?;
                     let (mut at_receipt, mut pipeline) = (Vec::new(), Vec::new());
-                    let (mut gaps, mut last, mut first_ns) = (0u64, None::<u64>, None::<u64>);
+                    let (gaps, mut first_ns) = (GapCounter::default(), None::<u64>);
                     while !stop.load(Ordering::Relaxed) {
                         while let Some(p) = poses.next_timeout(Duration::from_millis(100))? {
                             let now = tspose_node::monotonic_ns();
                             let stamps = &p.trail.stamps_ns;
                             let acquired = stamps[stage::ACQUIRED];
-                            if let Some(l) = last
-                                && p.sequence > l + 1
-                            {
-                                gaps += p.sequence - l - 1;
-                            }
-                            last = Some(p.sequence);
+                            gaps.count(p.sequence);
                             let first = *first_ns.get_or_insert(acquired);
                             if acquired < first.saturating_add(WARMUP_NS) {
                                 continue;
                             }
                             at_receipt.push(now.saturating_sub(acquired) as f64 * 1e-3);
-                            pipeline
-                                .push(stamps[stage::POSE_PUBLISHED].saturating_sub(acquired) as f64 * 1e-3);
+                            // The pipeline's own latency is the same at every subscriber.
+                            if i == 0 {
+                                pipeline.push(
+                                    stamps[stage::POSE_PUBLISHED].saturating_sub(acquired) as f64 * 1e-3,
+                                );
+                            }
                         }
                     }
-                    Ok((at_receipt, pipeline, gaps))
+                    Ok((at_receipt, pipeline, gaps.skipped()))
                 })
         })
         .collect::<Result<_, _>>()?;
@@ -225,13 +225,11 @@ fn run_round(launch_dir: &Path, dir: &Path, case: Case, seconds: f64, round: usi
     stop.store(true, Ordering::Relaxed);
     let _ = std::fs::remove_file(&file);
     let (mut at_subscriber_us, mut pipeline_us, mut gaps) = (Vec::new(), Vec::new(), 0);
-    for (i, p) in probes.into_iter().enumerate() {
+    for p in probes {
         let (at_receipt, pipeline, g) = p
             .join()
             .map_err(|_| anyhow::anyhow!("a subscriber thread panicked"))??;
-        if i == 0 {
-            pipeline_us = pipeline;
-        }
+        pipeline_us.extend(pipeline);
         at_subscriber_us.push(at_receipt);
         gaps += g;
     }

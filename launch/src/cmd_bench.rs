@@ -386,7 +386,7 @@ fn foxglove_comparison(
     seconds: f64,
 ) -> Result<Value> {
     let port = 18765 + (std::process::id() % 1000) as u16;
-    let mut runs: [Vec<(f64, f64)>; 2] = [Vec::new(), Vec::new()];
+    let mut runs: [Vec<Value>; 2] = Default::default();
     let mut received = Vec::new();
     for round in 0..rounds {
         let order = if round % 2 == 0 {
@@ -411,20 +411,16 @@ fn foxglove_comparison(
                     ..Extras::default()
                 },
             )?;
-            let e2e = &s["latency_us"]["end_to_end"];
-            runs[usize::from(client)].push((f(&e2e["p50"]), f(&e2e["p99"])));
             if client {
                 received.push(s["foxglove_messages_received"].as_u64().unwrap_or(0));
             }
+            runs[usize::from(client)].push(s);
         }
     }
-    let median = |v: &[(f64, f64)], k: usize| {
-        let mut x: Vec<f64> = v.iter().map(|r| if k == 0 { r.0 } else { r.1 }).collect();
-        x.sort_by(f64::total_cmp);
-        x[x.len() / 2]
-    };
-    let (p50_alone, p99_alone) = (median(&runs[0], 0), median(&runs[0], 1));
-    let (p50_client, p99_client) = (median(&runs[1], 0), median(&runs[1], 1));
+    let [alone, with_client] = runs.map(|r| median_of_rounds(&r));
+    let e2e = |m: &Value, q: &str| f(&m["latency_us"]["end_to_end"][q]);
+    let (p50_alone, p99_alone) = (e2e(&alone, "p50"), e2e(&alone, "p99"));
+    let (p50_client, p99_client) = (e2e(&with_client, "p50"), e2e(&with_client, "p99"));
     println!(
         "\nend-to-end with a foxglove service at 100 fps (policy estimate), median of {rounds} round(s) (µs)"
     );
@@ -442,8 +438,8 @@ fn foxglove_comparison(
     );
     Ok(json!({
         "rounds": rounds,
-        "without_client": {"p50_us": p50_alone, "p99_us": p99_alone, "runs": runs[0]},
-        "with_client": {"p50_us": p50_client, "p99_us": p99_client, "runs": runs[1]},
+        "without_client": {"p50_us": p50_alone, "p99_us": p99_alone, "runs": alone["rounds"]},
+        "with_client": {"p50_us": p50_client, "p99_us": p99_client, "runs": with_client["rounds"]},
         "p50_ratio": p50_client / p50_alone,
         "p99_ratio": p99_client / p99_alone,
         "client_messages_received": received,
