@@ -45,12 +45,19 @@ type ErrorState = SVector<f64, N>;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EstimatorConfig {
-    /// Spectral density of the prism's snap (white noise driving the jerk), (m/s⁴)²·s per axis.
+    /// Spectral density of the prism's snap (white noise driving the jerk), (m/s⁴)²·s per axis:
+    /// the floor, for a still prism; it adapts upwards (`track_adapt_max`).
     pub snap_psd_m2_s7: f64,
     /// Spectral density of the angular jerk (white noise driving the angular acceleration),
     /// (rad/s³)²·s, about the sensor's X_S (roll, about the beam: only gravity sees it), Y_S
-    /// and Z_S (the camera sees those).
+    /// and Z_S (the camera sees those): the floor, for a still sensor; it adapts upwards
+    /// (`angular_adapt_max`).
     pub angular_jerk_psd_rad2_s5: [f64; 3],
+    /// The angular process noise follows the innovations, up to these factors: about X_S from
+    /// the mean of the tilt's along that rotation, about Y_S and Z_S from the spot's; over
+    /// about this many samples.
+    pub angular_adapt_max: [f64; 2],
+    pub angular_adapt_samples: f64,
     /// Innovation gates: normalised innovation squared above these is not fused (χ² 99.9 %
     /// for 2 and 3 DOF by default).
     pub gate_2dof: f64,
@@ -96,8 +103,10 @@ pub struct EstimatorConfig {
 impl Default for EstimatorConfig {
     fn default() -> Self {
         Self {
-            snap_psd_m2_s7: 1e-6,
-            angular_jerk_psd_rad2_s5: [0.003, 3.0, 3.0],
+            snap_psd_m2_s7: 1e-7,
+            angular_jerk_psd_rad2_s5: [1e-7, 1e-5, 1e-5],
+            angular_adapt_max: [1e7, 1e6],
+            angular_adapt_samples: 10.0,
             gate_2dof: 13.82,
             gate_3dof: 16.27,
             max_manoeuvre_acceleration_m_s2: 20.0,
@@ -106,7 +115,7 @@ impl Default for EstimatorConfig {
             reset_after_gated_station: 4,
             station_time_sigma_ms: 0.3,
             frame_time_sigma_ms: 0.0,
-            track_adapt_max: 1.0,
+            track_adapt_max: 1e3,
             track_adapt_samples: 10.0,
             noise_adapt_max: 1e4,
             buffer_ms: 500.0,
@@ -140,6 +149,7 @@ impl EstimatorConfig {
                 self.max_manoeuvre_angular_acceleration_deg_s2,
             ),
             ("track_adapt_samples", self.track_adapt_samples),
+            ("angular_adapt_samples", self.angular_adapt_samples),
             ("buffer_ms", self.buffer_ms),
             ("lag_ms", self.lag_ms),
             ("smoother_timeout_ms", self.smoother_timeout_ms),
@@ -162,6 +172,14 @@ impl EstimatorConfig {
                 "estimator.noise_adapt_max must be a finite factor ≥ 1, not {}",
                 self.noise_adapt_max
             ));
+        }
+        for (key, v) in [
+            ("angular_adapt_max[0]", self.angular_adapt_max[0]),
+            ("angular_adapt_max[1]", self.angular_adapt_max[1]),
+        ] {
+            if !(v >= 1.0 && v.is_finite()) {
+                return Err(format!("estimator.{key} must be a finite factor ≥ 1, not {v}"));
+            }
         }
         if !(self.track_adapt_max >= 1.0 && self.track_adapt_max.is_finite()) {
             return Err(format!(
@@ -238,12 +256,14 @@ fn orthonormalise(r: &Matrix3<f64>) -> Matrix3<f64> {
 struct Belief {
     x: Nominal,
     p: Cov,
-    /// Process-noise factors (≥ 1): track, attitude.
-    q_scale: [f64; 2],
-    /// Running mean of the station's normalised innovation squared per DOF (1 when the track
-    /// model fits).
-    station_nis: f64,
-    /// Noise factors of the tilt and the spot, following their innovations (≥ 1).
+    /// Process-noise factors (≥ 1) following the innovations: track (station), rotation about
+    /// X_S (tilt), about Y_S and Z_S (spot).
+    q_scale: [f64; 3],
+    /// Running mean of the tilt's normalised innovation along the rotation about X_S (0 when
+    /// the model fits: a lagging model shows as a mean, white noise does not).
+    roll_innovation_mean: f64,
+    /// Noise factors of the tilt and the spot, following their innovations once the process
+    /// noise they drive is at its limit (≥ 1).
     r_scale: [f64; 2],
 }
 
@@ -300,7 +320,7 @@ impl Entry {
 }
 
 /// The transition of the error state over `dt` and its process noise.
-fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig) -> (Nominal, Cov, Cov) {
+fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) -> (Nominal, Cov, Cov) {
     let (dt2, dt3) = (dt * dt, dt * dt * dt);
     let phi = x.w * dt + x.al * (0.5 * dt2);
     let rot = exp_rotation(&phi);
@@ -330,9 +350,14 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig) -> (Nominal, Cov, Cov
     }
     f.fixed_view_mut::<3, 3>(TH, TH).copy_from(&rot);
     let mut q = Cov::zeros();
-    let qs = cfg.snap_psd_m2_s7;
+    let qs = cfg.snap_psd_m2_s7 * q_scale[0];
     let qa_s = cfg.angular_jerk_psd_rad2_s5;
-    let qa = x.r * Matrix3::from_diagonal(&Vector3::new(qa_s[0], qa_s[1], qa_s[2])) * x.r.transpose();
+    let qa =
+        x.r * Matrix3::from_diagonal(&Vector3::new(
+            qa_s[0] * q_scale[1],
+            qa_s[1] * q_scale[2],
+            qa_s[2] * q_scale[2],
+        )) * x.r.transpose();
     let (dt4, dt5) = (dt2 * dt2, dt2 * dt3);
     let (dt6, dt7) = (dt3 * dt3, dt3 * dt2 * dt2);
     // White snap through four integrators (p, v, a, j), white angular jerk through three.
@@ -390,14 +415,12 @@ fn propagate(dt: f64, rot: &Matrix3<f64>, p: &Cov) -> Cov {
     transition_rows(&transition_rows(p, dt, rot).transpose(), dt, rot)
 }
 
-/// The belief `dt` later, its process noise scaled by `q_scale` (track, attitude).
-fn predict(b: &Belief, dt: f64, q_scale: [f64; 2], cfg: &EstimatorConfig) -> Belief {
+/// The belief `dt` later, its process noise scaled by its `q_scale`.
+fn predict(b: &Belief, dt: f64, cfg: &EstimatorConfig) -> Belief {
     if dt == 0.0 {
         return *b;
     }
-    let (x, f, mut q) = transition(&b.x, dt, cfg);
-    q.view_mut((0, 0), (TH, TH)).scale_mut(q_scale[0]);
-    q.view_mut((TH, TH), (N - TH, N - TH)).scale_mut(q_scale[1]);
+    let (x, f, q) = transition(&b.x, dt, cfg, b.q_scale);
     let rot = f.fixed_view::<3, 3>(TH, TH).into_owned();
     let p = propagate(dt, &rot, &b.p) + q;
     Belief {
@@ -453,15 +476,31 @@ struct Linear<const M: usize> {
     r: SMatrix<f64, M, M>,
 }
 
-/// The Kalman update in Joseph form; `None` when the innovation fails the gate (or S is
-/// singular): nothing fused.
-fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Option<(Belief, f64)> {
+/// What an update did.
+// Moved once per update like the `Option<Belief>` before it; a box would allocate per update.
+#[allow(clippy::large_enum_variant)]
+enum Outcome {
+    /// Fused, with the normalised innovation squared.
+    Fused(Belief, f64),
+    /// The innovation failed the gate (its NIS): nothing fused.
+    Gated(f64),
+    /// S was singular or not finite.
+    Unusable,
+}
+
+/// The Kalman update in Joseph form, if the innovation passes the gate.
+fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome {
     let pht = b.p * m.h.transpose();
     let s = m.h * pht + m.r;
-    let s_inv = s.try_inverse()?;
+    let Some(s_inv) = s.try_inverse() else {
+        return Outcome::Unusable;
+    };
     let nis = (m.innovation.transpose() * s_inv * m.innovation)[0];
+    if !nis.is_finite() {
+        return Outcome::Unusable;
+    }
     if !(nis <= gate) {
-        return None;
+        return Outcome::Gated(nis);
     }
     let k = pht * s_inv;
     // (I − KH)·P·(I − KH)ᵀ + K·R·Kᵀ without forming I − KH: X = P − K·(PHᵀ)ᵀ, X − (X·Hᵀ)·Kᵀ.
@@ -469,28 +508,71 @@ fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Option<(Belie
     let p = x_ - (x_ * m.h.transpose()) * k.transpose() + k * m.r * k.transpose();
     let mut x = b.x;
     x.inject(&(k * m.innovation));
-    Some((
+    Outcome::Fused(
         Belief {
             x,
             p: (p + p.transpose()) * 0.5,
             ..*b
         },
         nis,
-    ))
+    )
 }
 
-/// An update whose noise follows the sensor's innovations (`which`: 0 tilt, 1 spot): what the
-/// model cannot explain (a vibration, a filter it does not know) counts as noise, so that the
-/// covariance stays honest. The factor moves by the innovation's normalised square to the
-/// power 1/`track_adapt_samples`·5, never below 1.
-fn adaptive_update(prior: &Belief, mut l: Linear<2>, which: usize, cfg: &EstimatorConfig) -> Option<Belief> {
+/// A factor following a sensor's innovations: up while their normalised squares per DOF
+/// (`z`, capped so that one outlier moves it little) average above the aim, down while below,
+/// by exp((z − aim)/n) a sample, within [1, `max`]. The aim, 5 % above 1, pulls the factor
+/// down where the innovations cannot tell (process noise far below the sensor's: the floor
+/// serves).
+fn adapt(scale: f64, z: f64, n: f64, max: f64) -> f64 {
+    const AIM: f64 = 1.05;
+    (scale * ((z.min(9.0) - AIM) / n).exp()).clamp(1.0, max)
+}
+
+/// An update of the tilt (`which` 0) or the spot (1) whose process noise follows the
+/// sensor's innovations: the rotation it sees (about X_S; about Y_S and Z_S) may move faster
+/// than the floor allows. What the model cannot explain even at its limit (a filter it does not
+/// know) counts as noise, so that the covariance stays honest. A gated innovation moves the
+/// factors too (and is not fused: `None`).
+fn adaptive_update(prior: &Belief, mut l: Linear<2>, which: usize, cfg: &EstimatorConfig) -> (Belief, bool) {
     let scale = prior.r_scale[which];
     l.r *= scale;
     // The gate judges the nominal noise: a gross outlier stays one.
-    let (mut b, nis) = update(prior, &l, cfg.gate_2dof * scale)?;
+    let (mut b, nis, gated) = match update(prior, &l, cfg.gate_2dof * scale) {
+        Outcome::Fused(b, nis) => (b, nis, false),
+        Outcome::Gated(nis) => (*prior, nis, true),
+        Outcome::Unusable => return (*prior, true),
+    };
     let n = 5.0 * cfg.track_adapt_samples;
-    b.r_scale[which] = (scale * (nis / 2.0).max(1e-3).powf(1.0 / n)).clamp(1.0, cfg.noise_adapt_max);
-    Some(b)
+    let max = cfg.angular_adapt_max[which];
+    // The tilt judges the rotation about X_S by its innovation along what that rotation
+    // moves (normalised: N(0, 1) when the model fits); the spot by both of its DOF.
+    let n_mean = cfg.angular_adapt_samples;
+    let z = if which == 0 {
+        let g = l.h.fixed_view::<2, 3>(0, TH) * (prior.x.r * Vector3::x());
+        let s = l.h * prior.p * l.h.transpose() + l.r;
+        match s.try_inverse() {
+            Some(s_inv) => {
+                let w = s_inv * g;
+                let u = w.dot(&l.innovation) / w.dot(&g).max(1e-300).sqrt();
+                // The mean over about n samples has variance 1/(2n − 1) when the model fits.
+                let m =
+                    prior.roll_innovation_mean + (u.clamp(-3.0, 3.0) - prior.roll_innovation_mean) / n_mean;
+                b.roll_innovation_mean = m;
+                m * m * (2.0 * n_mean - 1.0)
+            }
+            None => nis / 2.0,
+        }
+    } else {
+        nis / 2.0
+    };
+    let q = &mut b.q_scale[1 + which];
+    let at_limit = *q >= max;
+    // The mean's squares are correlated over n samples: the roll's factor moves 3× slower.
+    *q = adapt(*q, z, if which == 0 { 3.0 * n_mean } else { n_mean }, max);
+    if at_limit || scale > 1.0 {
+        b.r_scale[which] = adapt(scale, nis / 2.0, n, cfg.noise_adapt_max);
+    }
+    (b, gated)
 }
 
 /// Everything the measurement models need.
@@ -607,33 +689,34 @@ impl Models<'_> {
 
     /// The belief after `m` (the prior when gated or not linearisable) and whether it was gated.
     fn fuse(&self, prior: &Belief, m: &Measurement, cfg: &EstimatorConfig) -> (Belief, bool) {
-        let post = match m {
-            Measurement::Frame | Measurement::Rejected { .. } => return (*prior, false),
-            Measurement::Station(s) => self.station(prior, s).and_then(|l| {
-                let (mut b, nis) = update(prior, &l, cfg.gate_3dof)?;
-                // The track's process noise follows the station's innovations.
-                let w = 1.0 / cfg.track_adapt_samples;
-                b.station_nis = (1.0 - w) * b.station_nis + w * nis / 3.0;
-                let q = &mut b.q_scale[0];
-                *q = if b.station_nis > 1.3 {
-                    (*q * 1.3).min(cfg.track_adapt_max)
-                } else if b.station_nis < 1.0 {
-                    (*q / 1.1).max(1.0)
-                } else {
-                    *q
+        match m {
+            Measurement::Frame | Measurement::Rejected { .. } => (*prior, false),
+            Measurement::Station(s) => {
+                let Some(l) = self.station(prior, s) else {
+                    return (*prior, true);
                 };
-                Some(b)
-            }),
-            Measurement::Spot(s) => self
-                .spot(prior, s)
-                .and_then(|l| adaptive_update(prior, l, 1, cfg)),
-            Measurement::Tilt(t) => self
-                .tilt(prior, t)
-                .and_then(|l| adaptive_update(prior, l, 0, cfg)),
-        };
-        match post {
-            Some(b) => (b, false),
-            None => (*prior, true),
+                // The track's process noise follows the station's innovations.
+                let (mut b, nis, gated) = match update(prior, &l, cfg.gate_3dof) {
+                    Outcome::Fused(b, nis) => (b, nis, false),
+                    Outcome::Gated(nis) => (*prior, nis, true),
+                    Outcome::Unusable => return (*prior, true),
+                };
+                b.q_scale[0] = adapt(
+                    b.q_scale[0],
+                    nis / 3.0,
+                    cfg.track_adapt_samples,
+                    cfg.track_adapt_max,
+                );
+                (b, gated)
+            }
+            Measurement::Spot(s) => match self.spot(prior, s) {
+                Some(l) => adaptive_update(prior, l, 1, cfg),
+                None => (*prior, true),
+            },
+            Measurement::Tilt(t) => match self.tilt(prior, t) {
+                Some(l) => adaptive_update(prior, l, 0, cfg),
+                None => (*prior, true),
+            },
         }
     }
 }
@@ -863,8 +946,8 @@ impl Estimator {
         let blank = Belief {
             x: self.chain[idx - 1].post.x,
             p: Cov::zeros(),
-            q_scale: [1.0; 2],
-            station_nis: 1.0,
+            q_scale: [1.0; 3],
+            roll_innovation_mean: 0.0,
             r_scale: [1.0; 2],
         };
         self.chain.insert(
@@ -904,7 +987,7 @@ impl Estimator {
             let measurement = self.chain[i].measurement;
             let previous = self.previous_of_sensor(i);
             let previous_run = previous.map_or(0, |j| self.chain[j].gated_run);
-            let mut prior = predict(&before, dt, before.q_scale, &self.cfg);
+            let mut prior = predict(&before, dt, &self.cfg);
             let (mut post, mut gated) = models.fuse(&prior, &measurement, &self.cfg);
             if gated && self.chain[i].onset {
                 // A manoeuvre began since this sensor's previous measurement: retried with the
@@ -942,7 +1025,14 @@ impl Estimator {
             } else {
                 self.cfg.reset_after_gated
             };
-            restart |= run >= limit;
+            // A sensor still raising its process noise is not lost yet.
+            let adapting = match measurement {
+                Measurement::Station(_) => post.q_scale[0] < self.cfg.track_adapt_max,
+                Measurement::Tilt(_) => post.q_scale[1] < self.cfg.angular_adapt_max[0],
+                Measurement::Spot(_) => post.q_scale[2] < self.cfg.angular_adapt_max[1],
+                _ => false,
+            };
+            restart |= run >= limit && !adapting;
             let e = &mut self.chain[i];
             e.prior = prior;
             e.post = post;
@@ -1074,8 +1164,11 @@ impl Estimator {
         let b = Belief {
             x,
             p,
-            q_scale: [1.0; 2],
-            station_nis: 1.0,
+            // A start knows nothing of the motion: the attitude's process noise begins at its
+            // limit and comes down as the innovations allow (the track's from its floor: the
+            // station's start velocity holds it).
+            q_scale: [1.0, self.cfg.angular_adapt_max[0], self.cfg.angular_adapt_max[1]],
+            roll_innovation_mean: 0.0,
             r_scale: [1.0; 2],
         };
         self.chain.push_back(Entry {
@@ -1133,7 +1226,7 @@ impl Estimator {
         for k in (idx..last).rev() {
             let (fk, next) = (&self.chain[k], &self.chain[k + 1]);
             let dt = (next.time_ns - fk.time_ns) as f64 * 1e-9;
-            let (_, f, _) = transition(&fk.post.x, dt, &self.cfg);
+            let (_, f, _) = transition(&fk.post.x, dt, &self.cfg, fk.post.q_scale);
             let Some(chol) = next.prior.p.cholesky() else {
                 return b;
             };
@@ -1279,6 +1372,7 @@ mod tests {
         scene_toml: &str,
         seconds: f64,
         smoothed: bool,
+        cfg: EstimatorConfig,
     ) -> Vec<([f64; 6], [f64; 6], u32)> {
         let scene = Scene::from_toml_str(scene_toml, "test", Path::new(".")).unwrap();
         let cal = Calibration::paper()
@@ -1295,7 +1389,7 @@ mod tests {
         let mut est = Estimator::new(
             EstimatorConfig {
                 station_time_sigma_ms: 0.0,
-                ..EstimatorConfig::default()
+                ..cfg
             },
             cal.clone(),
             noise,
@@ -1332,6 +1426,10 @@ mod tests {
                 take(p, &mut out);
             }
         }
+        if std::env::var("EXP_SCALES").is_ok() {
+            let b = est.chain.back().map(|e| (e.post.q_scale, e.post.r_scale));
+            eprintln!("  scales at the end {b:?}, resets {}", est.resets);
+        }
         out
     }
 
@@ -1361,20 +1459,14 @@ mod tests {
         seeds: u64,
         seconds: f64,
         smoothed: bool,
+        cfg: EstimatorConfig,
     ) -> ([f64; 6], [f64; 6], usize, [u32; 16]) {
         let text = launch_scene(name);
         let mut poses = Vec::new();
         for seed in 0..seeds {
-            let t = text.replacen("seed = ", &format!("seed = {}", 100 + seed), 1);
-            let t = t.replacen(
-                &format!("seed = {}", 100 + seed),
-                &format!("seed = {}\nold_seed = ", 100 + seed),
-                1,
-            );
-            let _ = t;
             let mut doc: toml::Table = text.parse().unwrap();
             doc.insert("seed".into(), toml::Value::Integer(100 + seed as i64));
-            let p = run_scene(&toml::to_string(&doc).unwrap(), seconds, smoothed);
+            let p = run_scene(&toml::to_string(&doc).unwrap(), seconds, smoothed, cfg);
             let tail = &p[200.min(p.len())..];
             let clean: Vec<_> = tail
                 .iter()
@@ -1382,12 +1474,15 @@ mod tests {
                 .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
                 .collect();
             let (e, z, n) = rms(&clean, 0);
+            let (e_all, z_all, _) = rms(tail, 0);
             eprintln!(
-                "  seed {}: {n} of {} clean, e {:?} z {:?}",
+                "  seed {}: {n} of {} clean, e {:?} z {:?}; all: e {:?} z {:?}",
                 100 + seed,
                 tail.len(),
                 e.map(|v| (v * 1e6).round() / 1e6),
-                z.map(|v| (v * 100.0).round() / 100.0)
+                z.map(|v| (v * 100.0).round() / 100.0),
+                e_all.map(|v| (v * 1e6).round() / 1e6),
+                z_all.map(|v| (v * 100.0).round() / 100.0)
             );
             poses.extend_from_slice(tail);
         }
@@ -1418,7 +1513,7 @@ mod tests {
     /// The scene tests' accuracy and consistency bounds: unflagged share, position (mm),
     /// roll, pitch, yaw (deg): the targets for `estimate`.
     fn check(name: &str, share: f64, limits: [f64; 4]) {
-        let (e, z, n, _) = report(name, 3, 10.0, false);
+        let (e, z, n, _) = report(name, 3, 10.0, false, EstimatorConfig::default());
         let all = 3.0 * (1000.0 - 200.0);
         assert!(n as f64 >= share * all * 0.97, "{name}: {n} unflagged");
         let pos = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt() * 1e3;
@@ -1429,6 +1524,22 @@ mod tests {
         }
         for (k, z) in z.iter().enumerate() {
             assert!((0.6..1.4).contains(z), "{name}: dof {k}: normalised rms {z}");
+        }
+    }
+
+    /// Tuning aid: `EXP_SCENE=vibration EXP_CFG='snap_psd_m2_s7 = 1e-5' cargo test --release
+    /// -p tspose-fusion experiment -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn experiment() {
+        let scene = std::env::var("EXP_SCENE").unwrap_or_else(|_| "demo".into());
+        let cfg: EstimatorConfig = toml::from_str(&std::env::var("EXP_CFG").unwrap_or_default()).unwrap();
+        let seeds = std::env::var("EXP_SEEDS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(1);
+        for s in scene.split(',') {
+            report(s, seeds, 10.0, false, cfg);
         }
     }
 
@@ -1447,7 +1558,7 @@ mod tests {
             ((r * 7 + c * 3) % 11) as f64 * 0.1 + if r == c { 5.0 } else { 0.0 }
         });
         let p = m * m.transpose();
-        let (_, f, _) = transition(&x, 0.013, &EstimatorConfig::default());
+        let (_, f, _) = transition(&x, 0.013, &EstimatorConfig::default(), [1.0; 3]);
         let rot = f.fixed_view::<3, 3>(TH, TH).into_owned();
         let dense = f * p * f.transpose();
         assert!((propagate(0.013, &rot, &p) - dense).abs().max() < 1e-12 * dense.abs().max());
@@ -1461,9 +1572,39 @@ mod tests {
     }
 
     #[test]
+    fn a_still_sensor_s_attitude_averages_below_one_frame_s_noise() {
+        // One frame's spot noise is 0.05 px / 4739 px = 0.0006° of yaw; with a fixed process
+        // noise that followed dynamic.toml the still scene's yaw was that (0.00058°).
+        let (e, z, n, _) = report("demo", 2, 10.0, false, EstimatorConfig::default());
+        assert!(n >= 1500, "{n} unflagged");
+        assert!(e[4].to_degrees() <= 0.0004, "pitch {}°", e[4].to_degrees());
+        assert!(e[5].to_degrees() <= 0.0004, "yaw {}°", e[5].to_degrees());
+        assert!(e[3].to_degrees() <= 0.0025, "roll {}°", e[3].to_degrees());
+        for (k, z) in z.iter().enumerate() {
+            assert!((0.6..1.4).contains(z), "dof {k}: normalised rms {z}");
+        }
+    }
+
+    #[test]
+    fn a_5_hz_vibration_is_followed_without_restarts() {
+        // 0.02° at 5 Hz on every axis, 5 cm lever arm: the fixed process noise lost the track
+        // (restarts, degrees of error); the adapted one follows it.
+        let poses = run_scene(&launch_scene("vibration"), 8.0, false, EstimatorConfig::default());
+        let tail = &poses[200..];
+        assert!(tail.iter().all(|p| p.2 & pose_flags::ESTIMATOR_RESET == 0));
+        let (e, z, _) = rms(tail, 0);
+        assert!(e[3].to_degrees() <= 0.01, "roll {}°", e[3].to_degrees());
+        for k in [4, 5] {
+            assert!(e[k].to_degrees() <= 0.001, "dof {k}: {}°", e[k].to_degrees());
+        }
+        // The attitude's σ honest or pessimistic, never over-confident.
+        assert!(z[3..].iter().all(|z| *z < 1.4), "normalised rms {z:?}");
+    }
+
+    #[test]
     fn the_smoother_is_more_accurate_than_the_filter() {
-        let (filtered, ..) = report("dynamic", 1, 6.0, false);
-        let (smoothed, z, ..) = report("dynamic", 1, 6.0, true);
+        let (filtered, ..) = report("dynamic", 1, 6.0, false, EstimatorConfig::default());
+        let (smoothed, z, ..) = report("dynamic", 1, 6.0, true, EstimatorConfig::default());
         for k in 0..6 {
             assert!(
                 smoothed[k] <= filtered[k] * 1.05,
