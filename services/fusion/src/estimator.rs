@@ -28,8 +28,8 @@ use tspose_model::{
     tilt_from_specific_force, tilt_jacobian, wrap_pi,
 };
 
-/// Error-state dimension: δp, δv, δa, δj, δθ, δω, δα (3 each).
-pub const N: usize = 21;
+/// Error-state dimension: δp, δv, δa, δj, δθ, δω, δα (3 each), δb_η.
+pub const N: usize = 22;
 const P: usize = 0;
 const V: usize = 3;
 const A: usize = 6;
@@ -37,8 +37,18 @@ const J: usize = 9;
 const TH: usize = 12;
 const W: usize = 15;
 const AL: usize = 18;
+/// The η reading's bias: the inclinometer's η zero and the camera mount's rotation about Y_S
+/// (which moves the camera's pitch) together. Observable whenever the camera sees the beam
+/// and the station holds the track: η − camera pitch is the along-beam acceleration / g plus
+/// it. The θ zero is not estimated: only gravity sees the rotation about the beam.
+const BE: usize = 21;
 
 type Cov = SMatrix<f64, N, N>;
+
+/// The η bias's random walk, rad²/s ((0.0001°)² per second), and the σ it starts with when
+/// the calibration states no uncertainty (rad).
+const ETA_BIAS_WALK_RAD2_S: f64 = 3.0e-12;
+const ETA_BIAS_FLOOR_RAD: f64 = 1e-6;
 type ErrorState = SVector<f64, N>;
 
 /// Settings of the estimator (`[estimator]` of the fusion config).
@@ -218,6 +228,7 @@ struct Nominal {
     r: Matrix3<f64>,
     w: Vector3<f64>,
     al: Vector3<f64>,
+    b_eta: f64,
 }
 
 impl Nominal {
@@ -229,6 +240,7 @@ impl Nominal {
         self.r = orthonormalise(&(exp_rotation(&dx.fixed_rows::<3>(TH).into_owned()) * self.r));
         self.w += dx.fixed_rows::<3>(W);
         self.al += dx.fixed_rows::<3>(AL);
+        self.b_eta += dx[BE];
     }
 
     /// `self ⊟ other` as an error state.
@@ -242,6 +254,7 @@ impl Nominal {
             .copy_from(&log_rotation(&(self.r * other.r.transpose())));
         d.fixed_rows_mut::<3>(W).copy_from(&(self.w - other.w));
         d.fixed_rows_mut::<3>(AL).copy_from(&(self.al - other.al));
+        d[BE] = self.b_eta - other.b_eta;
         d
     }
 }
@@ -332,6 +345,7 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
         r: rot * x.r,
         w: x.w + x.al * dt,
         al: x.al,
+        b_eta: x.b_eta,
     };
     let mut f = Cov::identity();
     let i3 = Matrix3::<f64>::identity();
@@ -384,6 +398,9 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
                 .copy_from(&(i3 * (qa * turn[a][b])));
         }
     }
+    // The zero drifts (temperature): a slow random walk, which also keeps its variance
+    // positive for the smoother.
+    q[(BE, BE)] = ETA_BIAS_WALK_RAD2_S * dt;
     (next, f, q)
 }
 
@@ -626,7 +643,8 @@ impl Models<'_> {
     fn tilt(&self, b: &Belief, m: &TiltReading) -> Option<Linear<2>> {
         let x = &b.x;
         let (f, r_t) = self.specific_force(x);
-        let predicted = tilt_from_specific_force(&x.r, &f);
+        let mut predicted = tilt_from_specific_force(&x.r, &f);
+        predicted.eta_rad += x.b_eta;
         let j = tilt_jacobian(&x.r, &f);
         let df = j.d_tilt_d_force;
         let mut h = SMatrix::<f64, 2, N>::zeros();
@@ -638,6 +656,7 @@ impl Models<'_> {
         let d_w = Matrix3::identity() * x.w.dot(&r_t) + x.w * r_t.transpose() - 2.0 * r_t * x.w.transpose();
         h.fixed_view_mut::<2, 3>(0, W).copy_from(&(df * d_w));
         h.fixed_view_mut::<2, 3>(0, AL).copy_from(&(df * -skew(&r_t)));
+        h[(0, BE)] = 1.0;
         let s = self.noise.tilt_sigma_deg.to_radians();
         Some(Linear {
             innovation: Vector2::new(m.eta_rad - predicted.eta_rad, m.theta_rad - predicted.theta_rad),
@@ -1152,6 +1171,7 @@ impl Estimator {
         ] {
             p.fixed_view_mut::<3, 3>(k, k).copy_from(&(i3 * (s * s)));
         }
+        p[(BE, BE)] = self.eta_bias_sigma_rad().powi(2);
         let x = Nominal {
             p: m.position_m(),
             v: (m.position_m() - m0.position_m()) / dt,
@@ -1160,6 +1180,7 @@ impl Estimator {
             r: sol.pose.rotation(),
             w: Vector3::zeros(),
             al: Vector3::zeros(),
+            b_eta: 0.0,
         };
         let b = Belief {
             x,
@@ -1185,6 +1206,29 @@ impl Estimator {
         });
         self.carried_flags |= pose_flags::ESTIMATOR_RESET;
         true
+    }
+
+    /// The prior σ of the η bias: the calibration's η zero and mount uncertainty (the mount's
+    /// rotation about Y_S, from its Euler angles' σ), at least `ETA_BIAS_FLOOR_RAD`.
+    fn eta_bias_sigma_rad(&self) -> f64 {
+        let Some(u) = self.cal.uncertainty() else {
+            return ETA_BIAS_FLOOR_RAD;
+        };
+        let m = self.cal.mount();
+        let mount = u.mount_sigma_rad();
+        // δm = E·dθ (small rotation in S from the Euler angles' changes).
+        let about_y = tspose_model::rpy_jacobian(
+            m.theta_x_deg.to_radians(),
+            m.theta_y_deg.to_radians(),
+            m.theta_z_deg.to_radians(),
+        )
+        .and_then(|j| j.try_inverse())
+        .map_or(0.0, |e| {
+            (0..3).map(|k| (e[(1, k)] * mount[k]).powi(2)).sum::<f64>()
+        });
+        (u.inclinometer_zero_sigma_rad()[0].powi(2) + about_y)
+            .sqrt()
+            .max(ETA_BIAS_FLOOR_RAD)
     }
 
     /// Covariance of a station observation's position (first order through the polar form).
@@ -1373,12 +1417,13 @@ mod tests {
         seconds: f64,
         smoothed: bool,
         cfg: EstimatorConfig,
+        base: &Calibration,
     ) -> Vec<([f64; 6], [f64; 6], u32)> {
         let scene = Scene::from_toml_str(scene_toml, "test", Path::new(".")).unwrap();
-        let cal = Calibration::paper()
+        let cal = base
             .with_inclinometer(tspose_model::InclinometerConfig {
                 lever_arm_m: scene.inclinometer.lever_arm_m,
-                ..*Calibration::paper().inclinometer()
+                ..*base.inclinometer()
             })
             .unwrap();
         let noise = NoiseModel {
@@ -1398,7 +1443,13 @@ mod tests {
             smoothed,
         );
         let t0 = host_ns(0.0);
-        let msgs = received_messages(&scene, &cal, seconds, StreamTiming::default());
+        // The scene renders with its own true calibration (a calibration error differs).
+        let truth_cal = scene
+            .true_calibration()
+            .unwrap()
+            .with_inclinometer(*cal.inclinometer())
+            .unwrap();
+        let msgs = received_messages(&scene, &truth_cal, seconds, StreamTiming::default());
         let mut out = Vec::new();
         let take = |p: Pose, out: &mut Vec<([f64; 6], [f64; 6], u32)>| {
             if p.flags & pose_flags::VALID == 0 {
@@ -1447,11 +1498,32 @@ mod tests {
         (e.map(f64::sqrt), z.map(f64::sqrt), tail.len())
     }
 
+    fn launch_doc(name: &str) -> toml::Table {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../launch/{name}.toml"));
+        std::fs::read_to_string(path).unwrap().parse().unwrap()
+    }
+
     /// The `[scene]` of a launch file in launch/.
     pub(crate) fn launch_scene(name: &str) -> String {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../launch/{name}.toml"));
-        let doc: toml::Table = std::fs::read_to_string(path).unwrap().parse().unwrap();
-        toml::to_string(&doc["scene"]).unwrap()
+        toml::to_string(&launch_doc(name)["scene"]).unwrap()
+    }
+
+    /// The calibration file of a launch file's fusion service (the paper's without one).
+    pub(crate) fn launch_calibration(name: &str) -> Calibration {
+        let doc = launch_doc(name);
+        let file = doc["service"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["kind"].as_str() == Some("fusion"))
+            .and_then(|s| s.get("config")?.get("calibration")?.as_str().map(String::from));
+        match file {
+            Some(f) if f != "paper" => {
+                let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../launch");
+                Calibration::load(&dir.join(f)).unwrap()
+            }
+            _ => Calibration::paper(),
+        }
     }
 
     fn report(
@@ -1466,7 +1538,13 @@ mod tests {
         for seed in 0..seeds {
             let mut doc: toml::Table = text.parse().unwrap();
             doc.insert("seed".into(), toml::Value::Integer(100 + seed as i64));
-            let p = run_scene(&toml::to_string(&doc).unwrap(), seconds, smoothed, cfg);
+            let p = run_scene(
+                &toml::to_string(&doc).unwrap(),
+                seconds,
+                smoothed,
+                cfg,
+                &launch_calibration(name),
+            );
             let tail = &p[200.min(p.len())..];
             let clean: Vec<_> = tail
                 .iter()
@@ -1553,6 +1631,7 @@ mod tests {
             r: tspose_model::rotation_from_rpy(0.01, 0.02, 0.3),
             w: Vector3::new(0.1, -0.05, 0.2),
             al: Vector3::new(0.3, 0.0, -0.1),
+            b_eta: 1e-4,
         };
         let m = SMatrix::<f64, N, N>::from_fn(|r, c| {
             ((r * 7 + c * 3) % 11) as f64 * 0.1 + if r == c { 5.0 } else { 0.0 }
@@ -1589,7 +1668,13 @@ mod tests {
     fn a_5_hz_vibration_is_followed_without_restarts() {
         // 0.02° at 5 Hz on every axis, 5 cm lever arm: the fixed process noise lost the track
         // (restarts, degrees of error); the adapted one follows it.
-        let poses = run_scene(&launch_scene("vibration"), 8.0, false, EstimatorConfig::default());
+        let poses = run_scene(
+            &launch_scene("vibration"),
+            8.0,
+            false,
+            EstimatorConfig::default(),
+            &launch_calibration("vibration"),
+        );
         let tail = &poses[200..];
         assert!(tail.iter().all(|p| p.2 & pose_flags::ESTIMATOR_RESET == 0));
         let (e, z, _) = rms(tail, 0);
@@ -1599,6 +1684,36 @@ mod tests {
         }
         // The attitude's σ honest or pessimistic, never over-confident.
         assert!(z[3..].iter().all(|z| *z < 1.4), "normalised rms {z:?}");
+    }
+
+    #[test]
+    fn an_eta_zero_is_estimated_not_taken_for_an_acceleration() {
+        // 0.02° of η zero reads as g·0.02° = 3.4 mm/s² along the beam: without a bias state the
+        // track bent along x (e/σ 2.8–5 on the calibration-error scene).
+        let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
+        doc.insert(
+            "calibration_error".into(),
+            toml::toml! { inclinometer_zero_deg = [0.02, 0.0] }.into(),
+        );
+        let poses = run_scene(
+            &toml::to_string(&doc).unwrap(),
+            10.0,
+            false,
+            EstimatorConfig::default(),
+            &launch_calibration("calibration-error"),
+        );
+        let clean: Vec<_> = poses[200..]
+            .iter()
+            .copied()
+            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
+            .collect();
+        assert!(clean.len() >= 700, "{} unflagged", clean.len());
+        let (e, z, _) = rms(&clean, 0);
+        let pos = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt() * 1e3;
+        assert!(pos <= 0.6, "position {pos} mm");
+        // Not over-confident (pessimistic while the bias and the along-beam acceleration are
+        // still confounded: the EDM sees the track along the beam to 1 mm only).
+        assert!((0.4..1.4).contains(&z[0]), "x normalised rms {}", z[0]);
     }
 
     #[test]
