@@ -545,6 +545,22 @@ fn adapt(scale: f64, z: f64, n: f64, max: f64) -> f64 {
     (scale * ((z.min(9.0) - AIM) / n).exp()).clamp(1.0, max)
 }
 
+/// The running mean over about `n` samples of an innovation's normalised component along
+/// `direction` (what one state moves), and its square scaled to χ²₁ (the mean's variance is
+/// 1/(2n − 1) when the model fits): white noise leaves it near 1, a lagging model does not.
+fn mean_statistic(
+    s_inv: &Matrix2<f64>,
+    direction: &Vector2<f64>,
+    innovation: &Vector2<f64>,
+    mean: f64,
+    n: f64,
+) -> (f64, f64) {
+    let w = s_inv * direction;
+    let u = w.dot(innovation) / w.dot(direction).max(1e-300).sqrt();
+    let m = mean + (u.clamp(-3.0, 3.0) - mean) / n;
+    (m * m * (2.0 * n - 1.0), m)
+}
+
 /// An update of the tilt (`which` 0) or the spot (1) whose process noise follows the
 /// sensor's innovations: the rotation it sees (about X_S; about Y_S and Z_S) may move faster
 /// than the floor allows. What the model cannot explain even at its limit (a filter it does not
@@ -561,21 +577,23 @@ fn adaptive_update(prior: &Belief, mut l: Linear<2>, which: usize, cfg: &Estimat
     };
     let n = 5.0 * cfg.track_adapt_samples;
     let max = cfg.angular_adapt_max[which];
-    // The tilt judges the rotation about X_S by its innovation along what that rotation
-    // moves (normalised: N(0, 1) when the model fits); the spot by both of its DOF.
     let n_mean = cfg.angular_adapt_samples;
+    // The tilt judges the rotation about X_S by the running mean of its innovation along what
+    // that rotation moves; the spot by both of its DOF.
     let z = if which == 0 {
-        let g = l.h.fixed_view::<2, 3>(0, TH) * (prior.x.r * Vector3::x());
         let s = l.h * prior.p * l.h.transpose() + l.r;
         match s.try_inverse() {
             Some(s_inv) => {
-                let w = s_inv * g;
-                let u = w.dot(&l.innovation) / w.dot(&g).max(1e-300).sqrt();
-                // The mean over about n samples has variance 1/(2n − 1) when the model fits.
-                let m =
-                    prior.roll_innovation_mean + (u.clamp(-3.0, 3.0) - prior.roll_innovation_mean) / n_mean;
+                let about_x = l.h.fixed_view::<2, 3>(0, TH) * (prior.x.r * Vector3::x());
+                let (z, m) = mean_statistic(
+                    &s_inv,
+                    &about_x,
+                    &l.innovation,
+                    prior.roll_innovation_mean,
+                    n_mean,
+                );
                 b.roll_innovation_mean = m;
-                m * m * (2.0 * n_mean - 1.0)
+                z
             }
             None => nis / 2.0,
         }
@@ -584,8 +602,8 @@ fn adaptive_update(prior: &Belief, mut l: Linear<2>, which: usize, cfg: &Estimat
     };
     let q = &mut b.q_scale[1 + which];
     let at_limit = *q >= max;
-    // The mean's squares are correlated over n samples: the roll's factor moves 3× slower.
-    *q = adapt(*q, z, if which == 0 { 3.0 * n_mean } else { n_mean }, max);
+    // The mean's squares are correlated over n samples: the roll's factor moves 2× slower.
+    *q = adapt(*q, z, if which == 0 { 2.0 * n_mean } else { n_mean }, max);
     if at_limit || scale > 1.0 {
         b.r_scale[which] = adapt(scale, nis / 2.0, n, cfg.noise_adapt_max);
     }
