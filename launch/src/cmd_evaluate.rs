@@ -42,6 +42,10 @@ pub struct EvaluateArgs {
     /// Write SVGs of the error over time with the ±3σ band here (per policy, first run).
     #[arg(long)]
     plots: Option<PathBuf>,
+    /// Write every valid pose's error and σ here, one CSV per policy (all runs; `run` is the
+    /// run's index, `t_s` the pose time after the run's first evaluated pose).
+    #[arg(long)]
+    errors: Option<PathBuf>,
 }
 
 fn parse_policy(name: &str) -> Result<Policy, String> {
@@ -434,6 +438,13 @@ pub fn run(args: &EvaluateArgs) -> Result<()> {
                 tracing::info!("wrote {}", path.display());
             }
         }
+        if let Some(dir) = &args.errors {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            for (policy, s) in policies.iter().zip(&streams) {
+                let path = dir.join(format!("{}.csv", policy.name()));
+                write_errors_csv(&path, i, &s.errors.rows, i > 0)?;
+            }
+        }
         for (p, s) in pooled.iter_mut().zip(streams) {
             p.absorb(s);
         }
@@ -470,10 +481,118 @@ pub fn run(args: &EvaluateArgs) -> Result<()> {
     Ok(())
 }
 
+/// `--errors`: a CSV row per valid pose (pose − truth, σ, flags); `append` adds a run's rows.
+fn write_errors_csv(
+    path: &std::path::Path,
+    run: u32,
+    rows: &[crate::stats::ErrorRow],
+    append: bool,
+) -> Result<()> {
+    use std::io::Write;
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(append)
+        .truncate(!append)
+        .open(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    let mut out = std::io::BufWriter::new(file);
+    if !append {
+        writeln!(
+            out,
+            "run,t_s,clean,flags,ex_m,ey_m,ez_m,eroll_rad,epitch_rad,eyaw_rad,sx_m,sy_m,sz_m,sroll_rad,spitch_rad,syaw_rad"
+        )?;
+    }
+    let t0 = rows.iter().map(|r| r.time_ns).min().unwrap_or(0);
+    for r in rows {
+        write!(
+            out,
+            "{run},{:.4},{},{}",
+            (r.time_ns - t0) as f64 * 1e-9,
+            u8::from(r.clean),
+            r.flags
+        )?;
+        for e in r.error {
+            write!(out, ",{e:e}")?;
+        }
+        for k in 0..6 {
+            write!(out, ",{:e}", r.sigma(k))?;
+        }
+        writeln!(out)?;
+    }
+    out.flush()
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
 /// `--json`: one object per policy by name, and the latest / interpolate position ratio.
 #[derive(Serialize)]
 struct EvaluationJson<'a> {
     #[serde(flatten)]
     policies: BTreeMap<String, &'a PolicyReport>,
     position_ratio_latest_over_interpolate: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stats::ErrorRow;
+
+    #[test]
+    fn the_errors_csv_holds_every_run_s_rows_under_one_header() {
+        let dir = std::env::temp_dir().join(format!("tspose-errors-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("estimate.csv");
+        let mut covariance = [0.0; 36];
+        for k in 0..6 {
+            covariance[7 * k] = 4e-6;
+        }
+        let row = |t: u64, ex: f64| ErrorRow {
+            clean: t == 0,
+            flags: 1,
+            time_ns: 1_000_000_000 + t * 10_000_000,
+            error: [ex, 0.0, 0.0, 0.0, 0.0, 0.0],
+            covariance,
+        };
+        write_errors_csv(&path, 0, &[row(0, 1e-3), row(1, 2e-3)], false).unwrap();
+        write_errors_csv(&path, 1, &[row(0, -1e-3)], true).unwrap();
+        let header = [
+            "run",
+            "t_s",
+            "clean",
+            "flags",
+            "ex_m",
+            "ey_m",
+            "ez_m",
+            "eroll_rad",
+            "epitch_rad",
+            "eyaw_rad",
+            "sx_m",
+            "sy_m",
+            "sz_m",
+            "sroll_rad",
+            "spitch_rad",
+            "syaw_rad",
+        ];
+        let rows = crate::csv_io::read_rows(&path, &header).unwrap();
+        let fields: Vec<(&str, f64, f64, f64)> = rows
+            .iter()
+            .map(|(_, f)| {
+                (
+                    f[0].as_str(),
+                    f[1].parse().unwrap(),
+                    f[4].parse().unwrap(),
+                    f[10].parse().unwrap(),
+                )
+            })
+            .collect();
+        assert_eq!(
+            fields,
+            vec![
+                ("0", 0.0, 1e-3, 2e-3),
+                ("0", 0.01, 2e-3, 2e-3),
+                ("1", 0.0, -1e-3, 2e-3)
+            ]
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

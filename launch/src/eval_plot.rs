@@ -99,6 +99,7 @@ mod tests {
                     covariance[6 * i + i] = 1e-8;
                 }
                 ErrorRow {
+                    flags: 0,
                     clean: k % 5 != 0,
                     time_ns: k * 10_000_000,
                     error: [1e-4 * (k as f64).sin(); 6],

@@ -333,6 +333,7 @@ pub const NEES_99_7_6DOF: f64 = 19.8;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ErrorRow {
     pub clean: bool,
+    pub flags: u32,
     pub time_ns: u64,
     /// Pose − truth: x, y, z (m), roll, pitch, yaw (rad, wrapped to ±π).
     pub error: [f64; 6],
@@ -345,6 +346,7 @@ impl ErrorRow {
         let d = |i: usize| p.position_m[i] - t.position_m[i];
         Self {
             clean: is_clean(p),
+            flags: p.flags,
             time_ns: p.time_ns,
             error: [
                 d(0),
@@ -562,6 +564,7 @@ mod consistency_tests {
             covariance[6 * i + i] = sigma[i] * sigma[i];
         }
         ErrorRow {
+            flags: 0,
             clean: true,
             time_ns: 0,
             error: std::array::from_fn(|i| z[i] * sigma[i]),
@@ -600,6 +603,7 @@ mod consistency_tests {
     fn degenerate_covariances_are_neither_covered_nor_consistent() {
         let zero = ErrorRow {
             clean: true,
+            flags: 0,
             time_ns: 0,
             error: [1e-4, 0.0, 0.0, 0.0, 0.0, 0.0],
             covariance: [0.0; 36],

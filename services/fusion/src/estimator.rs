@@ -1317,6 +1317,9 @@ impl Estimator {
         // an unsettled time.
         let mut rejected = [false; 3];
         let mut unsettled = [false; 3];
+        // Per sensor: its newest usable sample failed its gate (the estimate disagrees with the
+        // newest evidence until one is fused again).
+        let mut newest_gated = [false; 3];
         let mut newest_station = None;
         let mut previous_station: Option<(u64, StationMeasurement)> = None;
         if let Some(idx) = idx {
@@ -1329,6 +1332,7 @@ impl Estimator {
                 if !rejected[sensor] {
                     newest[sensor] = Some((e.time_ns, e.sequence));
                     unsettled[sensor] = e.unsettled;
+                    newest_gated[sensor] = e.gated;
                 }
                 if let Measurement::Station(m) = e.measurement {
                     previous_station = newest_station.replace((e.time_ns, m));
@@ -1361,6 +1365,9 @@ impl Estimator {
             return pose;
         };
         pose.flags |= std::mem::take(&mut self.carried_flags);
+        if newest_gated.iter().any(|g| *g) || self.chain[idx].gated {
+            pose.flags |= pose_flags::MEASUREMENT_GATED;
+        }
         let mut b = self.belief_at(idx, smoothed);
         // The frame's time is uncertain: the state moves by its rates times δt; the station's
         // times likewise: the track by the velocity.
@@ -1927,6 +1934,35 @@ mod tests {
             poses[390].flags & pose_flags::VALID != 0,
             "the restarted track gives poses again"
         );
+    }
+
+    #[test]
+    fn poses_after_a_gated_station_are_flagged_until_one_is_fused() {
+        // Station 40 (t = 2.0 s) is 5 cm off and gated: every pose until station 41 (2.05 s)
+        // is fused rests on a track its newest station contradicts.
+        let (e, poses, _) = drive_demo(|k| if k == 40 { 0.05 } else { 0.0 }, |_| 0.0);
+        let secs = |t: u64| (t - host_ns(0.0)) as f64 * 1e-9;
+        let between: Vec<_> = poses
+            .iter()
+            .filter(|p| (2.0..2.05).contains(&secs(p.time_ns)))
+            .collect();
+        assert!(between.len() >= 3, "{} poses", between.len());
+        for p in between {
+            assert_ne!(
+                p.flags & pose_flags::MEASUREMENT_GATED,
+                0,
+                "{:.3} s: {:#x}",
+                secs(p.time_ns),
+                p.flags
+            );
+        }
+        assert!(
+            poses
+                .iter()
+                .filter(|p| (2.2..2.5).contains(&secs(p.time_ns)))
+                .all(|p| p.flags & pose_flags::MEASUREMENT_GATED == 0)
+        );
+        assert_eq!(e.resets, 0);
     }
 
     #[test]
