@@ -16,7 +16,6 @@
 use crate::pose::{NoiseModel, SigmaLimits, pose_from_parts};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
-use std::ops::AddAssign;
 use tspose_ipc_types::{
     Pose, SpotCentroid, StationObservation, TiltSample, input, model_status, pose_flags, spot_flags,
     station_flags, tilt_flags,
@@ -1369,16 +1368,22 @@ impl Estimator {
             pose.flags |= pose_flags::MEASUREMENT_GATED;
         }
         let mut b = self.belief_at(idx, smoothed);
-        // The frame's time is uncertain: the state moves by its rates times δt; the station's
-        // times likewise: the track by the velocity.
+        // The frame's time is uncertain: the state moves by its rates times δt. The station's
+        // times likewise: the track is off along the velocity, v·δt, and the attitude, which
+        // keeps the camera's beam, turns with the beam by b × v·δt / d.
         let st = self.cfg.frame_time_sigma_ms * 1e-3;
         let mut w = ErrorState::zeros();
         w.fixed_rows_mut::<3>(P).copy_from(&(b.x.v * st));
         w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.w * st));
         b.p += w * w.transpose();
         let vs = b.x.v * (self.cfg.station_time_sigma_ms * 1e-3);
-        b.p.fixed_view_mut::<3, 3>(P, P)
-            .add_assign(&(vs * vs.transpose()));
+        let d = b.x.p.norm();
+        if d > 0.0 {
+            let mut w = ErrorState::zeros();
+            w.fixed_rows_mut::<3>(P).copy_from(&vs);
+            w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.p.cross(&vs) / (d * d)));
+            b.p += w * w.transpose();
+        }
         // A lost track is no pose: the prism must be where the newest station sample, carried
         // forward by the velocity, puts it (within 10 cm + 10 σ of that sample).
         if let Some((t, m)) = newest_station {
@@ -1444,6 +1449,17 @@ mod tests {
         cfg: EstimatorConfig,
         base: &Calibration,
     ) -> Vec<([f64; 6], [f64; 6], u32)> {
+        run_scene_timed(scene_toml, seconds, smoothed, cfg, base, StreamTiming::default())
+    }
+
+    pub(crate) fn run_scene_timed(
+        scene_toml: &str,
+        seconds: f64,
+        smoothed: bool,
+        cfg: EstimatorConfig,
+        base: &Calibration,
+        timing: StreamTiming,
+    ) -> Vec<([f64; 6], [f64; 6], u32)> {
         let scene = Scene::from_toml_str(scene_toml, "test", Path::new(".")).unwrap();
         let cal = base
             .with_inclinometer(tspose_model::InclinometerConfig {
@@ -1455,10 +1471,14 @@ mod tests {
             spot_sigma_px: 0.05,
             ..NoiseModel::default()
         };
-        // The harness's times are exact.
+        // The harness's times are exact, unless told otherwise.
         let mut est = Estimator::new(
             EstimatorConfig {
-                station_time_sigma_ms: 0.0,
+                station_time_sigma_ms: if timing.station_time_error_s == 0.0 {
+                    0.0
+                } else {
+                    cfg.station_time_sigma_ms
+                },
                 ..cfg
             },
             cal.clone(),
@@ -1474,7 +1494,7 @@ mod tests {
             .unwrap()
             .with_inclinometer(*cal.inclinometer())
             .unwrap();
-        let msgs = received_messages(&scene, &truth_cal, seconds, StreamTiming::default());
+        let msgs = received_messages(&scene, &truth_cal, seconds, timing);
         let mut out = Vec::new();
         let take = |p: Pose, out: &mut Vec<([f64; 6], [f64; 6], u32)>| {
             if p.flags & pose_flags::VALID == 0 {
@@ -1687,6 +1707,37 @@ mod tests {
         for (k, z) in z.iter().enumerate() {
             assert!((0.6..1.4).contains(z), "dof {k}: normalised rms {z}");
         }
+    }
+
+    #[test]
+    fn a_station_time_offset_enters_the_attitude_s_covariance_too() {
+        // 3 m/s across the beam at 12 m, the station's times 0.4 ms late: the track lags by
+        // 1.2 mm across the beam and the yaw, which must keep the camera's beam, by 1e-4 rad,
+        // ten times its σ from the camera unless the offset's σ enters it.
+        let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
+        doc["trajectory"]["velocity_m_s"] = toml::Value::try_from([0.0, 3.0, 0.0]).unwrap();
+        let poses = run_scene_timed(
+            &toml::to_string(&doc).unwrap(),
+            6.0,
+            false,
+            EstimatorConfig {
+                station_time_sigma_ms: 0.4,
+                ..EstimatorConfig::default()
+            },
+            &Calibration::paper(),
+            StreamTiming {
+                station_time_error_s: 0.4e-3,
+                ..StreamTiming::default()
+            },
+        );
+        let clean: Vec<_> = poses[200..]
+            .iter()
+            .copied()
+            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
+            .collect();
+        assert!(clean.len() >= 300, "{} unflagged", clean.len());
+        let (_, z, _) = rms(&clean, 0);
+        assert!(z[5] < 1.6, "yaw normalised rms {}", z[5]);
     }
 
     #[test]

@@ -27,6 +27,9 @@ pub struct StreamTiming {
     pub frame_offset_s: f64,
     pub frame_latency_s: f64,
     pub spot_noise_px: f64,
+    /// The station's stamped times off its measurement times by this (a clock mapping's
+    /// residual offset).
+    pub station_time_error_s: f64,
 }
 
 impl Default for StreamTiming {
@@ -37,6 +40,7 @@ impl Default for StreamTiming {
             frame_offset_s: 0.003,
             frame_latency_s: 0.003,
             spot_noise_px: 0.05,
+            station_time_error_s: 0.0,
         }
     }
 }
@@ -64,7 +68,7 @@ pub fn received_messages(
             rx,
             Received::Station(StationObservation {
                 sequence: k,
-                time_ns: host_ns(t),
+                time_ns: host_ns(t + timing.station_time_error_s),
                 receive_time_ns: rx,
                 hz_rad: m.hz_rad,
                 zenith_rad: m.zenith_rad,
