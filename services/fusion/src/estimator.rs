@@ -83,6 +83,9 @@ pub struct EstimatorConfig {
     /// to neighbouring samples: ≈ 0.4 ms on the simulated station): the track is off along
     /// the velocity by it, added to the pose's covariance.
     pub station_time_sigma_ms: f64,
+    /// The station's mapped times' scatter from sample to sample (the clock mapping following
+    /// the link's jitter): a sample is off by the velocity times it, added to its noise.
+    pub station_time_jitter_ms: f64,
     /// Uncertainty of a frame's mapped time: the pose at a time off by δt is off by the
     /// velocity and the angular rate times δt (added to the pose's covariance).
     pub frame_time_sigma_ms: f64,
@@ -123,6 +126,7 @@ impl Default for EstimatorConfig {
             reset_after_gated: 20,
             reset_after_gated_station: 4,
             station_time_sigma_ms: 0.3,
+            station_time_jitter_ms: 0.3,
             frame_time_sigma_ms: 0.0,
             track_adapt_max: 1e3,
             track_adapt_samples: 10.0,
@@ -200,6 +204,12 @@ impl EstimatorConfig {
             return Err(format!(
                 "estimator.frame_time_sigma_ms must be a finite σ ≥ 0, not {}",
                 self.frame_time_sigma_ms
+            ));
+        }
+        if !(self.station_time_jitter_ms >= 0.0 && self.station_time_jitter_ms.is_finite()) {
+            return Err(format!(
+                "estimator.station_time_jitter_ms must be a finite σ ≥ 0, not {}",
+                self.station_time_jitter_ms
             ));
         }
         if !(self.station_time_sigma_ms >= 0.0 && self.station_time_sigma_ms.is_finite()) {
@@ -614,6 +624,8 @@ struct Models<'a> {
     cal: &'a Calibration,
     noise: &'a NoiseModel,
     lever_arm_s: Vector3<f64>,
+    /// The station's mapped times' scatter (s).
+    station_time_jitter_s: f64,
 }
 
 impl Models<'_> {
@@ -625,6 +637,9 @@ impl Models<'_> {
         h.fixed_view_mut::<3, 3>(0, P).copy_from(&d);
         let sa = (self.noise.station_angle_arcsec / 3600.0).to_radians();
         let sd = self.noise.distance_mm * 1e-3 + self.noise.distance_ppm * 1e-6 * m.slope_distance_m;
+        // A sample's time off by δt puts the prism off by v·δt: at 3 m/s across a 14 m beam
+        // 0.3 ms is 13× the angles' noise.
+        let moved = d * (b.x.v * self.station_time_jitter_s);
         Some(Linear {
             innovation: SVector::<f64, 3>::new(
                 wrap_pi(m.hz_rad - predicted.hz_rad),
@@ -632,7 +647,8 @@ impl Models<'_> {
                 m.slope_distance_m - predicted.slope_distance_m,
             ),
             h,
-            r: SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sa * sa, sa * sa, sd * sd)),
+            r: SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sa * sa, sa * sa, sd * sd))
+                + moved * moved.transpose(),
         })
     }
 
@@ -1009,6 +1025,7 @@ impl Estimator {
             cal: &self.cal,
             noise: &self.noise,
             lever_arm_s: self.cal.inclinometer().lever_arm(),
+            station_time_jitter_s: self.cfg.station_time_jitter_ms * 1e-3,
         };
         let mut restart = false;
         for e in self.chain.range_mut(from..) {
@@ -1367,23 +1384,7 @@ impl Estimator {
         if newest_gated.iter().any(|g| *g) || self.chain[idx].gated {
             pose.flags |= pose_flags::MEASUREMENT_GATED;
         }
-        let mut b = self.belief_at(idx, smoothed);
-        // The frame's time is uncertain: the state moves by its rates times δt. The station's
-        // times likewise: the track is off along the velocity, v·δt, and the attitude, which
-        // keeps the camera's beam, turns with the beam by b × v·δt / d.
-        let st = self.cfg.frame_time_sigma_ms * 1e-3;
-        let mut w = ErrorState::zeros();
-        w.fixed_rows_mut::<3>(P).copy_from(&(b.x.v * st));
-        w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.w * st));
-        b.p += w * w.transpose();
-        let vs = b.x.v * (self.cfg.station_time_sigma_ms * 1e-3);
-        let d = b.x.p.norm();
-        if d > 0.0 {
-            let mut w = ErrorState::zeros();
-            w.fixed_rows_mut::<3>(P).copy_from(&vs);
-            w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.p.cross(&vs) / (d * d)));
-            b.p += w * w.transpose();
-        }
+        let b = self.with_time_uncertainty(self.belief_at(idx, smoothed));
         // A lost track is no pose: the prism must be where the newest station sample, carried
         // forward by the velocity, puts it (within 10 cm + 10 σ of that sample).
         if let Some((t, m)) = newest_station {
@@ -1411,8 +1412,48 @@ impl Estimator {
             &self.calibration_attitude_covariance(&b.x),
             &self.limits,
         );
+        if smoothed {
+            // Where the filter could not vouch for the state (its σ beyond the limits), the
+            // smoother does not either: its model is the filter's, and what the filter's
+            // innovations showed unmodelled is not smoothed away.
+            let f = self.with_time_uncertainty(self.chain[idx].post);
+            let mut filtered = pose;
+            crate::pose::fill_pose(
+                &mut filtered,
+                &f.x.p,
+                &f.x.r,
+                &f.p.fixed_view::<3, 3>(P, P).into_owned(),
+                &f.p.fixed_view::<3, 3>(P, TH).into_owned(),
+                &f.p.fixed_view::<3, 3>(TH, TH).into_owned(),
+                &self.calibration_attitude_covariance(&f.x),
+                &self.limits,
+            );
+            pose.flags |= filtered.flags
+                & (pose_flags::TILT_DEGRADED | pose_flags::POSITION_DEGRADED | pose_flags::YAW_DEGRADED);
+        }
         pose.model_status = model_status::OK;
         pose
+    }
+
+    /// The belief with the uncertainty of the frame's and the station's mapped times added.
+    fn with_time_uncertainty(&self, mut b: Belief) -> Belief {
+        // The frame's time is uncertain: the state moves by its rates times δt. The station's
+        // times likewise: the track is off along the velocity, v·δt, and the attitude, which
+        // keeps the camera's beam, turns with the beam by b × v·δt / d.
+        let st = self.cfg.frame_time_sigma_ms * 1e-3;
+        let mut w = ErrorState::zeros();
+        w.fixed_rows_mut::<3>(P).copy_from(&(b.x.v * st));
+        w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.w * st));
+        b.p += w * w.transpose();
+        let vs = b.x.v * (self.cfg.station_time_sigma_ms * 1e-3);
+        let d = b.x.p.norm();
+        if d > 0.0 {
+            let mut w = ErrorState::zeros();
+            w.fixed_rows_mut::<3>(P).copy_from(&vs);
+            w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.p.cross(&vs) / (d * d)));
+            b.p += w * w.transpose();
+        }
+        b
     }
 
     /// The attitude covariance (δθ, rad²) a calibration uncertainty adds: the mount angles'
@@ -1425,6 +1466,7 @@ impl Estimator {
             cal: &self.cal,
             noise: &self.noise,
             lever_arm_s: self.cal.inclinometer().lever_arm(),
+            station_time_jitter_s: 0.0,
         }
         .specific_force(x);
         crate::pose::calibration_attitude_covariance(&self.cal, u, &self.noise, &x.r, &x.p, &f)
@@ -1478,6 +1520,11 @@ mod tests {
                     0.0
                 } else {
                     cfg.station_time_sigma_ms
+                },
+                station_time_jitter_ms: if timing.station_time_jitter_s == 0.0 {
+                    0.0
+                } else {
+                    cfg.station_time_jitter_ms
                 },
                 ..cfg
             },
@@ -1738,6 +1785,34 @@ mod tests {
         assert!(clean.len() >= 300, "{} unflagged", clean.len());
         let (_, z, _) = rms(&clean, 0);
         assert!(z[5] < 1.6, "yaw normalised rms {}", z[5]);
+    }
+
+    #[test]
+    fn station_times_that_scatter_do_not_lose_a_fast_track() {
+        // 3 m/s across the beam at 12 m, the station's times scattered by 0.3 ms: each sample
+        // is off across the beam by 0.9 mm, 13× the angles' noise. Taken at face value the
+        // samples fail their gates and the track runs off, unflagged.
+        let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
+        doc["trajectory"]["velocity_m_s"] = toml::Value::try_from([0.0, 3.0, 0.0]).unwrap();
+        let poses = run_scene_timed(
+            &toml::to_string(&doc).unwrap(),
+            6.0,
+            false,
+            EstimatorConfig::default(),
+            &Calibration::paper(),
+            StreamTiming {
+                station_time_jitter_s: 0.3e-3,
+                ..StreamTiming::default()
+            },
+        );
+        let clean: Vec<_> = poses[200..]
+            .iter()
+            .copied()
+            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
+            .collect();
+        assert!(clean.len() >= 300, "{} unflagged", clean.len());
+        let (_, z, _) = rms(&clean, 0);
+        assert!(z.iter().all(|z| *z < 1.4), "normalised rms {z:?}");
     }
 
     #[test]

@@ -28,8 +28,9 @@ pub struct StreamTiming {
     pub frame_latency_s: f64,
     pub spot_noise_px: f64,
     /// The station's stamped times off its measurement times by this (a clock mapping's
-    /// residual offset).
+    /// residual offset) plus a Gaussian scatter of this σ per sample.
     pub station_time_error_s: f64,
+    pub station_time_jitter_s: f64,
 }
 
 impl Default for StreamTiming {
@@ -41,6 +42,7 @@ impl Default for StreamTiming {
             frame_latency_s: 0.003,
             spot_noise_px: 0.05,
             station_time_error_s: 0.0,
+            station_time_jitter_s: 0.0,
         }
     }
 }
@@ -59,6 +61,10 @@ pub fn received_messages(
     timing: StreamTiming,
 ) -> Vec<(u64, Received)> {
     let mut msgs = Vec::new();
+    let jitter = |k: u64| -> f64 {
+        let mut rng = sample_rng(scene.seed, 98, k);
+        rand_distr::StandardNormal.sample(&mut rng)
+    };
     let station_period = 1.0 / scene.station.rate_hz;
     for k in 0..(seconds / station_period) as u64 {
         let t = k as f64 * station_period;
@@ -68,7 +74,7 @@ pub fn received_messages(
             rx,
             Received::Station(StationObservation {
                 sequence: k,
-                time_ns: host_ns(t + timing.station_time_error_s),
+                time_ns: host_ns(t + timing.station_time_error_s + timing.station_time_jitter_s * jitter(k)),
                 receive_time_ns: rx,
                 hz_rad: m.hz_rad,
                 zenith_rad: m.zenith_rad,
