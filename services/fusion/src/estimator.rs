@@ -20,7 +20,7 @@ use tspose_ipc_types::{
     Pose, SpotCentroid, StationObservation, TiltSample, input, model_status, pose_flags, spot_flags,
     station_flags, tilt_flags,
 };
-use tspose_model::nalgebra::{Matrix2, Matrix3, SMatrix, SVector, Vector2, Vector3};
+use tspose_model::nalgebra::{Matrix2, Matrix3, Matrix6, SMatrix, SVector, Vector2, Vector3};
 use tspose_model::{
     Calibration, CameraChecks, GRAVITY_M_S2, PixelPoint, RawObservation, StationMeasurement, TiltReading,
     exp_rotation, lever_arm_acceleration, log_rotation, skew, solve_pose_with, spot_from_beam, spot_jacobian,
@@ -268,6 +268,18 @@ impl Nominal {
     }
 }
 
+/// The (δp, δθ) block of the error covariance.
+fn position_attitude_covariance(p: &Cov) -> Matrix6<f64> {
+    let mut c = Matrix6::zeros();
+    for (to, from) in [(0, P), (3, TH)] {
+        for (to2, from2) in [(0, P), (3, TH)] {
+            c.fixed_view_mut::<3, 3>(to, to2)
+                .copy_from(&p.fixed_view::<3, 3>(from, from2));
+        }
+    }
+    c
+}
+
 fn orthonormalise(r: &Matrix3<f64>) -> Matrix3<f64> {
     let q = tspose_model::nalgebra::UnitQuaternion::from_matrix(r);
     q.to_rotation_matrix().into_inner()
@@ -505,17 +517,24 @@ struct Linear<const M: usize> {
 /// What an update did.
 // Moved once per update like the `Option<Belief>` before it; a box would allocate per update.
 #[allow(clippy::large_enum_variant)]
-enum Outcome {
-    /// Fused, with the normalised innovation squared.
-    Fused(Belief, f64),
-    /// The innovation failed the gate (its NIS): nothing fused.
-    Gated(f64),
+enum Outcome<const M: usize> {
+    /// Fused.
+    Fused(Belief, Innovation<M>),
+    /// The innovation failed the gate: nothing fused.
+    Gated(Innovation<M>),
     /// S was singular or not finite.
     Unusable,
 }
 
+/// How an innovation compared with its covariance S.
+struct Innovation<const M: usize> {
+    /// Normalised innovation squared νᵀ·S⁻¹·ν.
+    nis: f64,
+    s_inv: SMatrix<f64, M, M>,
+}
+
 /// The Kalman update in Joseph form, if the innovation passes the gate.
-fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome {
+fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome<M> {
     let pht = b.p * m.h.transpose();
     let s = m.h * pht + m.r;
     let Some(s_inv) = s.try_inverse() else {
@@ -526,7 +545,7 @@ fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome {
         return Outcome::Unusable;
     }
     if !(nis <= gate) {
-        return Outcome::Gated(nis);
+        return Outcome::Gated(Innovation { nis, s_inv });
     }
     let k = pht * s_inv;
     // (I − KH)·P·(I − KH)ᵀ + K·R·Kᵀ without forming I − KH: X = P − K·(PHᵀ)ᵀ, X − (X·Hᵀ)·Kᵀ.
@@ -540,7 +559,7 @@ fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome {
             p: (p + p.transpose()) * 0.5,
             ..*b
         },
-        nis,
+        Innovation { nis, s_inv },
     )
 }
 
@@ -573,48 +592,36 @@ fn mean_statistic(
 /// An update of the tilt (`which` 0) or the spot (1) whose process noise follows the
 /// sensor's innovations: the rotation it sees (about X_S; about Y_S and Z_S) may move faster
 /// than the floor allows. What the model cannot explain even at its limit (a filter it does not
-/// know) counts as noise, so that the covariance stays honest. A gated innovation moves the
-/// factors too (and is not fused: `None`).
+/// know) counts as noise, so that the covariance stays honest. A gated innovation (`true`:
+/// nothing fused) moves the factors too.
 fn adaptive_update(prior: &Belief, mut l: Linear<2>, which: usize, cfg: &EstimatorConfig) -> (Belief, bool) {
     let scale = prior.r_scale[which];
     l.r *= scale;
     // The gate judges the nominal noise: a gross outlier stays one.
-    let (mut b, nis, gated) = match update(prior, &l, cfg.gate_2dof * scale) {
-        Outcome::Fused(b, nis) => (b, nis, false),
-        Outcome::Gated(nis) => (*prior, nis, true),
+    let (mut b, inn, gated) = match update(prior, &l, cfg.gate_2dof * scale) {
+        Outcome::Fused(b, inn) => (b, inn, false),
+        Outcome::Gated(inn) => (*prior, inn, true),
         Outcome::Unusable => return (*prior, true),
     };
-    let n = 5.0 * cfg.track_adapt_samples;
     let max = cfg.angular_adapt_max[which];
-    let n_mean = cfg.angular_adapt_samples;
+    let n = cfg.angular_adapt_samples;
     // The tilt judges the rotation about X_S by the running mean of its innovation along what
     // that rotation moves; the spot by both of its DOF.
     let z = if which == 0 {
-        let s = l.h * prior.p * l.h.transpose() + l.r;
-        match s.try_inverse() {
-            Some(s_inv) => {
-                let about_x = l.h.fixed_view::<2, 3>(0, TH) * (prior.x.r * Vector3::x());
-                let (z, m) = mean_statistic(
-                    &s_inv,
-                    &about_x,
-                    &l.innovation,
-                    prior.roll_innovation_mean,
-                    n_mean,
-                );
-                b.roll_innovation_mean = m;
-                z
-            }
-            None => nis / 2.0,
-        }
+        let about_x = l.h.fixed_view::<2, 3>(0, TH) * (prior.x.r * Vector3::x());
+        let (z, m) = mean_statistic(&inn.s_inv, &about_x, &l.innovation, prior.roll_innovation_mean, n);
+        b.roll_innovation_mean = m;
+        z
     } else {
-        nis / 2.0
+        inn.nis / 2.0
     };
     let q = &mut b.q_scale[1 + which];
     let at_limit = *q >= max;
     // The mean's squares are correlated over n samples: the roll's factor moves 2× slower.
-    *q = adapt(*q, z, if which == 0 { 2.0 * n_mean } else { n_mean }, max);
+    *q = adapt(*q, z, if which == 0 { 2.0 * n } else { n }, max);
     if at_limit || scale > 1.0 {
-        b.r_scale[which] = adapt(scale, nis / 2.0, n, cfg.noise_adapt_max);
+        let noise_samples = 5.0 * cfg.track_adapt_samples;
+        b.r_scale[which] = adapt(scale, inn.nis / 2.0, noise_samples, cfg.noise_adapt_max);
     }
     (b, gated)
 }
@@ -748,14 +755,14 @@ impl Models<'_> {
                     return (*prior, true);
                 };
                 // The track's process noise follows the station's innovations.
-                let (mut b, nis, gated) = match update(prior, &l, cfg.gate_3dof) {
-                    Outcome::Fused(b, nis) => (b, nis, false),
-                    Outcome::Gated(nis) => (*prior, nis, true),
+                let (mut b, inn, gated) = match update(prior, &l, cfg.gate_3dof) {
+                    Outcome::Fused(b, inn) => (b, inn, false),
+                    Outcome::Gated(inn) => (*prior, inn, true),
                     Outcome::Unusable => return (*prior, true),
                 };
                 b.q_scale[0] = adapt(
                     b.q_scale[0],
-                    nis / 3.0,
+                    inn.nis / 3.0,
                     cfg.track_adapt_samples,
                     cfg.track_adapt_max,
                 );
@@ -1406,9 +1413,7 @@ impl Estimator {
             &mut pose,
             &b.x.p,
             &b.x.r,
-            &b.p.fixed_view::<3, 3>(P, P).into_owned(),
-            &b.p.fixed_view::<3, 3>(P, TH).into_owned(),
-            &b.p.fixed_view::<3, 3>(TH, TH).into_owned(),
+            &position_attitude_covariance(&b.p),
             &self.calibration_attitude_covariance(&b.x),
             &self.limits,
         );
@@ -1417,19 +1422,9 @@ impl Estimator {
             // smoother does not either: its model is the filter's, and what the filter's
             // innovations showed unmodelled is not smoothed away.
             let f = self.with_time_uncertainty(self.chain[idx].post);
-            let mut filtered = pose;
-            crate::pose::fill_pose(
-                &mut filtered,
-                &f.x.p,
-                &f.x.r,
-                &f.p.fixed_view::<3, 3>(P, P).into_owned(),
-                &f.p.fixed_view::<3, 3>(P, TH).into_owned(),
-                &f.p.fixed_view::<3, 3>(TH, TH).into_owned(),
-                &self.calibration_attitude_covariance(&f.x),
-                &self.limits,
-            );
-            pose.flags |= filtered.flags
-                & (pose_flags::TILT_DEGRADED | pose_flags::POSITION_DEGRADED | pose_flags::YAW_DEGRADED);
+            if let Some(c) = crate::pose::rpy_covariance(&f.x.r, &position_attitude_covariance(&f.p)) {
+                pose.flags |= crate::pose::covariance_flags(&c, &self.limits);
+            }
         }
         pose.model_status = model_status::OK;
         pose
@@ -1595,6 +1590,34 @@ mod tests {
         std::fs::read_to_string(path).unwrap().parse().unwrap()
     }
 
+    /// The poses no quality flag excludes.
+    fn unflagged(poses: &[([f64; 6], [f64; 6], u32)]) -> Vec<([f64; 6], [f64; 6], u32)> {
+        poses
+            .iter()
+            .copied()
+            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
+            .collect()
+    }
+
+    /// The unflagged poses after 2 s of dynamic.toml turned into 3 m/s across the beam at
+    /// 12 m, for 6 s, with these estimator settings and station timing.
+    fn across_the_beam_at_3_m_s(
+        cfg: EstimatorConfig,
+        timing: StreamTiming,
+    ) -> Vec<([f64; 6], [f64; 6], u32)> {
+        let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
+        doc["trajectory"]["velocity_m_s"] = toml::Value::try_from([0.0, 3.0, 0.0]).unwrap();
+        let poses = run_scene_timed(
+            &toml::to_string(&doc).unwrap(),
+            6.0,
+            false,
+            cfg,
+            &Calibration::paper(),
+            timing,
+        );
+        unflagged(&poses[200..])
+    }
+
     /// The `[scene]` of a launch file in launch/.
     pub(crate) fn launch_scene(name: &str) -> String {
         toml::to_string(&launch_doc(name)["scene"]).unwrap()
@@ -1638,11 +1661,7 @@ mod tests {
                 &launch_calibration(name),
             );
             let tail = &p[200.min(p.len())..];
-            let clean: Vec<_> = tail
-                .iter()
-                .copied()
-                .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
-                .collect();
+            let clean = unflagged(tail);
             let (e, z, n) = rms(&clean, 0);
             let (e_all, z_all, _) = rms(tail, 0);
             eprintln!(
@@ -1662,11 +1681,7 @@ mod tests {
                 *c += (p.2 >> b) & 1;
             }
         }
-        let clean: Vec<_> = poses
-            .iter()
-            .copied()
-            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
-            .collect();
+        let clean = unflagged(&poses);
         let (e, z, n) = rms(&clean, 0);
         eprintln!(
             "{name}: {n} of {} unflagged; rms pos {:.3} mm roll {:.5} pitch {:.5} yaw {:.5} deg; e/σ {:?}; flags {counts:?}",
@@ -1761,27 +1776,16 @@ mod tests {
         // 3 m/s across the beam at 12 m, the station's times 0.4 ms late: the track lags by
         // 1.2 mm across the beam and the yaw, which must keep the camera's beam, by 1e-4 rad,
         // ten times its σ from the camera unless the offset's σ enters it.
-        let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
-        doc["trajectory"]["velocity_m_s"] = toml::Value::try_from([0.0, 3.0, 0.0]).unwrap();
-        let poses = run_scene_timed(
-            &toml::to_string(&doc).unwrap(),
-            6.0,
-            false,
+        let clean = across_the_beam_at_3_m_s(
             EstimatorConfig {
                 station_time_sigma_ms: 0.4,
                 ..EstimatorConfig::default()
             },
-            &Calibration::paper(),
             StreamTiming {
                 station_time_error_s: 0.4e-3,
                 ..StreamTiming::default()
             },
         );
-        let clean: Vec<_> = poses[200..]
-            .iter()
-            .copied()
-            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
-            .collect();
         assert!(clean.len() >= 300, "{} unflagged", clean.len());
         let (_, z, _) = rms(&clean, 0);
         assert!(z[5] < 1.6, "yaw normalised rms {}", z[5]);
@@ -1792,24 +1796,13 @@ mod tests {
         // 3 m/s across the beam at 12 m, the station's times scattered by 0.3 ms: each sample
         // is off across the beam by 0.9 mm, 13× the angles' noise. Taken at face value the
         // samples fail their gates and the track runs off, unflagged.
-        let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
-        doc["trajectory"]["velocity_m_s"] = toml::Value::try_from([0.0, 3.0, 0.0]).unwrap();
-        let poses = run_scene_timed(
-            &toml::to_string(&doc).unwrap(),
-            6.0,
-            false,
+        let clean = across_the_beam_at_3_m_s(
             EstimatorConfig::default(),
-            &Calibration::paper(),
             StreamTiming {
                 station_time_jitter_s: 0.3e-3,
                 ..StreamTiming::default()
             },
         );
-        let clean: Vec<_> = poses[200..]
-            .iter()
-            .copied()
-            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
-            .collect();
         assert!(clean.len() >= 300, "{} unflagged", clean.len());
         let (_, z, _) = rms(&clean, 0);
         assert!(z.iter().all(|z| *z < 1.4), "normalised rms {z:?}");
@@ -1853,11 +1846,7 @@ mod tests {
             EstimatorConfig::default(),
             &launch_calibration("calibration-error"),
         );
-        let clean: Vec<_> = poses[200..]
-            .iter()
-            .copied()
-            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
-            .collect();
+        let clean = unflagged(&poses[200..]);
         assert!(clean.len() >= 700, "{} unflagged", clean.len());
         let (e, z, _) = rms(&clean, 0);
         let pos = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt() * 1e3;

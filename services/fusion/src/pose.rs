@@ -171,20 +171,13 @@ pub fn fill_pose(
     pose: &mut Pose,
     position_m: &Vector3<f64>,
     r_ts: &Matrix3<f64>,
-    cov_pp: &Matrix3<f64>,
-    cov_pa: &Matrix3<f64>,
-    cov_aa: &Matrix3<f64>,
+    noise: &Matrix6<f64>,
     cal_aa: &Matrix3<f64>,
     limits: &SigmaLimits,
 ) {
-    let mut noise = Matrix6::zeros();
-    noise.fixed_view_mut::<3, 3>(0, 0).copy_from(cov_pp);
-    noise.fixed_view_mut::<3, 3>(0, 3).copy_from(cov_pa);
-    noise.fixed_view_mut::<3, 3>(3, 0).copy_from(&cov_pa.transpose());
-    noise.fixed_view_mut::<3, 3>(3, 3).copy_from(cov_aa);
     let mut cal = Matrix6::zeros();
     cal.fixed_view_mut::<3, 3>(3, 3).copy_from(cal_aa);
-    match (rpy_covariance(r_ts, &noise), rpy_covariance(r_ts, &cal)) {
+    match (rpy_covariance(r_ts, noise), rpy_covariance(r_ts, &cal)) {
         (Some(n), Some(c)) => set_pose_values(pose, position_m, r_ts, &n, &c, limits),
         _ => {
             pose.model_status = model_status::DEGENERATE_GEOMETRY;
