@@ -1543,6 +1543,7 @@ mod tests {
                 return;
             }
             let tf = (p.time_ns - t0) as f64 * 1e-9;
+            POSE_TIMES.with(|t| t.borrow_mut().push(tf));
             let truth: ModelPose = scene.truth(tf).pose;
             let e = [
                 p.position_m[0] - truth.position_m.x,
@@ -1569,6 +1570,11 @@ mod tests {
             eprintln!("  scales at the end {b:?}, resets {}", est.resets);
         }
         out
+    }
+
+    thread_local! {
+        /// The scene times of `run_scene`'s poses (for `experiment`'s CSV).
+        static POSE_TIMES: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
     }
 
     pub(crate) fn rms(poses: &[([f64; 6], [f64; 6], u32)], from: usize) -> ([f64; 6], [f64; 6], usize) {
@@ -1648,17 +1654,30 @@ mod tests {
         smoothed: bool,
         cfg: EstimatorConfig,
     ) -> ([f64; 6], [f64; 6], usize, [u32; 16]) {
+        report_timed(name, seeds, seconds, smoothed, cfg, StreamTiming::default())
+    }
+
+    fn report_timed(
+        name: &str,
+        seeds: u64,
+        seconds: f64,
+        smoothed: bool,
+        cfg: EstimatorConfig,
+        timing: StreamTiming,
+    ) -> ([f64; 6], [f64; 6], usize, [u32; 16]) {
         let text = launch_scene(name);
         let mut poses = Vec::new();
         for seed in 0..seeds {
             let mut doc: toml::Table = text.parse().unwrap();
             doc.insert("seed".into(), toml::Value::Integer(100 + seed as i64));
-            let p = run_scene(
+            POSE_TIMES.with(|t| t.borrow_mut().clear());
+            let p = run_scene_timed(
                 &toml::to_string(&doc).unwrap(),
                 seconds,
                 smoothed,
                 cfg,
                 &launch_calibration(name),
+                timing,
             );
             let tail = &p[200.min(p.len())..];
             let clean = unflagged(tail);
@@ -1673,6 +1692,21 @@ mod tests {
                 e_all.map(|v| (v * 1e6).round() / 1e6),
                 z_all.map(|v| (v * 100.0).round() / 100.0)
             );
+            if let Ok(dir) = std::env::var("EXP_CSV") {
+                let mut text = String::from("t,flags,ex,ey,ez,er,ep,ey2,sx,sy,sz,sr,sp,sy2\n");
+                let times = POSE_TIMES.with(|t| t.borrow().clone());
+                for ((e, s, f), t) in p.iter().zip(times) {
+                    text += &format!(
+                        "{t},{f},{}\n",
+                        e.iter()
+                            .chain(s)
+                            .map(|v| v.to_string())
+                            .collect::<Vec<_>>()
+                            .join(",")
+                    );
+                }
+                std::fs::write(format!("{dir}/{name}-{seed}.csv"), text).unwrap();
+            }
             poses.extend_from_slice(tail);
         }
         let mut counts = [0u32; 16];
@@ -1724,7 +1758,15 @@ mod tests {
             .and_then(|s| s.parse().ok())
             .unwrap_or(1);
         for s in scene.split(',') {
-            report(s, seeds, 10.0, false, cfg);
+            let start_s = std::env::var("EXP_START")
+                .ok()
+                .and_then(|s| s.parse().ok())
+                .unwrap_or(0.0);
+            let timing = StreamTiming {
+                start_s,
+                ..StreamTiming::default()
+            };
+            report_timed(s, seeds, 10.0 + start_s, false, cfg, timing);
         }
     }
 

@@ -31,6 +31,9 @@ pub struct StreamTiming {
     /// residual offset) plus a Gaussian scatter of this σ per sample.
     pub station_time_error_s: f64,
     pub station_time_jitter_s: f64,
+    /// Messages measured before this scene time are left out: the estimator starts on a
+    /// scene already moving, as a pipeline started late does.
+    pub start_s: f64,
 }
 
 impl Default for StreamTiming {
@@ -43,6 +46,7 @@ impl Default for StreamTiming {
             spot_noise_px: 0.05,
             station_time_error_s: 0.0,
             station_time_jitter_s: 0.0,
+            start_s: 0.0,
         }
     }
 }
@@ -128,6 +132,48 @@ pub fn received_messages(
             }),
         ));
     }
+    msgs.retain(|(_, m)| match m {
+        Received::Station(s) => s.time_ns,
+        Received::Tilt(t) => t.time_ns,
+        Received::Spot(s) => s.time_ns,
+    } >= host_ns(timing.start_s.max(0.0)));
     msgs.sort_by_key(|m| m.0);
     msgs
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn times(timing: StreamTiming) -> Vec<u64> {
+        let scene = Scene::from_toml_str(
+            "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.3]\n",
+            "t",
+            Path::new("."),
+        )
+        .unwrap();
+        let cal = scene.true_calibration().unwrap();
+        received_messages(&scene, &cal, 2.0, timing)
+            .iter()
+            .map(|(_, m)| match m {
+                Received::Station(s) => s.time_ns,
+                Received::Tilt(t) => t.time_ns,
+                Received::Spot(s) => s.time_ns,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_late_start_leaves_out_what_was_measured_before_it() {
+        let all = times(StreamTiming::default());
+        let late = times(StreamTiming {
+            start_s: 1.5,
+            ..StreamTiming::default()
+        });
+        assert!(late.iter().all(|&t| t >= host_ns(1.5)));
+        let expected = all.iter().filter(|&&t| t >= host_ns(1.5)).count();
+        assert_eq!(late.len(), expected);
+        assert!(expected > 0 && expected < all.len());
+    }
 }
