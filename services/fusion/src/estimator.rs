@@ -1747,7 +1747,9 @@ mod tests {
     }
 
     /// Tuning aid: `EXP_SCENE=vibration EXP_CFG='snap_psd_m2_s7 = 1e-5' cargo test --release
-    /// -p tspose-fusion experiment -- --ignored --nocapture`.
+    /// -p tspose-fusion experiment -- --ignored --nocapture`. `EXP_SEEDS=N` runs N seeds,
+    /// `EXP_START=S` starts at scene time S (a pipeline started late), `EXP_CSV=DIR` writes
+    /// each pose's scene time, flags, error and σ per seed.
     #[test]
     #[ignore]
     fn experiment() {
