@@ -1485,7 +1485,7 @@ mod tests {
         smoothed: bool,
         cfg: EstimatorConfig,
         base: &Calibration,
-    ) -> Vec<([f64; 6], [f64; 6], u32)> {
+    ) -> Vec<Scored> {
         run_scene_timed(scene_toml, seconds, smoothed, cfg, base, StreamTiming::default())
     }
 
@@ -1496,7 +1496,7 @@ mod tests {
         cfg: EstimatorConfig,
         base: &Calibration,
         timing: StreamTiming,
-    ) -> Vec<([f64; 6], [f64; 6], u32)> {
+    ) -> Vec<Scored> {
         let scene = Scene::from_toml_str(scene_toml, "test", Path::new(".")).unwrap();
         let cal = base
             .with_inclinometer(tspose_model::InclinometerConfig {
@@ -1538,12 +1538,11 @@ mod tests {
             .unwrap();
         let msgs = received_messages(&scene, &truth_cal, seconds, timing);
         let mut out = Vec::new();
-        let take = |p: Pose, out: &mut Vec<([f64; 6], [f64; 6], u32)>| {
+        let take = |p: Pose, out: &mut Vec<Scored>| {
             if p.flags & pose_flags::VALID == 0 {
                 return;
             }
             let tf = (p.time_ns - t0) as f64 * 1e-9;
-            POSE_TIMES.with(|t| t.borrow_mut().push(tf));
             let truth: ModelPose = scene.truth(tf).pose;
             let e = [
                 p.position_m[0] - truth.position_m.x,
@@ -1553,7 +1552,12 @@ mod tests {
                 wrap_pi(p.pitch_rad - truth.pitch_rad),
                 wrap_pi(p.yaw_rad - truth.yaw_rad),
             ];
-            out.push((e, p.sigma, p.flags));
+            out.push(Scored {
+                t_s: tf,
+                error: e,
+                sigma: p.sigma,
+                flags: p.flags,
+            });
         };
         for (at, m) in msgs {
             match m {
@@ -1572,17 +1576,24 @@ mod tests {
         out
     }
 
-    thread_local! {
-        /// The scene times of `run_scene`'s poses (for `experiment`'s CSV).
-        static POSE_TIMES: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// A valid pose of the harness: its scene time, error against the truth, σ and flags.
+    #[derive(Debug, Clone, Copy)]
+    pub(crate) struct Scored {
+        t_s: f64,
+        error: [f64; 6],
+        sigma: [f64; 6],
+        flags: u32,
     }
 
-    pub(crate) fn rms(poses: &[([f64; 6], [f64; 6], u32)], from: usize) -> ([f64; 6], [f64; 6], usize) {
+    pub(crate) fn rms(poses: &[Scored], from: usize) -> ([f64; 6], [f64; 6], usize) {
         let tail = &poses[from.min(poses.len())..];
         let n = tail.len().max(1) as f64;
         let mut e = [0.0; 6];
         let mut z = [0.0; 6];
-        for (err, sigma, _) in tail {
+        for Scored {
+            error: err, sigma, ..
+        } in tail
+        {
             for k in 0..6 {
                 e[k] += err[k] * err[k] / n;
                 z[k] += (err[k] / sigma[k]).powi(2) / n;
@@ -1597,20 +1608,17 @@ mod tests {
     }
 
     /// The poses no quality flag excludes.
-    fn unflagged(poses: &[([f64; 6], [f64; 6], u32)]) -> Vec<([f64; 6], [f64; 6], u32)> {
+    fn unflagged(poses: &[Scored]) -> Vec<Scored> {
         poses
             .iter()
             .copied()
-            .filter(|p| p.2 & pose_flags::QUALITY_MASK == 0)
+            .filter(|p| p.flags & pose_flags::QUALITY_MASK == 0)
             .collect()
     }
 
     /// The unflagged poses after 2 s of dynamic.toml turned into 3 m/s across the beam at
     /// 12 m, for 6 s, with these estimator settings and station timing.
-    fn across_the_beam_at_3_m_s(
-        cfg: EstimatorConfig,
-        timing: StreamTiming,
-    ) -> Vec<([f64; 6], [f64; 6], u32)> {
+    fn across_the_beam_at_3_m_s(cfg: EstimatorConfig, timing: StreamTiming) -> Vec<Scored> {
         let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
         doc["trajectory"]["velocity_m_s"] = toml::Value::try_from([0.0, 3.0, 0.0]).unwrap();
         let poses = run_scene_timed(
@@ -1670,7 +1678,6 @@ mod tests {
         for seed in 0..seeds {
             let mut doc: toml::Table = text.parse().unwrap();
             doc.insert("seed".into(), toml::Value::Integer(100 + seed as i64));
-            POSE_TIMES.with(|t| t.borrow_mut().clear());
             let p = run_scene_timed(
                 &toml::to_string(&doc).unwrap(),
                 seconds,
@@ -1692,10 +1699,18 @@ mod tests {
                 e_all.map(|v| (v * 1e6).round() / 1e6),
                 z_all.map(|v| (v * 100.0).round() / 100.0)
             );
+            // The columns of `tspose evaluate --errors` but its run and clean.
             if let Ok(dir) = std::env::var("EXP_CSV") {
-                let mut text = String::from("t,flags,ex,ey,ez,er,ep,ey2,sx,sy,sz,sr,sp,sy2\n");
-                let times = POSE_TIMES.with(|t| t.borrow().clone());
-                for ((e, s, f), t) in p.iter().zip(times) {
+                let mut text = String::from(
+                    "t_s,flags,ex_m,ey_m,ez_m,eroll_rad,epitch_rad,eyaw_rad,sx_m,sy_m,sz_m,sroll_rad,spitch_rad,syaw_rad\n",
+                );
+                for Scored {
+                    t_s: t,
+                    error: e,
+                    sigma: s,
+                    flags: f,
+                } in &p
+                {
                     text += &format!(
                         "{t},{f},{}\n",
                         e.iter()
@@ -1712,7 +1727,7 @@ mod tests {
         let mut counts = [0u32; 16];
         for p in &poses {
             for (b, c) in counts.iter_mut().enumerate() {
-                *c += (p.2 >> b) & 1;
+                *c += (p.flags >> b) & 1;
             }
         }
         let clean = unflagged(&poses);
@@ -1864,7 +1879,7 @@ mod tests {
             &launch_calibration("vibration"),
         );
         let tail = &poses[200..];
-        assert!(tail.iter().all(|p| p.2 & pose_flags::ESTIMATOR_RESET == 0));
+        assert!(tail.iter().all(|p| p.flags & pose_flags::ESTIMATOR_RESET == 0));
         let (e, z, _) = rms(tail, 0);
         assert!(e[3].to_degrees() <= 0.01, "roll {}°", e[3].to_degrees());
         for k in [4, 5] {

@@ -18,6 +18,17 @@ pub enum Received {
     Spot(SpotCentroid),
 }
 
+impl Received {
+    /// The message's measurement time (host clock).
+    pub fn time_ns(&self) -> u64 {
+        match self {
+            Self::Station(s) => s.time_ns,
+            Self::Tilt(t) => t.time_ns,
+            Self::Spot(s) => s.time_ns,
+        }
+    }
+}
+
 /// Latencies and noise of [`received_messages`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StreamTiming {
@@ -132,11 +143,7 @@ pub fn received_messages(
             }),
         ));
     }
-    msgs.retain(|(_, m)| match m {
-        Received::Station(s) => s.time_ns,
-        Received::Tilt(t) => t.time_ns,
-        Received::Spot(s) => s.time_ns,
-    } >= host_ns(timing.start_s.max(0.0)));
+    msgs.retain(|(_, m)| m.time_ns() >= host_ns(timing.start_s.max(0.0)));
     msgs.sort_by_key(|m| m.0);
     msgs
 }
@@ -156,11 +163,7 @@ mod tests {
         let cal = scene.true_calibration().unwrap();
         received_messages(&scene, &cal, 2.0, timing)
             .iter()
-            .map(|(_, m)| match m {
-                Received::Station(s) => s.time_ns,
-                Received::Tilt(t) => t.time_ns,
-                Received::Spot(s) => s.time_ns,
-            })
+            .map(|(_, m)| m.time_ns())
             .collect()
     }
 
