@@ -438,23 +438,57 @@ fn aligned_covariance(
         let polar = db * db.transpose();
         sz.fixed_view_mut::<3, 3>(0, 0).add_assign(&polar);
     }
-    let mut noise_cov = Matrix6::zeros();
-    let mut mismatch_var = f64::INFINITY;
-    if let Some(j) = numeric_jacobian(obs, cal, pose) {
-        let full = j * sz * j.transpose();
-        noise_cov = full.fixed_view::<6, 6>(0, 0).into_owned();
-        mismatch_var = full[(6, 6)];
-    }
-    let cal_cov = match cal.uncertainty() {
-        Some(u) => {
-            let aa = calibration_attitude_covariance(cal, u, noise, &r, &pose.position_m, &g);
-            let mut c = Matrix6::zeros();
-            c.fixed_view_mut::<3, 3>(3, 3).copy_from(&aa);
-            rpy_covariance(&r, &c).unwrap_or_else(Matrix6::zeros)
-        }
-        None => Matrix6::zeros(),
+    let Some(j) = numeric_jacobian(obs, cal, pose) else {
+        return (Matrix6::zeros(), Matrix6::zeros(), f64::INFINITY);
     };
-    (noise_cov, cal_cov, mismatch_var + cal_cov[(4, 4)])
+    let full = j * sz * j.transpose();
+    let cal_full = cal
+        .uncertainty()
+        .and_then(|u| aligned_calibration_covariance(obs, cal, pose, u, &j))
+        .unwrap_or_else(Matrix7::zeros);
+    (
+        full.fixed_view::<6, 6>(0, 0).into_owned(),
+        cal_full.fixed_view::<6, 6>(0, 0).into_owned(),
+        full[(6, 6)] + cal_full[(6, 6)],
+    )
+}
+
+/// What `[uncertainty]` adds to a pose of eqs 6–10 evaluated directly: the mount angles through
+/// R_SC (eqs 8–10, by central differences) and the inclinometer zeros through η and θ (eq 6,
+/// columns 3 and 4 of `j`). Pitch is η's alone here, so a mount error does not reach it.
+fn aligned_calibration_covariance(
+    obs: &RawObservation,
+    cal: &Calibration,
+    pose: &ModelPose,
+    u: &UncertaintySection,
+    j: &Matrix7<f64>,
+) -> Option<Matrix7<f64>> {
+    let mount_sigma = u.mount_sigma_rad();
+    let zero_sigma = u.inclinometer_zero_sigma_rad();
+    let mut jc = SMatrix::<f64, 7, 5>::zeros();
+    let h_rad = 1e-7;
+    for (k, sigma) in mount_sigma.iter().enumerate() {
+        if *sigma == 0.0 {
+            continue;
+        }
+        let shifted = |d_rad: f64| {
+            let mut m = *cal.mount();
+            match k {
+                0 => m.theta_x_deg += d_rad.to_degrees(),
+                1 => m.theta_y_deg += d_rad.to_degrees(),
+                _ => m.theta_z_deg += d_rad.to_degrees(),
+            }
+            pose_vector(obs, &cal.with_mount(m).ok()?, pose)
+        };
+        jc.set_column(k, &((shifted(h_rad)? - shifted(-h_rad)?) / (2.0 * h_rad)));
+    }
+    jc.set_column(3, &j.column(3));
+    jc.set_column(4, &j.column(4));
+    let mut sigma2 = SMatrix::<f64, 5, 5>::zeros();
+    for (k, s) in mount_sigma.iter().chain(zero_sigma.iter()).enumerate() {
+        sigma2[(k, k)] = s * s;
+    }
+    Some(jc * sigma2 * jc.transpose())
 }
 
 /// ∂(x, y, z, roll, pitch, yaw, beam elevation mismatch)/∂(Hz, V, d, η, θ, u, v) of eqs 6–10
@@ -487,6 +521,7 @@ mod tests {
     use super::*;
     use crate::align::Policy;
     use tspose_ipc_types::{SpotCentroid, StationObservation, TiltSample};
+    use tspose_model::nalgebra::Vector6;
     use tspose_model::{Pose as ModelPose, observe};
 
     fn config() -> FusionConfig {
@@ -643,6 +678,79 @@ mod tests {
             assert_ne!(p.flags & pose_flags::CLOCK_UNSETTLED, 0, "{relock}");
             assert_ne!(p.flags & pose_flags::QUALITY_MASK, 0);
         }
+    }
+
+    #[test]
+    fn an_aligned_pose_s_calibration_covariance_is_what_each_error_does_to_it() {
+        // Eq 6 reads pitch from η alone: a mount error reaches roll and yaw (through R_SC in
+        // eqs 8–10) but not pitch. Each calibration error of 1σ, alone, in the truth the
+        // sensor is observed with: the pose's covariance must be the sum of their outer
+        // products (first order), here with no instrument noise.
+        let u = UncertaintySection {
+            theta_x_deg: Some(0.02),
+            theta_y_deg: Some(0.02),
+            theta_z_deg: Some(0.02),
+            inclinometer_zero_eta_deg: Some(0.01),
+            inclinometer_zero_theta_deg: Some(0.01),
+            ..UncertaintySection::default()
+        };
+        let nominal = Calibration::paper().with_uncertainty(Some(u)).unwrap();
+        let quiet = NoiseModel {
+            station_angle_arcsec: 0.0,
+            distance_mm: 0.0,
+            distance_ppm: 0.0,
+            tilt_sigma_deg: 0.0,
+            spot_sigma_px: 0.0,
+        };
+        let truth = ModelPose {
+            position_m: Vector3::new(20.0, 1.0, 0.3),
+            roll_rad: 0.02,
+            pitch_rad: -0.01,
+            yaw_rad: (1.0f64).atan2(20.0) + 0.01,
+        };
+        let mut expected = Matrix6::<f64>::zeros();
+        for k in 0..5 {
+            let mut m = *nominal.mount();
+            let (mut d_eta, mut d_theta) = (0.0, 0.0);
+            match k {
+                0 => m.theta_x_deg += 0.02,
+                1 => m.theta_y_deg += 0.02,
+                2 => m.theta_z_deg += 0.02,
+                3 => d_eta = 0.01f64.to_radians(),
+                _ => d_theta = 0.01f64.to_radians(),
+            }
+            let mut o = observe(&truth, &nominal.with_mount(m).unwrap()).unwrap();
+            o.tilt.eta_rad += d_eta;
+            o.tilt.theta_rad += d_theta;
+            let mut i = inputs();
+            (i.spot.u_px, i.spot.v_px) = (o.spot.u_px, o.spot.v_px);
+            let tilt = i.tilt.as_mut().unwrap();
+            (tilt.eta_rad, tilt.theta_rad) = (o.tilt.eta_rad, o.tilt.theta_rad);
+            let p = compute_pose(&i, &nominal, &config(), &quiet);
+            let e = Vector6::new(
+                p.position_m[0] - truth.position_m.x,
+                p.position_m[1] - truth.position_m.y,
+                p.position_m[2] - truth.position_m.z,
+                p.roll_rad - truth.roll_rad,
+                p.pitch_rad - truth.pitch_rad,
+                wrap_pi(p.yaw_rad - truth.yaw_rad),
+            );
+            expected += e * e.transpose();
+        }
+        let p = compute_pose(&inputs(), &nominal, &config(), &quiet);
+        let got = Matrix6::from_row_slice(&p.covariance);
+        for d in 3..6 {
+            let (g, x) = (got[(d, d)].sqrt(), expected[(d, d)].sqrt());
+            assert!(
+                (g - x).abs() <= 0.03 * x,
+                "dof {d}: σ {g} rad, the errors' {x} rad"
+            );
+        }
+        assert!(
+            (got[(4, 4)].sqrt() - 0.01f64.to_radians()).abs() < 1e-3 * 0.01f64.to_radians(),
+            "pitch σ {}°, the η zero's 0.01°",
+            got[(4, 4)].sqrt().to_degrees()
+        );
     }
 
     #[test]
