@@ -736,7 +736,11 @@ impl Models<'_> {
                 l.h.column_mut(A + 2).fill(0.0);
                 let mut delta = explaining_change(&l, A)?;
                 delta.z = 0.0;
-                track(delta)
+                // The step's size, in any horizontal direction: θ cannot tell a lateral step
+                // from roll, so the direction it suggests is no prior for the step.
+                let size = delta.norm();
+                track(Vector3::new(size, 0.0, 0.0))
+                    .map(|b| augment(&b, A, &Vector3::new(0.0, size, 0.0), onset_s))
             }
             Measurement::Spot(s) => {
                 let l = self.spot(prior, s)?;
@@ -1814,6 +1818,41 @@ mod tests {
         check("dynamic", 0.99, [1.0, 0.005, 0.003, 0.001]);
         check("turn", 0.95, [1.5, 0.01, 0.005, 0.002]);
         check("braking", 0.95, [1.5, 0.005, 0.005, 0.002]);
+    }
+
+    #[test]
+    fn braking_s_onset_and_stop_do_not_put_the_roll_off_unflagged() {
+        // A step of 0.5 m/s² along the beam: η sees it at once, θ its lateral part (the
+        // sensor's yaw), which the tilt cannot tell from roll. With the step's prior along the
+        // direction the tilt suggested, roll ran 4–5σ off for 0.1–0.2 s after the onset and
+        // the stop on 4 of 8 seeds, unflagged (roll error/σ 1.23).
+        let text = launch_scene("braking");
+        let timing = StreamTiming {
+            start_s: 1.0,
+            ..StreamTiming::default()
+        };
+        let mut clean = Vec::new();
+        for seed in 100..108 {
+            let mut doc: toml::Table = text.parse().unwrap();
+            doc.insert("seed".into(), toml::Value::Integer(seed));
+            let poses = run_scene_timed(
+                &toml::to_string(&doc).unwrap(),
+                11.0,
+                false,
+                EstimatorConfig::default(),
+                &Calibration::paper(),
+                timing,
+            );
+            clean.extend(unflagged(&poses).into_iter().filter(|p| p.t_s >= 3.0));
+        }
+        let beyond: Vec<f64> = clean
+            .iter()
+            .filter(|p| p.error[3].abs() > 4.0 * p.sigma[3])
+            .map(|p| p.t_s)
+            .collect();
+        assert!(beyond.is_empty(), "roll beyond 4σ at {beyond:?} s");
+        let (_, z, _) = rms(&clean, 0);
+        assert!(z[3] <= 1.1, "roll normalised rms {}", z[3]);
     }
 
     #[test]
