@@ -46,8 +46,10 @@ pub mod stage {
     pub const FUSION_RECEIVED: usize = 4;
     /// The fusion service sent the pose.
     pub const POSE_PUBLISHED: usize = 5;
-    /// A frame copy began (a replay's, or a camera's that could not write into shared memory);
-    /// `acquired` is stamped after it. Not among [`NAMES`]: zero for a zero-copy camera.
+    /// The frame had reached the host and the host began writing its pixels (a replay's copy,
+    /// a camera's that could not write into shared memory, a simulator's drawing); `acquired`
+    /// is stamped after. The camera's clock mapping takes this as the frame's receive time.
+    /// Not among [`NAMES`]: zero for a zero-copy camera.
     pub const COPY_STARTED: usize = 6;
     pub const NAMES: [&str; 6] = [
         "acquired",

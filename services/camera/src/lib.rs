@@ -64,7 +64,7 @@ pub fn run(rt: &Runtime, config: &CameraConfig, source: &mut dyn FrameSource) ->
         let mut relocking = None;
         // The device stamps the exposure start; the frame measures its middle.
         let mut map_time = |header: &mut tspose_ipc_types::FrameHeader| {
-            let start = mapper.map(header.device_time_ns, header.trail.stamps_ns[stage::ACQUIRED]);
+            let start = mapper.map(header.device_time_ns, frame_receive_ns(&header.trail));
             relocking = Some(start.relocking);
             header.exposure_mid_time_ns = start.host_ns + (f64::from(header.exposure_us) * 500.0) as u64;
         };
@@ -91,6 +91,15 @@ pub fn run(rt: &Runtime, config: &CameraConfig, source: &mut dyn FrameSource) ->
         }
     })?;
     Ok(())
+}
+
+/// When a frame reached the host: before the host wrote its pixels, if it did (a copy, the
+/// simulator's drawing: their time is not the camera's delay), else when it was complete.
+fn frame_receive_ns(trail: &tspose_ipc_types::StageTrail) -> u64 {
+    match trail.stamps_ns[stage::COPY_STARTED] {
+        0 => trail.stamps_ns[stage::ACQUIRED],
+        copy_started => copy_started,
+    }
 }
 
 /// The truth topic is opened by the first frame that has a ground truth (simulated sources).
@@ -155,6 +164,15 @@ pub fn device_source(_rt: &Runtime, _config: &CameraConfig) -> Result<Box<dyn Fr
 mod tests {
     use super::*;
     use std::path::Path;
+
+    #[test]
+    fn a_frame_is_received_before_the_host_writes_its_pixels() {
+        let mut trail = tspose_ipc_types::StageTrail::default();
+        trail.stamp(stage::ACQUIRED, 5_000);
+        assert_eq!(frame_receive_ns(&trail), 5_000, "zero copy: when complete");
+        trail.stamp(stage::COPY_STARTED, 4_200);
+        assert_eq!(frame_receive_ns(&trail), 4_200, "copied or drawn: before");
+    }
 
     /// The camera config of launch/genicam-fake.toml parses and validates (in every build).
     #[test]

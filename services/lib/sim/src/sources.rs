@@ -219,6 +219,8 @@ impl FrameSource for SimFrameSource {
         let spot = observe(&truth.pose, &self.calibration)
             .ok()
             .map(|o| (o.spot.u_px - f64::from(ox), o.spot.v_px - f64::from(oy)));
+        // The frame is here; drawing it is the simulator's work, not the camera's delay.
+        let arrived_ns = monotonic_ns();
         let cpu0 = thread_cpu_ns();
         self.renderer.render_into(k, spot, pixels);
         self.render_cpu_ns += thread_cpu_ns().saturating_sub(cpu0);
@@ -239,6 +241,7 @@ impl FrameSource for SimFrameSource {
             exposure_us: self.scene.camera.exposure_us as f32,
             ..FrameHeader::default()
         };
+        header.trail.stamp(stage::COPY_STARTED, arrived_ns);
         header.trail.stamp(stage::ACQUIRED, monotonic_ns());
         let p = truth.pose;
         Some(Truth {
@@ -315,6 +318,21 @@ mod tests {
         assert!(pixels[v * 1280 + u] > 80, "spot drawn at the truth pixel");
         assert_eq!(src.next_due_ns(), Some(1_000_000_000 + 12_000_000));
         assert!(src.take_simulation_cpu_ns() > 0 || cfg!(miri));
+    }
+
+    #[test]
+    fn a_frame_arrives_before_it_is_drawn() {
+        // The camera maps its clock with the receive time: with the drawing in it, frame times
+        // ran 0.21 ms late (dynamic.toml on this machine).
+        let s = scene("[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n");
+        let mut src = SimFrameSource::new(s, 1_000_000_000, 1_000_000_000).unwrap();
+        let mut header = FrameHeader::default();
+        let mut memory = vec![std::mem::MaybeUninit::<u8>::uninit(); 1280 * 1024];
+        let before = monotonic_ns();
+        src.fill(&mut header, &mut FrameBuf::new(&mut memory)).unwrap();
+        let t = header.trail.stamps_ns;
+        assert!(before <= t[stage::COPY_STARTED] && t[stage::COPY_STARTED] <= t[stage::ACQUIRED]);
+        assert!(t[stage::ACQUIRED] - t[stage::COPY_STARTED] >= src.take_simulation_cpu_ns() / 2);
     }
 
     #[test]
