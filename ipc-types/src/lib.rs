@@ -304,7 +304,8 @@ flag_set! {
         YAW_DEGRADED = 12;
         /// A measurement failed its innovation test and was not fused (estimator).
         MEASUREMENT_GATED = 13;
-        /// The estimator (re)started from the measurements alone since the last pose.
+        /// The estimator (re)started from the measurements alone and has fused the station fewer
+        /// than 5 times since: the pose rests on the start's assumptions.
         ESTIMATOR_RESET = 14;
         /// An input's clock mapping was (re-)locking: its times are not yet trusted.
         CLOCK_UNSETTLED = 15;

@@ -44,6 +44,16 @@ const BE: usize = 21;
 
 type Cov = SMatrix<f64, N, N>;
 
+/// A sensor that rejected a sample this recently (ns of measurement time before the frame)
+/// flags the pose as missing it: a saturating inclinometer flickers in and out of range, and
+/// the samples in range between say nothing of the acceleration that saturates it.
+const REJECTED_HOLD_NS: u64 = 100_000_000;
+
+/// A (re)started track rests on its start's assumptions (the acceleration's σ among them)
+/// until the station has been fused this many times: its poses say `estimator_reset` until
+/// then.
+const SETTLING_STATION_SAMPLES: usize = 5;
+
 /// The η bias's random walk, rad²/s ((0.0001°)² per second), and the σ it starts with when
 /// the calibration states no uncertainty (rad).
 const ETA_BIAS_WALK_RAD2_S: f64 = 3.0e-12;
@@ -815,6 +825,8 @@ pub struct Estimator {
     chain: VecDeque<Entry>,
     /// Flags for the next pose: a gated measurement, a (re)start.
     carried_flags: u32,
+    /// The measurement time the chain began at (a start or a restart).
+    started_ns: Option<u64>,
     /// Poses ready to publish.
     out: VecDeque<Pose>,
     waiting: VecDeque<Waiting>,
@@ -846,6 +858,7 @@ impl Estimator {
             pending: Vec::new(),
             chain: VecDeque::new(),
             carried_flags: 0,
+            started_ns: None,
             out: VecDeque::new(),
             waiting: VecDeque::new(),
             late_dropped: 0,
@@ -1250,6 +1263,7 @@ impl Estimator {
             unsettled: false,
         });
         self.carried_flags |= pose_flags::ESTIMATOR_RESET;
+        self.started_ns = Some(time_ns);
         true
     }
 
@@ -1343,19 +1357,30 @@ impl Estimator {
         // Per sensor: its newest sample was rejected by the sensor; its newest usable one has
         // an unsettled time.
         let mut rejected = [false; 3];
+        let mut last_rejected_ns = [None::<u64>; 3];
         let mut unsettled = [false; 3];
         // Per sensor: its newest usable sample failed its gate (the estimate disagrees with the
         // newest evidence until one is fused again).
         let mut newest_gated = [false; 3];
         let mut newest_station = None;
         let mut previous_station: Option<(u64, StationMeasurement)> = None;
+        let mut stations_fused_since_start = 0;
         if let Some(idx) = idx {
             for e in self.chain.range(..=idx) {
+                if matches!(e.measurement, Measurement::Station(_))
+                    && !e.gated
+                    && self.started_ns.is_some_and(|t| e.time_ns >= t)
+                {
+                    stations_fused_since_start += 1;
+                }
                 let sensor = e.measurement.sensor();
                 if sensor == input::SPOT {
                     continue;
                 }
                 rejected[sensor] = matches!(e.measurement, Measurement::Rejected { .. });
+                if rejected[sensor] {
+                    last_rejected_ns[sensor] = Some(e.time_ns);
+                }
                 if !rejected[sensor] {
                     newest[sensor] = Some((e.time_ns, e.sequence));
                     unsettled[sensor] = e.unsettled;
@@ -1370,7 +1395,8 @@ impl Estimator {
             (input::TILT, pose_flags::MISSING_TILT),
             (input::STATION, pose_flags::MISSING_STATION),
         ] {
-            if rejected[sensor] {
+            let recently = last_rejected_ns[sensor].is_some_and(|t| spot.time_ns <= t + REJECTED_HOLD_NS);
+            if rejected[sensor] || recently {
                 pose.flags |= missing;
             }
             if unsettled[sensor] {
@@ -1392,6 +1418,12 @@ impl Estimator {
             return pose;
         };
         pose.flags |= std::mem::take(&mut self.carried_flags);
+        let start_in_chain = self
+            .started_ns
+            .is_some_and(|t| self.chain.front().is_some_and(|e| e.time_ns <= t));
+        if start_in_chain && stations_fused_since_start < SETTLING_STATION_SAMPLES {
+            pose.flags |= pose_flags::ESTIMATOR_RESET;
+        }
         if newest_gated.iter().any(|g| *g) || self.chain[idx].gated {
             pose.flags |= pose_flags::MEASUREMENT_GATED;
         }
@@ -2147,6 +2179,25 @@ mod tests {
             poses[390].flags & pose_flags::VALID != 0,
             "the restarted track gives poses again"
         );
+        // A restarted track rests on its start's assumptions until the station has been fused
+        // 5 times (0.25 s): its poses say so, not only the first (dynamic-fast's end stop: a
+        // restart's poses 114 mm off, σ 0.5 mm, unflagged).
+        let valid = |p: &&Pose| p.flags & pose_flags::VALID != 0;
+        let lost = poses[200..]
+            .iter()
+            .position(|p| !valid(&p))
+            .expect("no pose while lost")
+            + 200;
+        let back: Vec<&Pose> = poses[lost..].iter().filter(valid).take(20).collect();
+        for p in &back {
+            assert_ne!(
+                p.flags & pose_flags::ESTIMATOR_RESET,
+                0,
+                "frame {}: flags {:#x}",
+                p.frame_sequence,
+                p.flags
+            );
+        }
     }
 
     #[test]
@@ -2228,5 +2279,29 @@ mod tests {
         assert!(every(3.01, 3.29, pose_flags::MISSING_STATION));
         assert!(none(3.4, 3.9, pose_flags::MISSING_STATION));
         assert!(none(3.4, 3.9, pose_flags::QUALITY_MASK), "the pose recovers");
+    }
+
+    #[test]
+    fn a_tilt_flickering_out_of_range_flags_every_pose_between() {
+        // A saturating inclinometer (dynamic-fast's end stop) is in range now and then: the
+        // samples between say nothing of the acceleration, and the poses 76 mm off, σ 0.4 mm,
+        // went out unflagged between two rejected samples.
+        let secs = |t: u64| (t - host_ns(0.0)) as f64 * 1e-9;
+        let (_, poses, _) = drive_demo_messages(|m| {
+            if let Received::Tilt(t) = m
+                && (2.0..2.5).contains(&secs(t.time_ns))
+                && t.sequence % 3 != 0
+            {
+                t.flags = tilt_flags::OUT_OF_RANGE;
+            }
+        });
+        let between: Vec<&Pose> = poses
+            .iter()
+            .filter(|p| (2.01..2.49).contains(&secs(p.time_ns)))
+            .collect();
+        assert!(between.len() > 40);
+        for p in between {
+            assert_ne!(p.flags & pose_flags::MISSING_TILT, 0, "{} s", secs(p.time_ns));
+        }
     }
 }
