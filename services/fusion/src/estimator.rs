@@ -823,9 +823,10 @@ pub struct Estimator {
     smoothed: bool,
     pending: Vec<Pending>,
     chain: VecDeque<Entry>,
-    /// Flags for the next pose: a gated measurement, a (re)start.
+    /// Flags for the next pose: a gated measurement.
     carried_flags: u32,
-    /// The measurement time the chain began at (a start or a restart).
+    /// The measurement time the chain began at (a start or a restart): its poses say
+    /// `estimator_reset` until the station has been fused `SETTLING_STATION_SAMPLES` times.
     started_ns: Option<u64>,
     /// Poses ready to publish.
     out: VecDeque<Pose>,
@@ -1262,7 +1263,6 @@ impl Estimator {
             onset: false,
             unsettled: false,
         });
-        self.carried_flags |= pose_flags::ESTIMATOR_RESET;
         self.started_ns = Some(time_ns);
         true
     }
@@ -1354,9 +1354,8 @@ impl Estimator {
         let idx = self.chain.iter().position(|e| e.key() == key);
         let mut pose = pose_from_parts(spot, flags);
         let mut newest = [None::<(u64, u64)>; 3];
-        // Per sensor: its newest sample was rejected by the sensor; its newest usable one has
-        // an unsettled time.
-        let mut rejected = [false; 3];
+        // Per sensor: when it last rejected a sample; whether its newest usable one has an
+        // unsettled time.
         let mut last_rejected_ns = [None::<u64>; 3];
         let mut unsettled = [false; 3];
         // Per sensor: its newest usable sample failed its gate (the estimate disagrees with the
@@ -1377,11 +1376,9 @@ impl Estimator {
                 if sensor == input::SPOT {
                     continue;
                 }
-                rejected[sensor] = matches!(e.measurement, Measurement::Rejected { .. });
-                if rejected[sensor] {
+                if matches!(e.measurement, Measurement::Rejected { .. }) {
                     last_rejected_ns[sensor] = Some(e.time_ns);
-                }
-                if !rejected[sensor] {
+                } else {
                     newest[sensor] = Some((e.time_ns, e.sequence));
                     unsettled[sensor] = e.unsettled;
                     newest_gated[sensor] = e.gated;
@@ -1395,8 +1392,7 @@ impl Estimator {
             (input::TILT, pose_flags::MISSING_TILT),
             (input::STATION, pose_flags::MISSING_STATION),
         ] {
-            let recently = last_rejected_ns[sensor].is_some_and(|t| spot.time_ns <= t + REJECTED_HOLD_NS);
-            if rejected[sensor] || recently {
+            if last_rejected_ns[sensor].is_some_and(|t| spot.time_ns <= t + REJECTED_HOLD_NS) {
                 pose.flags |= missing;
             }
             if unsettled[sensor] {
