@@ -308,6 +308,15 @@ mod tests {
         std::fs::write(&path, "[[service]]\nname = \"s\"\nkind = \"spot\"\ncpus = []\n").unwrap();
         let e = format!("{:#}", LaunchFile::load(&path).unwrap_err());
         assert!(e.contains("no CPUs"), "{e}");
+        std::fs::write(
+            &path,
+            "[[service]]\nname = \"st\"\nkind = \"station\"\nconfig = { source = \"sim\", clock = { slew_ppm = -5.0 } }\n",
+        )
+        .unwrap();
+        let lf = LaunchFile::load(&path).unwrap();
+        let contexts = lf.contexts("check", Path::new("/tmp/run"), 0, None);
+        let e = format!("{:#}", lf.check_services(&contexts).unwrap_err());
+        assert!(e.contains("service `st`") && e.contains("clock.slew_ppm"), "{e}");
         let _ = std::fs::remove_file(&path);
         assert!(check_instance("a/b").is_err());
         assert!(check_instance("demo-1_x").is_ok());

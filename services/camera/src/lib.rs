@@ -36,6 +36,7 @@ pub struct CameraConfig {
 
 impl CameraConfig {
     pub fn validate(&self) -> Result<(), String> {
+        self.clock.validate()?;
         let sim = self.source == CameraSourceKind::Sim;
         check_device_table(
             sim,

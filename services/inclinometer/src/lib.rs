@@ -45,6 +45,7 @@ pub struct InclinometerConfig {
 
 impl InclinometerConfig {
     pub fn validate(&self) -> Result<(), String> {
+        self.clock.validate()?;
         if !(self.filter_delay_ms >= 0.0 && self.filter_delay_ms.is_finite()) {
             return Err(format!(
                 "filter_delay_ms must be ≥ 0, not {}",

@@ -36,6 +36,7 @@ pub struct StationConfig {
 
 impl StationConfig {
     pub fn validate(&self) -> Result<(), String> {
+        self.clock.validate()?;
         let sim = self.source == StationSourceKind::Sim;
         check_device_table(sim, "geocom", self.geocom.as_ref(), GeocomSourceConfig::validate)
     }

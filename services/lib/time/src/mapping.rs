@@ -30,6 +30,11 @@ pub struct ClockConfig {
     pub min_samples: usize,
     /// Largest plausible rate error of the device clock (crystal oscillators: tens of ppm).
     pub max_drift_ppm: f64,
+    /// Once locked, a change of the fitted line (a lower delay seen) reaches the mapped times
+    /// at most this fast, as NTP slews: a track fed the times sees a rate, not a jump.
+    pub slew_ppm: f64,
+    /// A change larger than this is applied at once (the line was wrong, not refined).
+    pub step_threshold_ms: f64,
 }
 
 impl Default for ClockConfig {
@@ -41,7 +46,32 @@ impl Default for ClockConfig {
             reset_threshold_ms: 500.0,
             min_samples: 8,
             max_drift_ppm: 200.0,
+            slew_ppm: 1000.0,
+            step_threshold_ms: 1.5,
         }
+    }
+}
+
+impl ClockConfig {
+    /// A clear error for a setting no mapping can work with.
+    pub fn validate(&self) -> Result<(), String> {
+        for (key, v, positive) in [
+            ("min_delay_ms", self.min_delay_ms, false),
+            ("window_s", self.window_s, true),
+            ("reset_threshold_ms", self.reset_threshold_ms, true),
+            ("max_drift_ppm", self.max_drift_ppm, false),
+            ("slew_ppm", self.slew_ppm, false),
+            ("step_threshold_ms", self.step_threshold_ms, false),
+        ] {
+            if !(v.is_finite() && (v > 0.0 || (!positive && v == 0.0))) {
+                let bound = if positive { "> 0" } else { "≥ 0" };
+                return Err(format!("clock.{key} must be finite and {bound}, not {v}"));
+            }
+        }
+        if self.min_samples == 0 {
+            return Err("clock.min_samples must be at least 1".into());
+        }
+        Ok(())
     }
 }
 
@@ -70,6 +100,8 @@ pub struct ClockMapper {
     hull: Vec<Point>,
     /// Line h = a + b·(d − d_ref) of the lower envelope (before subtracting the min delay).
     line: Option<(f64, f64, f64)>,
+    /// Mapped times = the line + this (ns): what of the line's changes is still being slewed.
+    slewing: f64,
     since_reset: usize,
     /// Consecutive samples earlier than the envelope allows.
     impossible_run: usize,
@@ -89,6 +121,7 @@ impl ClockMapper {
             window: VecDeque::new(),
             hull: Vec::new(),
             line: None,
+            slewing: 0.0,
             since_reset: 0,
             impossible_run: 0,
             frozen: 0,
@@ -165,7 +198,7 @@ impl ClockMapper {
                     self.config.min_samples.max(2)
                 };
                 if self.impossible_run < run_needed {
-                    let host = self.host_of(pred - min_delay);
+                    let host = self.host_of(pred + self.slewing - min_delay);
                     return Mapped {
                         host_ns: host,
                         relocking,
@@ -181,19 +214,43 @@ impl ClockMapper {
             }
         }
         self.impossible_run = 0;
+        let before = self.envelope_at(p.d);
+        let previous_d = self.window.back().map(|l| l.d);
         self.push(p);
         let env = self.envelope_at(p.d).unwrap_or(p.h);
+        self.slew(before, env, previous_d.map(|d| p.d - d));
         Mapped {
-            host_ns: self.host_of(env - min_delay),
+            host_ns: self.host_of(env + self.slewing - min_delay),
             relocking: self.since_reset < self.config.min_samples,
             reset,
         }
+    }
+
+    /// Keeps the mapped time where the line `before` had it at this sample, then lets at most
+    /// `slew_ppm` of the `elapsed_ns` since the previous one of the difference through.
+    fn slew(&mut self, before: Option<f64>, env: f64, elapsed_ns: Option<f64>) {
+        let (Some(before), Some(elapsed)) = (before, elapsed_ns) else {
+            self.slewing = 0.0;
+            return;
+        };
+        if self.since_reset <= self.config.min_samples {
+            self.slewing = 0.0;
+            return;
+        }
+        let offset = self.slewing + before - env;
+        if offset.abs() > self.config.step_threshold_ms * 1e6 {
+            self.slewing = 0.0;
+            return;
+        }
+        let budget = (self.config.slew_ppm * 1e-6 * elapsed).max(0.0);
+        self.slewing = offset - offset.clamp(-budget, budget);
     }
 
     fn start(&mut self, device_ns: u64, receive_ns: u64) {
         self.window.clear();
         self.hull.clear();
         self.line = None;
+        self.slewing = 0.0;
         self.since_reset = 0;
         self.d0 = Some(device_ns);
         self.h0 = receive_ns;
@@ -282,7 +339,7 @@ impl ClockMapper {
     pub fn host_time_of(&self, device_ns: u64) -> Option<u64> {
         let d0 = self.d0?;
         let env = self.envelope_at(device_ns as f64 - d0 as f64)?;
-        Some(self.host_of(env - self.config.min_delay_ms * 1e6))
+        Some(self.host_of(env + self.slewing - self.config.min_delay_ms * 1e6))
     }
 }
 
@@ -525,6 +582,79 @@ mod tests {
             let (rms, resets) = rms_after_trouble(|_, _, _| {}, step_ms * 1e6);
             assert!(rms < 0.5e6, "step {step_ms} ms: {:.3} ms RMS", rms / 1e6);
             assert_eq!(resets, 1, "step {step_ms} ms");
+        }
+    }
+
+    #[test]
+    fn a_locked_mapping_moves_smoothly_when_a_lower_delay_arrives() {
+        // A station at 20 Hz with 0–3 ms of link jitter and, 1 sample in 10, a host busy for
+        // up to 20 ms more. Each new lowest delay moved the fitted line at once: mapped times
+        // stepped by up to 1.2 ms between samples (a 1 m/s track jumps 1.2 mm).
+        for seed in 0..20 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let drift = -30e-6;
+            let mut m = ClockMapper::new(ClockConfig {
+                device_clock: true,
+                min_delay_ms: 36.0,
+                ..ClockConfig::default()
+            });
+            let mut previous: Option<f64> = None;
+            let mut worst_step: f64 = 0.0;
+            for k in 0..400 {
+                let t = 5e9 + k as f64 * 50e6;
+                let busy = if rng.random_range(0..10) == 0 {
+                    rng.random_range(0.0..20e6)
+                } else {
+                    0.0
+                };
+                let delay = 36e6 + rng.random_range(0.0..3e6) + busy;
+                let r = m.map((t * (1.0 + drift) + 2.5e9) as u64, (t + delay) as u64);
+                let e = r.host_ns as f64 - t;
+                if !r.relocking
+                    && let Some(p) = previous
+                {
+                    worst_step = worst_step.max((e - p).abs());
+                }
+                previous = (!r.relocking).then_some(e);
+            }
+            // The slew, the clamped rate and the true one over 50 ms (61.5 µs).
+            let c = ClockConfig::default();
+            let bound = (c.slew_ppm + c.max_drift_ppm - drift * 1e6) * 1e-6 * 50e6;
+            assert!(
+                worst_step <= bound + 1.0,
+                "seed {seed}: mapped time stepped {:.0} µs between samples",
+                worst_step / 1e3
+            );
+        }
+    }
+
+    #[test]
+    fn a_clock_setting_no_mapping_works_with_is_refused() {
+        assert!(ClockConfig::default().validate().is_ok());
+        for bad in [
+            ClockConfig {
+                slew_ppm: -1.0,
+                ..ClockConfig::default()
+            },
+            ClockConfig {
+                step_threshold_ms: f64::NAN,
+                ..ClockConfig::default()
+            },
+            ClockConfig {
+                window_s: 0.0,
+                ..ClockConfig::default()
+            },
+            ClockConfig {
+                min_delay_ms: -2.0,
+                ..ClockConfig::default()
+            },
+            ClockConfig {
+                min_samples: 0,
+                ..ClockConfig::default()
+            },
+        ] {
+            let e = bad.validate().unwrap_err();
+            assert!(e.starts_with("clock."), "{e}");
         }
     }
 
