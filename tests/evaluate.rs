@@ -14,8 +14,10 @@ fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
         .args([
             "--duration",
             "4",
+            // Under load the estimator can restart while the clock mappings settle (a slow CI
+            // machine: at 1.5 s, its roll σ above the limit until 2.8 s).
             "--warmup",
-            "2",
+            "3",
             "--instance",
             &format!("t-eval-{}", std::process::id()),
             "--json",
@@ -80,6 +82,7 @@ fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
     );
     let e = &r["estimate"];
     assert!(e["unflagged_share"].as_f64().unwrap() > 0.9, "{e}");
+    assert_eq!(e["beyond_5sigma_unflagged"].as_u64(), Some(0), "{e}");
     assert!(e["position_rms_mm"].as_f64().unwrap() < 1.0, "{e}");
     assert!(e["roll_rms_deg"].as_f64().unwrap() < 0.01, "{e}");
     assert!(e["yaw_rms_deg"].as_f64().unwrap() < 0.002, "{e}");

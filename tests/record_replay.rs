@@ -217,6 +217,7 @@ fn replayed_estimate_poses_converge_to_the_live_ones() {
     let sigma = sigmas(&live_file);
     let first = *a.keys().next().unwrap();
     let mut deltas = Vec::new();
+    let mut worst_dof = [0usize; 6];
     for (frame, (flags_a, va)) in &a {
         let (Some((_, vb)), Some(s)) = (b.get(frame), sigma.get(frame)) else {
             continue;
@@ -225,6 +226,10 @@ fn replayed_estimate_poses_converge_to_the_live_ones() {
             continue;
         }
         let d = (0..6).map(|i| (va[i] - vb[i]).abs() / s[i]).fold(0.0, f64::max);
+        let dof = (0..6)
+            .max_by(|&i, &j| ((va[i] - vb[i]).abs() / s[i]).total_cmp(&((va[j] - vb[j]).abs() / s[j])))
+            .unwrap_or(0);
+        worst_dof[dof] += 1;
         deltas.push((frame - first, d));
     }
     let median = |v: &[(u64, f64)]| {
@@ -244,9 +249,11 @@ fn replayed_estimate_poses_converge_to_the_live_ones() {
     // A recording that holds the live run's inputs from its very start reproduces it from the
     // first pose: nothing is left to forget.
     let reproduced = early < 1e-6 && late < 1e-6;
+    let by_second: Vec<String> = deltas.chunks(100).map(|c| format!("{:.3}", median(c))).collect();
     assert!(
         reproduced || (late < early / 3.0 && late < 0.2),
-        "Δ/σ: median {early} early, {late} over the last 200 (p95 {p95})"
+        "Δ/σ: median {early} early, {late} over the last 200 (p95 {p95}); median by second: {}; the largest DOF (x y z roll pitch yaw) {worst_dof:?}",
+        by_second.join(" ")
     );
     let compared = n;
     let worst = p95;

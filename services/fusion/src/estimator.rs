@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use tspose_ipc_types::{
     Pose, SpotCentroid, StationObservation, TiltSample, input, model_status, pose_flags, spot_flags,
-    station_flags, tilt_flags,
+    station_flags, tilt_flags, topic,
 };
 use tspose_model::nalgebra::{Matrix2, Matrix3, Matrix6, SMatrix, SVector, Vector2, Vector3};
 use tspose_model::{
@@ -334,6 +334,11 @@ impl Measurement {
             Self::Station(_) => input::STATION,
             Self::Rejected { sensor } => *sensor,
         }
+    }
+
+    /// The sensor's topic name.
+    fn sensor_name(&self) -> &'static str {
+        [topic::SPOT, topic::TILT, topic::STATION][self.sensor()]
     }
 }
 
@@ -1052,7 +1057,7 @@ impl Estimator {
             lever_arm_s: self.cal.inclinometer().lever_arm(),
             station_time_jitter_s: self.cfg.station_time_jitter_ms * 1e-3,
         };
-        let mut restart = false;
+        let mut restart: Option<(&'static str, u32, u64)> = None;
         for e in self.chain.range_mut(from..) {
             e.onset = false;
         }
@@ -1110,7 +1115,9 @@ impl Estimator {
                 Measurement::Spot(_) => post.q_scale[2] < self.cfg.angular_adapt_max[1],
                 _ => false,
             };
-            restart |= run >= limit && !adapting;
+            if run >= limit && !adapting && restart.is_none() {
+                restart = Some((measurement.sensor_name(), run, self.chain[i].time_ns));
+            }
             let e = &mut self.chain[i];
             e.prior = prior;
             e.post = post;
@@ -1131,8 +1138,19 @@ impl Estimator {
                 && position_var < 1.0
                 && attitude_var < 10f64.to_radians().powi(2))
         });
-        if diverged || restart {
-            tracing::warn!(diverged, "estimator restarts from the measurements");
+        if diverged || restart.is_some() {
+            let (sensor, gated_in_a_row, at_ns) = restart.unwrap_or(("", 0, 0));
+            let chain_age_ms = self
+                .started_ns
+                .map_or(f64::NAN, |s| (at_ns as f64 - s as f64) * 1e-6);
+            tracing::warn!(
+                diverged,
+                sensor,
+                gated_in_a_row,
+                at_ns,
+                chain_age_ms,
+                "estimator restarts from the measurements"
+            );
             self.chain.clear();
             self.resets += 1;
         }
