@@ -225,10 +225,11 @@ fn replayed_estimate_poses_converge_to_the_live_ones() {
         if flags_a & 1 == 0 {
             continue;
         }
-        let d = (0..6).map(|i| (va[i] - vb[i]).abs() / s[i]).fold(0.0, f64::max);
-        let dof = (0..6)
-            .max_by(|&i, &j| ((va[i] - vb[i]).abs() / s[i]).total_cmp(&((va[j] - vb[j]).abs() / s[j])))
-            .unwrap_or(0);
+        let ratio: [f64; 6] = std::array::from_fn(|i| (va[i] - vb[i]).abs() / s[i]);
+        let (dof, d) = (0..6)
+            .map(|i| (i, ratio[i]))
+            .max_by(|x, y| x.1.total_cmp(&y.1))
+            .unwrap_or((0, 0.0));
         worst_dof[dof] += 1;
         deltas.push((frame - first, d));
     }

@@ -1139,7 +1139,12 @@ impl Estimator {
                 && attitude_var < 10f64.to_radians().powi(2))
         });
         if diverged || restart.is_some() {
-            let (sensor, gated_in_a_row, at_ns) = restart.unwrap_or(("", 0, 0));
+            // Diverged: the newest measurement is where it was noticed.
+            let (sensor, gated_in_a_row, at_ns) = restart.unwrap_or_else(|| {
+                self.chain
+                    .back()
+                    .map_or(("", 0, 0), |e| (e.measurement.sensor_name(), 0, e.time_ns))
+            });
             let chain_age_ms = self
                 .started_ns
                 .map_or(f64::NAN, |s| (at_ns as f64 - s as f64) * 1e-6);

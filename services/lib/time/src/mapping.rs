@@ -229,21 +229,19 @@ impl ClockMapper {
     /// Keeps the mapped time where the line `before` had it at this sample, then lets at most
     /// `slew_ppm` of the `elapsed_ns` since the previous one of the difference through.
     fn slew(&mut self, before: Option<f64>, env: f64, elapsed_ns: Option<f64>) {
-        let (Some(before), Some(elapsed)) = (before, elapsed_ns) else {
-            self.slewing = 0.0;
-            return;
+        let locked = self.since_reset > self.config.min_samples;
+        self.slewing = match (before, elapsed_ns) {
+            (Some(before), Some(elapsed)) if locked => {
+                let offset = self.slewing + before - env;
+                let budget = (self.config.slew_ppm * 1e-6 * elapsed).max(0.0);
+                if offset.abs() <= self.config.step_threshold_ms * 1e6 {
+                    offset - offset.clamp(-budget, budget)
+                } else {
+                    0.0
+                }
+            }
+            _ => 0.0,
         };
-        if self.since_reset <= self.config.min_samples {
-            self.slewing = 0.0;
-            return;
-        }
-        let offset = self.slewing + before - env;
-        if offset.abs() > self.config.step_threshold_ms * 1e6 {
-            self.slewing = 0.0;
-            return;
-        }
-        let budget = (self.config.slew_ppm * 1e-6 * elapsed).max(0.0);
-        self.slewing = offset - offset.clamp(-budget, budget);
     }
 
     fn start(&mut self, device_ns: u64, receive_ns: u64) {
