@@ -90,8 +90,9 @@ pub struct EstimatorConfig {
     /// Consecutive gated station observations that restart it.
     pub reset_after_gated_station: u32,
     /// Uncertainty of the station's mapped times (the clock mapping's residual offset, common
-    /// to neighbouring samples: ≈ 0.4 ms on the simulated station): the track is off along
-    /// the velocity by it, added to the pose's covariance.
+    /// to neighbouring samples: RMS 60–150 µs on the simulated 20 Hz station from 2 s after
+    /// start, idle or beside 3 busy cores): the track is off along the velocity by it, added to
+    /// the pose's covariance.
     pub station_time_sigma_ms: f64,
     /// The station's mapped times' scatter from sample to sample (the clock mapping following
     /// the link's jitter): a sample is off by the velocity times it, added to its noise.
@@ -135,7 +136,7 @@ impl Default for EstimatorConfig {
             max_manoeuvre_angular_acceleration_deg_s2: 2000.0,
             reset_after_gated: 20,
             reset_after_gated_station: 4,
-            station_time_sigma_ms: 0.3,
+            station_time_sigma_ms: 0.12,
             station_time_jitter_ms: 0.3,
             frame_time_sigma_ms: 0.0,
             track_adapt_max: 1e3,
@@ -1819,7 +1820,7 @@ mod tests {
     /// Tuning aid: `EXP_SCENE=vibration EXP_CFG='snap_psd_m2_s7 = 1e-5' cargo test --release
     /// -p tspose-fusion experiment -- --ignored --nocapture`. `EXP_SEEDS=N` runs N seeds,
     /// `EXP_START=S` starts at scene time S (a pipeline started late), `EXP_CSV=DIR` writes
-    /// each pose's scene time, flags, error and σ per seed.
+    /// each pose's scene time, flags, error and σ per seed, `EXP_SMOOTHED=1` runs `estimate_smoothed`.
     #[test]
     #[ignore]
     fn experiment() {
@@ -1838,7 +1839,8 @@ mod tests {
                 start_s,
                 ..StreamTiming::default()
             };
-            report_timed(s, seeds, 10.0 + start_s, false, cfg, timing);
+            let smoothed = std::env::var("EXP_SMOOTHED").is_ok();
+            report_timed(s, seeds, 10.0 + start_s, smoothed, cfg, timing);
         }
     }
 
@@ -1938,6 +1940,40 @@ mod tests {
         assert!(clean.len() >= 300, "{} unflagged", clean.len());
         let (_, z, _) = rms(&clean, 0);
         assert!(z[5] < 1.6, "yaw normalised rms {}", z[5]);
+    }
+
+    #[test]
+    fn the_station_time_sigma_is_the_clock_mapping_s_error_not_more() {
+        // The simulated station's mapped times against the truth in the pipeline (`tspose
+        // record … --topics station,truth` beside `tspose evaluate launch/dynamic.toml`), from 2 s
+        // after start: RMS 60–130 µs idle, 105–150 µs beside 3 busy cores, each run's error
+        // common to neighbouring samples, 15–35 µs from one sample to the next. Offsets of that
+        // size on the 1 m/s line: the default σ neither hides nor inflates the track's errors
+        // along and across the beam (0.3 ms made them 0.6 σ).
+        let offsets_ms = [0.1, -0.1, 0.15, -0.05, 0.05, -0.15];
+        let mut poses = Vec::new();
+        for (k, offset_ms) in offsets_ms.iter().enumerate() {
+            let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
+            doc.insert("seed".into(), toml::Value::Integer(100 + k as i64));
+            let p = run_scene_timed(
+                &toml::to_string(&doc).unwrap(),
+                8.0,
+                false,
+                EstimatorConfig::default(),
+                &Calibration::paper(),
+                StreamTiming {
+                    station_time_error_s: offset_ms * 1e-3,
+                    station_time_jitter_s: 0.02e-3,
+                    ..StreamTiming::default()
+                },
+            );
+            poses.extend(unflagged(&p[200..]));
+        }
+        assert!(poses.len() >= 6 * 500, "{} unflagged", poses.len());
+        let (_, z, _) = rms(&poses, 0);
+        // Along the 1 m/s (x) the time's σ dominates; across (y, 0.2 m/s) the angles' noise.
+        assert!((0.85..1.4).contains(&z[0]), "x: normalised rms {}", z[0]);
+        assert!((0.7..1.4).contains(&z[1]), "y: normalised rms {}", z[1]);
     }
 
     #[test]
