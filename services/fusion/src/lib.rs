@@ -272,6 +272,15 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: FusionConfig) -> Result<(
     let listeners = [spots.paced_input(), tilts.input(), stations.input()];
     let noise = NoiseModel::resolve(&config.noise, calibration.noise());
     tracing::info!(?noise, "pose σ from this instrument noise");
+    if let Some(blind_hz) = calibration.inclinometer().roll_blind_frequency_hz() {
+        tracing::warn!(
+            below_prism_m = -calibration.inclinometer().lever_arm_m[2],
+            blind_hz,
+            "the inclinometer sits below the prism: its roll reading is blind to rotation about \
+             X_S near this frequency (a pendulum of that length); the poses' roll σ assumes no \
+             motion there"
+        );
+    }
     let maker = PoseMaker::new(&config, calibration);
     let mut handler = FusionLoop {
         rt,

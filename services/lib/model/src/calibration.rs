@@ -71,6 +71,15 @@ impl InclinometerConfig {
     pub fn lever_arm(&self) -> Vector3<f64> {
         Vector3::new(self.lever_arm_m[0], self.lever_arm_m[1], self.lever_arm_m[2])
     }
+
+    /// The frequency of rotation about X_S (roll) that the θ reading cannot see: mounted
+    /// `r_z` below the prism it reads `γ·(1 + r_z·ω²/g)`, a pendulum of length −r_z, zero at
+    /// `ω = √(g/−r_z)`; no motion the camera or the station sees tells roll there. `None` at
+    /// or above the prism (the reading is never blind, it grows with ω²).
+    pub fn roll_blind_frequency_hz(&self) -> Option<f64> {
+        let below_m = -self.lever_arm_m[2];
+        (below_m > 0.0).then(|| (crate::GRAVITY_M_S2 / below_m).sqrt() / std::f64::consts::TAU)
+    }
 }
 
 /// ˢp_r: the reference prism in frame S (level-II calibration).
@@ -439,6 +448,41 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    /// θ of an inclinometer `r` (in S) from the prism while the sensor rolls by
+    /// `γ = a·sin(2π f t)` about X_S, level otherwise, at `t_s`: through the model's lever arm
+    /// and specific force.
+    fn rolling_theta(r: Vector3<f64>, amplitude_rad: f64, f_hz: f64, t_s: f64) -> f64 {
+        let w = std::f64::consts::TAU * f_hz;
+        let (g, g1, g2) = (
+            amplitude_rad * (w * t_s).sin(),
+            amplitude_rad * w * (w * t_s).cos(),
+            -amplitude_rad * w * w * (w * t_s).sin(),
+        );
+        let r_ts = crate::rot_x(g);
+        let f = crate::lever_arm_acceleration(&(Vector3::x() * g1), &(Vector3::x() * g2), &(r_ts * r))
+            + Vector3::new(0.0, 0.0, crate::GRAVITY_M_S2);
+        crate::tilt_from_specific_force(&r_ts, &f).theta_rad
+    }
+
+    proptest! {
+        #[test]
+        fn below_the_prism_the_roll_reading_is_blind_at_the_pendulum_frequency(
+            below_m in 0.005..0.5f64,
+            amplitude_deg in 0.005..0.2f64,
+        ) {
+            let cfg = InclinometerConfig { lever_arm_m: [0.0, 0.0, -below_m], ..Default::default() };
+            let f0 = cfg.roll_blind_frequency_hz().unwrap();
+            let a = amplitude_deg.to_radians();
+            let peak = |f: f64| (0..400).map(|k| rolling_theta(cfg.lever_arm(), a, f, k as f64 * 0.0013)).fold(0.0, |m: f64, v| m.max(v.abs()));
+            // γ·(1 + r_z·ω²/g): 0 at f0 (only the tiny ω × (ω × r) is left), −3γ at 2·f0.
+            prop_assert!(peak(f0) <= 1e-3 * a, "at {} Hz θ peaks at {} of γ", f0, peak(f0) / a);
+            prop_assert!((peak(2.0 * f0) / a - 3.0).abs() < 0.05, "at 2·f0: {}", peak(2.0 * f0) / a);
+            let above = InclinometerConfig { lever_arm_m: [0.0, 0.0, below_m], ..cfg };
+            prop_assert!(above.roll_blind_frequency_hz().is_none());
+        }
+    }
 
     const PAPER: &str = r#"
 [camera]
