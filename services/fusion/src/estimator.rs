@@ -117,6 +117,9 @@ pub struct EstimatorConfig {
     /// Initial σ of the track's derivatives and the angular rates (a start or a reset).
     pub initial_velocity_m_s: f64,
     pub initial_acceleration_m_s2: f64,
+    /// The vertical acceleration's initial σ: machines seldom start lifting, and the station
+    /// (vertical σ ≈ 0.1 mm) confirms it within a few samples.
+    pub initial_vertical_acceleration_m_s2: f64,
     pub initial_jerk_m_s3: f64,
     pub initial_attitude_deg: f64,
     pub initial_angular_rate_deg_s: f64,
@@ -147,6 +150,7 @@ impl Default for EstimatorConfig {
             smoother_timeout_ms: 200.0,
             initial_velocity_m_s: 3.0,
             initial_acceleration_m_s2: 1.0,
+            initial_vertical_acceleration_m_s2: 0.1,
             initial_jerk_m_s3: 1.0,
             initial_attitude_deg: 1.0,
             initial_angular_rate_deg_s: 10.0,
@@ -179,6 +183,10 @@ impl EstimatorConfig {
             ("smoother_timeout_ms", self.smoother_timeout_ms),
             ("initial_velocity_m_s", self.initial_velocity_m_s),
             ("initial_acceleration_m_s2", self.initial_acceleration_m_s2),
+            (
+                "initial_vertical_acceleration_m_s2",
+                self.initial_vertical_acceleration_m_s2,
+            ),
             ("initial_jerk_m_s3", self.initial_jerk_m_s3),
             ("initial_attitude_deg", self.initial_attitude_deg),
             ("initial_angular_rate_deg_s", self.initial_angular_rate_deg_s),
@@ -528,6 +536,9 @@ struct Linear<const M: usize> {
     innovation: SVector<f64, M>,
     h: SMatrix<f64, M, N>,
     r: SMatrix<f64, M, M>,
+    /// States the measurement depends on but does not update (their gain is 0: a Schmidt
+    /// "consider" update; their uncertainty still enters S and the covariance).
+    consider: std::ops::Range<usize>,
 }
 
 /// What an update did.
@@ -563,7 +574,10 @@ fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome<M> {
     if !(nis <= gate) {
         return Outcome::Gated(Innovation { nis, s_inv });
     }
-    let k = pht * s_inv;
+    let mut k = pht * s_inv;
+    for row in m.consider.clone() {
+        k.row_mut(row).fill(0.0);
+    }
     // (I − KH)·P·(I − KH)ᵀ + K·R·Kᵀ without forming I − KH: X = P − K·(PHᵀ)ᵀ, X − (X·Hᵀ)·Kᵀ.
     let x_ = b.p - k * pht.transpose();
     let p = x_ - (x_ * m.h.transpose()) * k.transpose() + k * m.r * k.transpose();
@@ -672,6 +686,7 @@ impl Models<'_> {
             h,
             r: SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sa * sa, sa * sa, sd * sd))
                 + moved * moved.transpose(),
+            consider: 0..0,
         })
     }
 
@@ -686,6 +701,7 @@ impl Models<'_> {
             innovation: Vector2::new(m.u_px - predicted.u_px, m.v_px - predicted.v_px),
             h,
             r: Matrix2::identity() * (s * s),
+            consider: 0..0,
         })
     }
 
@@ -718,6 +734,10 @@ impl Models<'_> {
             innovation: Vector2::new(m.eta_rad - predicted.eta_rad, m.theta_rad - predicted.theta_rad),
             h,
             r: Matrix2::identity() * (s * s),
+            // The tilt sees the force's magnitude, the vertical acceleration, only through
+            // sin(tilt)/g; left to it, a start's loose vertical acceleration takes what the roll
+            // and the lateral one owe (0.4 m/s² on a 3 m/s start). The station holds it.
+            consider: A + 2..A + 3,
         })
     }
 
@@ -1254,6 +1274,7 @@ impl Estimator {
         ] {
             p.fixed_view_mut::<3, 3>(k, k).copy_from(&(i3 * (s * s)));
         }
+        p[(A + 2, A + 2)] = c.initial_vertical_acceleration_m_s2.powi(2);
         p[(BE, BE)] = self.eta_bias_sigma_rad().powi(2);
         let x = Nominal {
             p: m.position_m(),
@@ -1615,6 +1636,9 @@ mod tests {
                 flags: p.flags,
             });
         };
+        let trace_every = std::env::var("EXP_TRACE")
+            .ok()
+            .and_then(|s| s.parse::<u64>().ok());
         for (at, m) in msgs {
             match m {
                 Received::Station(s) => est.push_station(&s),
@@ -1622,6 +1646,9 @@ mod tests {
                 Received::Spot(s) => est.push_spot(&s, at),
             }
             while let Some(p) = est.pop_ready(at) {
+                if trace_every.is_some_and(|n| p.sequence % n == 0) {
+                    trace_pose(&est, &scene, &p, t0);
+                }
                 take(p, &mut out);
             }
         }
@@ -1630,6 +1657,42 @@ mod tests {
             eprintln!("  scales at the end {b:?}, resets {}", est.resets);
         }
         out
+    }
+
+    /// `EXP_TRACE=N`: the track's acceleration error, the roll's error and σ, the process-noise
+    /// factors and the newest station samples (`G` gated, `o` a manoeuvre's onset) at a pose.
+    fn trace_pose(est: &Estimator, scene: &Scene, p: &Pose, t0: u64) {
+        let t_s = (p.time_ns - t0) as f64 * 1e-9;
+        let truth = scene.truth(t_s);
+        let Some(e) = est.chain.back() else { return };
+        let stations: String = est
+            .chain
+            .iter()
+            .rev()
+            .filter(|e| matches!(e.measurement, Measurement::Station(_)))
+            .take(4)
+            .map(|e| {
+                format!(
+                    "{}{} ",
+                    if e.gated { "G" } else { "f" },
+                    if e.onset { "o" } else { "" }
+                )
+            })
+            .collect();
+        let da = e.post.x.a - truth.acceleration_m_s2;
+        eprintln!(
+            "trace t {t_s:.2} a−a_true [{:.3} {:.3} {:.3}] m/s² roll e {:.4}° σ {:.4}° (roll {:.4}° flags {:#x}) q {:.1e} {:.1e} {:.1e} stations {stations}",
+            da.x,
+            da.y,
+            da.z,
+            wrap_pi(p.roll_rad - truth.pose.roll_rad).to_degrees(),
+            p.sigma[3].to_degrees(),
+            p.roll_rad.to_degrees(),
+            p.flags,
+            e.post.q_scale[0],
+            e.post.q_scale[1],
+            e.post.q_scale[2],
+        );
     }
 
     /// A valid pose of the harness: its scene time, error against the truth, σ and flags.
@@ -1820,7 +1883,10 @@ mod tests {
     /// Tuning aid: `EXP_SCENE=vibration EXP_CFG='snap_psd_m2_s7 = 1e-5' cargo test --release
     /// -p tspose-fusion experiment -- --ignored --nocapture`. `EXP_SEEDS=N` runs N seeds,
     /// `EXP_START=S` starts at scene time S (a pipeline started late), `EXP_CSV=DIR` writes
-    /// each pose's scene time, flags, error and σ per seed, `EXP_SMOOTHED=1` runs `estimate_smoothed`.
+    /// each pose's scene time, flags, error and σ per seed, `EXP_SMOOTHED=1` runs `estimate_smoothed`,
+    /// `EXP_STATION_TIME_ERROR_MS` and `EXP_STATION_TIME_JITTER_MS` put the station's stamped
+    /// times off (as a clock mapping does; then the estimator's settings for them apply),
+    /// `EXP_TRACE=N` prints the state at every Nth pose.
     #[test]
     #[ignore]
     fn experiment() {
@@ -1835,8 +1901,17 @@ mod tests {
                 .ok()
                 .and_then(|s| s.parse().ok())
                 .unwrap_or(0.0);
+            let ms = |key: &str| {
+                std::env::var(key)
+                    .ok()
+                    .and_then(|s| s.parse::<f64>().ok())
+                    .unwrap_or(0.0)
+                    * 1e-3
+            };
             let timing = StreamTiming {
                 start_s,
+                station_time_error_s: ms("EXP_STATION_TIME_ERROR_MS"),
+                station_time_jitter_s: ms("EXP_STATION_TIME_JITTER_MS"),
                 ..StreamTiming::default()
             };
             let smoothed = std::env::var("EXP_SMOOTHED").is_ok();
@@ -1920,6 +1995,26 @@ mod tests {
         for (k, z) in z.iter().enumerate() {
             assert!((0.6..1.4).contains(z), "dof {k}: normalised rms {z}");
         }
+    }
+
+    #[test]
+    fn a_start_mid_stream_settles_without_a_restart() {
+        // Started 1 s into the still scene, as a pipeline started late is. The tilt moved the
+        // start's loose vertical acceleration at once (0.4 m/s² on dynamic-fast's 3 m/s
+        // straight), the roll and the lateral one after it; then the station failed its gate
+        // sample after sample: seed 103 restarted at 2.65 s (96.8 % unflagged).
+        let timing = StreamTiming {
+            start_s: 1.0,
+            ..StreamTiming::default()
+        };
+        let (_, _, n, counts) = report_timed("demo", 4, 11.0, false, EstimatorConfig::default(), timing);
+        let reset = pose_flags::ESTIMATOR_RESET.trailing_zeros() as usize;
+        assert_eq!(counts[reset], 0, "{counts:?}");
+        assert!(
+            n as f64 >= 0.99 * counts[0] as f64,
+            "{n} of {} unflagged",
+            counts[0]
+        );
     }
 
     #[test]
