@@ -1774,6 +1774,28 @@ mod tests {
         }
     }
 
+    /// `seconds` of a launch file's scene with scene seed `seed`, through the estimator with
+    /// the launch file's calibration.
+    fn run_launch_scene(
+        name: &str,
+        seed: i64,
+        seconds: f64,
+        smoothed: bool,
+        cfg: EstimatorConfig,
+        timing: StreamTiming,
+    ) -> Vec<Scored> {
+        let mut doc: toml::Table = launch_scene(name).parse().unwrap();
+        doc.insert("seed".into(), toml::Value::Integer(seed));
+        run_scene_timed(
+            &toml::to_string(&doc).unwrap(),
+            seconds,
+            smoothed,
+            cfg,
+            &launch_calibration(name),
+            timing,
+        )
+    }
+
     fn report(
         name: &str,
         seeds: u64,
@@ -1792,19 +1814,9 @@ mod tests {
         cfg: EstimatorConfig,
         timing: StreamTiming,
     ) -> ([f64; 6], [f64; 6], usize, [u32; 16]) {
-        let text = launch_scene(name);
         let mut poses = Vec::new();
         for seed in 0..seeds {
-            let mut doc: toml::Table = text.parse().unwrap();
-            doc.insert("seed".into(), toml::Value::Integer(100 + seed as i64));
-            let p = run_scene_timed(
-                &toml::to_string(&doc).unwrap(),
-                seconds,
-                smoothed,
-                cfg,
-                &launch_calibration(name),
-                timing,
-            );
+            let p = run_launch_scene(name, 100 + seed as i64, seconds, smoothed, cfg, timing);
             let tail = &p[200.min(p.len())..];
             let clean = unflagged(tail);
             let (e, z, n) = rms(&clean, 0);
@@ -1954,23 +1966,13 @@ mod tests {
         // sensor's yaw), which the tilt cannot tell from roll. With the step's prior along the
         // direction the tilt suggested, roll ran 4–5σ off for 0.1–0.2 s after the onset and
         // the stop on 4 of 8 seeds, unflagged (roll error/σ 1.23).
-        let text = launch_scene("braking");
         let timing = StreamTiming {
             start_s: 1.0,
             ..StreamTiming::default()
         };
         let mut clean = Vec::new();
         for seed in 100..108 {
-            let mut doc: toml::Table = text.parse().unwrap();
-            doc.insert("seed".into(), toml::Value::Integer(seed));
-            let poses = run_scene_timed(
-                &toml::to_string(&doc).unwrap(),
-                11.0,
-                false,
-                EstimatorConfig::default(),
-                &Calibration::paper(),
-                timing,
-            );
+            let poses = run_launch_scene("braking", seed, 11.0, false, EstimatorConfig::default(), timing);
             clean.extend(unflagged(&poses).into_iter().filter(|p| p.t_s >= 3.0));
         }
         let beyond: Vec<f64> = clean
@@ -2048,19 +2050,18 @@ mod tests {
         let offsets_ms = [0.1, -0.1, 0.15, -0.05, 0.05, -0.15];
         let mut poses = Vec::new();
         for (k, offset_ms) in offsets_ms.iter().enumerate() {
-            let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
-            doc.insert("seed".into(), toml::Value::Integer(100 + k as i64));
-            let p = run_scene_timed(
-                &toml::to_string(&doc).unwrap(),
+            let timing = StreamTiming {
+                station_time_error_s: offset_ms * 1e-3,
+                station_time_jitter_s: 0.02e-3,
+                ..StreamTiming::default()
+            };
+            let p = run_launch_scene(
+                "dynamic",
+                100 + k as i64,
                 8.0,
                 false,
                 EstimatorConfig::default(),
-                &Calibration::paper(),
-                StreamTiming {
-                    station_time_error_s: offset_ms * 1e-3,
-                    station_time_jitter_s: 0.02e-3,
-                    ..StreamTiming::default()
-                },
+                timing,
             );
             poses.extend(unflagged(&p[200..]));
         }
