@@ -42,8 +42,9 @@ pub struct EvaluateArgs {
     /// Write SVGs of the error over time with the ±3σ band here (per policy, first run).
     #[arg(long)]
     plots: Option<PathBuf>,
-    /// Write every valid pose's error and σ here, one CSV per policy (all runs; `run` is the
-    /// run's index, `t_s` the pose time after the run's first evaluated pose).
+    /// Write every valid pose's error, σ and NEES here, one CSV per policy (all runs; `run` is
+    /// the run's index, `t_s` the pose time after the run's first evaluated pose; `nees` empty
+    /// where the covariance is not positive definite).
     #[arg(long)]
     errors: Option<PathBuf>,
 }
@@ -500,7 +501,7 @@ fn write_errors_csv(
     if !append {
         writeln!(
             out,
-            "run,t_s,clean,flags,ex_m,ey_m,ez_m,eroll_rad,epitch_rad,eyaw_rad,sx_m,sy_m,sz_m,sroll_rad,spitch_rad,syaw_rad"
+            "run,t_s,clean,flags,ex_m,ey_m,ez_m,eroll_rad,epitch_rad,eyaw_rad,sx_m,sy_m,sz_m,sroll_rad,spitch_rad,syaw_rad,nees"
         )?;
     }
     let t0 = rows.iter().map(|r| r.time_ns).min().unwrap_or(0);
@@ -518,7 +519,11 @@ fn write_errors_csv(
         for k in 0..6 {
             write!(out, ",{:e}", r.sigma(k))?;
         }
-        writeln!(out)?;
+        // Empty where the covariance is not positive definite (it counts as an outlier).
+        match r.nees() {
+            Some(nees) => writeln!(out, ",{nees:e}")?,
+            None => writeln!(out, ",")?,
+        }
     }
     out.flush()
         .with_context(|| format!("cannot write {}", path.display()))
@@ -572,9 +577,10 @@ mod tests {
             "sroll_rad",
             "spitch_rad",
             "syaw_rad",
+            "nees",
         ];
         let rows = crate::csv_io::read_rows(&path, &header).unwrap();
-        let fields: Vec<(&str, f64, f64, f64)> = rows
+        let fields: Vec<(&str, f64, f64, f64, f64)> = rows
             .iter()
             .map(|(_, f)| {
                 (
@@ -582,15 +588,16 @@ mod tests {
                     f[1].parse().unwrap(),
                     f[4].parse().unwrap(),
                     f[10].parse().unwrap(),
+                    f[16].parse().unwrap(),
                 )
             })
             .collect();
         assert_eq!(
             fields,
             vec![
-                ("0", 0.0, 1e-3, 2e-3),
-                ("0", 0.01, 2e-3, 2e-3),
-                ("1", 0.0, -1e-3, 2e-3)
+                ("0", 0.0, 1e-3, 2e-3, 0.25),
+                ("0", 0.01, 2e-3, 2e-3, 1.0),
+                ("1", 0.0, -1e-3, 2e-3, 0.25)
             ]
         );
         std::fs::remove_dir_all(&dir).unwrap();
