@@ -13,8 +13,9 @@ pub mod trajectory;
 
 pub use render::{FrameRenderer, RenderedSpot};
 pub use scene::{
-    CalibrationErrorSim, CalibrationOffsets, CalibrationSource, CameraSim, DeviceClockSim, InclinometerSim,
-    Scene, SceneError, StationSim, TransportSim,
+    CalibrationErrorSim, CalibrationOffsets, CalibrationSource, CameraFaults, CameraSim, ClockStep,
+    DeviceClockSim, DeviceFaults, FaultInterval, Faults, InclinometerSim, Scene, SceneError, StationSim,
+    TransportSim,
 };
 pub use sensors::{Schedule, SimStationSample, SimTiltSample, sample_rng};
 pub use sources::{SimFrameSource, SimStationSource, SimTiltSource};

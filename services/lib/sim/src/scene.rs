@@ -215,12 +215,26 @@ pub struct CalibrationOffsets {
     pub inclinometer_zero_deg: [f64; 2],
 }
 
-/// A lock loss of the emulated total station: from scene time `at_s`, for `duration_s`.
+/// A fault's interval: from scene time `at_s`, for `duration_s`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct LockLoss {
+pub struct FaultInterval {
     pub at_s: f64,
     pub duration_s: f64,
+}
+
+impl FaultInterval {
+    pub fn contains(&self, t_s: f64) -> bool {
+        t_s >= self.at_s && t_s < self.at_s + self.duration_s
+    }
+}
+
+/// A step of a device clock at scene time `at_s` by `step_s` (later readings jump by it).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClockStep {
+    pub at_s: f64,
+    pub step_s: f64,
 }
 
 /// Faults a device emulator injects into its replies (or output frames). `*_every = N`: the
@@ -243,16 +257,46 @@ pub struct DeviceFaults {
     pub late_reply_ms: f64,
     /// No reply at all.
     pub timeout_every: u32,
-    /// Lock losses (total station only).
-    pub lock_loss: Vec<LockLoss>,
+    /// Lock losses (total station only): its samples say so and carry no measurement.
+    pub lock_loss: Vec<FaultInterval>,
+    /// Intervals without a sample at all (a stalled link, a sensor drop-out).
+    pub stall: Vec<FaultInterval>,
+    /// Intervals whose readings lie beyond the sensor's range (inclinometer only).
+    pub out_of_range: Vec<FaultInterval>,
+    /// Steps of the device's clock.
+    pub clock_step: Vec<ClockStep>,
+    /// The first sample after start arrives this much later than its link delay (ms).
+    pub first_sample_late_ms: f64,
 }
 
-/// The `[faults]` section: per emulated device.
+impl DeviceFaults {
+    /// The device clock's offset from its steps up to scene time `t_s` (s).
+    pub fn clock_step_s(&self, t_s: f64) -> f64 {
+        self.clock_step
+            .iter()
+            .filter(|c| t_s >= c.at_s)
+            .map(|c| c.step_s)
+            .sum()
+    }
+}
+
+/// Faults of the simulated camera.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraFaults {
+    /// Intervals without frames (a burst of dropped frames).
+    pub frame_drop: Vec<FaultInterval>,
+    /// Intervals whose frames show no spot (the beam blocked).
+    pub occlusion: Vec<FaultInterval>,
+}
+
+/// The `[faults]` section: per device, for the simulated sources and the emulators alike.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Faults {
     pub station: DeviceFaults,
     pub inclinometer: DeviceFaults,
+    pub camera: CameraFaults,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -274,7 +318,7 @@ pub struct Scene {
     pub station: StationSim,
     #[serde(default)]
     pub calibration_error: CalibrationErrorSim,
-    /// Faults of the device emulators.
+    /// Faults of the devices (simulated sources and emulators).
     #[serde(default)]
     pub faults: Faults,
     /// Directory that relative paths are resolved against (not in the file).
@@ -284,6 +328,16 @@ pub struct Scene {
 
 fn default_seed() -> u64 {
     1
+}
+
+fn check_intervals(key: &str, intervals: &[FaultInterval]) -> Result<(), String> {
+    if intervals
+        .iter()
+        .any(|l| !(l.at_s.is_finite() && l.duration_s > 0.0 && l.duration_s.is_finite()))
+    {
+        return Err(format!("`{key}` needs finite `at_s` and positive `duration_s`"));
+    }
+    Ok(())
 }
 
 impl Scene {
@@ -404,15 +458,29 @@ impl Scene {
                     "`faults.{device}.late_reply_ms` must be a non-negative number"
                 ));
             }
-            if f.lock_loss
-                .iter()
-                .any(|l| !(l.at_s.is_finite() && l.duration_s > 0.0 && l.duration_s.is_finite()))
-            {
+            if !(f.first_sample_late_ms >= 0.0 && f.first_sample_late_ms.is_finite()) {
                 return Err(format!(
-                    "`faults.{device}.lock_loss` needs finite `at_s` and positive `duration_s`"
+                    "`faults.{device}.first_sample_late_ms` must be a non-negative number"
                 ));
             }
+            if f.clock_step
+                .iter()
+                .any(|c| !(c.at_s.is_finite() && c.step_s.is_finite()))
+            {
+                return Err(format!(
+                    "`faults.{device}.clock_step` needs finite `at_s` and `step_s`"
+                ));
+            }
+            for (key, intervals) in [
+                ("lock_loss", &f.lock_loss),
+                ("stall", &f.stall),
+                ("out_of_range", &f.out_of_range),
+            ] {
+                check_intervals(&format!("faults.{device}.{key}"), intervals)?;
+            }
         }
+        check_intervals("faults.camera.frame_drop", &self.faults.camera.frame_drop)?;
+        check_intervals("faults.camera.occlusion", &self.faults.camera.occlusion)?;
         Ok(())
     }
 
@@ -499,6 +567,32 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("lock_loss"), "{e}");
+        for (faults, key) in [
+            (
+                "[[faults.inclinometer.stall]]\nat_s = 1.0\nduration_s = -1.0\n",
+                "faults.inclinometer.stall",
+            ),
+            (
+                "[[faults.camera.occlusion]]\nat_s = nan\nduration_s = 1.0\n",
+                "faults.camera.occlusion",
+            ),
+            (
+                "[[faults.station.clock_step]]\nat_s = 1.0\nstep_s = inf\n",
+                "faults.station.clock_step",
+            ),
+            (
+                "[faults.station]\nfirst_sample_late_ms = -5.0\n",
+                "faults.station.first_sample_late_ms",
+            ),
+        ] {
+            let e = Scene::from_toml_str(
+                &format!("[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n{faults}"),
+                "t",
+                Path::new("."),
+            )
+            .unwrap_err();
+            assert!(e.to_string().contains(key), "{key}: {e}");
+        }
     }
 
     #[test]

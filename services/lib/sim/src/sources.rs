@@ -2,7 +2,7 @@
 //! the node runtime's source traits, so that the launcher injects them into the production
 //! services in place of devices (which never know the simulator).
 
-use crate::{FrameRenderer, Scene, SceneError, Schedule};
+use crate::{DeviceFaults, FrameRenderer, Scene, SceneError, Schedule};
 use tspose_ipc_types::{
     FrameHeader, StationObservation, TiltSample, Truth, pixel_format, stage, station_flags, tilt_flags,
 };
@@ -15,13 +15,36 @@ use tspose_time::{monotonic_ns, thread_cpu_ns};
 struct Arrivals {
     schedule: Schedule,
     next_k: u64,
+    /// The first sample after start, which `first_sample_late_ms` delays.
+    first_k: u64,
 }
 
 impl Arrivals {
     fn new(schedule: Schedule, now_ns: u64) -> Self {
         let next_k = schedule.next_after(now_ns);
-        Self { schedule, next_k }
+        Self {
+            schedule,
+            next_k,
+            first_k: next_k,
+        }
     }
+
+    /// Sample `k`'s arrival: due, plus its link delay, plus the fault's lateness if it is the
+    /// first after start.
+    fn arrival_ns(&self, k: u64, link_delay_ns: u64, faults: &DeviceFaults) -> u64 {
+        let late_ns = if k == self.first_k {
+            (faults.first_sample_late_ms * 1e6) as u64
+        } else {
+            0
+        };
+        self.schedule.due_ns(k) + link_delay_ns + late_ns
+    }
+}
+
+/// A device clock's reading at scene time `t_s` with the faults' clock steps.
+fn stepped_device_ns(clock_ns: u64, faults: &DeviceFaults, t_s: f64) -> u64 {
+    let step_ns = (faults.clock_step_s(t_s) * 1e9).round() as i64;
+    clock_ns.saturating_add_signed(step_ns)
 }
 
 /// The scene's inclinometer (specific force, noise, range, its clock and link).
@@ -41,7 +64,9 @@ impl SimTiltSource {
     }
 
     fn arrival_ns(&self, k: u64) -> u64 {
-        self.arrivals.schedule.due_ns(k) + self.scene.inclinometer.transport.delay_ns(self.scene.seed, 2, k)
+        let link_ns = self.scene.inclinometer.transport.delay_ns(self.scene.seed, 2, k);
+        self.arrivals
+            .arrival_ns(k, link_ns, &self.scene.faults.inclinometer)
     }
 }
 
@@ -60,10 +85,19 @@ impl SampleSource<TiltSample> for SimTiltSource {
             let k = self.arrivals.next_k;
             self.arrivals.next_k += 1;
             let t_s = self.arrivals.schedule.scene_time_s(k);
-            let s = self.scene.tilt_sample(k, t_s);
+            let faults = &self.scene.faults.inclinometer;
+            if faults.stall.iter().any(|f| f.contains(t_s)) {
+                continue;
+            }
+            let mut s = self.scene.tilt_sample(k, t_s);
+            if faults.out_of_range.iter().any(|f| f.contains(t_s)) {
+                // Tipped past its range: the reading saturates beyond it.
+                s.reading.theta_rad = (self.scene.inclinometer.range_deg + 1.0).to_radians();
+                s.out_of_range = true;
+            }
             let mut msg = TiltSample {
                 sequence: k + 1,
-                device_time_ns: self.scene.inclinometer.clock.device_ns(t_s),
+                device_time_ns: stepped_device_ns(self.scene.inclinometer.clock.device_ns(t_s), faults, t_s),
                 receive_time_ns: now_ns,
                 eta_rad: s.reading.eta_rad,
                 theta_rad: s.reading.theta_rad,
@@ -99,7 +133,8 @@ impl SimStationSource {
 
     /// Measured at `t_k`, sent after the instrument's latency, on the wire for its transport time.
     fn arrival_ns(&self, k: u64) -> u64 {
-        self.arrivals.schedule.due_ns(k) + self.scene.station.transport.delay_ns(self.scene.seed, 3, k)
+        let link_ns = self.scene.station.transport.delay_ns(self.scene.seed, 3, k);
+        self.arrivals.arrival_ns(k, link_ns, &self.scene.faults.station)
     }
 }
 
@@ -118,15 +153,33 @@ impl SampleSource<StationObservation> for SimStationSource {
             let k = self.arrivals.next_k;
             self.arrivals.next_k += 1;
             let t_s = self.arrivals.schedule.scene_time_s(k);
+            let faults = &self.scene.faults.station;
+            if faults.stall.iter().any(|f| f.contains(t_s)) {
+                continue;
+            }
             let s = self.scene.station_sample(k, t_s);
+            let lost = faults.lock_loss.iter().any(|f| f.contains(t_s));
+            let (hz_rad, zenith_rad, slope_distance_m) = if lost {
+                (f64::NAN, f64::NAN, f64::NAN)
+            } else {
+                (
+                    s.measurement.hz_rad,
+                    s.measurement.zenith_rad,
+                    s.measurement.slope_distance_m,
+                )
+            };
             let mut msg = StationObservation {
                 sequence: k + 1,
-                device_time_ns: self.scene.station.clock.device_ns(t_s),
+                device_time_ns: stepped_device_ns(self.scene.station.clock.device_ns(t_s), faults, t_s),
                 receive_time_ns: now_ns,
-                hz_rad: s.measurement.hz_rad,
-                zenith_rad: s.measurement.zenith_rad,
-                slope_distance_m: s.measurement.slope_distance_m,
-                flags: station_flags::VALID,
+                hz_rad,
+                zenith_rad,
+                slope_distance_m,
+                flags: if lost {
+                    station_flags::LOCK_LOST
+                } else {
+                    station_flags::VALID
+                },
                 ..StationObservation::default()
             };
             msg.trail.stamp(stage::ACQUIRED, now_ns);
@@ -186,6 +239,17 @@ impl SimFrameSource {
 
 impl Acquisition for SimFrameSource {
     fn next_due_ns(&mut self) -> Option<u64> {
+        // A dropped frame never comes: the next one is due.
+        while self
+            .scene
+            .faults
+            .camera
+            .frame_drop
+            .iter()
+            .any(|f| f.contains(self.schedule.scene_time_s(self.next_k)))
+        {
+            self.next_k += 1;
+        }
         Some(
             self.schedule.due_ns(self.next_k)
                 + self
@@ -216,8 +280,10 @@ impl FrameSource for SimFrameSource {
         let t_s = self.schedule.scene_time_s(k);
         let truth = self.scene.truth(t_s);
         let [ox, oy, _, _] = self.roi;
+        let occluded = self.scene.faults.camera.occlusion.iter().any(|f| f.contains(t_s));
         let spot = observe(&truth.pose, &self.calibration)
             .ok()
+            .filter(|_| !occluded)
             .map(|o| (o.spot.u_px - f64::from(ox), o.spot.v_px - f64::from(oy)));
         // The frame is here; drawing it is the simulator's work, not the camera's delay.
         let arrived_ns = monotonic_ns();
@@ -363,5 +429,80 @@ mod tests {
             "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[camera]\nroi_px = [1200, 0, 256, 256]\n",
         );
         assert!(SimFrameSource::new(outside, 0, 0).is_err());
+    }
+
+    const STILL: &str = "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n";
+
+    #[test]
+    fn a_station_s_lock_loss_and_stall_are_in_its_samples() {
+        let s = scene(&format!(
+            "{STILL}[[faults.station.lock_loss]]\nat_s = 0.2\nduration_s = 0.2\n[[faults.station.stall]]\nat_s = 0.6\nduration_s = 0.2\n[[faults.station.clock_step]]\nat_s = 0.9\nstep_s = 0.3\n"
+        ));
+        let mut src = SimStationSource::new(s, 0, 0);
+        let mut got = Vec::new();
+        src.poll(2_000_000_000, &mut |m| got.push(m));
+        // 20 Hz: samples 0.2–0.35 s lost, 0.6–0.75 s never sent.
+        let lost: Vec<u64> = got
+            .iter()
+            .filter(|m| m.flags & station_flags::LOCK_LOST != 0)
+            .map(|m| m.sequence)
+            .collect();
+        assert_eq!(lost, vec![5, 6, 7, 8]);
+        assert!(
+            got.iter()
+                .filter(|m| m.flags & station_flags::LOCK_LOST != 0)
+                .all(|m| m.flags & station_flags::VALID == 0 && m.hz_rad.is_nan())
+        );
+        assert!(got.iter().all(|m| !(13..=16).contains(&m.sequence)));
+        assert_eq!(got.len(), 40 - 4);
+        let at = |seq: u64| got.iter().find(|m| m.sequence == seq).unwrap().device_time_ns;
+        assert_eq!(at(18), 850_000_000);
+        assert_eq!(at(19), 900_000_000 + 300_000_000, "the clock stepped at 0.9 s");
+    }
+
+    #[test]
+    fn a_tilt_drop_out_range_and_late_first_sample_are_in_its_samples() {
+        let s = scene(&format!(
+            "{STILL}[inclinometer]\nrate_hz = 10\nlatency_ms = 20\n[faults.inclinometer]\nfirst_sample_late_ms = 300\n[[faults.inclinometer.stall]]\nat_s = 0.5\nduration_s = 0.2\n[[faults.inclinometer.out_of_range]]\nat_s = 0.8\nduration_s = 0.1\n"
+        ));
+        let mut src = SimTiltSource::new(s, 0, 0);
+        let mut got = Vec::new();
+        // The first sample (0 s) is due at 20 ms but arrives 300 ms later; the second on time.
+        src.poll(120_000_000, &mut |m| got.push(m));
+        assert!(got.is_empty(), "the first sample holds the queue: {got:?}");
+        src.poll(320_000_000, &mut |m| got.push(m));
+        assert_eq!(
+            got.iter().map(|m| m.sequence).collect::<Vec<_>>(),
+            vec![1, 2, 3, 4]
+        );
+        src.poll(1_020_000_000, &mut |m| got.push(m));
+        let seqs: Vec<u64> = got.iter().map(|m| m.sequence).collect();
+        assert_eq!(seqs, vec![1, 2, 3, 4, 5, 8, 9, 10, 11]);
+        let oor: Vec<u64> = got
+            .iter()
+            .filter(|m| m.flags & tilt_flags::OUT_OF_RANGE != 0)
+            .map(|m| m.sequence)
+            .collect();
+        assert_eq!(oor, vec![9]);
+        assert!(got[6].theta_rad > 15f64.to_radians());
+    }
+
+    #[test]
+    fn a_camera_s_dropped_frames_never_come_and_occluded_ones_show_no_spot() {
+        let s = scene(&format!(
+            "{STILL}[[faults.camera.frame_drop]]\nat_s = 0.02\nduration_s = 0.02\n[[faults.camera.occlusion]]\nat_s = 0.05\nduration_s = 0.01\n"
+        ));
+        let mut src = SimFrameSource::new(s, 0, 0).unwrap();
+        let mut memory = vec![std::mem::MaybeUninit::<u8>::uninit(); 1280 * 1024];
+        let mut seen = Vec::new();
+        for _ in 0..4 {
+            src.next_due_ns();
+            let mut header = FrameHeader::default();
+            let mut frame = FrameBuf::new(&mut memory);
+            let truth = src.fill(&mut header, &mut frame).unwrap();
+            seen.push((header.sequence, truth.spot_u_px.is_nan()));
+        }
+        // 100 fps: frames at 20 and 30 ms dropped, the one at 50 ms occluded.
+        assert_eq!(seen, vec![(1, false), (2, false), (5, false), (6, true)]);
     }
 }

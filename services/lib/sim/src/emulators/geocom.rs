@@ -119,11 +119,7 @@ impl Instrument {
     }
 
     fn in_lock_loss(&self, t_s: f64) -> Option<usize> {
-        self.plan
-            .faults()
-            .lock_loss
-            .iter()
-            .position(|l| t_s >= l.at_s && t_s < l.at_s + l.duration_s)
+        self.plan.faults().lock_loss.iter().position(|l| l.contains(t_s))
     }
 
     /// Index of the newest measurement available at `now_ns`.

@@ -252,7 +252,9 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: &EmulatorConfig) -> Resul
         .scene_path
         .as_ref()
         .ok_or_else(|| EmulatorServiceError::Config("an emulator needs the launch file's [scene]".into()))?;
-    let handle = config.spawn(Scene::load_relative_to(scene_path, &ctx.base_dir)?, ctx.epoch_ns)?;
+    let scene = Scene::load_relative_to(scene_path, &ctx.base_dir)?;
+    unemulated_faults(config.device, &scene).map_err(EmulatorServiceError::Config)?;
+    let handle = config.spawn(scene, ctx.epoch_ns)?;
     let _link = match &config.link {
         Some(link) => Some(PortLink::create(Path::new(link), handle.path())?),
         None => None,
@@ -262,6 +264,27 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: &EmulatorConfig) -> Resul
     let result = rt.run(&[], &mut Idle);
     log_faults(config.device, &handle.stop());
     Ok(result?)
+}
+
+/// The scene's faults that only the simulated sources inject, refused rather than ignored.
+fn unemulated_faults(device: EmulatedDevice, scene: &Scene) -> Result<(), String> {
+    let (key, f) = match device {
+        EmulatedDevice::Geocom => ("station", &scene.faults.station),
+        _ => ("inclinometer", &scene.faults.inclinometer),
+    };
+    for (name, set) in [
+        ("stall", !f.stall.is_empty()),
+        ("out_of_range", !f.out_of_range.is_empty()),
+        ("clock_step", !f.clock_step.is_empty()),
+        ("first_sample_late_ms", f.first_sample_late_ms > 0.0),
+    ] {
+        if set {
+            return Err(format!(
+                "`faults.{key}.{name}` is injected by the simulated source (`source = \"sim\"`), not by the {device:?} emulator"
+            ));
+        }
+    }
+    Ok(())
 }
 
 fn log_faults(device: EmulatedDevice, f: &FaultSummary) {
@@ -301,5 +324,23 @@ mod tests {
             assert!(c.validate().is_err(), "{bad}");
         }
         assert!(toml::from_str::<EmulatorConfig>("device = \"geocom\"\nlnk = \"x\"\n").is_err());
+    }
+
+    #[test]
+    fn faults_only_the_simulated_sources_inject_are_refused() {
+        let scene = |faults: &str| {
+            Scene::from_toml_str(
+                &format!("[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n{faults}"),
+                "t",
+                Path::new("."),
+            )
+            .unwrap()
+        };
+        let stall = scene("[[faults.station.stall]]\nat_s = 1.0\nduration_s = 1.0\n");
+        let e = unemulated_faults(EmulatedDevice::Geocom, &stall).unwrap_err();
+        assert!(e.contains("faults.station.stall"), "{e}");
+        assert!(unemulated_faults(EmulatedDevice::Hca, &stall).is_ok());
+        let lock_loss = scene("[[faults.station.lock_loss]]\nat_s = 1.0\nduration_s = 1.0\n");
+        assert!(unemulated_faults(EmulatedDevice::Geocom, &lock_loss).is_ok());
     }
 }
