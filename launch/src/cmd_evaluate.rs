@@ -90,6 +90,11 @@ pub struct PolicyStream {
 }
 
 impl PolicyStream {
+    /// Every valid pose's error against the truth, in arrival order.
+    pub(crate) fn error_rows(&self) -> &[crate::stats::ErrorRow] {
+        &self.errors.rows
+    }
+
     /// Another run's stream pooled into this one.
     fn absorb(&mut self, other: PolicyStream) {
         self.latencies.absorb(&other.latencies);
@@ -220,7 +225,7 @@ pub struct PolicyReport {
 }
 
 impl PolicyReport {
-    fn of(s: &PolicyStream) -> Self {
+    pub(crate) fn of(s: &PolicyStream) -> Self {
         let unflagged = s.errors.table(true);
         let consistency = s.errors.consistency_clean();
         let latency_us = s.latencies.summary_us();
@@ -257,7 +262,7 @@ impl PolicyReport {
 
 /// The launch file with its fusion service replaced by one per policy, each publishing on
 /// its own pose topic.
-fn with_fusion_per_policy(
+pub(crate) fn with_fusion_per_policy(
     mut lf: LaunchFile,
     file: &std::path::Path,
     policies: &[Policy],
@@ -378,19 +383,21 @@ fn with_seed(mut lf: LaunchFile, file: &std::path::Path, i: u32) -> Result<(Laun
     Ok((lf, seed))
 }
 
-/// One run of the scenario: each policy's stream since the warm-up.
-fn run_once(
-    args: &EvaluateArgs,
+/// One run of a scenario: each policy's stream since the warm-up, and the host time of the
+/// scene's time 0.
+pub(crate) fn run_once(
     lf: &LaunchFile,
     instance: &str,
     policies: &[Policy],
-) -> Result<Vec<PolicyStream>> {
+    duration_s: f64,
+    warmup_s: f64,
+) -> Result<(Vec<PolicyStream>, u64)> {
     check_instance(instance)?;
-    let duration = run_duration(Some(args.duration + args.warmup.max(0.0)))?;
+    let duration = run_duration(Some(duration_s + warmup_s.max(0.0)))?;
     let pipeline = Pipeline::prepare(lf, instance)?;
     let rt = pipeline.runtime()?;
     let topics = EvaluationTopics::open(&rt, policies)?;
-    let mut evaluation = Evaluation::new(&topics, args.warmup);
+    let mut evaluation = Evaluation::new(&topics, warmup_s);
     let mut supervisor = pipeline.supervisor();
     let outcome = supervisor
         .run(&rt, &mut [&mut evaluation], duration)
@@ -398,7 +405,7 @@ fn run_once(
     if let Some(e) = outcome.failure {
         return Err(anyhow::Error::from(e).context("evaluation run"));
     }
-    Ok(evaluation.into_streams())
+    Ok((evaluation.into_streams(), pipeline.epoch_ns()))
 }
 
 pub fn run(args: &EvaluateArgs) -> Result<()> {
@@ -428,7 +435,7 @@ pub fn run(args: &EvaluateArgs) -> Result<()> {
             i + 1,
             args.seeds
         );
-        let streams = run_once(args, &lf, &instance, &policies)?;
+        let (streams, _) = run_once(&lf, &instance, &policies, args.duration, args.warmup)?;
         if i == 0
             && let Some(dir) = &args.plots
         {

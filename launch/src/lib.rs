@@ -12,6 +12,7 @@ pub mod cmd_calibrate;
 pub mod cmd_doctor;
 pub mod cmd_echo;
 pub mod cmd_evaluate;
+pub mod cmd_faults;
 pub mod cmd_montecarlo;
 pub mod cmd_pose;
 pub mod cmd_run;

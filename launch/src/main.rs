@@ -2,8 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use tspose::{
-    cmd_bench, cmd_calibrate, cmd_doctor, cmd_echo, cmd_evaluate, cmd_montecarlo, cmd_pose, cmd_run,
-    cmd_service, cmd_status, record,
+    cmd_bench, cmd_calibrate, cmd_doctor, cmd_echo, cmd_evaluate, cmd_faults, cmd_montecarlo, cmd_pose,
+    cmd_run, cmd_service, cmd_status, record,
 };
 
 #[derive(Parser)]
@@ -34,6 +34,8 @@ enum Command {
     Run(cmd_run::RunArgs),
     /// Run a scenario once with every alignment policy and compare them against truth.
     Evaluate(cmd_evaluate::EvaluateArgs),
+    /// The fault matrix: a moving scenario with one fault at a time, scored against truth.
+    Faults(cmd_faults::FaultsArgs),
     /// Print the messages of a topic of a running pipeline.
     Echo(cmd_echo::EchoArgs),
     /// Per-stage latency, rates and losses of a running pipeline, refreshed each second.
@@ -63,6 +65,7 @@ fn main() -> std::process::ExitCode {
         Command::Sim(cmd) => cmd_calibrate::run_sim(cmd),
         Command::Run(args) => cmd_run::run(args),
         Command::Evaluate(args) => cmd_evaluate::run(args),
+        Command::Faults(args) => cmd_faults::run(args),
         Command::Echo(args) => cmd_echo::echo(args),
         Command::Monitor(args) => cmd_echo::monitor(args),
         Command::Status(args) => cmd_status::run(args),

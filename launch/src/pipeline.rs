@@ -40,6 +40,8 @@ pub struct Pipeline {
     plans: Vec<ServicePlan>,
     topics: TopicsConfig,
     backoff: RestartBackoff,
+    /// Host time of scene time 0 (CLOCK_MONOTONIC ns).
+    epoch_ns: u64,
     _cpu_latency: Option<CpuLatencyRequest>,
 }
 
@@ -54,6 +56,7 @@ impl Pipeline {
             plans: Vec::new(),
             topics: lf.topics.clone(),
             backoff: lf.restart,
+            epoch_ns: 0,
             _cpu_latency: None,
         };
         pipeline.write_specs(lf)?;
@@ -74,6 +77,7 @@ impl Pipeline {
             None => None,
         };
         let epoch_ns = monotonic_ns();
+        self.epoch_ns = epoch_ns;
         // Every service's config is checked before any process starts.
         let contexts = lf.contexts(&self.instance, &self.run_dir, epoch_ns, scene.clone());
         let ports = lf.check_services(&contexts).map_err(PipelineError::Check)?;
@@ -104,6 +108,11 @@ impl Pipeline {
             });
         }
         Ok(())
+    }
+
+    /// Host time of scene time 0 (CLOCK_MONOTONIC ns).
+    pub fn epoch_ns(&self) -> u64 {
+        self.epoch_ns
     }
 
     pub fn instance(&self) -> &str {
