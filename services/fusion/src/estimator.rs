@@ -864,6 +864,8 @@ pub struct Estimator {
     prestart: Vec<((u64, u8, u64), Measurement, bool)>,
     /// Scratch: the measurements a frame releases.
     released: Vec<Pending>,
+    /// Per sensor, the time of its first sample on a settled clock mapping.
+    settled_from_ns: [Option<u64>; 3],
 }
 
 impl Estimator {
@@ -892,11 +894,28 @@ impl Estimator {
             resets: 0,
             prestart: Vec::new(),
             released: Vec::new(),
+            settled_from_ns: [None; 3],
         }
     }
 
+    /// Whether a sample's clock mapping re-locks after the sensor's had settled: its time can
+    /// then be off by up to the mapping's reset threshold (a device clock stepped 300 ms), so it
+    /// is not fused. A start's settling samples are.
+    fn relocked_after_settling(&mut self, sensor: usize, time_ns: u64, unsettled: bool) -> bool {
+        let first = &mut self.settled_from_ns[sensor];
+        if !unsettled {
+            *first = Some(first.map_or(time_ns, |t| t.min(time_ns)));
+            return false;
+        }
+        first.is_some_and(|t| time_ns > t)
+    }
+
     pub fn push_tilt(&mut self, t: &TiltSample) {
-        let usable = t.flags & tilt_flags::VALID != 0 && t.eta_rad.is_finite() && t.theta_rad.is_finite();
+        let unsettled = t.flags & tilt_flags::CLOCK_RELOCKED != 0;
+        let usable = t.flags & tilt_flags::VALID != 0
+            && t.eta_rad.is_finite()
+            && t.theta_rad.is_finite()
+            && !self.relocked_after_settling(input::TILT, t.time_ns, unsettled);
         self.pending.push(Pending {
             release_ns: crate::history::tilt_received_ns(t),
             time_ns: t.time_ns,
@@ -910,7 +929,7 @@ impl Estimator {
             } else {
                 Measurement::Rejected { sensor: input::TILT }
             },
-            unsettled: t.flags & tilt_flags::CLOCK_RELOCKED != 0,
+            unsettled,
         });
     }
 
@@ -920,10 +939,12 @@ impl Estimator {
             zenith_rad: s.zenith_rad,
             slope_distance_m: s.slope_distance_m,
         };
+        let unsettled = s.flags & station_flags::CLOCK_RELOCKED != 0;
         let usable = s.flags & station_flags::VALID != 0
             && s.flags & station_flags::ANGLES_ONLY == 0
             && m.is_finite()
-            && m.slope_distance_m > 0.0;
+            && m.slope_distance_m > 0.0
+            && !self.relocked_after_settling(input::STATION, s.time_ns, unsettled);
         self.pending.push(Pending {
             release_ns: crate::history::station_received_ns(s),
             time_ns: s.time_ns,
@@ -936,7 +957,7 @@ impl Estimator {
                     sensor: input::STATION,
                 }
             },
-            unsettled: s.flags & station_flags::CLOCK_RELOCKED != 0,
+            unsettled,
         });
     }
 
@@ -1399,8 +1420,8 @@ impl Estimator {
         let idx = self.chain.iter().position(|e| e.key() == key);
         let mut pose = pose_from_parts(spot, flags);
         let mut newest = [None::<(u64, u64)>; 3];
-        // Per sensor: when it last rejected a sample; whether its newest usable one has an
-        // unsettled time.
+        // Per sensor: when it last rejected a sample; whether its newest one has an unsettled
+        // time.
         let mut last_rejected_ns = [None::<u64>; 3];
         let mut unsettled = [false; 3];
         // Per sensor: its newest usable sample failed its gate (the estimate disagrees with the
@@ -1421,11 +1442,11 @@ impl Estimator {
                 if sensor == input::SPOT {
                     continue;
                 }
+                unsettled[sensor] = e.unsettled;
                 if matches!(e.measurement, Measurement::Rejected { .. }) {
                     last_rejected_ns[sensor] = Some(e.time_ns);
                 } else {
                     newest[sensor] = Some((e.time_ns, e.sequence));
-                    unsettled[sensor] = e.unsettled;
                     newest_gated[sensor] = e.gated;
                 }
                 if let Measurement::Station(m) = e.measurement {
@@ -2424,6 +2445,9 @@ mod tests {
         let every = |from, to, flag: u32| flags_in(from, to).iter().all(|f| f & flag != 0);
         let none = |from, to, flag: u32| flags_in(from, to).iter().all(|f| f & flag == 0);
         assert!(every(1.01, 1.19, pose_flags::CLOCK_UNSETTLED));
+        // A re-lock after the mapping had settled (a clock step): those times can be 300 ms
+        // off, so the samples are not fused, and the station counts as missing.
+        assert!(every(1.01, 1.19, pose_flags::MISSING_STATION));
         assert!(none(1.3, 1.9, pose_flags::CLOCK_UNSETTLED));
         assert!(every(2.01, 2.49, pose_flags::MISSING_TILT));
         assert!(none(2.6, 2.9, pose_flags::MISSING_TILT));

@@ -198,10 +198,13 @@ impl ClockMapper {
                     self.config.min_samples.max(2)
                 };
                 if self.impossible_run < run_needed {
+                    // Either this sample's receive stamp or its device time is wrong (after a
+                    // forward clock step the line puts it 300 ms late): mapped by the line,
+                    // but not to be trusted until the run ends or re-locks.
                     let host = self.host_of(pred + self.slewing - min_delay);
                     return Mapped {
                         host_ns: host,
-                        relocking,
+                        relocking: true,
                         reset,
                     };
                 }
@@ -491,6 +494,24 @@ mod tests {
         assert!(m.outliers() >= 5, "{}", m.outliers());
         assert_eq!(m.resets(), 0);
         assert!(worst < 0.5e6, "{:.3} ms", worst / 1e6);
+    }
+
+    #[test]
+    fn the_samples_of_a_forward_clock_step_are_not_trusted_before_the_re_lock() {
+        // 20 Hz, the device clock 300 ms ahead from sample 200 on: the line maps the next
+        // `min_samples` samples 300 ms late until the run of impossible ones re-locks it.
+        // They said `relocking: false`, and a 1 m/s track took them 30 cm off, unflagged.
+        let mut m = ClockMapper::new(config());
+        for k in 0..260u64 {
+            let t = 1e9 + k as f64 * 50e6;
+            let step = if k >= 200 { 300e6 } else { 0.0 };
+            let r = m.map((t + step + 1e9) as u64, (t + 2e6 + (k % 3) as f64 * 1e6) as u64);
+            let error_ms = (r.host_ns as f64 - t) / 1e6;
+            if error_ms.abs() > 10.0 {
+                assert!(r.relocking, "sample {k}: {error_ms:.1} ms off, trusted");
+            }
+        }
+        assert_eq!(m.resets(), 1);
     }
 
     /// RMS mapped-time error over samples 500…999 of a 100 Hz device whose samples are
