@@ -1,37 +1,32 @@
 //! `tspose evaluate launch/dynamic.toml`: one run, three fusion processes (one per policy) on
 //! the same inputs, errors against the simulator's truth.
 
-use std::path::Path;
-use std::process::Command;
+mod common;
+use std::ffi::OsStr;
 
 #[test]
 fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let json = std::env::temp_dir().join(format!("tspose-eval-{}.json", std::process::id()));
-    let out = Command::new(env!("CARGO_BIN_EXE_tspose"))
-        .arg("evaluate")
-        .arg(root.join("dynamic.toml"))
-        .args([
-            "--duration",
-            "4",
-            // Under load the estimator can restart while the clock mappings settle (a slow CI
-            // machine: at 1.5 s, its roll σ above the limit until 2.8 s).
-            "--warmup",
-            "3",
-            "--instance",
-            &format!("t-eval-{}", std::process::id()),
-            "--json",
-        ])
-        .arg(&json)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let table = String::from_utf8_lossy(&out.stdout);
+    let launch = common::launch("dynamic.toml");
+    let args: Vec<&OsStr> = [OsStr::new("evaluate"), launch.as_os_str()]
+        .into_iter()
+        .chain(
+            [
+                "--duration",
+                "4",
+                // Under load the estimator can restart while the clock mappings settle (a slow CI
+                // machine: at 1.5 s, its roll σ above the limit until 2.8 s).
+                "--warmup",
+                "3",
+            ]
+            .iter()
+            .map(OsStr::new),
+        )
+        .collect();
+    let (r, table) = common::run_with_json(&args, "eval");
     assert!(
         table.contains("interpolate") && table.contains("position RMS ratio"),
         "{table}"
     );
-    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     for policy in [
         "latest",
         "interpolate",
@@ -91,5 +86,4 @@ fn interpolation_beats_the_naive_baseline_on_a_moving_target() {
         "{}",
         r["extrapolate"]
     );
-    std::fs::remove_file(&json).ok();
 }

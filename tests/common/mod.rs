@@ -45,6 +45,25 @@ pub fn launch(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(name)
 }
 
+/// `tspose <args> --instance t-<tag>-<pid> --json <temp file>`, which must succeed: its JSON
+/// and its standard output.
+#[allow(dead_code)]
+pub fn run_with_json(args: &[&std::ffi::OsStr], tag: &str) -> (serde_json::Value, String) {
+    let json = std::env::temp_dir().join(format!("tspose-{tag}-{}.json", std::process::id()));
+    let out = tspose()
+        .args(args)
+        .arg("--instance")
+        .arg(format!("t-{tag}-{}", std::process::id()))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let j = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    std::fs::remove_file(&json).ok();
+    (j, String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
 /// Kills the process if a test panics (services follow their launcher).
 pub struct Guard(pub Child);
 
