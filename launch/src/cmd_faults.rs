@@ -84,6 +84,12 @@ const FAULTS: &[Fault] = &[
         scene_faults: "[[camera.occlusion]]\nat_s = {at}\nduration_s = {d}\n",
     },
     Fault {
+        // A lens ghost 20 px from the spot, within its search window, as bright.
+        name: "stray_light_second_spot",
+        duration_s: 1.0,
+        scene_faults: "[[camera.stray_light]]\nat_s = {at}\nduration_s = {d}\nu_px = 20.0\nv_px = 0.0\nsigma_px = 1.5\npeak_dn = 150.0\nfollows_spot = true\n",
+    },
+    Fault {
         name: "clock_step_forward",
         duration_s: 0.0,
         scene_faults: "[[station.clock_step]]\nat_s = {at}\nstep_s = 0.3\n[[inclinometer.clock_step]]\nat_s = {at}\nstep_s = 0.3\n",
@@ -108,7 +114,6 @@ const NOT_RUN: &[(&str, &str)] = &[
         "geocom_garbage_burst",
         "needs the GeoCOM emulator in the scenario",
     ),
-    ("stray_light_second_spot", "needs a second spot in the renderer"),
     ("sigkill_camera", "needs the supervisor to kill a service mid-run"),
     ("sigkill_spot", "needs the supervisor to kill a service mid-run"),
     (

@@ -55,9 +55,20 @@ impl FrameRenderer {
     /// Renders frame `k` into the loaned frame memory of a frame publisher (every byte is
     /// written: the noise tile first); a frame of another size is sent blank.
     pub fn render_into(&self, k: u64, spot: Option<(f64, f64)>, frame: &mut FrameBuf<'_>) -> RenderedSpot {
+        self.render_into_with(k, spot, &[], frame)
+    }
+
+    /// [`FrameRenderer::render_into`] with `extra` blobs of stray light in this frame only.
+    pub fn render_into_with(
+        &self,
+        k: u64,
+        spot: Option<(f64, f64)>,
+        extra: &[StrayLight],
+        frame: &mut FrameBuf<'_>,
+    ) -> RenderedSpot {
         let (tile, mut rng) = self.tile_of(k);
         match frame.write_from(tile) {
-            Some(out) => self.draw(spot, out, &mut rng),
+            Some(out) => self.draw(spot, extra, out, &mut rng),
             None => {
                 frame.fill(0);
                 RenderedSpot {
@@ -74,7 +85,7 @@ impl FrameRenderer {
         let (tile, mut rng) = self.tile_of(k);
         let out = &mut out[..tile.len()];
         out.copy_from_slice(tile);
-        self.draw(spot, out, &mut rng)
+        self.draw(spot, &[], out, &mut rng)
     }
 
     /// The noise of frame `k`: a window of the precomputed tile at a random offset.
@@ -90,6 +101,7 @@ impl FrameRenderer {
     fn draw(
         &self,
         spot: Option<(f64, f64)>,
+        extra: &[StrayLight],
         out: &mut [u8],
         rng: &mut rand_chacha::ChaCha8Rng,
     ) -> RenderedSpot {
@@ -105,7 +117,8 @@ impl FrameRenderer {
                 peak_dn: self.config.spot_peak_dn,
             })
             .into_iter()
-            .chain(self.config.stray_light.iter().copied());
+            .chain(self.config.stray_light.iter().copied())
+            .chain(extra.iter().copied());
         for blob in blobs {
             self.draw_gaussian(&blob, out, rng, &mut drawn);
         }

@@ -288,6 +288,47 @@ pub struct CameraFaults {
     pub frame_drop: Vec<FaultInterval>,
     /// Intervals whose frames show no spot (the beam blocked).
     pub occlusion: Vec<FaultInterval>,
+    /// Blobs of stray light within an interval (a second spot: a reflection, a lamp).
+    pub stray_light: Vec<StrayLightFault>,
+}
+
+/// A blob of stray light from scene time `at_s` for `duration_s`, at pixel (`u_px`, `v_px`)
+/// or, `follows_spot`, that far from the spot (a lens ghost moves with it).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StrayLightFault {
+    pub at_s: f64,
+    pub duration_s: f64,
+    pub u_px: f64,
+    pub v_px: f64,
+    pub sigma_px: f64,
+    pub peak_dn: f64,
+    #[serde(default)]
+    pub follows_spot: bool,
+}
+
+impl StrayLightFault {
+    pub fn interval(&self) -> FaultInterval {
+        FaultInterval {
+            at_s: self.at_s,
+            duration_s: self.duration_s,
+        }
+    }
+
+    /// The blob in a frame whose spot is at `spot` (pixels; `None`: not on the sensor).
+    pub fn blob(&self, spot: Option<(f64, f64)>) -> Option<StrayLight> {
+        let (u_px, v_px) = match (self.follows_spot, spot) {
+            (false, _) => (self.u_px, self.v_px),
+            (true, Some((u, v))) => (u + self.u_px, v + self.v_px),
+            (true, None) => return None,
+        };
+        Some(StrayLight {
+            u_px,
+            v_px,
+            sigma_px: self.sigma_px,
+            peak_dn: self.peak_dn,
+        })
+    }
 }
 
 /// The `[faults]` section: per device, for the simulated sources and the emulators alike.
@@ -481,6 +522,22 @@ impl Scene {
         }
         check_intervals("faults.camera.frame_drop", &self.faults.camera.frame_drop)?;
         check_intervals("faults.camera.occlusion", &self.faults.camera.occlusion)?;
+        let stray: Vec<FaultInterval> = self
+            .faults
+            .camera
+            .stray_light
+            .iter()
+            .map(|f| f.interval())
+            .collect();
+        check_intervals("faults.camera.stray_light", &stray)?;
+        if self.faults.camera.stray_light.iter().any(|f| {
+            ![f.u_px, f.v_px].iter().all(|v| v.is_finite()) || !(f.sigma_px > 0.0) || !(f.peak_dn > 0.0)
+        }) {
+            return Err(
+                "`faults.camera.stray_light` needs finite `u_px`, `v_px` and positive `sigma_px`, `peak_dn`"
+                    .into(),
+            );
+        }
         Ok(())
     }
 

@@ -288,7 +288,16 @@ impl FrameSource for SimFrameSource {
         // The frame is here; drawing it is the simulator's work, not the camera's delay.
         let arrived_ns = monotonic_ns();
         let cpu0 = thread_cpu_ns();
-        self.renderer.render_into(k, spot, pixels);
+        let stray: Vec<_> = self
+            .scene
+            .faults
+            .camera
+            .stray_light
+            .iter()
+            .filter(|f| f.interval().contains(t_s))
+            .filter_map(|f| f.blob(spot))
+            .collect();
+        self.renderer.render_into_with(k, spot, &stray, pixels);
         self.render_cpu_ns += thread_cpu_ns().saturating_sub(cpu0);
         let (w, h) = self.size();
         *header = FrameHeader {
@@ -504,5 +513,28 @@ mod tests {
         }
         // 100 fps: frames at 20 and 30 ms dropped, the one at 50 ms occluded.
         assert_eq!(seen, vec![(1, false), (2, false), (5, false), (6, true)]);
+    }
+
+    #[test]
+    fn stray_light_shines_within_its_interval_beside_the_spot() {
+        let s = scene(&format!(
+            "{STILL}[[faults.camera.stray_light]]\nat_s = 0.01\nduration_s = 0.01\nu_px = 30.0\nv_px = -20.0\nsigma_px = 1.5\npeak_dn = 180.0\nfollows_spot = true\n"
+        ));
+        let mut src = SimFrameSource::new(s, 0, 0).unwrap();
+        let mut memory = vec![std::mem::MaybeUninit::<u8>::uninit(); 1280 * 1024];
+        let mut ghost = Vec::new();
+        for _ in 0..3 {
+            src.next_due_ns();
+            let mut header = FrameHeader::default();
+            let mut frame = FrameBuf::new(&mut memory);
+            let truth = src.fill(&mut header, &mut frame).unwrap();
+            let pixels = frame.pixels_mut().unwrap();
+            let (u, v) = (
+                (truth.spot_u_px + 30.0).round() as usize,
+                (truth.spot_v_px - 20.0).round() as usize,
+            );
+            ghost.push(pixels[v * 1280 + u] > 120);
+        }
+        assert_eq!(ghost, vec![false, true, false], "only the frame at 10 ms");
     }
 }
