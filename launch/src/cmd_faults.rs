@@ -213,7 +213,8 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
         let fps = scene
             .get("camera")
             .and_then(|c| c.get("fps"))
-            .and_then(|v| v.as_float())
+            .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
+            .filter(|fps| *fps > 0.0)
             .unwrap_or(100.0);
         scene.insert(
             "faults".into(),
