@@ -323,6 +323,28 @@ mod tests {
     }
 
     #[test]
+    fn a_fault_the_emulator_cannot_inject_refuses_the_launch_file() {
+        let dir = std::env::temp_dir().join(format!("tspose-emu-fault-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("l.toml");
+        std::fs::write(
+            &path,
+            "[scene.trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[[scene.faults.station.stall]]\nat_s = 1.0\nduration_s = 1.0\n\n[[service]]\nname = \"ts\"\nkind = \"emulator\"\nconfig = { device = \"geocom\", link = \"/tmp/ts.tty\" }\n",
+        )
+        .unwrap();
+        let lf = LaunchFile::load(&path).unwrap();
+        let scene = dir.join("scene.toml");
+        std::fs::write(&scene, toml::to_string(lf.scene.as_ref().unwrap()).unwrap()).unwrap();
+        let contexts = lf.contexts("t", &dir, 0, Some(scene));
+        let e = format!("{:#}", lf.check_services(&contexts).unwrap_err());
+        let _ = std::fs::remove_dir_all(&dir);
+        assert!(
+            e.contains("service `ts`") && e.contains("faults.station.stall"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn the_scene_calibration_is_found_next_to_the_launch_file() {
         let dir = std::env::temp_dir().join(format!("tspose-scene-cal-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -260,7 +260,8 @@ static EMULATOR: Kind<EmulatorConfig> = Kind {
     paced_by: None,
     check: |c, ctx| {
         c.validate().map_err(anyhow::Error::msg)?;
-        needs_scene(ctx)?;
+        tspose_sim::emulators::service::unemulated_faults(c.device, &scene(ctx)?)
+            .map_err(anyhow::Error::msg)?;
         Ok(Ports::default())
     },
     run: |rt, ctx, c| Ok(tspose_sim::emulators::service::run(rt, ctx, &c)?),

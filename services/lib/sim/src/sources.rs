@@ -440,6 +440,21 @@ mod tests {
         assert!(SimFrameSource::new(outside, 0, 0).is_err());
     }
 
+    /// The first `n` frames of the scene's camera (1280×1024), each looked at by `look`.
+    fn frames<T>(s: Scene, n: usize, mut look: impl FnMut(&FrameHeader, &Truth, &[u8]) -> T) -> Vec<T> {
+        let mut src = SimFrameSource::new(s, 0, 0).unwrap();
+        let mut memory = vec![std::mem::MaybeUninit::<u8>::uninit(); 1280 * 1024];
+        (0..n)
+            .map(|_| {
+                src.next_due_ns();
+                let mut header = FrameHeader::default();
+                let mut frame = FrameBuf::new(&mut memory);
+                let truth = src.fill(&mut header, &mut frame).unwrap();
+                look(&header, &truth, frame.pixels_mut().unwrap())
+            })
+            .collect()
+    }
+
     const STILL: &str = "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n";
 
     #[test]
@@ -501,16 +516,9 @@ mod tests {
         let s = scene(&format!(
             "{STILL}[[faults.camera.frame_drop]]\nat_s = 0.02\nduration_s = 0.02\n[[faults.camera.occlusion]]\nat_s = 0.05\nduration_s = 0.01\n"
         ));
-        let mut src = SimFrameSource::new(s, 0, 0).unwrap();
-        let mut memory = vec![std::mem::MaybeUninit::<u8>::uninit(); 1280 * 1024];
-        let mut seen = Vec::new();
-        for _ in 0..4 {
-            src.next_due_ns();
-            let mut header = FrameHeader::default();
-            let mut frame = FrameBuf::new(&mut memory);
-            let truth = src.fill(&mut header, &mut frame).unwrap();
-            seen.push((header.sequence, truth.spot_u_px.is_nan()));
-        }
+        let seen = frames(s, 4, |header, truth, _| {
+            (header.sequence, truth.spot_u_px.is_nan())
+        });
         // 100 fps: frames at 20 and 30 ms dropped, the one at 50 ms occluded.
         assert_eq!(seen, vec![(1, false), (2, false), (5, false), (6, true)]);
     }
@@ -520,21 +528,13 @@ mod tests {
         let s = scene(&format!(
             "{STILL}[[faults.camera.stray_light]]\nat_s = 0.01\nduration_s = 0.01\nu_px = 30.0\nv_px = -20.0\nsigma_px = 1.5\npeak_dn = 180.0\nfollows_spot = true\n"
         ));
-        let mut src = SimFrameSource::new(s, 0, 0).unwrap();
-        let mut memory = vec![std::mem::MaybeUninit::<u8>::uninit(); 1280 * 1024];
-        let mut ghost = Vec::new();
-        for _ in 0..3 {
-            src.next_due_ns();
-            let mut header = FrameHeader::default();
-            let mut frame = FrameBuf::new(&mut memory);
-            let truth = src.fill(&mut header, &mut frame).unwrap();
-            let pixels = frame.pixels_mut().unwrap();
+        let ghost = frames(s, 3, |_, truth, pixels| {
             let (u, v) = (
                 (truth.spot_u_px + 30.0).round() as usize,
                 (truth.spot_v_px - 20.0).round() as usize,
             );
-            ghost.push(pixels[v * 1280 + u] > 120);
-        }
+            pixels[v * 1280 + u] > 120
+        });
         assert_eq!(ghost, vec![false, true, false], "only the frame at 10 ms");
     }
 }

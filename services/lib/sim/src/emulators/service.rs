@@ -252,9 +252,7 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: &EmulatorConfig) -> Resul
         .scene_path
         .as_ref()
         .ok_or_else(|| EmulatorServiceError::Config("an emulator needs the launch file's [scene]".into()))?;
-    let scene = Scene::load_relative_to(scene_path, &ctx.base_dir)?;
-    unemulated_faults(config.device, &scene).map_err(EmulatorServiceError::Config)?;
-    let handle = config.spawn(scene, ctx.epoch_ns)?;
+    let handle = config.spawn(Scene::load_relative_to(scene_path, &ctx.base_dir)?, ctx.epoch_ns)?;
     let _link = match &config.link {
         Some(link) => Some(PortLink::create(Path::new(link), handle.path())?),
         None => None,
@@ -266,8 +264,9 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: &EmulatorConfig) -> Resul
     Ok(result?)
 }
 
-/// The scene's faults that only the simulated sources inject, refused rather than ignored.
-fn unemulated_faults(device: EmulatedDevice, scene: &Scene) -> Result<(), String> {
+/// The scene's faults that only the simulated sources inject, refused (with the launch file,
+/// before any process starts) rather than ignored.
+pub fn unemulated_faults(device: EmulatedDevice, scene: &Scene) -> Result<(), String> {
     let (key, f) = match device {
         EmulatedDevice::Geocom => ("station", &scene.faults.station),
         _ => ("inclinometer", &scene.faults.inclinometer),
