@@ -1,23 +1,56 @@
 //! `tspose faults --quick --only …`: a device clock stepping forward and a short lock loss
-//! on the 1 m/s line leave no unflagged pose outside its covariance, and the poses recover.
+//! on the 1 m/s line leave no unflagged pose outside its covariance, and the poses recover; so
+//! do a SIGKILL of the fusion and a recorder on a full disk beside the pipeline.
 
 mod common;
 use std::ffi::OsStr;
 
-#[test]
-fn a_clock_step_and_a_lock_loss_leave_no_unflagged_pose_beyond_5_sigma() {
+fn faults_quick(only: &str, tag: &str) -> (serde_json::Value, String) {
     let launch = common::launch("dynamic.toml");
+    let rest = ["--quick", "--only", only];
     let args: Vec<&OsStr> = ["faults", "--launch"]
         .iter()
         .map(OsStr::new)
         .chain([launch.as_os_str()])
-        .chain(
-            ["--quick", "--only", "clock_step_forward,station_lock_loss_0.5s"]
-                .iter()
-                .map(OsStr::new),
-        )
+        .chain(rest.iter().map(OsStr::new))
         .collect();
-    let (j, table) = common::run_with_json(&args, "faults");
+    common::run_with_json(&args, tag)
+}
+
+#[test]
+fn a_killed_fusion_recovers_in_3_s_and_a_full_disk_stops_only_the_recorder() {
+    let (j, table) = faults_quick("sigkill_fusion,recorder_disk_full", "faults-kill");
+    let rows = j["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 4, "{table}");
+    for r in rows {
+        let (fault, policy) = (r["fault"].as_str().unwrap(), r["policy"].as_str().unwrap());
+        assert_eq!(
+            r["beyond_5sigma_unflagged"].as_u64(),
+            Some(0),
+            "{fault} {policy}: {table}"
+        );
+        let recovery = r["recovery_ms"].as_f64();
+        let limit_ms = if fault == "sigkill_fusion" { 3000.0 } else { 1000.0 };
+        assert!(
+            recovery.is_some_and(|ms| ms <= limit_ms),
+            "{fault} {policy}: {table}"
+        );
+        if fault == "recorder_disk_full" {
+            // The pipeline did not notice; the recorder said why it stopped, and what it wrote
+            // is readable.
+            assert_eq!(r["lost"].as_u64(), Some(0), "{table}");
+            let beside = r["beside"].as_str().unwrap();
+            assert!(
+                beside.contains("File too large") && beside.contains("readable"),
+                "{beside}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_clock_step_and_a_lock_loss_leave_no_unflagged_pose_beyond_5_sigma() {
+    let (j, table) = faults_quick("clock_step_forward,station_lock_loss_0.5s", "faults");
     let rows = j["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 4, "{table}");
     for r in rows {
@@ -37,5 +70,5 @@ fn a_clock_step_and_a_lock_loss_leave_no_unflagged_pose_beyond_5_sigma() {
             "{fault} {policy}: {table}"
         );
     }
-    assert_eq!(j["not_run"].as_array().unwrap().len(), 8);
+    assert_eq!(j["not_run"].as_array().unwrap().len(), 1);
 }

@@ -57,7 +57,7 @@ fn parse_policy(name: &str) -> Result<Policy, String> {
 }
 
 /// The pose topic of a policy's fusion service.
-fn pose_topic(policy: Policy) -> String {
+pub(crate) fn pose_topic(policy: Policy) -> String {
     format!("pose-{}", policy.name())
 }
 
@@ -392,20 +392,47 @@ pub(crate) fn run_once(
     duration_s: f64,
     warmup_s: f64,
 ) -> Result<(Vec<PolicyStream>, u64)> {
+    let (streams, epoch_ns, ()) = run_once_with(lf, instance, policies, duration_s, warmup_s, &[], |_| ())?;
+    Ok((streams, epoch_ns))
+}
+
+/// A service killed with SIGKILL at a scene time (s), as a crash would.
+pub(crate) struct ScheduledKill {
+    pub service: String,
+    pub at_s: f64,
+}
+
+/// [`run_once`] with faults beside the scene's: services killed at scene times, and a
+/// companion (made from the run's epoch, host ns of scene time 0) that the run loop feeds
+/// like the evaluation and hands back at the end.
+pub(crate) fn run_once_with<C: for<'s> Observer<'s>>(
+    lf: &LaunchFile,
+    instance: &str,
+    policies: &[Policy],
+    duration_s: f64,
+    warmup_s: f64,
+    kills: &[ScheduledKill],
+    companion: impl FnOnce(u64) -> C,
+) -> Result<(Vec<PolicyStream>, u64, C)> {
     check_instance(instance)?;
     let duration = run_duration(Some(duration_s + warmup_s.max(0.0)))?;
     let pipeline = Pipeline::prepare(lf, instance)?;
+    let epoch_ns = pipeline.epoch_ns();
     let rt = pipeline.runtime()?;
     let topics = EvaluationTopics::open(&rt, policies)?;
     let mut evaluation = Evaluation::new(&topics, warmup_s);
     let mut supervisor = pipeline.supervisor();
+    for k in kills {
+        supervisor.kill_at(&k.service, epoch_ns + (k.at_s.max(0.0) * 1e9) as u64)?;
+    }
+    let mut companion = companion(epoch_ns);
     let outcome = supervisor
-        .run(&rt, &mut [&mut evaluation], duration)
+        .run(&rt, &mut [&mut evaluation, &mut companion], duration)
         .context("evaluation run")?;
     if let Some(e) = outcome.failure {
         return Err(anyhow::Error::from(e).context("evaluation run"));
     }
-    Ok((evaluation.into_streams(), pipeline.epoch_ns()))
+    Ok((evaluation.into_streams(), epoch_ns, companion))
 }
 
 pub fn run(args: &EvaluateArgs) -> Result<()> {

@@ -5,12 +5,17 @@
 //! (6-DOF NEES above the χ²₆ 99.7 % quantile, any DOF beyond 5σ), how long after the fault's
 //! end the first clean pose came, and how many frames got no valid pose during the fault.
 
-use crate::cmd_evaluate::{PolicyReport, run_once, with_fusion_per_policy};
+use crate::cmd_evaluate::{PolicyReport, ScheduledKill, pose_topic, run_once_with, with_fusion_per_policy};
 use crate::launchfile::LaunchFile;
+use crate::supervisor::Observer;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use tspose_fusion::Policy;
+use tspose_ipc_types::Pose;
+use tspose_node::{Input, Runtime, TopicsConfig, monotonic_ns};
 
 #[derive(clap::Args)]
 pub struct FaultsArgs {
@@ -39,98 +44,143 @@ pub struct FaultsArgs {
     json: Option<PathBuf>,
 }
 
-/// One fault of the matrix: its name, how long it lasts, and its `[scene.faults]` (TOML, with
-/// `{at}` and `{end}` for its start and end in scene time, `{d}` for its duration).
+/// One fault of the matrix: its name, how long it lasts, and how it is injected.
 struct Fault {
     name: &'static str,
     duration_s: f64,
-    scene_faults: &'static str,
+    injection: Injection,
 }
+
+/// How a fault enters the run.
+#[derive(Clone, Copy)]
+enum Injection {
+    /// `[scene.faults]` (TOML, with `{at}` for its start in scene time and `{d}` for its
+    /// duration), injected by the simulated sources.
+    Scene(&'static str),
+    /// SIGKILL of every service of this kind at the fault's start; the launcher restarts it.
+    Kill(&'static str),
+    /// A subscriber of the frames and the poses that takes what arrived only every
+    /// [`SLOW_SUBSCRIBER_PERIOD`], for the fault's duration.
+    SlowSubscriber,
+    /// `tspose record` from the fault's start on, its file not allowed to grow past
+    /// [`RECORDER_FILE_LIMIT_BYTES`] (RLIMIT_FSIZE: its writes fail as on a full disk).
+    RecorderDiskFull,
+}
+
+/// How often the slow subscriber looks at what arrived.
+const SLOW_SUBSCRIBER_PERIOD: std::time::Duration = std::time::Duration::from_millis(250);
+/// The size the recorder's file may reach in `recorder_disk_full`.
+const RECORDER_FILE_LIMIT_BYTES: u64 = 16_000_000;
 
 const FAULTS: &[Fault] = &[
     Fault {
         name: "station_lock_loss_0.5s",
         duration_s: 0.5,
-        scene_faults: "[[station.lock_loss]]\nat_s = {at}\nduration_s = {d}\n",
+        injection: Injection::Scene("[[station.lock_loss]]\nat_s = {at}\nduration_s = {d}\n"),
     },
     Fault {
         name: "station_lock_loss_3s",
         duration_s: 3.0,
-        scene_faults: "[[station.lock_loss]]\nat_s = {at}\nduration_s = {d}\n",
+        injection: Injection::Scene("[[station.lock_loss]]\nat_s = {at}\nduration_s = {d}\n"),
     },
     Fault {
         name: "station_stall_2s",
         duration_s: 2.0,
-        scene_faults: "[[station.stall]]\nat_s = {at}\nduration_s = {d}\n",
+        injection: Injection::Scene("[[station.stall]]\nat_s = {at}\nduration_s = {d}\n"),
     },
     Fault {
         name: "tilt_out_of_range",
         duration_s: 1.0,
-        scene_faults: "[[inclinometer.out_of_range]]\nat_s = {at}\nduration_s = {d}\n",
+        injection: Injection::Scene("[[inclinometer.out_of_range]]\nat_s = {at}\nduration_s = {d}\n"),
     },
     Fault {
         name: "tilt_dropout_1s",
         duration_s: 1.0,
-        scene_faults: "[[inclinometer.stall]]\nat_s = {at}\nduration_s = {d}\n",
+        injection: Injection::Scene("[[inclinometer.stall]]\nat_s = {at}\nduration_s = {d}\n"),
     },
     Fault {
         name: "camera_frame_drop_burst",
         duration_s: 0.3,
-        scene_faults: "[[camera.frame_drop]]\nat_s = {at}\nduration_s = {d}\n",
+        injection: Injection::Scene("[[camera.frame_drop]]\nat_s = {at}\nduration_s = {d}\n"),
     },
     Fault {
         name: "spot_occluded_1s",
         duration_s: 1.0,
-        scene_faults: "[[camera.occlusion]]\nat_s = {at}\nduration_s = {d}\n",
+        injection: Injection::Scene("[[camera.occlusion]]\nat_s = {at}\nduration_s = {d}\n"),
     },
     Fault {
         // A lens ghost 20 px from the spot, within its search window, as bright.
         name: "stray_light_second_spot",
         duration_s: 1.0,
-        scene_faults: "[[camera.stray_light]]\nat_s = {at}\nduration_s = {d}\nu_px = 20.0\nv_px = 0.0\nsigma_px = 1.5\npeak_dn = 150.0\nfollows_spot = true\n",
+        injection: Injection::Scene(
+            "[[camera.stray_light]]\nat_s = {at}\nduration_s = {d}\nu_px = 20.0\nv_px = 0.0\nsigma_px = 1.5\npeak_dn = 150.0\nfollows_spot = true\n",
+        ),
     },
     Fault {
         name: "clock_step_forward",
         duration_s: 0.0,
-        scene_faults: "[[station.clock_step]]\nat_s = {at}\nstep_s = 0.3\n[[inclinometer.clock_step]]\nat_s = {at}\nstep_s = 0.3\n",
+        injection: Injection::Scene(
+            "[[station.clock_step]]\nat_s = {at}\nstep_s = 0.3\n[[inclinometer.clock_step]]\nat_s = {at}\nstep_s = 0.3\n",
+        ),
     },
     Fault {
         name: "clock_step_back",
         duration_s: 0.0,
-        scene_faults: "[[station.clock_step]]\nat_s = {at}\nstep_s = -0.3\n[[inclinometer.clock_step]]\nat_s = {at}\nstep_s = -0.3\n",
+        injection: Injection::Scene(
+            "[[station.clock_step]]\nat_s = {at}\nstep_s = -0.3\n[[inclinometer.clock_step]]\nat_s = {at}\nstep_s = -0.3\n",
+        ),
     },
     Fault {
         // Hole 1: a first sample 300 ms late must not lock the mapping late for good. It
         // happens at the start; its recovery counts from the first scored pose.
         name: "late_first_clock_sample",
         duration_s: 0.0,
-        scene_faults: "[station]\nfirst_sample_late_ms = 300\n[inclinometer]\nfirst_sample_late_ms = 300\n",
+        injection: Injection::Scene(
+            "[station]\nfirst_sample_late_ms = 300\n[inclinometer]\nfirst_sample_late_ms = 300\n",
+        ),
+    },
+    Fault {
+        name: "sigkill_camera",
+        duration_s: 0.0,
+        injection: Injection::Kill("camera"),
+    },
+    Fault {
+        name: "sigkill_spot",
+        duration_s: 0.0,
+        injection: Injection::Kill("spot"),
+    },
+    Fault {
+        name: "sigkill_inclinometer",
+        duration_s: 0.0,
+        injection: Injection::Kill("inclinometer"),
+    },
+    Fault {
+        name: "sigkill_station",
+        duration_s: 0.0,
+        injection: Injection::Kill("station"),
+    },
+    Fault {
+        name: "sigkill_fusion",
+        duration_s: 0.0,
+        injection: Injection::Kill("fusion"),
+    },
+    Fault {
+        name: "slow_subscriber",
+        duration_s: 3.0,
+        injection: Injection::SlowSubscriber,
+    },
+    Fault {
+        name: "recorder_disk_full",
+        duration_s: 3.0,
+        injection: Injection::RecorderDiskFull,
     },
 ];
 
 /// The matrix's rows that need more than the simulated sources (and are not run yet).
-const NOT_RUN: &[(&str, &str)] = &[
-    (
-        "geocom_garbage_burst",
-        "needs the GeoCOM emulator in the scenario",
-    ),
-    ("sigkill_camera", "needs the supervisor to kill a service mid-run"),
-    ("sigkill_spot", "needs the supervisor to kill a service mid-run"),
-    (
-        "sigkill_inclinometer",
-        "needs the supervisor to kill a service mid-run",
-    ),
-    (
-        "sigkill_station",
-        "needs the supervisor to kill a service mid-run",
-    ),
-    ("sigkill_fusion", "needs the supervisor to kill a service mid-run"),
-    (
-        "slow_subscriber",
-        "needs a slow pose subscriber beside the evaluation",
-    ),
-    ("recorder_disk_full", "needs a recorder on a full file system"),
-];
+const NOT_RUN: &[(&str, &str)] = &[(
+    "geocom_garbage_burst",
+    "needs the GeoCOM emulator in the scenario",
+)];
 
 /// A policy's poses in one row of the matrix.
 #[derive(Debug, Serialize)]
@@ -147,6 +197,9 @@ pub struct FaultRow {
     pub recovery_ms: Option<f64>,
     /// Frames within the fault without a valid pose.
     pub lost: u64,
+    /// What the process beside the pipeline saw (slow subscriber, recorder).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub beside: Option<String>,
 }
 
 #[derive(Serialize)]
@@ -155,9 +208,12 @@ struct FaultsJson<'a> {
     not_run: Vec<&'static str>,
 }
 
+/// The fault's `[scene.faults]` (empty for a fault outside the scene).
 fn fault_table(f: &Fault, at_s: f64) -> Result<toml::Table> {
-    let text = f
-        .scene_faults
+    let Injection::Scene(scene_faults) = f.injection else {
+        return Ok(toml::Table::new());
+    };
+    let text = scene_faults
         .replace("{at}", &format!("{at_s:?}"))
         .replace("{d}", &format!("{:?}", f.duration_s));
     text.parse()
@@ -186,6 +242,54 @@ fn recovery_and_loss(
         .count() as u64;
     let frames = (end_ns.saturating_sub(start_ns)).div_ceil(frame_period_ns.max(1));
     (recovery_ms, frames.saturating_sub(valid_in))
+}
+
+/// How long after a SIGKILL the poses are looked at for the outage it caused (the recovery
+/// the issue allows).
+const KILL_WINDOW_NS: u64 = 3_000_000_000;
+
+/// After a SIGKILL at `kill_ns`: from the kill to the first clean pose after the last frame
+/// within [`KILL_WINDOW_NS`] that had no clean pose (flagged, or no valid pose at all), in ms
+/// (0 if there was none; `None` if no clean pose came after it), and the frames of that window
+/// without a valid pose.
+fn outage_after_kill(
+    rows: &[crate::stats::ErrorRow],
+    kill_ns: u64,
+    frame_period_ns: u64,
+) -> (Option<f64>, u64) {
+    let period = frame_period_ns.max(1);
+    let window_end = kill_ns + KILL_WINDOW_NS;
+    let mut sorted: Vec<&crate::stats::ErrorRow> = rows.iter().collect();
+    sorted.sort_by_key(|r| r.time_ns);
+    let mut last_bad: Option<u64> = None;
+    let mut prev: Option<u64> = None;
+    for r in sorted
+        .iter()
+        .filter(|r| r.time_ns + period >= kill_ns && r.time_ns < window_end)
+    {
+        if let Some(p) = prev
+            && r.time_ns.saturating_sub(p) > period + period / 2
+        {
+            last_bad = Some(r.time_ns - period);
+        }
+        if !r.clean {
+            last_bad = Some(r.time_ns);
+        }
+        prev = Some(r.time_ns);
+    }
+    let recovery_ms = match last_bad {
+        _ if prev.is_none_or(|p| p < kill_ns) => None,
+        None => Some(0.0),
+        Some(bad) => sorted
+            .iter()
+            .find(|r| r.clean && r.time_ns > bad)
+            .map(|r| r.time_ns.saturating_sub(kill_ns) as f64 * 1e-6),
+    };
+    let valid_in = sorted
+        .iter()
+        .filter(|r| r.time_ns >= kill_ns && r.time_ns < window_end)
+        .count() as u64;
+    (recovery_ms, (KILL_WINDOW_NS / period).saturating_sub(valid_in))
 }
 
 pub fn run(args: &FaultsArgs) -> Result<()> {
@@ -223,13 +327,62 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
         let lf = with_fusion_per_policy(lf, &args.launch, &policies)?;
         let instance = format!("{base_instance}-{i}");
         tracing::info!("fault {}/{}: {}", i + 1, faults.len(), f.name);
-        let (streams, epoch_ns) = run_once(&lf, &instance, &policies, duration, args.warmup)
-            .with_context(|| format!("fault {}", f.name))?;
+        let kills: Vec<ScheduledKill> = match f.injection {
+            Injection::Kill(kind) => lf
+                .services
+                .iter()
+                .filter(|s| s.kind == kind)
+                .map(|s| ScheduledKill {
+                    service: s.name.clone(),
+                    at_s: args.fault_at_s,
+                })
+                .collect(),
+            _ => Vec::new(),
+        };
+        if let Injection::Kill(kind) = f.injection
+            && kills.is_empty()
+        {
+            bail!(
+                "fault {}: {} has no {kind} service",
+                f.name,
+                args.launch.display()
+            );
+        }
+        let topics = lf.topics.clone();
+        let pose_topics: Vec<String> = policies.iter().map(|&p| pose_topic(p)).collect();
+        let (streams, epoch_ns, beside) = run_once_with(
+            &lf,
+            &instance,
+            &policies,
+            duration,
+            args.warmup,
+            &kills,
+            |epoch_ns| {
+                let start_ns = epoch_ns + (args.fault_at_s * 1e9) as u64;
+                Beside::new(
+                    f.injection,
+                    &instance,
+                    topics,
+                    pose_topics,
+                    start_ns,
+                    start_ns + (f.duration_s * 1e9) as u64,
+                )
+            },
+        )
+        .with_context(|| format!("fault {}", f.name))?;
+        let beside = beside.finish().with_context(|| format!("fault {}", f.name))?;
+        if let Some(b) = &beside {
+            tracing::info!("fault {}: {b}", f.name);
+        }
         let start_ns = epoch_ns + (args.fault_at_s * 1e9) as u64;
         let end_ns = start_ns + (f.duration_s * 1e9) as u64;
         for (policy, s) in policies.iter().zip(&streams) {
             let r = PolicyReport::of(s);
-            let (recovery_ms, lost) = recovery_and_loss(s.error_rows(), start_ns, end_ns, (1e9 / fps) as u64);
+            let period_ns = (1e9 / fps) as u64;
+            let (recovery_ms, lost) = match f.injection {
+                Injection::Kill(_) => outage_after_kill(s.error_rows(), start_ns, period_ns),
+                _ => recovery_and_loss(s.error_rows(), start_ns, end_ns, period_ns),
+            };
             rows.push(FaultRow {
                 fault: f.name.into(),
                 policy: policy.name().into(),
@@ -240,6 +393,7 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
                 beyond_5sigma_unflagged: r.beyond_5sigma_unflagged,
                 recovery_ms,
                 lost,
+                beside: beside.clone(),
             });
         }
     }
@@ -273,6 +427,249 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
     Ok(())
 }
 
+/// A process (or thread) beside the pipeline during a fault: a slow subscriber, a recorder on
+/// a full disk. The run loop feeds it as an [`Observer`] without inputs: it starts at the
+/// fault's start, the slow subscriber stops at its end, the recorder when the run ends.
+struct Beside {
+    injection: Injection,
+    instance: String,
+    topics: TopicsConfig,
+    pose_topics: Vec<String>,
+    start_ns: u64,
+    end_ns: u64,
+    state: BesideState,
+}
+
+enum BesideState {
+    Waiting,
+    Slow {
+        stop: Arc<AtomicBool>,
+        thread: std::thread::JoinHandle<Result<(u64, u64)>>,
+    },
+    Recording {
+        child: std::process::Child,
+        dir: PathBuf,
+    },
+    /// Not started (nothing to do, or the run ended before the fault).
+    Idle,
+    Ended(Result<String>),
+}
+
+impl Beside {
+    fn new(
+        injection: Injection,
+        instance: &str,
+        topics: TopicsConfig,
+        pose_topics: Vec<String>,
+        start_ns: u64,
+        end_ns: u64,
+    ) -> Self {
+        let state = match injection {
+            Injection::SlowSubscriber | Injection::RecorderDiskFull => BesideState::Waiting,
+            _ => BesideState::Idle,
+        };
+        Self {
+            injection,
+            instance: instance.to_string(),
+            topics,
+            pose_topics,
+            start_ns,
+            end_ns,
+            state,
+        }
+    }
+
+    fn start(&mut self) -> Result<BesideState> {
+        match self.injection {
+            Injection::SlowSubscriber => {
+                let stop = Arc::new(AtomicBool::new(false));
+                let (instance, topics, pose_topics) = (
+                    self.instance.clone(),
+                    self.topics.clone(),
+                    self.pose_topics.clone(),
+                );
+                let flag = stop.clone();
+                let thread = std::thread::Builder::new()
+                    .name("slow-subscriber".into())
+                    .spawn(move || slow_subscriber(&instance, topics, &pose_topics, &flag))
+                    .context("cannot start the slow subscriber")?;
+                Ok(BesideState::Slow { stop, thread })
+            }
+            Injection::RecorderDiskFull => {
+                let dir = private_dir(&format!("tspose-faults-{}", self.instance))?;
+                let child = spawn_limited_recorder(&self.instance, &dir)?;
+                Ok(BesideState::Recording { child, dir })
+            }
+            _ => Ok(BesideState::Idle),
+        }
+    }
+
+    fn end(&mut self) {
+        let state = std::mem::replace(&mut self.state, BesideState::Idle);
+        self.state = match state {
+            BesideState::Slow { stop, thread } => {
+                stop.store(true, Ordering::Relaxed);
+                BesideState::Ended(match thread.join() {
+                    Ok(Ok((taken, lost))) => Ok(format!(
+                        "the slow subscriber took {taken} messages, {lost} were overwritten before it looked"
+                    )),
+                    Ok(Err(e)) => Err(e.context("the slow subscriber")),
+                    Err(_) => Err(anyhow::anyhow!("the slow subscriber panicked")),
+                })
+            }
+            BesideState::Recording { child, dir } => BesideState::Ended(end_recorder(child, &dir)),
+            other => other,
+        };
+    }
+
+    /// What it saw; an error if it could not do its part.
+    fn finish(mut self) -> Result<Option<String>> {
+        self.end();
+        match self.state {
+            BesideState::Ended(r) => r.map(Some),
+            _ => Ok(None),
+        }
+    }
+}
+
+impl<'s> Observer<'s> for Beside {
+    fn inputs(&self) -> Vec<Input<'s>> {
+        Vec::new()
+    }
+    fn on_input(&mut self, _input: &str) {}
+    fn on_supervise(&mut self, _now: std::time::Instant, _down: &[&str]) {
+        let now_ns = monotonic_ns();
+        match self.state {
+            BesideState::Waiting if now_ns >= self.start_ns => {
+                self.state = match self.start() {
+                    Ok(state) => state,
+                    Err(e) => BesideState::Ended(Err(e)),
+                };
+            }
+            BesideState::Slow { .. } if now_ns >= self.end_ns => self.end(),
+            _ => {}
+        }
+    }
+    fn on_stopping(&mut self) {
+        self.end();
+    }
+}
+
+/// Subscribes to the frames and the poses and looks at them only every
+/// [`SLOW_SUBSCRIBER_PERIOD`] until `stop`: (messages taken, messages lost to overflow).
+fn slow_subscriber(
+    instance: &str,
+    topics: TopicsConfig,
+    pose_topics: &[String],
+    stop: &AtomicBool,
+) -> Result<(u64, u64)> {
+    let rt = Runtime::new_tool(
+        instance,
+        &format!("slow-subscriber-{}", std::process::id()),
+        topics,
+    )?;
+    let frames = rt.frame_subscriber()?;
+    let poses = pose_topics
+        .iter()
+        .map(|t| rt.subscriber::<Pose>(t))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut taken = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(SLOW_SUBSCRIBER_PERIOD);
+        frames.drain(|_, _| taken += 1)?;
+        for p in &poses {
+            p.drain(|_| taken += 1)?;
+        }
+    }
+    let lost = frames.lost() + poses.iter().map(|p| p.lost()).sum::<u64>();
+    Ok((taken, lost))
+}
+
+/// A fresh directory only this user can enter.
+fn private_dir(name: &str) -> Result<PathBuf> {
+    use std::os::unix::fs::DirBuilderExt;
+    let dir = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+    std::fs::DirBuilder::new()
+        .mode(0o700)
+        .create(&dir)
+        .with_context(|| format!("cannot create {}", dir.display()))?;
+    Ok(dir)
+}
+
+/// `tspose record` of the acquisition topics into `dir`, its files limited to
+/// [`RECORDER_FILE_LIMIT_BYTES`] as a full disk would limit them.
+fn spawn_limited_recorder(instance: &str, dir: &std::path::Path) -> Result<std::process::Child> {
+    use std::os::unix::process::CommandExt;
+    let exe = std::env::current_exe().context("cannot find the tspose binary")?;
+    let log = std::fs::File::create(dir.join("recorder.log")).context("cannot create the recorder's log")?;
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args([
+        "record",
+        "--instance",
+        instance,
+        "--topics",
+        "frames,spot,tilt,station,truth",
+    ])
+    .arg("--output")
+    .arg(dir.join("recording.mcap"))
+    .stdin(std::process::Stdio::null())
+    .stdout(std::process::Stdio::null())
+    .stderr(log);
+    // SAFETY: setrlimit(2) and signal(2) only (async-signal-safe, no allocation): the file
+    // may not grow past the limit, and a write past it fails with EFBIG instead of raising
+    // SIGXFSZ, as a write to a full disk fails with ENOSPC.
+    unsafe {
+        cmd.pre_exec(|| {
+            let limit = libc::rlimit {
+                rlim_cur: RECORDER_FILE_LIMIT_BYTES as libc::rlim_t,
+                rlim_max: RECORDER_FILE_LIMIT_BYTES as libc::rlim_t,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &limit) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            Ok(())
+        });
+    }
+    cmd.spawn().context("cannot start the recorder")
+}
+
+/// Stops the recorder if it still runs and reads back what it wrote: the recording so far
+/// must stay readable, and the recorder must have said why it stopped.
+fn end_recorder(mut child: std::process::Child, dir: &std::path::Path) -> Result<String> {
+    if child.try_wait()?.is_none()
+        && let Some(pid) = i32::try_from(child.id())
+            .ok()
+            .and_then(rustix::process::Pid::from_raw)
+    {
+        let _ = rustix::process::kill_process(pid, rustix::process::Signal::INT);
+    }
+    let status = child.wait().context("the recorder")?;
+    let log = std::fs::read_to_string(dir.join("recorder.log")).unwrap_or_default();
+    let path = dir.join("recording.mcap");
+    let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let readable = crate::record::read_acquisition(&bytes)
+        .with_context(|| format!("{} is not readable", path.display()))?
+        .len();
+    let said = log
+        .lines()
+        .rev()
+        .find(|l| l.contains("error"))
+        .unwrap_or("nothing")
+        .trim()
+        .to_string();
+    let _ = std::fs::remove_dir_all(dir);
+    anyhow::ensure!(
+        status.code() == Some(1),
+        "the recorder on a full disk ended with {status}, not with an error (it said: {said})"
+    );
+    anyhow::ensure!(readable > 0, "nothing of the recording is readable");
+    Ok(format!(
+        "the recorder stopped ({status}: {said}); {readable} messages of {} bytes readable",
+        bytes.len()
+    ))
+}
+
 fn names() -> Vec<&'static str> {
     FAULTS.iter().map(|f| f.name).collect()
 }
@@ -300,6 +697,29 @@ mod tests {
         let mut all: Vec<&str> = names();
         all.extend(NOT_RUN.iter().map(|(n, _)| *n));
         assert_eq!(all.len(), 19, "the issue's 19 rows: {all:?}");
+    }
+
+    #[test]
+    fn a_kill_s_recovery_ends_after_its_outage_s_last_gap_or_flag() {
+        let row = |t_ms: u64, clean: bool| ErrorRow {
+            clean,
+            flags: 1,
+            time_ns: t_ms * 1_000_000,
+            error: [0.0; 6],
+            covariance: [0.0; 36],
+        };
+        // Killed at 100 ms; frames every 10 ms; no poses from 100 to 150, flagged at 160 and
+        // 170, clean from 180 on.
+        let mut rows: Vec<ErrorRow> = (0..10).map(|k| row(k * 10, true)).collect();
+        rows.extend([160, 170].map(|t| row(t, false)));
+        rows.extend((18..400).map(|k| row(k * 10, true)));
+        let (recovery, lost) = outage_after_kill(&rows, 100_000_000, 10_000_000);
+        assert_eq!((recovery, lost), (Some(80.0), 6));
+        // Nothing lost, nothing flagged: recovered at once.
+        let clean: Vec<ErrorRow> = (0..400).map(|k| row(k * 10, true)).collect();
+        assert_eq!(outage_after_kill(&clean, 100_000_000, 10_000_000), (Some(0.0), 0));
+        // Poses never resume.
+        assert_eq!(outage_after_kill(&rows[..10], 100_000_000, 10_000_000).0, None);
     }
 
     #[test]

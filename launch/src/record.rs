@@ -634,11 +634,16 @@ pub fn record(args: &RecordArgs) -> Result<()> {
         rec.output.current.display()
     );
     rt.run(&ls, &mut rec)?;
-    if let Some(w) = rec.writer.take() {
-        rec.output.finish(w)?;
-    }
+    let finished = rec.writer.take().map(|w| rec.output.finish(w));
     if let Some(e) = rec.error {
-        return Err(e.context("recording"));
+        let messages: u64 = rec.output.written.iter().map(|(_, n)| n).sum();
+        return Err(e.context(format!(
+            "recording to {} stopped after {messages} messages (a full disk? what was written before the last complete chunk stays readable)",
+            rec.output.current.display()
+        )));
+    }
+    if let Some(r) = finished {
+        r?;
     }
     let lost = frames.as_ref().map_or(0, |f| f.lost());
     let messages: u64 = rec.output.written.iter().map(|(_, n)| n).sum();

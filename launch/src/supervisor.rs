@@ -67,6 +67,14 @@ pub trait Observer<'s> {
     fn on_stopping(&mut self) {}
 }
 
+/// No observer at all.
+impl<'s> Observer<'s> for () {
+    fn inputs(&self) -> Vec<Input<'s>> {
+        Vec::new()
+    }
+    fn on_input(&mut self, _input: &str) {}
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum SupervisorError {
     #[error("cannot find the tspose binary")]
@@ -83,6 +91,8 @@ pub enum SupervisorError {
     NotReady { service: String, timeout: Duration },
     #[error("service {service} exited and its restart policy is `never`")]
     NoRestart { service: String },
+    #[error("no service {service} in this pipeline")]
+    UnknownService { service: String },
     #[error("launcher event loop")]
     EventLoop(#[from] NodeError),
 }
@@ -120,6 +130,8 @@ struct Supervised {
     restart_at: Option<Instant>,
     died_at: Option<Instant>,
     restarts: Restarts,
+    /// A SIGKILL due at this host time (CLOCK_MONOTONIC ns): a fault injected on purpose.
+    kill_at_ns: Option<u64>,
 }
 
 /// The processes of one run.
@@ -181,6 +193,7 @@ impl Supervisor {
                     restart_at: None,
                     died_at: None,
                     restarts: Restarts::default(),
+                    kill_at_ns: None,
                 })
                 .collect(),
             backoff,
@@ -196,6 +209,20 @@ impl Supervisor {
             .iter()
             .map(|s| (s.plan.name.clone(), s.restarts.clone()))
             .collect()
+    }
+
+    /// Kills `service` with SIGKILL once host time reaches `at_ns` (CLOCK_MONOTONIC ns) while
+    /// the run lasts, as a crash would; its restart policy applies. Fails for an unknown name.
+    pub fn kill_at(&mut self, service: &str, at_ns: u64) -> Result<(), SupervisorError> {
+        let s = self
+            .services
+            .iter_mut()
+            .find(|s| s.plan.name == service)
+            .ok_or_else(|| SupervisorError::UnknownService {
+                service: service.to_string(),
+            })?;
+        s.kill_at_ns = Some(at_ns);
+        Ok(())
     }
 
     /// Names of the services not ready now.
@@ -368,8 +395,17 @@ impl Supervisor {
             self.mark_ready(&ev);
         }
         let now = Instant::now();
+        let now_ns = monotonic_ns();
         for i in 0..self.services.len() {
             let s = &mut self.services[i];
+            if let Some(at) = s.kill_at_ns
+                && now_ns >= at
+                && s.child.is_some()
+            {
+                s.kill_at_ns = None;
+                tracing::warn!(service = %s.plan.name, pid = s.pid, "injected fault: SIGKILL");
+                signal(s.pid, Signal::KILL);
+            }
             if let Some(child) = &mut s.child
                 && let Ok(Some(status)) = child.try_wait()
             {
@@ -536,5 +572,23 @@ mod tests {
         };
         assert!(plan.publishes("spot") && !plan.publishes("frames"));
         assert!(plan.subscribes("frames") && !plan.subscribes("spot"));
+    }
+
+    #[test]
+    fn a_kill_is_scheduled_only_for_a_service_of_the_run() {
+        let plan = ServicePlan {
+            name: "spot".into(),
+            spec_path: PathBuf::from("spot.spec.toml"),
+            restart: RestartPolicy::OnFailure,
+            start_rank: 1,
+            publishes: vec![],
+            subscribes: vec![],
+        };
+        let mut s = Supervisor::new("t", vec![plan], RestartBackoff::default());
+        assert!(s.kill_at("spot", 1).is_ok());
+        assert!(matches!(
+            s.kill_at("camera", 1),
+            Err(SupervisorError::UnknownService { .. })
+        ));
     }
 }
