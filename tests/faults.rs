@@ -70,5 +70,5 @@ fn a_clock_step_and_a_lock_loss_leave_no_unflagged_pose_beyond_5_sigma() {
             "{fault} {policy}: {table}"
         );
     }
-    assert_eq!(j["not_run"].as_array().unwrap().len(), 1);
+    assert_eq!(j["not_run"].as_array().unwrap().len(), 0);
 }

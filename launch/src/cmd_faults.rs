@@ -57,6 +57,10 @@ enum Injection {
     /// `[scene.faults]` (TOML, with `{at}` for its start in scene time and `{d}` for its
     /// duration), injected by the simulated sources.
     Scene(&'static str),
+    /// `[scene.faults]` as [`Injection::Scene`], with the station's simulated source replaced
+    /// by the GeoCOM driver and an emulated instrument on a pseudo-terminal (which injects
+    /// them).
+    EmulatedStation(&'static str),
     /// SIGKILL of every service of this kind at the fault's start; the launcher restarts it.
     Kill(&'static str),
     /// A subscriber of the frames and the poses that takes what arrived only every
@@ -87,6 +91,12 @@ const FAULTS: &[Fault] = &[
         name: "station_stall_2s",
         duration_s: 2.0,
         injection: Injection::Scene("[[station.stall]]\nat_s = {at}\nduration_s = {d}\n"),
+    },
+    Fault {
+        // Line noise on the GeoCOM link for 1 s: junk lines, replies with characters replaced.
+        name: "geocom_garbage_burst",
+        duration_s: 1.0,
+        injection: Injection::EmulatedStation("[[station.garbage_burst]]\nat_s = {at}\nduration_s = {d}\n"),
     },
     Fault {
         name: "tilt_out_of_range",
@@ -176,11 +186,59 @@ const FAULTS: &[Fault] = &[
     },
 ];
 
-/// The matrix's rows that need more than the simulated sources (and are not run yet).
-const NOT_RUN: &[(&str, &str)] = &[(
-    "geocom_garbage_burst",
-    "needs the GeoCOM emulator in the scenario",
-)];
+/// The matrix's rows not run yet (with why).
+const NOT_RUN: &[(&str, &str)] = &[];
+
+/// The station service's config in [`Injection::EmulatedStation`]: as in
+/// `launch/emulated.toml`, DistTime mapped with ≈ 2 ms of processing and 9 ms of reply on
+/// the wire at 115200 baud as the least delay.
+const EMULATED_STATION_CONFIG: &str = r#"source = "geocom"
+clock = { device_clock = true, min_delay_ms = 11.0 }
+[geocom]
+port = "${run_dir}/station.tty"
+baud = 115200
+crc = true
+timeout_ms = 500
+relock_interval_ms = 100
+"#;
+
+/// How far the polled GeoCOM link's mapped times stray (ms): on the emulator, 0.15 to 1.7 ms
+/// off within a run's first 10 s (the paced polls rarely see the least delay), against
+/// 0.06–0.15 ms for the simulated source the default is for.
+const EMULATED_STATION_TIME_SIGMA_MS: f64 = 1.0;
+
+/// The launch file with its station service on the GeoCOM driver, talking to an emulated
+/// instrument of the scene.
+fn with_emulated_station(mut lf: LaunchFile, file: &std::path::Path) -> Result<LaunchFile> {
+    let Some(station) = lf.services.iter_mut().find(|s| s.kind == "station") else {
+        bail!("{}: no station service to emulate", file.display());
+    };
+    station.config = EMULATED_STATION_CONFIG
+        .parse()
+        .context("the emulated station's config")?;
+    let mut emulator = station.clone();
+    emulator.name = format!("{}-emulator", station.name);
+    emulator.kind = "emulator".into();
+    emulator.cpus = None;
+    emulator.config = r#"device = "geocom"
+link = "${run_dir}/station.tty"
+baud = 115200
+"#
+    .parse()
+    .context("the station emulator's config")?;
+    lf.services.push(emulator);
+    for fusion in lf.services.iter_mut().filter(|s| s.kind == "fusion") {
+        let estimator = fusion
+            .config
+            .entry("estimator")
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        if let Some(t) = estimator.as_table_mut() {
+            t.entry("station_time_sigma_ms")
+                .or_insert(toml::Value::Float(EMULATED_STATION_TIME_SIGMA_MS));
+        }
+    }
+    Ok(lf)
+}
 
 /// A policy's poses in one row of the matrix.
 #[derive(Debug, Serialize)]
@@ -210,7 +268,7 @@ struct FaultsJson<'a> {
 
 /// The fault's `[scene.faults]` (empty for a fault outside the scene).
 fn fault_table(f: &Fault, at_s: f64) -> Result<toml::Table> {
-    let Injection::Scene(scene_faults) = f.injection else {
+    let (Injection::Scene(scene_faults) | Injection::EmulatedStation(scene_faults)) = f.injection else {
         return Ok(toml::Table::new());
     };
     let text = scene_faults
@@ -324,6 +382,10 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
             "faults".into(),
             toml::Value::Table(fault_table(f, args.fault_at_s)?),
         );
+        let lf = match f.injection {
+            Injection::EmulatedStation(_) => with_emulated_station(lf, &args.launch)?,
+            _ => lf,
+        };
         let lf = with_fusion_per_policy(lf, &args.launch, &policies)?;
         let instance = format!("{base_instance}-{i}");
         tracing::info!("fault {}/{}: {}", i + 1, faults.len(), f.name);

@@ -201,6 +201,45 @@ fn faults_are_counted_once_each_and_lock_loss_is_recovered() {
 }
 
 #[test]
+fn a_burst_of_line_noise_passes_no_reply_and_tracking_resumes_after_it() {
+    // From 0.5 s for 1 s every reply comes after junk lines with characters of its own
+    // replaced: with the CRC none of them may pass as an observation (`run` checks each
+    // one's distance against the scene), and tracking goes on after the burst.
+    let scene = scene("[[faults.station.garbage_burst]]\nat_s = 0.5\nduration_s = 1.0\n");
+    let epoch = monotonic_ns();
+    let emu = spawn_pty(scene.clone(), epoch, GeocomOptions { baud: 115_200 }).unwrap();
+    let link = LinkConfig::Serial {
+        path: emu.path().to_string(),
+        baud: 115_200,
+    };
+    let (burst_start, burst_end) = (epoch + 500_000_000, epoch + 1_500_000_000);
+    let mut s = session(&link, true, 400);
+    let r = run(&mut s, &scene, epoch, |s, r| {
+        s.state() == SessionState::Tracking
+            && r.observations.iter().filter(|o| o.receive_ns > burst_end).count() >= 20
+    });
+    let injected = emu.faults();
+    println!("injected {injected:?}; driver errors {}", s.errors());
+    assert!(injected.garbage >= 10, "{injected:?}");
+    // (the driver counts a run of corrupted replies as one corrupted stretch)
+    assert!(s.errors() >= 1, "{injected:?}");
+    // A reply answered just before the burst may arrive just after its start (≈ 9 ms on the
+    // wire).
+    let within: Vec<&Observation> = r
+        .observations
+        .iter()
+        .filter(|o| o.receive_ns > burst_start + 30_000_000 && o.receive_ns < burst_end)
+        .collect();
+    assert!(within.is_empty(), "{within:?}");
+    assert!(
+        r.observations.iter().filter(|o| o.receive_ns > burst_end).count() >= 20,
+        "tracking resumed"
+    );
+    drop(s);
+    emu.stop();
+}
+
+#[test]
 fn tcp_loopback_without_crc() {
     let scene = scene("[faults.station]\ngarbage_every = 5\ntruncated_every = 9\n");
     let epoch = monotonic_ns();

@@ -261,6 +261,9 @@ pub struct DeviceFaults {
     pub lock_loss: Vec<FaultInterval>,
     /// Intervals without a sample at all (a stalled link, a sensor drop-out).
     pub stall: Vec<FaultInterval>,
+    /// Intervals of line noise (GeoCOM emulator): every reply within them comes after junk
+    /// lines, with some of its characters replaced.
+    pub garbage_burst: Vec<FaultInterval>,
     /// Intervals whose readings lie beyond the sensor's range (inclinometer only).
     pub out_of_range: Vec<FaultInterval>,
     /// Steps of the device's clock.

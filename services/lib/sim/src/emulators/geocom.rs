@@ -332,6 +332,36 @@ fn run(
     }
 }
 
+/// A printable character other than `%` (which starts a reply).
+fn junk_char(rng: &mut ChaCha8Rng) -> char {
+    let c = rng.random_range(0x21u8..=0x7E);
+    char::from(if c == b'%' { b'#' } else { c })
+}
+
+/// A reply through line noise: one to three junk lines before it, and one to three of its
+/// characters replaced by others.
+fn line_noise(rng: &mut ChaCha8Rng, line: &str) -> String {
+    let mut out = String::new();
+    for _ in 0..rng.random_range(1..=3) {
+        let n = rng.random_range(4..=40);
+        out.extend((0..n).map(|_| junk_char(rng)));
+        out.push_str("\r\n");
+    }
+    let mut reply: Vec<char> = line.chars().collect();
+    for _ in 0..rng.random_range(1..=3) {
+        let i = rng.random_range(0..reply.len().max(1));
+        if let Some(c) = reply.get_mut(i) {
+            let old = *c;
+            while *c == old {
+                *c = junk_char(rng);
+            }
+        }
+    }
+    out.extend(reply);
+    out.push_str("\r\n");
+    out
+}
+
 /// The reply text (with its terminator) to one request, faults applied; `None`: silence.
 fn answer(inst: &mut Instrument, req: &Request, now_ns: u64) -> Option<String> {
     let line = match inst.handle(req, now_ns) {
@@ -346,6 +376,11 @@ fn answer(inst: &mut Instrument, req: &Request, now_ns: u64) -> Option<String> {
         None => reply_line(RC_COM_PROC_UNAVAIL, req.trid, req.crc, ""),
     };
     inst.counts.replies.fetch_add(1, Ordering::Relaxed);
+    let t_s = inst.scene_time_s(now_ns);
+    if inst.plan.faults().garbage_burst.iter().any(|b| b.contains(t_s)) {
+        inst.counts.add(Fault::Garbage);
+        return Some(line_noise(&mut inst.rng, &line));
+    }
     if req.rpc != 2167 {
         return Some(format!("{line}\r\n"));
     }
@@ -366,12 +401,7 @@ fn answer(inst: &mut Instrument, req: &Request, now_ns: u64) -> Option<String> {
         }
         Some(Fault::Garbage) => {
             let n = inst.rng.random_range(1..=16);
-            let garbage: String = (0..n)
-                .map(|_| {
-                    let c = inst.rng.random_range(0x21u8..=0x7E);
-                    char::from(if c == b'%' { b'#' } else { c })
-                })
-                .collect();
+            let garbage: String = (0..n).map(|_| junk_char(&mut inst.rng)).collect();
             format!("{garbage}{line}\r\n")
         }
         Some(Fault::Truncated) => {
