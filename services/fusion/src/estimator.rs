@@ -124,6 +124,11 @@ pub struct EstimatorConfig {
     pub initial_attitude_deg: f64,
     pub initial_angular_rate_deg_s: f64,
     pub initial_angular_acceleration_deg_s2: f64,
+    /// A spot after this long without one (ms, e.g. the beam blocked) that fails its gate
+    /// re-acquires the attitude: from the beam with the newest tilt (eqs 6–10), its σ and the
+    /// angular rates' back at their initial values, the track kept. The prediction over the
+    /// gap is no prior to gate it with.
+    pub reacquire_after_ms: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -155,6 +160,7 @@ impl Default for EstimatorConfig {
             initial_attitude_deg: 1.0,
             initial_angular_rate_deg_s: 10.0,
             initial_angular_acceleration_deg_s2: 20.0,
+            reacquire_after_ms: 100.0,
         }
     }
 }
@@ -189,6 +195,7 @@ impl EstimatorConfig {
             ),
             ("initial_jerk_m_s3", self.initial_jerk_m_s3),
             ("initial_attitude_deg", self.initial_attitude_deg),
+            ("reacquire_after_ms", self.reacquire_after_ms),
             ("initial_angular_rate_deg_s", self.initial_angular_rate_deg_s),
             (
                 "initial_angular_acceleration_deg_s2",
@@ -860,6 +867,9 @@ pub struct Estimator {
     /// Measurements that came too late for the buffer.
     pub late_dropped: u64,
     pub resets: u64,
+    /// Attitudes re-acquired from a spot after a gap (see `reacquire_after_ms`; a re-filter
+    /// over the same spot counts again).
+    pub reacquisitions: u64,
     /// Measurements released before the chain starts, by key.
     prestart: Vec<((u64, u8, u64), Measurement, bool)>,
     /// Scratch: the measurements a frame releases.
@@ -892,6 +902,7 @@ impl Estimator {
             waiting: VecDeque::new(),
             late_dropped: 0,
             resets: 0,
+            reacquisitions: 0,
             prestart: Vec::new(),
             released: Vec::new(),
             settled_from_ns: [None; 3],
@@ -1114,6 +1125,17 @@ impl Estimator {
             let previous_run = previous.map_or(0, |j| self.chain[j].gated_run);
             let mut prior = predict(&before, dt, &self.cfg);
             let (mut post, mut gated) = models.fuse(&prior, &measurement, &self.cfg);
+            if gated
+                && let Measurement::Spot(spot) = measurement
+                && self.spot_gap_s(i) * 1e3 >= self.cfg.reacquire_after_ms
+                && let Some(fresh) = self.reacquired(&prior, i, spot)
+            {
+                let (p, g) = models.fuse(&fresh, &measurement, &self.cfg);
+                if !g {
+                    (prior, post, gated) = (fresh, p, g);
+                    self.reacquisitions += 1;
+                }
+            }
             if gated && self.chain[i].onset {
                 // A manoeuvre began since this sensor's previous measurement: retried with the
                 // covariance it needs (a step of the highest derivative within that interval).
@@ -1374,6 +1396,55 @@ impl Estimator {
     }
 
     /// The index of the previous measurement of the sensor of entry `i`.
+    /// Seconds since the spot before chain entry `i` (infinite without one in the chain).
+    fn spot_gap_s(&self, i: usize) -> f64 {
+        let t = self.chain[i].time_ns;
+        self.chain
+            .range(..i)
+            .rev()
+            .find(|e| matches!(e.measurement, Measurement::Spot(_)))
+            .map_or(f64::INFINITY, |e| (t - e.time_ns) as f64 * 1e-9)
+    }
+
+    /// `prior` with the attitude from `spot` and the newest tilt before chain entry `i` at
+    /// the prior's position (eqs 6–10), its σ and the angular rates' at their initial values,
+    /// uncorrelated with the rest; `None` when the model rejects them.
+    fn reacquired(&self, prior: &Belief, i: usize, spot: PixelPoint) -> Option<Belief> {
+        let tilt = self.chain.range(..i).rev().find_map(|e| match e.measurement {
+            Measurement::Tilt(t) => Some(t),
+            _ => None,
+        })?;
+        let obs = RawObservation {
+            station: StationMeasurement::from_position_m(&prior.x.p),
+            tilt,
+            spot,
+        };
+        let sol = solve_pose_with(&obs, &self.cal, tspose_model::ModelChecks::ALL).ok()?;
+        let mut b = *prior;
+        b.x.r = sol.pose.rotation();
+        b.x.w = Vector3::zeros();
+        b.x.al = Vector3::zeros();
+        for k in TH..AL + 3 {
+            b.p.row_mut(k).fill(0.0);
+            b.p.column_mut(k).fill(0.0);
+        }
+        let c = &self.cfg;
+        for (k, s) in [
+            (TH, c.initial_attitude_deg.to_radians()),
+            (W, c.initial_angular_rate_deg_s.to_radians()),
+            (AL, c.initial_angular_acceleration_deg_s2.to_radians()),
+        ] {
+            for d in 0..3 {
+                b.p[(k + d, k + d)] = s * s;
+            }
+        }
+        b.q_scale[1] = c.angular_adapt_max[0];
+        b.q_scale[2] = c.angular_adapt_max[1];
+        b.r_scale = [1.0; 2];
+        b.roll_innovation_mean = 0.0;
+        Some(b)
+    }
+
     fn previous_of_sensor(&self, i: usize) -> Option<usize> {
         let sensor = self.chain[i].measurement.sensor();
         (i.saturating_sub(256)..i).rev().find(|&j| {
@@ -1675,7 +1746,10 @@ mod tests {
         }
         if std::env::var("EXP_SCALES").is_ok() {
             let b = est.chain.back().map(|e| (e.post.q_scale, e.post.r_scale));
-            eprintln!("  scales at the end {b:?}, resets {}", est.resets);
+            eprintln!(
+                "  scales at the end {b:?}, resets {}, reacquisitions {}",
+                est.resets, est.reacquisitions
+            );
         }
         out
     }
@@ -2038,6 +2112,44 @@ mod tests {
             "{n} of {} unflagged",
             counts[0]
         );
+    }
+
+    #[test]
+    fn a_beam_blocked_for_1_s_re_acquires_the_attitude_from_the_next_spot() {
+        // dynamic.toml's yaw swings ±3° at 0.5 Hz: predicted over 1 s without a spot it ends
+        // far beyond its σ. Taken for a manoeuvre, the returning spots raised the attitude's
+        // process noise to its limit and the tilt dragged the roll and the acceleration with
+        // them: over 4 seeds, unflagged poses up to 6.1σ off after the gap, x error/σ 3.0.
+        let mut after: Vec<Scored> = Vec::new();
+        for seed in 100..104 {
+            let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
+            doc.insert("seed".into(), toml::Value::Integer(seed));
+            doc.insert(
+                "faults".into(),
+                toml::from_str("[[camera.occlusion]]\nat_s = 5.0\nduration_s = 1.0\n").unwrap(),
+            );
+            let poses = run_scene_timed(
+                &toml::to_string(&doc).unwrap(),
+                9.0,
+                false,
+                EstimatorConfig::default(),
+                &Calibration::paper(),
+                StreamTiming::default(),
+            );
+            after.extend(unflagged(&poses).into_iter().filter(|p| p.t_s >= 6.0));
+        }
+        assert!(after.len() >= 1000, "{} unflagged after the gap", after.len());
+        let worst = after
+            .iter()
+            .map(|p| {
+                (0..6)
+                    .map(|k| (p.error[k] / p.sigma[k]).abs())
+                    .fold(0.0, f64::max)
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 4.0, "an unflagged pose {worst:.1}σ off after the gap");
+        let (_, z, _) = rms(&after, 0);
+        assert!(z.iter().all(|&z| z < 1.4), "normalised rms {z:?}");
     }
 
     #[test]

@@ -68,7 +68,7 @@ pub fn host_ns(t_s: f64) -> u64 {
 }
 
 /// `seconds` of the scene's messages as (host receive time ns, message), in receive order;
-/// spots of beams the camera does not see are left out.
+/// spots of beams the camera does not see, or of frames occluded or dropped, are left out.
 pub fn received_messages(
     scene: &Scene,
     cal: &Calibration,
@@ -127,6 +127,15 @@ pub fn received_messages(
     let mut rng = sample_rng(scene.seed, 99, 0);
     for k in 0..(seconds * 100.0) as u64 {
         let tf = k as f64 * 0.01 + timing.frame_offset_s;
+        let camera = &scene.faults.camera;
+        if camera
+            .occlusion
+            .iter()
+            .chain(&camera.frame_drop)
+            .any(|f| f.contains(tf))
+        {
+            continue;
+        }
         let Ok(o) = observe_with(&scene.truth(tf).pose, cal, ModelChecks::ANALYSIS) else {
             continue;
         };
