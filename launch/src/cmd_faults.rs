@@ -190,10 +190,10 @@ const FAULTS: &[Fault] = &[
 const NOT_RUN: &[(&str, &str)] = &[];
 
 /// The station service's config in [`Injection::EmulatedStation`]: as in
-/// `launch/emulated.toml`, DistTime mapped with ≈ 2 ms of processing and 9 ms of reply on
-/// the wire at 115200 baud as the least delay.
+/// `launch/emulated.toml`, DistTime mapped with 2 ms of processing and 10 ms of reply (115
+/// bytes at 115200 baud) as the least delay.
 const EMULATED_STATION_CONFIG: &str = r#"source = "geocom"
-clock = { device_clock = true, min_delay_ms = 11.0 }
+clock = { device_clock = true, min_delay_ms = 12.0 }
 [geocom]
 port = "${run_dir}/station.tty"
 baud = 115200
