@@ -19,9 +19,14 @@ use tspose_node::{Input, Runtime, TopicsConfig, monotonic_ns};
 
 #[derive(clap::Args)]
 pub struct FaultsArgs {
-    /// The scenario the faults go into: a launch file with a moving `[scene]`.
-    #[arg(long, default_value = "launch/dynamic.toml")]
-    launch: PathBuf,
+    /// The scenario the faults go into: a launch file with a moving `[scene]` (default
+    /// launch/dynamic.toml; for `--soak`, launch/emulated.toml).
+    #[arg(long)]
+    launch: Option<PathBuf>,
+    /// Instead of the matrix: a soak of this many minutes on the emulated devices with faults
+    /// injected throughout (memory, descriptors, /dev/shm and pose losses at its start and end).
+    #[arg(long)]
+    soak: Option<f64>,
     /// Scene time at which each fault begins (s): after the start-up and the warm-up.
     #[arg(long, default_value_t = 5.0)]
     fault_at_s: f64,
@@ -351,6 +356,21 @@ fn outage_after_kill(
 }
 
 pub fn run(args: &FaultsArgs) -> Result<()> {
+    let base_instance = args
+        .instance
+        .clone()
+        .unwrap_or_else(|| format!("faults-{}", std::process::id()));
+    if let Some(minutes) = args.soak {
+        let launch = args
+            .launch
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("launch/emulated.toml"));
+        return crate::soak::run(&launch, minutes, &base_instance, args.json.as_ref());
+    }
+    let launch = args
+        .launch
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("launch/dynamic.toml"));
     let duration = if args.quick { 6.0 } else { args.duration };
     let policies = [Policy::Estimate, Policy::EstimateSmoothed];
     let faults: Vec<&Fault> = FAULTS
@@ -362,15 +382,11 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
             bail!("no fault `{o}` in the matrix (it has {})", names().join(", "));
         }
     }
-    let base_instance = args
-        .instance
-        .clone()
-        .unwrap_or_else(|| format!("faults-{}", std::process::id()));
     let mut rows = Vec::new();
     for (i, f) in faults.iter().enumerate() {
-        let mut lf = LaunchFile::load(&args.launch)?;
+        let mut lf = LaunchFile::load(&launch)?;
         let Some(scene) = lf.scene.as_mut() else {
-            bail!("{}: no [scene] to put faults into", args.launch.display());
+            bail!("{}: no [scene] to put faults into", launch.display());
         };
         let fps = scene
             .get("camera")
@@ -383,10 +399,10 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
             toml::Value::Table(fault_table(f, args.fault_at_s)?),
         );
         let lf = match f.injection {
-            Injection::EmulatedStation(_) => with_emulated_station(lf, &args.launch)?,
+            Injection::EmulatedStation(_) => with_emulated_station(lf, &launch)?,
             _ => lf,
         };
-        let lf = with_fusion_per_policy(lf, &args.launch, &policies)?;
+        let lf = with_fusion_per_policy(lf, &launch, &policies)?;
         let instance = format!("{base_instance}-{i}");
         tracing::info!("fault {}/{}: {}", i + 1, faults.len(), f.name);
         let kills: Vec<ScheduledKill> = match f.injection {
@@ -404,11 +420,7 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
         if let Injection::Kill(kind) = f.injection
             && kills.is_empty()
         {
-            bail!(
-                "fault {}: {} has no {kind} service",
-                f.name,
-                args.launch.display()
-            );
+            bail!("fault {}: {} has no {kind} service", f.name, launch.display());
         }
         let topics = lf.topics.clone();
         let pose_topics: Vec<String> = policies.iter().map(|&p| pose_topic(p)).collect();

@@ -25,6 +25,7 @@ pub mod monitor;
 pub mod pipeline;
 pub mod record;
 pub mod registry;
+pub mod soak;
 pub mod stats;
 pub mod status;
 pub mod summary;
