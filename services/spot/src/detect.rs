@@ -5,7 +5,9 @@
 //! - Search window (ROI): the detector remembers the last good centroid and first searches a
 //!   window of `2·roi_half_px` pixels around it (background from the window's border ring);
 //!   when the spot is not found cleanly there (no spot, several spots, a component touching
-//!   the window's border) it searches the full frame in the same call. Window results carry
+//!   the window's border) it searches the full frame in the same call; after a frame without
+//!   a clean spot it searches the full frame at once (the spot may have left the window, and a
+//!   ghost of it be in it). Window results carry
 //!   [`spot_flags::FROM_ROI`]: only the window was searched, so a second spot or stray light
 //!   elsewhere in the frame is not seen (`STRAY_REJECTED`, `components` refer to the window).
 //! - Threshold pass, at memory speed: one streaming pass takes each row's maximum (and the
@@ -222,6 +224,10 @@ pub struct Detector {
     stray_boxes: Vec<[u32; 4]>,
     /// Last good centroid in sensor pixels (frame pixel + origin).
     prediction_px: Option<(f64, f64)>,
+    /// The previous frame gave that centroid (or it came from outside): only then is the
+    /// window searched first. After a frame without a clean spot the spot may have left the
+    /// window while something else (a ghost, a reflection) is in it.
+    prediction_fresh: bool,
     /// Sensor position of the frame's top-left pixel (the camera's ROI offset).
     origin_px: (u32, u32),
 }
@@ -558,6 +564,7 @@ impl Detector {
             accepted_w: Vec::with_capacity(64),
             stray_boxes: Vec::with_capacity(16),
             prediction_px: None,
+            prediction_fresh: false,
             origin_px: (0, 0),
         }
     }
@@ -601,6 +608,7 @@ impl Detector {
             u_px + f64::from(self.origin_px.0),
             v_px + f64::from(self.origin_px.1),
         ));
+        self.prediction_fresh = true;
     }
 
     /// Forgets the remembered centroid: the next frame is searched in full.
@@ -641,7 +649,7 @@ impl Detector {
     /// The search window around the prediction, if it is smaller than the frame.
     fn roi_window(&self, width: usize, height: usize) -> Option<Window> {
         let half = self.config.roi_half_px as usize;
-        if half == 0 {
+        if half == 0 || !self.prediction_fresh {
             return None;
         }
         let (u, v) = self.prediction()?;
@@ -727,8 +735,10 @@ impl Detector {
         Ok(det)
     }
 
-    /// Keeps a valid centroid as the next prediction.
+    /// Keeps a valid centroid as the next prediction; after any other result the next frame
+    /// is searched in full.
     fn remember(&mut self, det: &Detection) {
+        self.prediction_fresh = det.flags & spot_flags::VALID != 0;
         if det.flags & spot_flags::VALID != 0 {
             self.prediction_px = Some((
                 det.u_px + f64::from(self.origin_px.0),
@@ -1066,6 +1076,23 @@ mod tests {
         assert_eq!(det.flags, spot_flags::SEVERAL_SPOTS, "{det:?}");
         // The last good centroid is kept.
         assert!((d.prediction().unwrap().0 - 131.5).abs() < 0.2);
+        // The spot moved 40 px on, out of that centroid's window, a ghost 20 px behind it
+        // within the window: after a frame without a clean spot the full frame is searched,
+        // and both are seen (the window alone took the ghost for the spot).
+        let ghost = CameraSim {
+            stray_light: vec![StrayLight {
+                u_px: 151.5,
+                v_px: 400.0,
+                sigma_px: 1.5,
+                peak_dn: 150.0,
+            }],
+            ..cfg.clone()
+        };
+        let det = d
+            .detect(&frame(&ghost, 40, Some((171.5, 400.0))), 640, 480, 640)
+            .unwrap();
+        assert_eq!(det.flags, spot_flags::SEVERAL_SPOTS, "{det:?}");
+        d.set_prediction(131.5, 400.0);
 
         // No spot: the window finds nothing, nor does the full frame.
         let det = d.detect(&frame(&cfg, 5, None), 640, 480, 640).unwrap();
