@@ -41,7 +41,7 @@ with open(sys.argv[1], "rb") as f:
             assert t_ns > last.get("pose", 0); last["pose"] = t_ns
         if channel.topic == "/frames":
             w, h = struct.unpack_from("<II", message.data, 24)
-            assert len(message.data) == 120 + w * h
+            assert len(message.data) == 128 + w * h
 for topic in ["/frames", "/spot", "/tilt", "/station", "/pose", "/pose_enu", "/truth"]:
     assert counts.get(topic, 0) > 0, (topic, counts)
 assert 150 < counts["/frames"] < 250, counts

@@ -227,8 +227,9 @@ fn windowed_frames_replay_into_the_spot_service_with_the_full_frame_centroids() 
     // Whole frames, and those once a spot is known (before it, every frame is whole by design).
     let (mut whole, mut whole_after_window) = (0, 0);
     for (k, (_, d)) in msgs.iter().filter(|(t, _)| t == "/frames").enumerate() {
-        let h = FrameHeader::from_bytes(&d[..120]).unwrap();
-        assert_eq!(d.len() - 120, (h.stride_bytes * h.height_px) as usize);
+        let n = std::mem::size_of::<FrameHeader>();
+        let h = FrameHeader::from_bytes(&d[..n]).unwrap();
+        assert_eq!(d.len() - n, (h.stride_bytes * h.height_px) as usize);
         if h.width_px == 64 && h.height_px == 64 {
             assert_ne!(k % 10, 0, "frame {} (the {k}th) is due whole", h.sequence);
             windowed.push(h.sequence);

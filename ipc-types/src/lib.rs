@@ -112,6 +112,9 @@ pub struct FrameHeader {
     pub exposure_us: f32,
     pub gain_db: f32,
     pub trail: StageTrail,
+    /// [`frame_flags`] (appended in layout 2: no offset above moved).
+    pub flags: u32,
+    pub _pad0: u32,
 }
 
 /// Defines a flag set once: the `bitflags` type, a module of `u32` constants for the repr(C)
@@ -159,6 +162,16 @@ macro_rules! flag_set {
 }
 
 flag_set! {
+    /// Flags of [`FrameHeader::flags`].
+    FrameFlags,
+    /// Flags of [`FrameHeader::flags`].
+    frame_flags {
+        /// The camera's clock mapping was (re-)locking: the frame's time is not yet trusted.
+        CLOCK_RELOCKED = 0;
+    }
+}
+
+flag_set! {
     /// Flags of [`SpotCentroid::flags`].
     SpotFlags,
     /// Flags of [`SpotCentroid::flags`].
@@ -178,6 +191,8 @@ flag_set! {
         FROM_ROI = 6;
         /// The frame was malformed (size or format); nothing was searched.
         BAD_FRAME = 7;
+        /// The frame's time came from a camera clock mapping that was (re-)locking.
+        CLOCK_RELOCKED = 8;
     }
 }
 
@@ -669,7 +684,7 @@ stamped!(FrameHeader, SpotCentroid, TiltSample, StationObservation, Pose);
 const _: () = {
     use core::mem::{align_of, size_of};
     assert!(size_of::<StageTrail>() == 64 && align_of::<StageTrail>() == 8);
-    assert!(size_of::<FrameHeader>() == 120 && align_of::<FrameHeader>() == 8);
+    assert!(size_of::<FrameHeader>() == 128 && align_of::<FrameHeader>() == 8);
     assert!(size_of::<SpotCentroid>() == 136 && align_of::<SpotCentroid>() == 8);
     assert!(size_of::<TiltSample>() == 128 && align_of::<TiltSample>() == 8);
     assert!(size_of::<StationObservation>() == 128 && align_of::<StationObservation>() == 8);
@@ -698,6 +713,7 @@ mod tests {
         assert_eq!(offset_of!(Pose, flags), 208);
         assert_eq!(offset_of!(Pose, trail), 224);
         assert_eq!(offset_of!(FrameHeader, trail), 56);
+        assert_eq!(offset_of!(FrameHeader, flags), 120);
         assert_eq!(offset_of!(SpotCentroid, flags), 64);
         assert_eq!(offset_of!(TiltSample, flags), 56);
         assert_eq!(offset_of!(StationObservation, flags), 56);

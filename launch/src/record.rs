@@ -69,9 +69,12 @@ fn schema_text(name: &str) -> String {
         "{name}: little-endian #[repr(C)] struct, layout in ipc-types/README.md of tspose \
          (type name `{name}`){}",
         if name == "tspose::FrameHeader" {
-            "; message = 120 header bytes then width·height Mono8 pixels"
+            format!(
+                "; message = {} header bytes then width·height Mono8 pixels",
+                std::mem::size_of::<FrameHeader>()
+            )
         } else {
-            ""
+            String::new()
         }
     )
 }
@@ -744,12 +747,34 @@ pub enum Replayed<'a> {
     Station(StationObservation),
 }
 
+/// The frame header's size in a recording, from its frame channel's schema ("message = N
+/// header bytes …"): 120 before the header gained its flags, the current size if unsaid.
+fn recorded_frame_header_len(schema: Option<&[u8]>) -> usize {
+    let current = std::mem::size_of::<FrameHeader>();
+    let Some(text) = schema.and_then(|s| std::str::from_utf8(s).ok()) else {
+        return current;
+    };
+    text.split_once("message = ")
+        .and_then(|(_, rest)| rest.split_whitespace().next()?.parse::<usize>().ok())
+        .filter(|&n| n > 0 && n <= current)
+        .unwrap_or(current)
+}
+
+/// The header of a recorded frame message whose header is `n` bytes (an older, shorter one
+/// read with the fields it lacks zero).
+fn frame_header_of(data: &[u8], n: usize) -> Option<FrameHeader> {
+    let mut bytes = [0u8; std::mem::size_of::<FrameHeader>()];
+    bytes.get_mut(..n)?.copy_from_slice(data.get(..n)?);
+    FrameHeader::from_bytes(&bytes)
+}
+
 /// The acquisition messages of a recording, in file (receive) order, with their log times.
 pub fn read_acquisition(bytes: &[u8]) -> Result<Vec<(u64, Replayed<'_>)>> {
     let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
     let stream = mcap::read::RawMessageStream::new_with_options(bytes, options)?;
     let mut stream = stream;
     let mut out = Vec::new();
+    let mut header_len: BTreeMap<u16, usize> = BTreeMap::new();
     loop {
         let next = stream.next();
         let Some(item) = next else { break };
@@ -766,12 +791,13 @@ pub fn read_acquisition(bytes: &[u8]) -> Result<Vec<(u64, Replayed<'_>)>> {
         };
         let log = msg.header.log_time;
         if ch.topic == "/frames" {
-            if msg.data.len() >= 120
-                && let Some(h) = FrameHeader::from_bytes(&msg.data[..120])
-            {
+            let n = *header_len
+                .entry(msg.header.channel_id)
+                .or_insert_with(|| recorded_frame_header_len(ch.schema.as_deref().map(|s| &s.data[..])));
+            if let Some(h) = frame_header_of(&msg.data, n) {
                 let pixels = match msg.data {
-                    std::borrow::Cow::Borrowed(b) => std::borrow::Cow::Borrowed(&b[120..]),
-                    std::borrow::Cow::Owned(v) => std::borrow::Cow::Owned(v[120..].to_vec()),
+                    std::borrow::Cow::Borrowed(b) => std::borrow::Cow::Borrowed(&b[n..]),
+                    std::borrow::Cow::Owned(v) => std::borrow::Cow::Owned(v[n..].to_vec()),
                 };
                 out.push((log, Replayed::Frame(h, pixels)));
             }
@@ -1020,6 +1046,28 @@ fn sensor_time(r: &Replayed<'_>) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_recording_made_before_the_frame_header_had_flags_still_reads() {
+        let old = b"tspose::FrameHeader: little-endian #[repr(C)] struct, layout in ipc-types/README.md \
+                    of tspose (type name `tspose::FrameHeader`); message = 120 header bytes then \
+                    width\xc2\xb7height Mono8 pixels";
+        assert_eq!(recorded_frame_header_len(Some(old)), 120);
+        let now = schema_text("tspose::FrameHeader");
+        assert_eq!(recorded_frame_header_len(Some(now.as_bytes())), 128);
+        assert_eq!(recorded_frame_header_len(None), 128);
+        let h = FrameHeader {
+            sequence: 7,
+            width_px: 2,
+            flags: 1,
+            ..FrameHeader::default()
+        };
+        let mut data = h.as_bytes()[..120].to_vec();
+        data.extend([9, 9]);
+        let read = frame_header_of(&data, 120).unwrap();
+        assert_eq!((read.sequence, read.width_px, read.flags), (7, 2, 0));
+        assert!(frame_header_of(&data[..100], 120).is_none());
+    }
 
     #[test]
     fn windows_are_cut_inside_the_frame_and_keep_sensor_offsets() {

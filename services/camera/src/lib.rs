@@ -67,6 +67,9 @@ pub fn run(rt: &Runtime, config: &CameraConfig, source: &mut dyn FrameSource) ->
         let mut map_time = |header: &mut tspose_ipc_types::FrameHeader| {
             let start = mapper.map(header.device_time_ns, frame_receive_ns(&header.trail));
             relocking = Some(start.relocking);
+            if start.relocking {
+                header.flags |= tspose_ipc_types::frame_flags::CLOCK_RELOCKED;
+            }
             header.exposure_mid_time_ns = start.host_ns + (f64::from(header.exposure_us) * 500.0) as u64;
         };
         let sent = match source.take_written(&frames) {

@@ -977,10 +977,16 @@ impl Estimator {
     pub fn push_spot(&mut self, spot: &SpotCentroid, received_ns: u64) {
         let t = spot.time_ns;
         let mut flags = 0;
+        // The pose is at the frame's time: unsettled with the camera's mapping.
+        let unsettled = spot.flags & spot_flags::CLOCK_RELOCKED != 0;
+        if unsettled {
+            flags |= pose_flags::CLOCK_UNSETTLED;
+        }
         let usable = spot.flags & spot_flags::VALID != 0
             && spot.flags & (spot_flags::SATURATED | spot_flags::AT_EDGE | spot_flags::SEVERAL_SPOTS) == 0
             && spot.u_px.is_finite()
-            && spot.v_px.is_finite();
+            && spot.v_px.is_finite()
+            && !self.relocked_after_settling(input::SPOT, t, unsettled);
         if spot.flags & (spot_flags::NO_SPOT | spot_flags::BAD_FRAME) != 0 {
             flags |= pose_flags::MISSING_SPOT;
         } else if !usable {
@@ -2530,8 +2536,8 @@ mod tests {
 
     #[test]
     fn unusable_and_unsettled_samples_flag_the_poses_until_the_sensor_recovers() {
-        // Station times re-locking 1.0–1.2 s, the tilt out of range 2.0–2.5 s, the station's
-        // lock lost 3.0–3.3 s.
+        // Station times re-locking 1.0–1.2 s, the frames' 1.5–1.7 s, the tilt out of range
+        // 2.0–2.5 s, the station's lock lost 3.0–3.3 s.
         let secs = |t: u64| (t - host_ns(0.0)) as f64 * 1e-9;
         let (_, poses, _) = drive_demo_messages(|m| match m {
             Received::Station(s) if (1.0..1.2).contains(&secs(s.time_ns)) => {
@@ -2542,6 +2548,9 @@ mod tests {
             }
             Received::Station(s) if (3.0..3.3).contains(&secs(s.time_ns)) => {
                 s.flags = station_flags::LOCK_LOST;
+            }
+            Received::Spot(s) if (1.5..1.7).contains(&secs(s.time_ns)) => {
+                s.flags |= spot_flags::CLOCK_RELOCKED;
             }
             _ => {}
         });
@@ -2560,7 +2569,10 @@ mod tests {
         // A re-lock after the mapping had settled (a clock step): those times can be 300 ms
         // off, so the samples are not fused, and the station counts as missing.
         assert!(every(1.01, 1.19, pose_flags::MISSING_STATION));
-        assert!(none(1.3, 1.9, pose_flags::CLOCK_UNSETTLED));
+        assert!(none(1.3, 1.49, pose_flags::CLOCK_UNSETTLED));
+        // The camera's mapping re-locking (1.5–1.7 s): the pose's own time is not trusted.
+        assert!(every(1.5, 1.69, pose_flags::CLOCK_UNSETTLED));
+        assert!(none(1.75, 1.99, pose_flags::CLOCK_UNSETTLED));
         assert!(every(2.01, 2.49, pose_flags::MISSING_TILT));
         assert!(none(2.6, 2.9, pose_flags::MISSING_TILT));
         assert!(every(3.01, 3.29, pose_flags::MISSING_STATION));

@@ -270,9 +270,10 @@ pub fn compute_pose(
     {
         pose.flags |= pose_flags::SPOT_SUSPECT;
     }
-    if inputs
-        .tilt
-        .is_some_and(|t| t.flags & tilt_flags::CLOCK_RELOCKED != 0)
+    if spot.flags & spot_flags::CLOCK_RELOCKED != 0
+        || inputs
+            .tilt
+            .is_some_and(|t| t.flags & tilt_flags::CLOCK_RELOCKED != 0)
         || inputs
             .station
             .is_some_and(|s| s.flags & station_flags::CLOCK_RELOCKED != 0)
@@ -667,12 +668,12 @@ mod tests {
     #[test]
     fn an_input_on_a_relocking_clock_flags_the_pose() {
         let cal = Calibration::paper();
-        for relock in [0, 1] {
+        for relock in [0, 1, 2] {
             let mut i = inputs();
-            if relock == 0 {
-                i.tilt.as_mut().unwrap().flags |= tilt_flags::CLOCK_RELOCKED;
-            } else {
-                i.station.as_mut().unwrap().flags |= station_flags::CLOCK_RELOCKED;
+            match relock {
+                0 => i.tilt.as_mut().unwrap().flags |= tilt_flags::CLOCK_RELOCKED,
+                1 => i.station.as_mut().unwrap().flags |= station_flags::CLOCK_RELOCKED,
+                _ => i.spot.flags |= spot_flags::CLOCK_RELOCKED,
             }
             let p = compute_pose(&i, &cal, &config(), &NoiseModel::default());
             assert_ne!(p.flags & pose_flags::CLOCK_UNSETTLED, 0, "{relock}");

@@ -84,6 +84,9 @@ pub fn centroid_message(
             msg.flags = spot_flags::BAD_FRAME | spot_flags::NO_SPOT;
         }
     }
+    if header.flags & tspose_ipc_types::frame_flags::CLOCK_RELOCKED != 0 {
+        msg.flags |= spot_flags::CLOCK_RELOCKED;
+    }
     msg
 }
 
@@ -132,6 +135,28 @@ mod tests {
         let off: SpotServiceConfig = toml::from_str("[detector]\nroi_half_px = 0\n").unwrap();
         assert_eq!(off.detector.roi_half_px, 0);
         assert!(toml::from_str::<SpotServiceConfig>("[detector]\nroi = 3\n").is_err());
+    }
+
+    #[test]
+    fn a_frame_on_a_relocking_camera_clock_gives_a_spot_that_says_so() {
+        let cfg = tspose_sim::scene::CameraSim::default();
+        let r = tspose_sim::FrameRenderer::new(320, 240, &cfg, 5);
+        let mut f = vec![0; r.frame_bytes()];
+        r.render(1, Some((100.0, 80.0)), &mut f);
+        let relocked = tspose_ipc_types::frame_flags::CLOCK_RELOCKED;
+        for (frame_flags, spot_flag) in [(0, 0), (relocked, spot_flags::CLOCK_RELOCKED)] {
+            let header = tspose_ipc_types::FrameHeader {
+                width_px: 320,
+                height_px: 240,
+                stride_bytes: 320,
+                pixel_format: pixel_format::MONO8,
+                flags: frame_flags,
+                ..Default::default()
+            };
+            let msg = centroid_message(&mut Detector::new(DetectorConfig::default()), &header, &f, 0);
+            assert_ne!(msg.flags & spot_flags::VALID, 0, "{msg:?}");
+            assert_eq!(msg.flags & spot_flags::CLOCK_RELOCKED, spot_flag, "{msg:?}");
+        }
     }
 
     #[test]
