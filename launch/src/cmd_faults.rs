@@ -775,13 +775,7 @@ mod tests {
 
     #[test]
     fn a_kill_s_recovery_ends_after_its_outage_s_last_gap_or_flag() {
-        let row = |t_ms: u64, clean: bool| ErrorRow {
-            clean,
-            flags: 1,
-            time_ns: t_ms * 1_000_000,
-            error: [0.0; 6],
-            covariance: [0.0; 36],
-        };
+        let row = ErrorRow::at_ms;
         // Killed at 100 ms; frames every 10 ms; no poses from 100 to 150, flagged at 160 and
         // 170, clean from 180 on.
         let mut rows: Vec<ErrorRow> = (0..10).map(|k| row(k * 10, true)).collect();
@@ -798,13 +792,7 @@ mod tests {
 
     #[test]
     fn recovery_counts_from_the_fault_s_end_and_loss_within_it() {
-        let row = |t_ms: u64, clean: bool| ErrorRow {
-            clean,
-            flags: 1,
-            time_ns: t_ms * 1_000_000,
-            error: [0.0; 6],
-            covariance: [0.0; 36],
-        };
+        let row = ErrorRow::at_ms;
         // Frames every 10 ms; the fault from 100 to 200 ms: 4 valid poses in it, flagged.
         let mut rows: Vec<ErrorRow> = (0..10).map(|k| row(k * 10, true)).collect();
         rows.extend([110, 130, 150, 170].map(|t| row(t, false)));

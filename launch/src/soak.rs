@@ -354,14 +354,7 @@ mod tests {
             parent_pid(std::process::id()),
             Some(std::os::unix::process::parent_id())
         );
-        let row = |t_ms: u64| ErrorRow {
-            clean: true,
-            flags: 1,
-            time_ns: t_ms * 1_000_000,
-            error: [0.0; 6],
-            covariance: [0.0; 36],
-        };
-        let rows: Vec<ErrorRow> = [0, 10, 20, 50, 60].map(row).to_vec();
+        let rows: Vec<ErrorRow> = [0, 10, 20, 50, 60].map(|t| ErrorRow::at_ms(t, true)).to_vec();
         assert_eq!(lost_in(&rows, 0, 70_000_000, 10_000_000), 2);
     }
 }

@@ -342,6 +342,18 @@ pub struct ErrorRow {
 }
 
 impl ErrorRow {
+    /// A pose of no error at `t_ms` (tests of what counts poses by time).
+    #[cfg(test)]
+    pub(crate) fn at_ms(t_ms: u64, clean: bool) -> Self {
+        Self {
+            clean,
+            flags: 1,
+            time_ns: t_ms * 1_000_000,
+            error: [0.0; 6],
+            covariance: [0.0; 36],
+        }
+    }
+
     pub fn of(p: &Pose, t: &Truth) -> Self {
         let d = |i: usize| p.position_m[i] - t.position_m[i];
         Self {
