@@ -829,7 +829,12 @@ mod flag_tests {
         );
         assert_eq!(
             spot_flags::all().last().map(|(_, b)| *b),
-            Some(spot_flags::BAD_FRAME)
+            Some(spot_flags::CLOCK_RELOCKED)
+        );
+        assert_eq!(spot_flags::CLOCK_RELOCKED, 256);
+        assert_eq!(
+            frame_flags::names(frame_flags::CLOCK_RELOCKED),
+            ["clock_relocked"]
         );
         assert_eq!(tilt_flags::names(1 << 31), Vec::<String>::new());
     }
