@@ -11,11 +11,9 @@ use crate::supervisor::Observer;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use tspose_fusion::Policy;
 use tspose_ipc_types::Pose;
-use tspose_node::{Input, Runtime, TopicsConfig, monotonic_ns};
+use tspose_node::{Runtime, TopicsConfig, monotonic_ns};
 
 #[derive(clap::Args)]
 pub struct FaultsArgs {
@@ -283,6 +281,16 @@ fn fault_table(f: &Fault, at_s: f64) -> Result<toml::Table> {
         .with_context(|| format!("fault {}: its scene faults", f.name))
 }
 
+/// The `[scene]`'s camera rate (fps; the simulator's 100 when unsaid).
+pub(crate) fn camera_fps(scene: &toml::Table) -> f64 {
+    scene
+        .get("camera")
+        .and_then(|c| c.get("fps"))
+        .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
+        .filter(|fps| *fps > 0.0)
+        .unwrap_or(100.0)
+}
+
 /// The first clean pose at or after `from_ns`, relative to it (ms), and the frames in
 /// [`start_ns`, `end_ns`) without a valid pose.
 fn recovery_and_loss(
@@ -388,12 +396,7 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
         let Some(scene) = lf.scene.as_mut() else {
             bail!("{}: no [scene] to put faults into", launch.display());
         };
-        let fps = scene
-            .get("camera")
-            .and_then(|c| c.get("fps"))
-            .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
-            .filter(|fps| *fps > 0.0)
-            .unwrap_or(100.0);
+        let fps = camera_fps(scene);
         scene.insert(
             "faults".into(),
             toml::Value::Table(fault_table(f, args.fault_at_s)?),
@@ -517,7 +520,7 @@ struct Beside {
 enum BesideState {
     Waiting,
     Slow {
-        stop: Arc<AtomicBool>,
+        stop: crossbeam::channel::Sender<()>,
         thread: std::thread::JoinHandle<Result<(u64, u64)>>,
     },
     Recording {
@@ -556,16 +559,15 @@ impl Beside {
     fn start(&mut self) -> Result<BesideState> {
         match self.injection {
             Injection::SlowSubscriber => {
-                let stop = Arc::new(AtomicBool::new(false));
+                let (stop, stopped) = crossbeam::channel::bounded(1);
                 let (instance, topics, pose_topics) = (
                     self.instance.clone(),
                     self.topics.clone(),
                     self.pose_topics.clone(),
                 );
-                let flag = stop.clone();
                 let thread = std::thread::Builder::new()
                     .name("slow-subscriber".into())
-                    .spawn(move || slow_subscriber(&instance, topics, &pose_topics, &flag))
+                    .spawn(move || slow_subscriber(&instance, topics, &pose_topics, &stopped))
                     .context("cannot start the slow subscriber")?;
                 Ok(BesideState::Slow { stop, thread })
             }
@@ -582,7 +584,7 @@ impl Beside {
         let state = std::mem::replace(&mut self.state, BesideState::Idle);
         self.state = match state {
             BesideState::Slow { stop, thread } => {
-                stop.store(true, Ordering::Relaxed);
+                let _ = stop.send(());
                 BesideState::Ended(match thread.join() {
                     Ok(Ok((taken, lost))) => Ok(format!(
                         "the slow subscriber took {taken} messages, {lost} were overwritten before it looked"
@@ -606,11 +608,7 @@ impl Beside {
     }
 }
 
-impl<'s> Observer<'s> for Beside {
-    fn inputs(&self) -> Vec<Input<'s>> {
-        Vec::new()
-    }
-    fn on_input(&mut self, _input: &str) {}
+impl Observer<'_> for Beside {
     fn on_supervise(&mut self, _now: std::time::Instant, _down: &[&str]) {
         let now_ns = monotonic_ns();
         match self.state {
@@ -630,12 +628,13 @@ impl<'s> Observer<'s> for Beside {
 }
 
 /// Subscribes to the frames and the poses and looks at them only every
-/// [`SLOW_SUBSCRIBER_PERIOD`] until `stop`: (messages taken, messages lost to overflow).
+/// [`SLOW_SUBSCRIBER_PERIOD`] until told to stop (or its sender is gone): (messages taken,
+/// messages lost to overflow).
 fn slow_subscriber(
     instance: &str,
     topics: TopicsConfig,
     pose_topics: &[String],
-    stop: &AtomicBool,
+    stop: &crossbeam::channel::Receiver<()>,
 ) -> Result<(u64, u64)> {
     let rt = Runtime::new_tool(
         instance,
@@ -648,8 +647,7 @@ fn slow_subscriber(
         .map(|t| rt.subscriber::<Pose>(t))
         .collect::<Result<Vec<_>, _>>()?;
     let mut taken = 0u64;
-    while !stop.load(Ordering::Relaxed) {
-        std::thread::sleep(SLOW_SUBSCRIBER_PERIOD);
+    while let Err(crossbeam::channel::RecvTimeoutError::Timeout) = stop.recv_timeout(SLOW_SUBSCRIBER_PERIOD) {
         frames.drain(|_, _| taken += 1)?;
         for p in &poses {
             p.drain(|_| taken += 1)?;

@@ -14,7 +14,7 @@ use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use tspose_fusion::Policy;
-use tspose_node::{Input, monotonic_ns};
+use tspose_node::monotonic_ns;
 
 /// The faults added every minute (s into each minute, duration s).
 const LOCK_LOSS_AT_S: f64 = 30.0;
@@ -95,11 +95,7 @@ struct Probe {
     bar: indicatif::ProgressBar,
 }
 
-impl<'s> Observer<'s> for Probe {
-    fn inputs(&self) -> Vec<Input<'s>> {
-        Vec::new()
-    }
-    fn on_input(&mut self, _input: &str) {}
+impl Observer<'_> for Probe {
     fn on_ready(&mut self, now_ns: u64) {
         self.ready_ns = now_ns;
     }
@@ -207,13 +203,7 @@ pub fn run(launch: &Path, minutes: f64, instance: &str, json: Option<&PathBuf>) 
     let seconds = minutes * 60.0;
     let warmup_s = 2.0;
     let lf = LaunchFile::load(launch)?;
-    let fps = lf
-        .scene
-        .as_ref()
-        .and_then(|s| s.get("camera")?.get("fps").cloned())
-        .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
-        .filter(|fps| *fps > 0.0)
-        .unwrap_or(100.0);
+    let fps = lf.scene.as_ref().map_or(100.0, crate::cmd_faults::camera_fps);
     let lf = with_periodic_faults(lf, launch, seconds + warmup_s + 5.0)?;
     let policies = [Policy::Estimate];
     let lf = with_fusion_per_policy(lf, launch, &policies)?;

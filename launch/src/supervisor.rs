@@ -50,10 +50,13 @@ impl ServicePlan {
 
 /// Something the run loop feeds: topics it drains, and the run's milestones.
 pub trait Observer<'s> {
-    /// The inputs to wake on (named by topic; names may repeat across observers).
-    fn inputs(&self) -> Vec<Input<'s>>;
+    /// The inputs to wake on (named by topic; names may repeat across observers); none by
+    /// default (an observer of the run's milestones only).
+    fn inputs(&self) -> Vec<Input<'s>> {
+        Vec::new()
+    }
     /// An input of this name was notified (or the loop drains everything, while stopping).
-    fn on_input(&mut self, input: &str);
+    fn on_input(&mut self, _input: &str) {}
     /// Every service is ready; the run's time counts from `now_ns` (CLOCK_MONOTONIC).
     fn on_ready(&mut self, _now_ns: u64) {}
     /// Once a second while the run lasts: seconds since ready, services not ready now.
@@ -68,12 +71,7 @@ pub trait Observer<'s> {
 }
 
 /// No observer at all.
-impl<'s> Observer<'s> for () {
-    fn inputs(&self) -> Vec<Input<'s>> {
-        Vec::new()
-    }
-    fn on_input(&mut self, _input: &str) {}
-}
+impl Observer<'_> for () {}
 
 #[derive(Debug, thiserror::Error)]
 pub enum SupervisorError {

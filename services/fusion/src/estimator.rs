@@ -568,6 +568,31 @@ struct Innovation<const M: usize> {
 }
 
 /// The Kalman update in Joseph form, if the innovation passes the gate.
+/// The attitude (the belief's nominal one kept), the angular rate and acceleration as at a
+/// start: zero rates, their initial σ, uncorrelated with the rest; a start knows nothing of the
+/// motion, so their process noise and the measurement noise begin at their limits and 1, and
+/// come down as the innovations allow.
+fn start_angular(b: &mut Belief, cfg: &EstimatorConfig) {
+    b.x.w = Vector3::zeros();
+    b.x.al = Vector3::zeros();
+    for k in TH..AL + 3 {
+        b.p.row_mut(k).fill(0.0);
+        b.p.column_mut(k).fill(0.0);
+    }
+    for (k, s) in [
+        (TH, cfg.initial_attitude_deg.to_radians()),
+        (W, cfg.initial_angular_rate_deg_s.to_radians()),
+        (AL, cfg.initial_angular_acceleration_deg_s2.to_radians()),
+    ] {
+        b.p.fixed_view_mut::<3, 3>(k, k)
+            .copy_from(&(Matrix3::identity() * (s * s)));
+    }
+    b.q_scale[1] = cfg.angular_adapt_max[0];
+    b.q_scale[2] = cfg.angular_adapt_max[1];
+    b.r_scale = [1.0; 2];
+    b.roll_innovation_mean = 0.0;
+}
+
 fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome<M> {
     let pht = b.p * m.h.transpose();
     let s = m.h * pht + m.r;
@@ -1314,13 +1339,7 @@ impl Estimator {
         p.fixed_view_mut::<3, 3>(V, P).copy_from(&(cov1 / dt));
         p.fixed_view_mut::<3, 3>(V, V)
             .copy_from(&((cov1 + cov0) / (dt * dt) + i3 * (slack * slack)));
-        for (k, s) in [
-            (A, c.initial_acceleration_m_s2),
-            (J, c.initial_jerk_m_s3),
-            (TH, c.initial_attitude_deg.to_radians()),
-            (W, c.initial_angular_rate_deg_s.to_radians()),
-            (AL, c.initial_angular_acceleration_deg_s2.to_radians()),
-        ] {
+        for (k, s) in [(A, c.initial_acceleration_m_s2), (J, c.initial_jerk_m_s3)] {
             p.fixed_view_mut::<3, 3>(k, k).copy_from(&(i3 * (s * s)));
         }
         p[(A + 2, A + 2)] = c.initial_vertical_acceleration_m_s2.powi(2);
@@ -1335,16 +1354,15 @@ impl Estimator {
             al: Vector3::zeros(),
             b_eta: 0.0,
         };
-        let b = Belief {
+        let mut b = Belief {
             x,
             p,
-            // A start knows nothing of the motion: the attitude's process noise begins at its
-            // limit and comes down as the innovations allow (the track's from its floor: the
-            // station's start velocity holds it).
-            q_scale: [1.0, self.cfg.angular_adapt_max[0], self.cfg.angular_adapt_max[1]],
+            q_scale: [1.0; 3],
             roll_innovation_mean: 0.0,
             r_scale: [1.0; 2],
         };
+        // The track's process noise from its floor: the station's start velocity holds it.
+        start_angular(&mut b, &self.cfg);
         self.chain.push_back(Entry {
             time_ns,
             rank,
@@ -1428,26 +1446,7 @@ impl Estimator {
         let sol = solve_pose_with(&obs, &self.cal, tspose_model::ModelChecks::ALL).ok()?;
         let mut b = *prior;
         b.x.r = sol.pose.rotation();
-        b.x.w = Vector3::zeros();
-        b.x.al = Vector3::zeros();
-        for k in TH..AL + 3 {
-            b.p.row_mut(k).fill(0.0);
-            b.p.column_mut(k).fill(0.0);
-        }
-        let c = &self.cfg;
-        for (k, s) in [
-            (TH, c.initial_attitude_deg.to_radians()),
-            (W, c.initial_angular_rate_deg_s.to_radians()),
-            (AL, c.initial_angular_acceleration_deg_s2.to_radians()),
-        ] {
-            for d in 0..3 {
-                b.p[(k + d, k + d)] = s * s;
-            }
-        }
-        b.q_scale[1] = c.angular_adapt_max[0];
-        b.q_scale[2] = c.angular_adapt_max[1];
-        b.r_scale = [1.0; 2];
-        b.roll_innovation_mean = 0.0;
+        start_angular(&mut b, &self.cfg);
         Some(b)
     }
 

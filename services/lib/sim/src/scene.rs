@@ -519,9 +519,15 @@ impl Scene {
                 ("lock_loss", &f.lock_loss),
                 ("stall", &f.stall),
                 ("out_of_range", &f.out_of_range),
+                ("garbage_burst", &f.garbage_burst),
             ] {
                 check_intervals(&format!("faults.{device}.{key}"), intervals)?;
             }
+        }
+        if !self.faults.inclinometer.garbage_burst.is_empty() {
+            return Err(
+                "`faults.inclinometer.garbage_burst`: only the GeoCOM emulator injects line noise".into(),
+            );
         }
         check_intervals("faults.camera.frame_drop", &self.faults.camera.frame_drop)?;
         check_intervals("faults.camera.occlusion", &self.faults.camera.occlusion)?;
@@ -688,6 +694,14 @@ mod tests {
                 "camera_to_sensor_deg",
             ),
             ("[calibration_error]\nzero_deg = [0.0, 1.0]\n", "zero_deg"),
+            (
+                "[[faults.station.garbage_burst]]\nat_s = 1.0\nduration_s = -1.0\n",
+                "faults.station.garbage_burst",
+            ),
+            (
+                "[[faults.inclinometer.garbage_burst]]\nat_s = 1.0\nduration_s = 1.0\n",
+                "faults.inclinometer.garbage_burst",
+            ),
         ] {
             let e = Scene::from_toml_str(&format!("{base}{text}"), "t", Path::new(".")).unwrap_err();
             assert!(e.to_string().contains(key), "{key}: {e}");

@@ -198,6 +198,8 @@ pub struct SimFrameSource {
     render_cpu_ns: u64,
     /// The region read out: offset x, y, width, height (px).
     roi: [u32; 4],
+    /// This frame's stray-light faults (kept: no allocation per frame).
+    stray: Vec<crate::scene::StrayLight>,
 }
 
 impl SimFrameSource {
@@ -233,6 +235,7 @@ impl SimFrameSource {
             next_k,
             render_cpu_ns: 0,
             roi,
+            stray: Vec::new(),
         })
     }
 }
@@ -288,16 +291,17 @@ impl FrameSource for SimFrameSource {
         // The frame is here; drawing it is the simulator's work, not the camera's delay.
         let arrived_ns = monotonic_ns();
         let cpu0 = thread_cpu_ns();
-        let stray: Vec<_> = self
-            .scene
-            .faults
-            .camera
-            .stray_light
-            .iter()
-            .filter(|f| f.interval().contains(t_s))
-            .filter_map(|f| f.blob(spot))
-            .collect();
-        self.renderer.render_into_with(k, spot, &stray, pixels);
+        self.stray.clear();
+        self.stray.extend(
+            self.scene
+                .faults
+                .camera
+                .stray_light
+                .iter()
+                .filter(|f| f.interval().contains(t_s))
+                .filter_map(|f| f.blob(spot)),
+        );
+        self.renderer.render_into_with(k, spot, &self.stray, pixels);
         self.render_cpu_ns += thread_cpu_ns().saturating_sub(cpu0);
         let (w, h) = self.size();
         *header = FrameHeader {
