@@ -250,7 +250,8 @@ pub struct TiltSample {
     /// Sensor temperature, NaN when the device reports none.
     pub temperature_c: f64,
     pub flags: u32,
-    pub _pad: u32,
+    /// How far this sample moved the clock mapping (ns; see [`StationObservation::time_shift_ns`]).
+    pub time_shift_ns: i32,
     pub trail: StageTrail,
 }
 
@@ -287,6 +288,12 @@ pub struct StationObservation {
     /// The instrument's return code (GeoCOM), 0 otherwise.
     pub return_code: u32,
     pub trail: StageTrail,
+    /// How far this sample moved the clock mapping (ns): `time_ns` minus where the mapping
+    /// before it put this device instant (a new least delay's step, or a slew's share). The
+    /// samples from here on are on a time base that far from the earlier ones'. 0 when not
+    /// mapped from a device clock, and at a (re-)lock.
+    pub time_shift_ns: i32,
+    pub _pad: u32,
 }
 
 flag_set! {
@@ -687,7 +694,7 @@ const _: () = {
     assert!(size_of::<FrameHeader>() == 128 && align_of::<FrameHeader>() == 8);
     assert!(size_of::<SpotCentroid>() == 136 && align_of::<SpotCentroid>() == 8);
     assert!(size_of::<TiltSample>() == 128 && align_of::<TiltSample>() == 8);
-    assert!(size_of::<StationObservation>() == 128 && align_of::<StationObservation>() == 8);
+    assert!(size_of::<StationObservation>() == 136 && align_of::<StationObservation>() == 8);
     assert!(size_of::<Pose>() == 584 && align_of::<Pose>() == 8);
     assert!(size_of::<Truth>() == 80 && align_of::<Truth>() == 8);
     assert!(size_of::<ServiceStats>() == 96 && align_of::<ServiceStats>() == 8);
@@ -717,6 +724,9 @@ mod tests {
         assert_eq!(offset_of!(SpotCentroid, flags), 64);
         assert_eq!(offset_of!(TiltSample, flags), 56);
         assert_eq!(offset_of!(StationObservation, flags), 56);
+        assert_eq!(offset_of!(TiltSample, time_shift_ns), 60);
+        assert_eq!(offset_of!(StationObservation, trail), 64);
+        assert_eq!(offset_of!(StationObservation, time_shift_ns), 128);
     }
 
     #[test]
@@ -774,8 +784,8 @@ mod layout_print {
         }
         table!(FrameHeader: sequence, exposure_mid_time_ns, device_time_ns, width_px, height_px, stride_bytes, pixel_format, offset_x_px, offset_y_px, exposure_us, gain_db, trail);
         table!(SpotCentroid: sequence, frame_sequence, time_ns, u_px, v_px, intensity_dn, background_dn, peak_dn, _pad0, area_px, components, flags, _pad1, trail);
-        table!(TiltSample: sequence, time_ns, device_time_ns, receive_time_ns, eta_rad, theta_rad, temperature_c, flags, _pad, trail);
-        table!(StationObservation: sequence, time_ns, device_time_ns, receive_time_ns, hz_rad, zenith_rad, slope_distance_m, flags, return_code, trail);
+        table!(TiltSample: sequence, time_ns, device_time_ns, receive_time_ns, eta_rad, theta_rad, temperature_c, flags, time_shift_ns, trail);
+        table!(StationObservation: sequence, time_ns, device_time_ns, receive_time_ns, hz_rad, zenith_rad, slope_distance_m, flags, return_code, trail, time_shift_ns, _pad);
         table!(Pose: sequence, time_ns, frame_sequence, position_m, roll_rad, pitch_rad, yaw_rad, quaternion_wxyz, sigma, input_age_ns, input_sequence, beam_elevation_mismatch_rad, flags, policy, model_status, _pad, trail, covariance, layout_version, _pad2);
         table!(Truth: frame_sequence, time_ns, position_m, roll_rad, pitch_rad, yaw_rad, spot_u_px, spot_v_px);
         table!(ServiceStats: time_ns, processed, published, lost_inputs, errors, process_cpu_ns, sim_cpu_ns, pid, _pad, service);

@@ -517,7 +517,7 @@ pub fn run(args: &EvaluateArgs) -> Result<()> {
 }
 
 /// `--errors`: a CSV row per valid pose (pose − truth, σ, flags); `append` adds a run's rows.
-fn write_errors_csv(
+pub(crate) fn write_errors_csv(
     path: &std::path::Path,
     run: u32,
     rows: &[crate::stats::ErrorRow],

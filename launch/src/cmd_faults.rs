@@ -5,7 +5,9 @@
 //! (6-DOF NEES above the χ²₆ 99.7 % quantile, any DOF beyond 5σ), how long after the fault's
 //! end the first clean pose came, and how many frames got no valid pose during the fault.
 
-use crate::cmd_evaluate::{PolicyReport, ScheduledKill, pose_topic, run_once_with, with_fusion_per_policy};
+use crate::cmd_evaluate::{
+    PolicyReport, ScheduledKill, pose_topic, run_once_with, with_fusion_per_policy, write_errors_csv,
+};
 use crate::launchfile::LaunchFile;
 use crate::supervisor::Observer;
 use anyhow::{Context, Result, bail};
@@ -45,6 +47,10 @@ pub struct FaultsArgs {
     /// Write the rows here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write every valid pose's error, σ and NEES here, one CSV per row and policy
+    /// (`<fault>.<policy>.csv`, the columns of `tspose evaluate --errors`).
+    #[arg(long)]
+    errors: Option<PathBuf>,
 }
 
 /// One fault of the matrix: its name, how long it lasts, and how it is injected.
@@ -453,6 +459,13 @@ pub fn run(args: &FaultsArgs) -> Result<()> {
         }
         let start_ns = epoch_ns + (args.fault_at_s * 1e9) as u64;
         let end_ns = start_ns + (f.duration_s * 1e9) as u64;
+        if let Some(dir) = &args.errors {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            for (policy, s) in policies.iter().zip(&streams) {
+                let path = dir.join(format!("{}.{}.csv", f.name, policy.name()));
+                write_errors_csv(&path, 0, s.error_rows(), false)?;
+            }
+        }
         for (policy, s) in policies.iter().zip(&streams) {
             let r = PolicyReport::of(s);
             let period_ns = (1e9 / fps) as u64;

@@ -760,13 +760,16 @@ fn recorded_frame_header_len(schema: Option<&[u8]>) -> usize {
         .unwrap_or(current)
 }
 
-/// The header of a recorded frame message whose header is `n` bytes (an older, shorter one
-/// read with the fields it lacks zero).
-fn frame_header_of(data: &[u8], n: usize) -> Option<FrameHeader> {
-    let mut bytes = [0u8; std::mem::size_of::<FrameHeader>()];
+/// A recorded message of `n` bytes, `n` up to the current size: one an older, shorter layout
+/// wrote is read with the fields it lacks zero.
+fn zero_extended<T: Wire>(data: &[u8], n: usize) -> Option<T> {
+    let mut bytes = T::default().as_bytes().to_vec();
     bytes.get_mut(..n)?.copy_from_slice(data.get(..n)?);
-    FrameHeader::from_bytes(&bytes)
+    T::from_bytes(&bytes)
 }
+
+/// `tspose::StationObservation` was 128 bytes before it gained `time_shift_ns`.
+const STATION_OBSERVATION_V1_LEN: usize = 128;
 
 /// The acquisition messages of a recording, in file (receive) order, with their log times.
 pub fn read_acquisition(bytes: &[u8]) -> Result<Vec<(u64, Replayed<'_>)>> {
@@ -775,6 +778,7 @@ pub fn read_acquisition(bytes: &[u8]) -> Result<Vec<(u64, Replayed<'_>)>> {
     let mut stream = stream;
     let mut out = Vec::new();
     let mut header_len: BTreeMap<u16, usize> = BTreeMap::new();
+    let mut unreadable = 0usize;
     loop {
         let next = stream.next();
         let Some(item) = next else { break };
@@ -794,29 +798,39 @@ pub fn read_acquisition(bytes: &[u8]) -> Result<Vec<(u64, Replayed<'_>)>> {
             let n = *header_len
                 .entry(msg.header.channel_id)
                 .or_insert_with(|| recorded_frame_header_len(ch.schema.as_deref().map(|s| &s.data[..])));
-            if let Some(h) = frame_header_of(&msg.data, n) {
+            if let Some(h) = zero_extended::<FrameHeader>(&msg.data, n) {
                 let pixels = match msg.data {
                     std::borrow::Cow::Borrowed(b) => std::borrow::Cow::Borrowed(&b[n..]),
                     std::borrow::Cow::Owned(v) => std::borrow::Cow::Owned(v[n..].to_vec()),
                 };
                 out.push((log, Replayed::Frame(h, pixels)));
+            } else {
+                unreadable += 1;
             }
             continue;
         }
         let data: &[u8] = &msg.data;
         match ch.topic.as_str() {
-            "/tilt" => {
-                if let Some(t) = TiltSample::from_bytes(data) {
-                    out.push((log, Replayed::Tilt(t)));
-                }
-            }
+            "/tilt" => match TiltSample::from_bytes(data) {
+                Some(t) => out.push((log, Replayed::Tilt(t))),
+                None => unreadable += 1,
+            },
             "/station" => {
-                if let Some(s) = StationObservation::from_bytes(data) {
-                    out.push((log, Replayed::Station(s)));
+                let known = data.len() == STATION_OBSERVATION_V1_LEN
+                    || data.len() == std::mem::size_of::<StationObservation>();
+                match known
+                    .then(|| zero_extended::<StationObservation>(data, data.len()))
+                    .flatten()
+                {
+                    Some(s) => out.push((log, Replayed::Station(s))),
+                    None => unreadable += 1,
                 }
             }
             _ => {}
         }
+    }
+    if unreadable > 0 {
+        tracing::warn!("{unreadable} recorded messages of an unknown size were left out");
     }
     Ok(out)
 }
@@ -1064,9 +1078,50 @@ mod tests {
         };
         let mut data = h.as_bytes()[..120].to_vec();
         data.extend([9, 9]);
-        let read = frame_header_of(&data, 120).unwrap();
+        let read = zero_extended::<FrameHeader>(&data, 120).unwrap();
         assert_eq!((read.sequence, read.width_px, read.flags), (7, 2, 0));
-        assert!(frame_header_of(&data[..100], 120).is_none());
+        assert!(zero_extended::<FrameHeader>(&data[..100], 120).is_none());
+    }
+
+    #[test]
+    fn station_messages_recorded_before_the_time_shift_still_read() {
+        let mut file = std::io::Cursor::new(Vec::new());
+        let mut w = mcap::Writer::new(&mut file).unwrap();
+        let channels = add_channels(&mut w, &[topic::STATION]).unwrap();
+        let id = channels.ids[topic::STATION];
+        let s = StationObservation {
+            sequence: 3,
+            slope_distance_m: 20.0,
+            time_shift_ns: -2_400_000,
+            ..StationObservation::default()
+        };
+        let bytes = s.as_bytes();
+        for (k, data) in [&bytes[..STATION_OBSERVATION_V1_LEN], bytes, &bytes[..100]]
+            .into_iter()
+            .enumerate()
+        {
+            let header = mcap::records::MessageHeader {
+                channel_id: id,
+                sequence: k as u32,
+                log_time: k as u64,
+                publish_time: k as u64,
+            };
+            w.write_to_known_channel(&header, data).unwrap();
+        }
+        w.finish().unwrap();
+        drop(w);
+        let read = read_acquisition(file.get_ref()).unwrap();
+        let stations: Vec<&StationObservation> = read
+            .iter()
+            .filter_map(|(_, r)| match r {
+                Replayed::Station(s) => Some(s),
+                _ => None,
+            })
+            .collect();
+        // The 100-byte one is refused (and counted), not read as garbage.
+        assert_eq!(stations.len(), 2);
+        assert_eq!((stations[0].sequence, stations[0].time_shift_ns), (3, 0));
+        assert_eq!(*stations[1], s);
     }
 
     #[test]

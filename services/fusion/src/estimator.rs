@@ -330,7 +330,12 @@ struct Belief {
 /// One measurement in the chain.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Measurement {
-    Station(StationMeasurement),
+    /// `time_shift_s`: how far this sample moved the station's clock mapping (its time base
+    /// jumped: the track by the velocity times it).
+    Station {
+        m: StationMeasurement,
+        time_shift_s: f64,
+    },
     Spot(PixelPoint),
     Tilt(TiltReading),
     /// A frame without a usable spot: the belief at its time, nothing fused.
@@ -347,7 +352,7 @@ impl Measurement {
         match self {
             Self::Spot(_) | Self::Frame => input::SPOT,
             Self::Tilt(_) => input::TILT,
-            Self::Station(_) => input::STATION,
+            Self::Station { .. } => input::STATION,
             Self::Rejected { sensor } => *sensor,
         }
     }
@@ -625,6 +630,28 @@ fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome<M> {
     )
 }
 
+/// What a station time base later by `dt_s` changes in the state: the track is off along the
+/// velocity, v·δt, and the attitude, which keeps the camera's beam, turns with the beam by
+/// p × v·δt / d².
+fn time_base_change(x: &Nominal, dt_s: f64) -> ErrorState {
+    let mut w = ErrorState::zeros();
+    let d2 = x.p.norm_squared();
+    if d2 > 0.0 {
+        let vs = x.v * dt_s;
+        w.fixed_rows_mut::<3>(P).copy_from(&vs);
+        w.fixed_rows_mut::<3>(TH).copy_from(&(x.p.cross(&vs) / d2));
+    }
+    w
+}
+
+/// The belief moved to a station time base `dt_s` later than the one its track was fused on.
+fn with_time_base_shift(mut b: Belief, dt_s: f64) -> Belief {
+    if dt_s != 0.0 {
+        b.x.inject(&time_base_change(&b.x, -dt_s));
+    }
+    b
+}
+
 /// A factor following a sensor's innovations: up while their normalised squares per DOF
 /// (`z`, capped so that one outlier moves it little) average above the aim, down while below,
 /// by exp((z − aim)/n) a sample, within [1, `max`]. The aim, 5 % above 1, pulls the factor
@@ -793,7 +820,7 @@ impl Models<'_> {
         match m {
             // An acceleration step within the interval moves the position by δa·T²/6 on
             // average.
-            Measurement::Station(s) => {
+            Measurement::Station { m: s, .. } => {
                 let l = self.station(prior, s)?;
                 track(explaining_change(&l, P)? * (6.0 / (onset_s * onset_s)))
             }
@@ -822,7 +849,10 @@ impl Models<'_> {
     fn fuse(&self, prior: &Belief, m: &Measurement, cfg: &EstimatorConfig) -> (Belief, bool) {
         match m {
             Measurement::Frame | Measurement::Rejected { .. } => (*prior, false),
-            Measurement::Station(s) => {
+            Measurement::Station { m: s, time_shift_s } => {
+                // The mapping moved this sample and the later ones by δt: the track, on the old
+                // times, moves by v·δt to the new ones, not through a manoeuvre.
+                let prior = &with_time_base_shift(*prior, *time_shift_s);
                 let Some(l) = self.station(prior, s) else {
                     return (*prior, true);
                 };
@@ -987,7 +1017,10 @@ impl Estimator {
             rank: 0,
             sequence: s.sequence,
             measurement: if usable {
-                Measurement::Station(m)
+                Measurement::Station {
+                    m,
+                    time_shift_s: f64::from(s.time_shift_ns) * 1e-9,
+                }
             } else {
                 Measurement::Rejected {
                     sensor: input::STATION,
@@ -1198,14 +1231,14 @@ impl Estimator {
             let run = if gated { previous_run + 1 } else { 0 };
             // The station anchors the track: a few of its samples rejected in a row mean the
             // track is lost, not that they are all outliers.
-            let limit = if matches!(measurement, Measurement::Station(_)) {
+            let limit = if matches!(measurement, Measurement::Station { .. }) {
                 self.cfg.reset_after_gated_station
             } else {
                 self.cfg.reset_after_gated
             };
             // A sensor still raising its process noise is not lost yet.
             let adapting = match measurement {
-                Measurement::Station(_) => post.q_scale[0] < self.cfg.track_adapt_max,
+                Measurement::Station { .. } => post.q_scale[0] < self.cfg.track_adapt_max,
                 Measurement::Tilt(_) => post.q_scale[1] < self.cfg.angular_adapt_max[0],
                 Measurement::Spot(_) => post.q_scale[2] < self.cfg.angular_adapt_max[1],
                 _ => false,
@@ -1271,7 +1304,9 @@ impl Estimator {
         // spot at most 0.1 s before it (the attitude), all by measurement time.
         let window_ns = 100_000_000;
         let found = self.prestart.iter().enumerate().find_map(|(i, (k, m, _))| {
-            let Measurement::Station(m1) = m else { return None };
+            let Measurement::Station { m: m1, .. } = m else {
+                return None;
+            };
             let before = &self.prestart[..i];
             let latest = |f: &dyn Fn(&Measurement) -> bool| {
                 before
@@ -1287,16 +1322,15 @@ impl Estimator {
                 return None;
             };
             let (k0, m0) = before.iter().rev().find_map(|p| match p.1 {
-                Measurement::Station(s) => Some((p.0, s)),
+                Measurement::Station { m: s, .. } => Some((p.0, s)),
                 _ => None,
             })?;
             let dt = (k.0 - k0.0) as f64 * 1e-9;
-            (dt > 0.0 && dt <= 0.5).then_some((i, *k, *m1, m0, dt, tilt, spot))
+            (dt > 0.0 && dt <= 0.5).then_some((i, *k, *m, *m1, m0, dt, tilt, spot))
         });
-        let Some((i, (time_ns, rank, sequence), m, m0, dt, tilt, spot)) = found else {
+        let Some((i, (time_ns, rank, sequence), measurement, m, m0, dt, tilt, spot)) = found else {
             return;
         };
-        let measurement = Measurement::Station(m);
         let later: Vec<_> = self.prestart.drain(..).skip(i + 1).collect();
         if !self.begin_chain(time_ns, rank, sequence, measurement, m, m0, dt, tilt, spot) {
             return;
@@ -1508,7 +1542,7 @@ impl Estimator {
         let mut stations_fused_since_start = 0;
         if let Some(idx) = idx {
             for e in self.chain.range(..=idx) {
-                if matches!(e.measurement, Measurement::Station(_))
+                if matches!(e.measurement, Measurement::Station { .. })
                     && !e.gated
                     && self.started_ns.is_some_and(|t| e.time_ns >= t)
                 {
@@ -1525,7 +1559,7 @@ impl Estimator {
                     newest[sensor] = Some((e.time_ns, e.sequence));
                     newest_gated[sensor] = e.gated;
                 }
-                if let Measurement::Station(m) = e.measurement {
+                if let Measurement::Station { m, .. } = e.measurement {
                     previous_station = newest_station.replace((e.time_ns, m));
                 }
             }
@@ -1607,21 +1641,14 @@ impl Estimator {
     /// The belief with the uncertainty of the frame's and the station's mapped times added.
     fn with_time_uncertainty(&self, mut b: Belief) -> Belief {
         // The frame's time is uncertain: the state moves by its rates times δt. The station's
-        // times likewise: the track is off along the velocity, v·δt, and the attitude, which
-        // keeps the camera's beam, turns with the beam by b × v·δt / d.
+        // times likewise (`time_base_change`).
         let st = self.cfg.frame_time_sigma_ms * 1e-3;
         let mut w = ErrorState::zeros();
         w.fixed_rows_mut::<3>(P).copy_from(&(b.x.v * st));
         w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.w * st));
         b.p += w * w.transpose();
-        let vs = b.x.v * (self.cfg.station_time_sigma_ms * 1e-3);
-        let d = b.x.p.norm();
-        if d > 0.0 {
-            let mut w = ErrorState::zeros();
-            w.fixed_rows_mut::<3>(P).copy_from(&vs);
-            w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.p.cross(&vs) / (d * d)));
-            b.p += w * w.transpose();
-        }
+        let w = time_base_change(&b.x, self.cfg.station_time_sigma_ms * 1e-3);
+        b.p += w * w.transpose();
         b
     }
 
@@ -1769,7 +1796,7 @@ mod tests {
             .chain
             .iter()
             .rev()
-            .filter(|e| matches!(e.measurement, Measurement::Station(_)))
+            .filter(|e| matches!(e.measurement, Measurement::Station { .. }))
             .take(4)
             .map(|e| {
                 format!(
@@ -2208,6 +2235,47 @@ mod tests {
         // Along the 1 m/s (x) the time's σ dominates; across (y, 0.2 m/s) the angles' noise.
         assert!((0.85..1.4).contains(&z[0]), "x: normalised rms {}", z[0]);
         assert!((0.7..1.4).contains(&z[1]), "y: normalised rms {}", z[1]);
+    }
+
+    #[test]
+    fn a_station_time_base_that_jumps_is_not_taken_for_a_manoeuvre() {
+        // The station's times were 2.4 ms late until its mapping found a delay that much below
+        // its least so far and moved them at once (`clock.step_threshold_ms` 1.5, as on the
+        // polled GeoCOM link soon after its start): on the 1 m/s line the track jumped 2.4 mm
+        // along and 0.5 mm across the beam. Scored from the jump's arrival (36 ms later) on:
+        // before it, the times were as late as they had been. Without the sample's shift the
+        // track lagged the new times: x off by 10 σ, y by 7 σ.
+        let mut worst = [0.0f64; 6];
+        let mut z2 = [0.0f64; 6];
+        let mut n = 0usize;
+        for (k, step_ms) in [2.4, -2.4, 1.8, -1.8, 3.0, -3.0].iter().enumerate() {
+            let timing = StreamTiming {
+                station_time_error_s: -step_ms * 1e-3,
+                station_time_step: Some((4.0, step_ms * 1e-3)),
+                ..StreamTiming::default()
+            };
+            let p = run_launch_scene(
+                "dynamic",
+                200 + k as i64,
+                7.0,
+                false,
+                EstimatorConfig::default(),
+                timing,
+            );
+            for s in unflagged(&p).iter().filter(|s| (4.05..7.0).contains(&s.t_s)) {
+                for d in 0..6 {
+                    let z = s.error[d] / s.sigma[d];
+                    worst[d] = worst[d].max(z.abs());
+                    z2[d] += z * z;
+                }
+                n += 1;
+            }
+        }
+        let nrms = z2.map(|v| (v / n as f64).sqrt());
+        eprintln!("{n} unflagged; worst error/σ {worst:.1?}, normalised rms {nrms:.2?}");
+        assert!(n >= 6 * 250, "{n} unflagged");
+        assert!(worst.iter().all(|w| *w < 5.0), "worst error/σ {worst:.1?}");
+        assert!(nrms.iter().all(|z| *z < 1.4), "normalised rms {nrms:.2?}");
     }
 
     #[test]

@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::Duration;
 use tspose_ipc_types::{Stamped, StationObservation, TiltSample, stage, station_flags, tilt_flags};
-use tspose_time::{ClockConfig, ClockMapper};
+use tspose_time::{ClockConfig, ClockMapper, Mapped};
 
 /// What the acquisition loop asks of any source (device thread or simulation).
 pub trait Acquisition {
@@ -97,17 +97,27 @@ pub trait FrameSource: Acquisition {
 pub trait TimedSample: Stamped + SetSequence + Sequenced + ZeroCopySend + Debug + Copy + 'static {
     /// (device clock ns, host receive ns).
     fn clock_pair(&self) -> (u64, u64);
-    /// Sets the measurement time on the host clock; `relocking`: the mapping is not settled.
-    fn set_host_time(&mut self, host_ns: u64, relocking: bool);
+    /// Sets the measurement time on the host clock (`host_ns`: the mapped time less the
+    /// sensor's delay) and what the mapping says of it: not settled, moved.
+    fn set_host_time(&mut self, host_ns: u64, mapped: &Mapped);
+}
+
+/// A mapping's shift as the messages carry it (ns, saturated: beyond ±2 s it is a reset).
+fn shift_ns_i32(mapped: &Mapped) -> i32 {
+    mapped
+        .shift_ns
+        .round()
+        .clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32
 }
 
 impl TimedSample for TiltSample {
     fn clock_pair(&self) -> (u64, u64) {
         (self.device_time_ns, self.receive_time_ns)
     }
-    fn set_host_time(&mut self, host_ns: u64, relocking: bool) {
+    fn set_host_time(&mut self, host_ns: u64, mapped: &Mapped) {
         self.time_ns = host_ns;
-        if relocking {
+        self.time_shift_ns = shift_ns_i32(mapped);
+        if mapped.relocking {
             self.flags |= tilt_flags::CLOCK_RELOCKED;
         }
     }
@@ -117,9 +127,10 @@ impl TimedSample for StationObservation {
     fn clock_pair(&self) -> (u64, u64) {
         (self.device_time_ns, self.receive_time_ns)
     }
-    fn set_host_time(&mut self, host_ns: u64, relocking: bool) {
+    fn set_host_time(&mut self, host_ns: u64, mapped: &Mapped) {
         self.time_ns = host_ns;
-        if relocking {
+        self.time_shift_ns = shift_ns_i32(mapped);
+        if mapped.relocking {
             self.flags |= station_flags::CLOCK_RELOCKED;
         }
     }
@@ -277,7 +288,7 @@ pub fn run_sample_source<M: TimedSample>(
             let (device_ns, receive_ns) = msg.clock_pair();
             let mapped = mapper.map(device_ns, receive_ns);
             relocking = Some(mapped.relocking);
-            msg.set_host_time(mapped.host_ns.saturating_sub(delay_ns), mapped.relocking);
+            msg.set_host_time(mapped.host_ns.saturating_sub(delay_ns), &mapped);
             Counters::add(&counters.processed, 1);
             if let Err(e) = publisher.publish(counters, stage::SOURCE_PUBLISHED, msg) {
                 Counters::add(&counters.errors, 1);

@@ -42,6 +42,11 @@ pub struct StreamTiming {
     /// residual offset) plus a Gaussian scatter of this σ per sample.
     pub station_time_error_s: f64,
     pub station_time_jitter_s: f64,
+    /// (scene time s, δt s): from the first station sample at or after that time on, the
+    /// stamped times are δt later (a clock mapping that found a lower delay), and that sample
+    /// says so in its `time_shift_ns` if `station_time_shift_reported`.
+    pub station_time_step: Option<(f64, f64)>,
+    pub station_time_shift_reported: bool,
     /// Messages measured before this scene time are left out: the estimator starts on a
     /// scene already moving, as a pipeline started late does.
     pub start_s: f64,
@@ -57,6 +62,8 @@ impl Default for StreamTiming {
             spot_noise_px: 0.05,
             station_time_error_s: 0.0,
             station_time_jitter_s: 0.0,
+            station_time_step: None,
+            station_time_shift_reported: true,
             start_s: 0.0,
         }
     }
@@ -81,15 +88,34 @@ pub fn received_messages(
         rand_distr::StandardNormal.sample(&mut rng)
     };
     let station_period = 1.0 / scene.station.rate_hz;
+    let mut stepped = false;
     for k in 0..(seconds / station_period) as u64 {
         let t = k as f64 * station_period;
         let m = scene.station_sample(k, t).measurement;
         let rx = host_ns(t + timing.station_latency_s);
+        let (step_s, time_shift_ns) = match timing.station_time_step {
+            Some((at_s, step_s)) if t >= at_s => {
+                let first = !std::mem::replace(&mut stepped, true);
+                let reported = first && timing.station_time_shift_reported;
+                (
+                    step_s,
+                    if reported {
+                        (step_s * 1e9).round() as i32
+                    } else {
+                        0
+                    },
+                )
+            }
+            _ => (0.0, 0),
+        };
         msgs.push((
             rx,
             Received::Station(StationObservation {
                 sequence: k,
-                time_ns: host_ns(t + timing.station_time_error_s + timing.station_time_jitter_s * jitter(k)),
+                time_ns: host_ns(
+                    t + timing.station_time_error_s + step_s + timing.station_time_jitter_s * jitter(k),
+                ),
+                time_shift_ns,
                 receive_time_ns: rx,
                 hz_rad: m.hz_rad,
                 zenith_rad: m.zenith_rad,

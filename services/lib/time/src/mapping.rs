@@ -76,7 +76,7 @@ impl ClockConfig {
 }
 
 /// The result of mapping one sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Mapped {
     /// Host time of the device instant.
     pub host_ns: u64,
@@ -84,6 +84,10 @@ pub struct Mapped {
     pub relocking: bool,
     /// This sample started a re-lock (device clock reset or jump).
     pub reset: bool,
+    /// How far this sample moved the mapping (ns): its host time minus where the mapping
+    /// before it put this device instant (a lower delay's step, or a slew's share). A track
+    /// fed the times sees the device's time base jump by it. 0 at a (re-)lock.
+    pub shift_ns: f64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -151,6 +155,7 @@ impl ClockMapper {
                 host_ns: (receive_ns as f64 - min_delay).max(0.0) as u64,
                 relocking: false,
                 reset: false,
+                shift_ns: 0.0,
             };
         }
         let mut reset = false;
@@ -170,6 +175,7 @@ impl ClockMapper {
                 host_ns: (receive_ns as f64 - min_delay).max(0.0) as u64,
                 relocking: true,
                 reset: false,
+                shift_ns: 0.0,
             };
         }
         if let Some(pred) = self.envelope_at(p.d) {
@@ -206,6 +212,7 @@ impl ClockMapper {
                         host_ns: host,
                         relocking: true,
                         reset,
+                        shift_ns: 0.0,
                     };
                 }
                 if !relocking {
@@ -218,14 +225,20 @@ impl ClockMapper {
         }
         self.impossible_run = 0;
         let before = self.envelope_at(p.d);
+        let mapped_before = before.map(|line| line + self.slewing);
         let previous_d = self.window.back().map(|l| l.d);
         self.push(p);
         let env = self.envelope_at(p.d).unwrap_or(p.h);
         self.slew(before, env, previous_d.map(|d| p.d - d));
+        let mapped = env + self.slewing;
         Mapped {
-            host_ns: self.host_of(env + self.slewing - min_delay),
+            host_ns: self.host_of(mapped - min_delay),
             relocking: self.since_reset < self.config.min_samples,
             reset,
+            shift_ns: match mapped_before {
+                Some(b) if !reset => mapped - b,
+                _ => 0.0,
+            },
         }
     }
 
@@ -645,6 +658,42 @@ mod tests {
                 worst_step / 1e3
             );
         }
+    }
+
+    #[test]
+    fn a_sample_s_shift_is_how_far_it_moved_the_mapped_times() {
+        // 20 Hz, 2–5 ms of delay, 1 in 15 samples up to 3 ms below the least so far (a new
+        // least delay: a step above 1.5 ms, a slew below). The error of the mapped time changes
+        // from one sample to the next by the shift, up to the line's rate error (≤ 250 ppm of
+        // 50 ms).
+        let (mut steps, mut slews) = (0, 0);
+        for seed in 0..20 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut m = ClockMapper::new(config());
+            let mut least: f64 = 5e6;
+            let mut previous: Option<f64> = None;
+            for k in 0..600 {
+                let t = 5e9 + k as f64 * 50e6;
+                if k > 20 && rng.random_range(0..15) == 0 {
+                    least = (least - rng.random_range(0.0..3e6)).max(2e6);
+                }
+                let delay = 2e6 + least + rng.random_range(0.0..3e6);
+                let r = m.map((t * (1.0 + 40e-6) + 1e9) as u64, (t + delay) as u64);
+                let e = r.host_ns as f64 - t;
+                if let Some(p) = previous {
+                    assert!(
+                        (e - p - r.shift_ns).abs() <= 12.5e3 + 1.0,
+                        "seed {seed}, sample {k}: error moved {:.1} µs, shift {:.1} µs",
+                        (e - p) / 1e3,
+                        r.shift_ns / 1e3
+                    );
+                }
+                steps += usize::from(r.shift_ns.abs() > 1.5e6);
+                slews += usize::from(r.shift_ns.abs() > 1e3 && r.shift_ns.abs() <= 1.5e6);
+                previous = (!r.relocking).then_some(e);
+            }
+        }
+        assert!(steps > 10 && slews > 100, "{steps} steps, {slews} slewed samples");
     }
 
     #[test]
