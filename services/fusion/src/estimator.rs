@@ -1806,9 +1806,17 @@ mod tests {
                 )
             })
             .collect();
-        let da = e.post.x.a - truth.acceleration_m_s2;
+        let te = (e.time_ns - t0) as f64 * 1e-9;
+        let at_e = scene.truth(te);
+        let da = e.post.x.a - at_e.acceleration_m_s2;
+        let dv = e.post.x.v - at_e.velocity_m_s;
+        let dp = e.post.x.p - at_e.pose.position_m;
         eprintln!(
-            "trace t {t_s:.2} a−a_true [{:.3} {:.3} {:.3}] m/s² roll e {:.4}° σ {:.4}° (roll {:.4}° flags {:#x}) q {:.1e} {:.1e} {:.1e} stations {stations}",
+            "trace t {t_s:.2} y: p {:.2} mm v {:.1} mm/s a {:.4} σa {:.4} | a−a_true [{:.3} {:.3} {:.3}] m/s² roll e {:.4}° σ {:.4}° (roll {:.4}° flags {:#x}) q {:.1e} {:.1e} {:.1e} stations {stations}",
+            dp.y * 1e3,
+            dv.y * 1e3,
+            da.y,
+            e.post.p[(A + 1, A + 1)].sqrt(),
             da.x,
             da.y,
             da.z,
