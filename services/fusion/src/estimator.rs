@@ -820,8 +820,9 @@ impl Models<'_> {
         match m {
             // An acceleration step within the interval moves the position by δa·T²/6 on
             // average.
-            Measurement::Station { m: s, .. } => {
-                let l = self.station(prior, s)?;
+            // (The change is on the time base `fuse` moves the prior to.)
+            Measurement::Station { m: s, time_shift_s } => {
+                let l = self.station(&with_time_base_shift(*prior, *time_shift_s), s)?;
                 track(explaining_change(&l, P)? * (6.0 / (onset_s * onset_s)))
             }
             Measurement::Tilt(t) => {
@@ -931,6 +932,8 @@ pub struct Estimator {
     released: Vec<Pending>,
     /// Per sensor, the time of its first sample on a settled clock mapping.
     settled_from_ns: [Option<u64>; 3],
+    /// The station mapping's shifts (s) of samples not fused since the last one fused.
+    station_shift_unapplied_s: f64,
 }
 
 impl Estimator {
@@ -961,6 +964,7 @@ impl Estimator {
             prestart: Vec::new(),
             released: Vec::new(),
             settled_from_ns: [None; 3],
+            station_shift_unapplied_s: 0.0,
         }
     }
 
@@ -1011,16 +1015,20 @@ impl Estimator {
             && m.is_finite()
             && m.slope_distance_m > 0.0
             && !self.relocked_after_settling(input::STATION, s.time_ns, unsettled);
+        // A sample not fused still moved the mapping: the next fused one carries its shift.
+        self.station_shift_unapplied_s += f64::from(s.time_shift_ns) * 1e-9;
+        let time_shift_s = if usable {
+            std::mem::take(&mut self.station_shift_unapplied_s)
+        } else {
+            0.0
+        };
         self.pending.push(Pending {
             release_ns: crate::history::station_received_ns(s),
             time_ns: s.time_ns,
             rank: 0,
             sequence: s.sequence,
             measurement: if usable {
-                Measurement::Station {
-                    m,
-                    time_shift_s: f64::from(s.time_shift_ns) * 1e-9,
-                }
+                Measurement::Station { m, time_shift_s }
             } else {
                 Measurement::Rejected {
                     sensor: input::STATION,
@@ -2380,6 +2388,38 @@ mod tests {
             500.0,
             false,
         )
+    }
+
+    #[test]
+    fn a_shift_on_a_sample_not_fused_moves_the_next_fused_one() {
+        // A lock-lost sample that moved the mapping by 2 ms: the samples after it are on the new
+        // times, so the next fused one carries the 2 ms (it was dropped with the sample).
+        let mut est = estimator();
+        let sample = |sequence: u64, flags: u32, time_shift_ns: i32| StationObservation {
+            sequence,
+            time_ns: 1_000_000_000 + sequence * 50_000_000,
+            hz_rad: 0.1,
+            zenith_rad: 1.5,
+            slope_distance_m: 20.0,
+            flags,
+            time_shift_ns,
+            ..StationObservation::default()
+        };
+        est.push_station(&sample(1, station_flags::LOCK_LOST, 2_000_000));
+        est.push_station(&sample(2, station_flags::VALID, 30_000));
+        est.push_station(&sample(3, station_flags::VALID, 0));
+        let shifts: Vec<Option<f64>> = est
+            .pending
+            .iter()
+            .map(|p| match p.measurement {
+                Measurement::Station { time_shift_s, .. } => Some(time_shift_s),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(shifts.len(), 3);
+        assert_eq!(shifts[0], None);
+        assert!((shifts[1].unwrap() - 2.03e-3).abs() < 1e-12, "{shifts:?}");
+        assert_eq!(shifts[2], Some(0.0));
     }
 
     #[test]
