@@ -295,3 +295,39 @@ pub fn run(rt: &Runtime, ctx: &ServiceContext, config: FusionConfig) -> Result<(
     rt.run(&listeners, &mut handler)?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_that_mean_never_wait_or_all_stale_are_refused() {
+        // NaN compared false everywhere: `timeout_ms = nan` meant "never wait", a negative
+        // `max_input_age_ms` "every input stale".
+        let ctx = ServiceContext {
+            instance: "t".into(),
+            name: "fusion".into(),
+            epoch_ns: 0,
+            scene_path: None,
+            base_dir: std::path::PathBuf::from("."),
+            topics: tspose_node::TopicsConfig::default(),
+            config: toml::Table::new(),
+        };
+        for (setting, key) in [
+            ("align = { timeout_ms = nan }", "align.timeout_ms"),
+            ("align = { timeout_ms = -5.0 }", "align.timeout_ms"),
+            ("align = { horizon_ms = -inf }", "align.horizon_ms"),
+            ("align = { horizon_ms = nan }", "align.horizon_ms"),
+            ("max_input_age_ms = -1.0", "max_input_age_ms"),
+            ("max_input_age_ms = nan", "max_input_age_ms"),
+            ("align = { max_gap_ms = 0.0 }", "align.max_gap_ms"),
+        ] {
+            let text = format!("calibration = \"paper\"\n{setting}\n");
+            let config: FusionConfig = toml::from_str(&text).unwrap();
+            let e = config.validate(&ctx).unwrap_err().to_string();
+            assert!(e.contains(key), "{setting}: {e}");
+        }
+        let ok: FusionConfig = toml::from_str("calibration = \"paper\"\n").unwrap();
+        assert!(ok.validate(&ctx).is_ok());
+    }
+}
