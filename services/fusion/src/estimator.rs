@@ -1015,11 +1015,17 @@ impl Estimator {
             && m.is_finite()
             && m.slope_distance_m > 0.0
             && !self.relocked_after_settling(input::STATION, s.time_ns, unsettled);
-        // A sample not fused still moved the mapping: the next fused one carries its shift.
-        self.station_shift_unapplied_s += f64::from(s.time_shift_ns) * 1e-9;
+        // A sample not fused still moved the mapping: the next fused one carries its shift. A
+        // re-locking mapping's moves relate to no earlier time base: they are not carried.
+        let shift_s = f64::from(s.time_shift_ns) * 1e-9;
         let time_shift_s = if usable {
-            std::mem::take(&mut self.station_shift_unapplied_s)
+            std::mem::take(&mut self.station_shift_unapplied_s) + shift_s
         } else {
+            self.station_shift_unapplied_s = if unsettled {
+                0.0
+            } else {
+                self.station_shift_unapplied_s + shift_s
+            };
             0.0
         };
         self.pending.push(Pending {
@@ -2394,6 +2400,7 @@ mod tests {
     fn a_shift_on_a_sample_not_fused_moves_the_next_fused_one() {
         // A lock-lost sample that moved the mapping by 2 ms: the samples after it are on the new
         // times, so the next fused one carries the 2 ms (it was dropped with the sample).
+        // (Each test sample 50 ms after the previous.)
         let mut est = estimator();
         let sample = |sequence: u64, flags: u32, time_shift_ns: i32| StationObservation {
             sequence,
@@ -2408,6 +2415,13 @@ mod tests {
         est.push_station(&sample(1, station_flags::LOCK_LOST, 2_000_000));
         est.push_station(&sample(2, station_flags::VALID, 30_000));
         est.push_station(&sample(3, station_flags::VALID, 0));
+        // A restarted station's mapping re-locks: not fused, and what it moved (from a line of
+        // a few samples) is not carried. A fresh mapping meant 70 NEES outliers in the
+        // `sigkill_station` row when it was.
+        let relocking = station_flags::VALID | station_flags::CLOCK_RELOCKED;
+        est.push_station(&sample(4, relocking, 0));
+        est.push_station(&sample(5, relocking, 7_000_000));
+        est.push_station(&sample(6, station_flags::VALID, 10_000));
         let shifts: Vec<Option<f64>> = est
             .pending
             .iter()
@@ -2416,10 +2430,12 @@ mod tests {
                 _ => None,
             })
             .collect();
-        assert_eq!(shifts.len(), 3);
+        assert_eq!(shifts.len(), 6);
         assert_eq!(shifts[0], None);
         assert!((shifts[1].unwrap() - 2.03e-3).abs() < 1e-12, "{shifts:?}");
         assert_eq!(shifts[2], Some(0.0));
+        assert_eq!(&shifts[3..5], &[None, None]);
+        assert!((shifts[5].unwrap() - 1e-5).abs() < 1e-12, "{shifts:?}");
     }
 
     #[test]
