@@ -820,9 +820,8 @@ impl Models<'_> {
         match m {
             // An acceleration step within the interval moves the position by δa·T²/6 on
             // average.
-            // (The change is on the time base `fuse` moves the prior to.)
-            Measurement::Station { m: s, time_shift_s } => {
-                let l = self.station(&with_time_base_shift(*prior, *time_shift_s), s)?;
+            Measurement::Station { m: s, .. } => {
+                let l = self.station(prior, s)?;
                 track(explaining_change(&l, P)? * (6.0 / (onset_s * onset_s)))
             }
             Measurement::Tilt(t) => {
@@ -850,10 +849,7 @@ impl Models<'_> {
     fn fuse(&self, prior: &Belief, m: &Measurement, cfg: &EstimatorConfig) -> (Belief, bool) {
         match m {
             Measurement::Frame | Measurement::Rejected { .. } => (*prior, false),
-            Measurement::Station { m: s, time_shift_s } => {
-                // The mapping moved this sample and the later ones by δt: the track, on the old
-                // times, moves by v·δt to the new ones, not through a manoeuvre.
-                let prior = &with_time_base_shift(*prior, *time_shift_s);
+            Measurement::Station { m: s, .. } => {
                 let Some(l) = self.station(prior, s) else {
                     return (*prior, true);
                 };
@@ -1202,6 +1198,12 @@ impl Estimator {
             let previous = self.previous_of_sensor(i);
             let previous_run = previous.map_or(0, |j| self.chain[j].gated_run);
             let mut prior = predict(&before, dt, &self.cfg);
+            if let Measurement::Station { time_shift_s, .. } = measurement {
+                // The mapping moved this sample and the later ones by δt: the track, on the old
+                // times, moves by v·δt to the new ones, not through a manoeuvre; the smoother
+                // compares with this prior, so the move is no innovation to it either.
+                prior = with_time_base_shift(prior, time_shift_s);
+            }
             let (mut post, mut gated) = models.fuse(&prior, &measurement, &self.cfg);
             if gated
                 && let Measurement::Spot(spot) = measurement
@@ -2298,6 +2300,39 @@ mod tests {
         assert!(n >= 6 * 250, "{n} unflagged");
         assert!(worst.iter().all(|w| *w < 5.0), "worst error/σ {worst:.1?}");
         assert!(nrms.iter().all(|z| *z < 1.4), "normalised rms {nrms:.2?}");
+    }
+
+    #[test]
+    fn a_time_base_jump_does_not_reach_back_into_the_smoothed_poses() {
+        // The station's times were right until its mapping moved them by ±2.4 ms at 4 s: the
+        // smoothed poses before the jump keep the time base they were fused on. Compared with
+        // the unshifted prior, the backward pass took the jump for an innovation and pulled
+        // the poses within the lag before it along.
+        let mut worst = [0.0f64; 6];
+        let mut n = 0usize;
+        for (k, step_ms) in [2.4, -2.4, 3.0, -3.0].iter().enumerate() {
+            let timing = StreamTiming {
+                station_time_step: Some((4.0, step_ms * 1e-3)),
+                ..StreamTiming::default()
+            };
+            let p = run_launch_scene(
+                "dynamic",
+                300 + k as i64,
+                4.5,
+                true,
+                EstimatorConfig::default(),
+                timing,
+            );
+            for s in unflagged(&p).iter().filter(|s| (3.0..3.99).contains(&s.t_s)) {
+                for (d, w) in worst.iter_mut().enumerate() {
+                    *w = w.max((s.error[d] / s.sigma[d]).abs());
+                }
+                n += 1;
+            }
+        }
+        eprintln!("{n} unflagged; worst error/σ {worst:.1?}");
+        assert!(n >= 4 * 90, "{n} unflagged");
+        assert!(worst.iter().all(|w| *w < 5.0), "worst error/σ {worst:.1?}");
     }
 
     #[test]
