@@ -291,7 +291,8 @@ pub struct StationObservation {
     /// How far this sample moved the clock mapping (ns): `time_ns` minus where the mapping
     /// before it put this device instant (a new least delay's step, or a slew's share). The
     /// samples from here on are on a time base that far from the earlier ones'. 0 when not
-    /// mapped from a device clock, and at a (re-)lock.
+    /// mapped from a device clock, on the sample that starts a (re-)lock and on samples the
+    /// mapping does not trust; while `CLOCK_RELOCKED`, the moves of the new mapping settling.
     pub time_shift_ns: i32,
     pub _pad: u32,
 }

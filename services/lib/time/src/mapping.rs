@@ -86,7 +86,8 @@ pub struct Mapped {
     pub reset: bool,
     /// How far this sample moved the mapping (ns): its host time minus where the mapping
     /// before it put this device instant (a lower delay's step, or a slew's share). A track
-    /// fed the times sees the device's time base jump by it. 0 at a (re-)lock.
+    /// fed the times sees the device's time base jump by it. 0 on the sample that starts a
+    /// (re-)lock and on samples not trusted (a frozen clock, an isolated outlier).
     pub shift_ns: f64,
 }
 
