@@ -763,6 +763,9 @@ fn recorded_frame_header_len(schema: Option<&[u8]>) -> usize {
 /// A recorded message of `n` bytes, `n` up to the current size: one an older, shorter layout
 /// wrote is read with the fields it lacks zero.
 fn zero_extended<T: Wire>(data: &[u8], n: usize) -> Option<T> {
+    if n == std::mem::size_of::<T>() {
+        return T::from_bytes(data.get(..n)?);
+    }
     let mut bytes = T::default().as_bytes().to_vec();
     bytes.get_mut(..n)?.copy_from_slice(data.get(..n)?);
     T::from_bytes(&bytes)
@@ -818,10 +821,7 @@ pub fn read_acquisition(bytes: &[u8]) -> Result<Vec<(u64, Replayed<'_>)>> {
             "/station" => {
                 let known = data.len() == STATION_OBSERVATION_V1_LEN
                     || data.len() == std::mem::size_of::<StationObservation>();
-                match known
-                    .then(|| zero_extended::<StationObservation>(data, data.len()))
-                    .flatten()
-                {
+                match zero_extended::<StationObservation>(data, data.len()).filter(|_| known) {
                     Some(s) => out.push((log, Replayed::Station(s))),
                     None => unreadable += 1,
                 }

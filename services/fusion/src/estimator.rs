@@ -2261,6 +2261,47 @@ mod tests {
         assert!((0.7..1.4).contains(&z[1]), "y: normalised rms {}", z[1]);
     }
 
+    /// The unflagged poses within `window` (scene s) of `dynamic` runs whose station times
+    /// jump by each of `steps_ms` at 4 s, one seed each from `seed`; `late_before`: the times
+    /// were that late before the jump (it puts them right), else right before it. The runs go
+    /// on 0.5 s past the window, beyond the smoother's lag and the jump.
+    fn around_a_time_base_jump(
+        steps_ms: &[f64],
+        seed: i64,
+        late_before: bool,
+        smoothed: bool,
+        window: std::ops::Range<f64>,
+    ) -> Vec<Scored> {
+        let mut out = Vec::new();
+        for (k, step_ms) in steps_ms.iter().enumerate() {
+            let timing = StreamTiming {
+                station_time_error_s: if late_before { -step_ms * 1e-3 } else { 0.0 },
+                station_time_step: Some((4.0, step_ms * 1e-3)),
+                ..StreamTiming::default()
+            };
+            let p = run_launch_scene(
+                "dynamic",
+                seed + k as i64,
+                window.end + 0.5,
+                smoothed,
+                EstimatorConfig::default(),
+                timing,
+            );
+            out.extend(unflagged(&p).into_iter().filter(|s| window.contains(&s.t_s)));
+        }
+        out
+    }
+
+    fn worst_error_per_sigma(poses: &[Scored]) -> [f64; 6] {
+        let mut worst = [0.0f64; 6];
+        for s in poses {
+            for (d, w) in worst.iter_mut().enumerate() {
+                *w = w.max((s.error[d] / s.sigma[d]).abs());
+            }
+        }
+        worst
+    }
+
     #[test]
     fn a_station_time_base_that_jumps_is_not_taken_for_a_manoeuvre() {
         // The station's times were 2.4 ms late until its mapping found a delay that much below
@@ -2269,33 +2310,9 @@ mod tests {
         // along and 0.5 mm across the beam. Scored from the jump's arrival (36 ms later) on:
         // before it, the times were as late as they had been. Without the sample's shift the
         // track lagged the new times: x off by 10 σ, y by 7 σ.
-        let mut worst = [0.0f64; 6];
-        let mut z2 = [0.0f64; 6];
-        let mut n = 0usize;
-        for (k, step_ms) in [2.4, -2.4, 1.8, -1.8, 3.0, -3.0].iter().enumerate() {
-            let timing = StreamTiming {
-                station_time_error_s: -step_ms * 1e-3,
-                station_time_step: Some((4.0, step_ms * 1e-3)),
-                ..StreamTiming::default()
-            };
-            let p = run_launch_scene(
-                "dynamic",
-                200 + k as i64,
-                7.0,
-                false,
-                EstimatorConfig::default(),
-                timing,
-            );
-            for s in unflagged(&p).iter().filter(|s| (4.05..7.0).contains(&s.t_s)) {
-                for d in 0..6 {
-                    let z = s.error[d] / s.sigma[d];
-                    worst[d] = worst[d].max(z.abs());
-                    z2[d] += z * z;
-                }
-                n += 1;
-            }
-        }
-        let nrms = z2.map(|v| (v / n as f64).sqrt());
+        let p = around_a_time_base_jump(&[2.4, -2.4, 1.8, -1.8, 3.0, -3.0], 200, true, false, 4.05..7.0);
+        let worst = worst_error_per_sigma(&p);
+        let (_, nrms, n) = rms(&p, 0);
         eprintln!("{n} unflagged; worst error/σ {worst:.1?}, normalised rms {nrms:.2?}");
         assert!(n >= 6 * 250, "{n} unflagged");
         assert!(worst.iter().all(|w| *w < 5.0), "worst error/σ {worst:.1?}");
@@ -2308,30 +2325,10 @@ mod tests {
         // smoothed poses before the jump keep the time base they were fused on. Compared with
         // the unshifted prior, the backward pass took the jump for an innovation and pulled
         // the poses within the lag before it along.
-        let mut worst = [0.0f64; 6];
-        let mut n = 0usize;
-        for (k, step_ms) in [2.4, -2.4, 3.0, -3.0].iter().enumerate() {
-            let timing = StreamTiming {
-                station_time_step: Some((4.0, step_ms * 1e-3)),
-                ..StreamTiming::default()
-            };
-            let p = run_launch_scene(
-                "dynamic",
-                300 + k as i64,
-                4.5,
-                true,
-                EstimatorConfig::default(),
-                timing,
-            );
-            for s in unflagged(&p).iter().filter(|s| (3.0..3.99).contains(&s.t_s)) {
-                for (d, w) in worst.iter_mut().enumerate() {
-                    *w = w.max((s.error[d] / s.sigma[d]).abs());
-                }
-                n += 1;
-            }
-        }
-        eprintln!("{n} unflagged; worst error/σ {worst:.1?}");
-        assert!(n >= 4 * 90, "{n} unflagged");
+        let p = around_a_time_base_jump(&[2.4, -2.4, 3.0, -3.0], 300, false, true, 3.0..3.99);
+        let worst = worst_error_per_sigma(&p);
+        eprintln!("{} unflagged; worst error/σ {worst:.1?}", p.len());
+        assert!(p.len() >= 4 * 90, "{} unflagged", p.len());
         assert!(worst.iter().all(|w| *w < 5.0), "worst error/σ {worst:.1?}");
     }
 

@@ -102,7 +102,8 @@ pub trait TimedSample: Stamped + SetSequence + Sequenced + ZeroCopySend + Debug 
     fn set_host_time(&mut self, host_ns: u64, mapped: &Mapped);
 }
 
-/// A mapping's shift as the messages carry it (ns, saturated: beyond ±2 s it is a reset).
+/// A mapping's shift as the messages carry it (ns, saturated at ±2.1 s, far beyond any step
+/// the mapping takes without a reset under its default `reset_threshold_ms`).
 fn shift_ns_i32(mapped: &Mapped) -> i32 {
     mapped
         .shift_ns

@@ -44,9 +44,8 @@ pub struct StreamTiming {
     pub station_time_jitter_s: f64,
     /// (scene time s, δt s): from the first station sample at or after that time on, the
     /// stamped times are δt later (a clock mapping that found a lower delay), and that sample
-    /// says so in its `time_shift_ns` if `station_time_shift_reported`.
+    /// says so in its `time_shift_ns`.
     pub station_time_step: Option<(f64, f64)>,
-    pub station_time_shift_reported: bool,
     /// Messages measured before this scene time are left out: the estimator starts on a
     /// scene already moving, as a pipeline started late does.
     pub start_s: f64,
@@ -63,7 +62,6 @@ impl Default for StreamTiming {
             station_time_error_s: 0.0,
             station_time_jitter_s: 0.0,
             station_time_step: None,
-            station_time_shift_reported: true,
             start_s: 0.0,
         }
     }
@@ -96,15 +94,7 @@ pub fn received_messages(
         let (step_s, time_shift_ns) = match timing.station_time_step {
             Some((at_s, step_s)) if t >= at_s => {
                 let first = !std::mem::replace(&mut stepped, true);
-                let reported = first && timing.station_time_shift_reported;
-                (
-                    step_s,
-                    if reported {
-                        (step_s * 1e9).round() as i32
-                    } else {
-                        0
-                    },
-                )
+                (step_s, if first { (step_s * 1e9).round() as i32 } else { 0 })
             }
             _ => (0.0, 0),
         };
