@@ -27,8 +27,9 @@ use tspose_model::{
     tilt_from_specific_force, tilt_jacobian, wrap_pi,
 };
 
-/// Error-state dimension: δp, δv, δa, δj, δθ, δω, δα (3 each), δb_η.
-pub const N: usize = 22;
+/// Error-state dimension: δp, δv, δa, δj, δθ, δω, δα (3 each), δb_η, and the roll vibration's
+/// δγ, δγ̇, δω_v.
+pub const N: usize = 25;
 const P: usize = 0;
 const V: usize = 3;
 const A: usize = 6;
@@ -41,6 +42,12 @@ const AL: usize = 18;
 /// and the station holds the track: η − camera pitch is the along-beam acceleration / g plus
 /// it. The θ zero is not estimated: only gravity sees the rotation about the beam.
 const BE: usize = 21;
+/// A vibration about X_S (`roll_vibration_hz`): its angle γ (rad, the attitude is `R·Rx(γ)`),
+/// rate γ̇ and angular frequency ω_v (rad/s), an oscillator γ̈ = −ω_v²·γ driven by white angular
+/// acceleration. Without one configured these states stay at zero, unseen.
+const VB: usize = 22;
+const VR: usize = 23;
+const VF: usize = 24;
 
 type Cov = SMatrix<f64, N, N>;
 
@@ -58,6 +65,11 @@ const SETTLING_STATION_SAMPLES: usize = 5;
 /// the calibration states no uncertainty (rad).
 const ETA_BIAS_WALK_RAD2_S: f64 = 3.0e-12;
 const ETA_BIAS_FLOOR_RAD: f64 = 1e-6;
+/// The roll vibration's frequency random walk, (rad/s)²/s ((0.02 Hz)² per second), and the
+/// variance its states keep when no vibration is configured (decoupled, never seen; positive
+/// for the smoother).
+const VIBRATION_FREQUENCY_WALK_RAD2_S3: f64 = 0.0158;
+const VIBRATION_OFF_VARIANCE: f64 = 1e-12;
 type ErrorState = SVector<f64, N>;
 
 /// Settings of the estimator (`[estimator]` of the fusion config).
@@ -129,6 +141,18 @@ pub struct EstimatorConfig {
     /// angular rates' back at their initial values, the track kept. The prediction over the
     /// gap is no prior to gate it with.
     pub reacquire_after_ms: f64,
+    /// A vibration of the attitude about X_S (roll, which only the inclinometer sees) at about
+    /// this frequency (Hz): modelled as an oscillator whose angle, rate and frequency are
+    /// estimated. Without it the roll follows a vibration only through its white-angular-jerk
+    /// process noise, and its σ says so. None (off) by default.
+    pub roll_vibration_hz: Option<f64>,
+    /// The σ of that frequency's prior (Hz).
+    pub roll_vibration_hz_sigma: f64,
+    /// The vibration's amplitude prior (σ, deg) and the spectral density of the white angular
+    /// acceleration that lets its amplitude and phase wander, (rad/s²)²·s: its amplitude² grows
+    /// by psd/ω_v² per second.
+    pub roll_vibration_amplitude_deg: f64,
+    pub roll_vibration_psd_rad2_s3: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -161,6 +185,10 @@ impl Default for EstimatorConfig {
             initial_angular_rate_deg_s: 10.0,
             initial_angular_acceleration_deg_s2: 20.0,
             reacquire_after_ms: 100.0,
+            roll_vibration_hz: None,
+            roll_vibration_hz_sigma: 0.5,
+            roll_vibration_amplitude_deg: 0.05,
+            roll_vibration_psd_rad2_s3: 3e-5,
         }
     }
 }
@@ -196,6 +224,10 @@ impl EstimatorConfig {
             ("initial_jerk_m_s3", self.initial_jerk_m_s3),
             ("initial_attitude_deg", self.initial_attitude_deg),
             ("reacquire_after_ms", self.reacquire_after_ms),
+            ("roll_vibration_hz", self.roll_vibration_hz.unwrap_or(1.0)),
+            ("roll_vibration_hz_sigma", self.roll_vibration_hz_sigma),
+            ("roll_vibration_amplitude_deg", self.roll_vibration_amplitude_deg),
+            ("roll_vibration_psd_rad2_s3", self.roll_vibration_psd_rad2_s3),
             ("initial_angular_rate_deg_s", self.initial_angular_rate_deg_s),
             (
                 "initial_angular_acceleration_deg_s2",
@@ -264,6 +296,10 @@ struct Nominal {
     w: Vector3<f64>,
     al: Vector3<f64>,
     b_eta: f64,
+    /// The roll vibration's angle, rate and angular frequency (`VB`, `VR`, `VF`).
+    vib: f64,
+    vib_rate: f64,
+    vib_omega: f64,
 }
 
 impl Nominal {
@@ -276,6 +312,31 @@ impl Nominal {
         self.w += dx.fixed_rows::<3>(W);
         self.al += dx.fixed_rows::<3>(AL);
         self.b_eta += dx[BE];
+        self.vib += dx[VB];
+        self.vib_rate += dx[VR];
+        self.vib_omega += dx[VF];
+    }
+
+    /// X_S in T: the axis of the roll vibration.
+    fn roll_axis(&self) -> Vector3<f64> {
+        self.r.column(0).into_owned()
+    }
+
+    /// The sensor's attitude `R_TS`: the slow one turned by the vibration about X_S.
+    fn attitude(&self) -> Matrix3<f64> {
+        if self.vib == 0.0 {
+            return self.r;
+        }
+        exp_rotation(&(self.roll_axis() * self.vib)) * self.r
+    }
+
+    /// The angular rate and acceleration in T, the vibration's (γ̇, γ̈ = −ω_v²·γ) included.
+    fn angular_rate(&self) -> Vector3<f64> {
+        self.w + self.roll_axis() * self.vib_rate
+    }
+
+    fn angular_acceleration(&self) -> Vector3<f64> {
+        self.al - self.roll_axis() * (self.vib_omega * self.vib_omega * self.vib)
     }
 
     /// `self ⊟ other` as an error state.
@@ -290,20 +351,21 @@ impl Nominal {
         d.fixed_rows_mut::<3>(W).copy_from(&(self.w - other.w));
         d.fixed_rows_mut::<3>(AL).copy_from(&(self.al - other.al));
         d[BE] = self.b_eta - other.b_eta;
+        d[VB] = self.vib - other.vib;
+        d[VR] = self.vib_rate - other.vib_rate;
+        d[VF] = self.vib_omega - other.vib_omega;
         d
     }
 }
 
-/// The (δp, δθ) block of the error covariance.
-fn position_attitude_covariance(p: &Cov) -> Matrix6<f64> {
-    let mut c = Matrix6::zeros();
-    for (to, from) in [(0, P), (3, TH)] {
-        for (to2, from2) in [(0, P), (3, TH)] {
-            c.fixed_view_mut::<3, 3>(to, to2)
-                .copy_from(&p.fixed_view::<3, 3>(from, from2));
-        }
-    }
-    c
+/// The covariance of the position and of the attitude `R·Rx(γ)` (δp, δθ + X_S·δγ).
+fn position_attitude_covariance(b: &Belief) -> Matrix6<f64> {
+    let mut e = SMatrix::<f64, 6, N>::zeros();
+    e.fixed_view_mut::<3, 3>(0, P).copy_from(&Matrix3::identity());
+    e.fixed_view_mut::<3, 3>(3, TH).copy_from(&Matrix3::identity());
+    e.fixed_view_mut::<3, 1>(3, VB).copy_from(&b.x.roll_axis());
+    let c = e * b.p * e.transpose();
+    (c + c.transpose()) * 0.5
 }
 
 fn orthonormalise(r: &Matrix3<f64>) -> Matrix3<f64> {
@@ -394,7 +456,7 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
     let (dt2, dt3) = (dt * dt, dt * dt * dt);
     let phi = x.w * dt + x.al * (0.5 * dt2);
     let rot = exp_rotation(&phi);
-    let next = Nominal {
+    let mut next = Nominal {
         p: x.p + x.v * dt + x.a * (0.5 * dt2) + x.j * (dt3 / 6.0),
         v: x.v + x.a * dt + x.j * (0.5 * dt2),
         a: x.a + x.j * dt,
@@ -403,6 +465,7 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
         w: x.w + x.al * dt,
         al: x.al,
         b_eta: x.b_eta,
+        ..*x
     };
     let mut f = Cov::identity();
     let i3 = Matrix3::<f64>::identity();
@@ -458,15 +521,58 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
     // The zero drifts (temperature): a slow random walk, which also keeps its variance
     // positive for the smoother.
     q[(BE, BE)] = ETA_BIAS_WALK_RAD2_S * dt;
+    if cfg.roll_vibration_hz.is_some() {
+        let v = vibration_transition(x, dt);
+        (next.vib, next.vib_rate) = (v.next[0], v.next[1]);
+        for (i, row) in [VB, VR].into_iter().enumerate() {
+            for (k, col) in [VB, VR, VF].into_iter().enumerate() {
+                f[(row, col)] = v.f[i][k];
+            }
+            for (k, col) in [VB, VR].into_iter().enumerate() {
+                q[(row, col)] = cfg.roll_vibration_psd_rad2_s3 * v.q[i][k];
+            }
+        }
+        q[(VF, VF)] = VIBRATION_FREQUENCY_WALK_RAD2_S3 * dt;
+    }
     (next, f, q)
 }
 
-/// `F·M` for the transition over `dt` with attitude block `rot`, by rows (F is block-sparse:
-/// the chains p ← v ← a ← j and θ ← ω ← α).
-fn transition_rows(m: &Cov, dt: f64, rot: &Matrix3<f64>) -> Cov {
+/// The roll vibration over `dt`: the oscillator's exact step, its Jacobian (rows γ, γ̇; columns
+/// γ, γ̇, ω_v) and the process noise of unit white angular acceleration (γ, γ̇).
+struct VibrationStep {
+    next: [f64; 2],
+    f: [[f64; 3]; 2],
+    q: [[f64; 2]; 2],
+}
+
+fn vibration_transition(x: &Nominal, dt: f64) -> VibrationStep {
+    let (g, gd) = (x.vib, x.vib_rate);
+    let w = x.vib_omega.max(1e-3);
+    let (s, c) = (w * dt).sin_cos();
+    let s2 = (2.0 * w * dt).sin();
+    VibrationStep {
+        next: [c * g + s / w * gd, -w * s * g + c * gd],
+        f: [
+            [c, s / w, -s * dt * g + gd * (c * dt * w - s) / (w * w)],
+            [-w * s, c, -(s + w * c * dt) * g - s * dt * gd],
+        ],
+        q: [
+            [(dt - s2 / (2.0 * w)) / (2.0 * w * w), s * s / (2.0 * w * w)],
+            [s * s / (2.0 * w * w), (dt + s2 / (2.0 * w)) / 2.0],
+        ],
+    }
+}
+
+/// `F·M` for the transition `f` over `dt`, by rows (F is block-sparse: the chains
+/// p ← v ← a ← j and θ ← ω ← α, the attitude block, the vibration's oscillator).
+fn transition_rows(m: &Cov, dt: f64, f: &Cov) -> Cov {
     let (h2, h3) = (0.5 * dt * dt, dt * dt * dt / 6.0);
+    let rot = f.fixed_view::<3, 3>(TH, TH);
     let mut out = *m;
     for c in 0..N {
+        for row in [VB, VR] {
+            out[(row, c)] = f[(row, VB)] * m[(VB, c)] + f[(row, VR)] * m[(VR, c)] + f[(row, VF)] * m[(VF, c)];
+        }
         for k in 0..3 {
             let (p, v, a, j) = (m[(P + k, c)], m[(V + k, c)], m[(A + k, c)], m[(J + k, c)]);
             out[(P + k, c)] = p + dt * v + h2 * a + h3 * j;
@@ -485,8 +591,8 @@ fn transition_rows(m: &Cov, dt: f64, rot: &Matrix3<f64>) -> Cov {
 }
 
 /// `F·P·Fᵀ` by rows twice (`F·(F·P)ᵀ`, P symmetric).
-fn propagate(dt: f64, rot: &Matrix3<f64>, p: &Cov) -> Cov {
-    transition_rows(&transition_rows(p, dt, rot).transpose(), dt, rot)
+fn propagate(dt: f64, f: &Cov, p: &Cov) -> Cov {
+    transition_rows(&transition_rows(p, dt, f).transpose(), dt, f)
 }
 
 /// The belief `dt` later, its process noise scaled by its `q_scale`.
@@ -495,8 +601,7 @@ fn predict(b: &Belief, dt: f64, cfg: &EstimatorConfig) -> Belief {
         return *b;
     }
     let (x, f, q) = transition(&b.x, dt, cfg, b.q_scale);
-    let rot = f.fixed_view::<3, 3>(TH, TH).into_owned();
-    let p = propagate(dt, &rot, &b.p) + q;
+    let p = propagate(dt, &f, &b.p) + q;
     Belief {
         x,
         p: (p + p.transpose()) * 0.5,
@@ -592,6 +697,18 @@ fn start_angular(b: &mut Belief, cfg: &EstimatorConfig) {
         b.p.fixed_view_mut::<3, 3>(k, k)
             .copy_from(&(Matrix3::identity() * (s * s)));
     }
+    b.x.vib = 0.0;
+    b.x.vib_rate = 0.0;
+    for k in [VB, VR] {
+        b.p.row_mut(k).fill(0.0);
+        b.p.column_mut(k).fill(0.0);
+    }
+    let (amplitude, omega) = match cfg.roll_vibration_hz {
+        Some(_) => (cfg.roll_vibration_amplitude_deg.to_radians(), b.x.vib_omega),
+        None => (VIBRATION_OFF_VARIANCE.sqrt(), 1.0),
+    };
+    b.p[(VB, VB)] = amplitude * amplitude;
+    b.p[(VR, VR)] = (amplitude * omega).powi(2);
     b.q_scale[1] = cfg.angular_adapt_max[0];
     b.q_scale[2] = cfg.angular_adapt_max[1];
     b.r_scale = [1.0; 2];
@@ -722,6 +839,20 @@ struct Models<'a> {
     lever_arm_s: Vector3<f64>,
     /// The station's mapped times' scatter (s).
     station_time_jitter_s: f64,
+    /// The roll vibration is modelled (`roll_vibration_hz`).
+    vibration: bool,
+}
+
+/// The Jacobian's columns of the roll vibration from those of δθ, δω and δα: γ turns the
+/// attitude about X_S, γ̇ is a rate about it and γ̈ = −ω_v²·γ an angular acceleration.
+fn with_vibration_columns<const M: usize>(h: &mut SMatrix<f64, M, N>, x: &Nominal) {
+    let u = x.roll_axis();
+    let d_th = h.fixed_view::<M, 3>(0, TH) * u;
+    let d_w = h.fixed_view::<M, 3>(0, W) * u;
+    let d_al = h.fixed_view::<M, 3>(0, AL) * u;
+    h.set_column(VB, &(d_th - d_al * (x.vib_omega * x.vib_omega)));
+    h.set_column(VR, &d_w);
+    h.set_column(VF, &(d_al * (-2.0 * x.vib_omega * x.vib)));
 }
 
 impl Models<'_> {
@@ -750,11 +881,15 @@ impl Models<'_> {
     }
 
     fn spot(&self, b: &Belief, m: &PixelPoint) -> Option<Linear<2>> {
-        let predicted = spot_from_beam(self.cal, &b.x.r, &b.x.p, CameraChecks::NONE).ok()?;
-        let j = spot_jacobian(self.cal, &b.x.r, &b.x.p).ok()?;
+        let r = b.x.attitude();
+        let predicted = spot_from_beam(self.cal, &r, &b.x.p, CameraChecks::NONE).ok()?;
+        let j = spot_jacobian(self.cal, &r, &b.x.p).ok()?;
         let mut h = SMatrix::<f64, 2, N>::zeros();
         h.fixed_view_mut::<2, 3>(0, P).copy_from(&j.d_spot_d_position);
         h.fixed_view_mut::<2, 3>(0, TH).copy_from(&j.d_spot_d_attitude);
+        if self.vibration {
+            with_vibration_columns(&mut h, &b.x);
+        }
         let s = self.noise.spot_sigma_px;
         Some(Linear {
             innovation: Vector2::new(m.u_px - predicted.u_px, m.v_px - predicted.v_px),
@@ -766,28 +901,34 @@ impl Models<'_> {
 
     /// The specific force at the inclinometer (frame T) and the lever arm in T.
     fn specific_force(&self, x: &Nominal) -> (Vector3<f64>, Vector3<f64>) {
-        let r_t = x.r * self.lever_arm_s;
-        let f = x.a + lever_arm_acceleration(&x.w, &x.al, &r_t) + Vector3::new(0.0, 0.0, GRAVITY_M_S2);
+        let r_t = x.attitude() * self.lever_arm_s;
+        let (w, al) = (x.angular_rate(), x.angular_acceleration());
+        let f = x.a + lever_arm_acceleration(&w, &al, &r_t) + Vector3::new(0.0, 0.0, GRAVITY_M_S2);
         (f, r_t)
     }
 
     fn tilt(&self, b: &Belief, m: &TiltReading) -> Option<Linear<2>> {
         let x = &b.x;
         let (f, r_t) = self.specific_force(x);
-        let mut predicted = tilt_from_specific_force(&x.r, &f);
+        let r = x.attitude();
+        let mut predicted = tilt_from_specific_force(&r, &f);
         predicted.eta_rad += x.b_eta;
-        let j = tilt_jacobian(&x.r, &f);
+        let j = tilt_jacobian(&r, &f);
         let df = j.d_tilt_d_force;
         let mut h = SMatrix::<f64, 2, N>::zeros();
         h.fixed_view_mut::<2, 3>(0, A).copy_from(&df);
         // Lever arm: ∂/∂r = [α]× + [ω]×[ω]×, ∂r/∂δθ = −[r]×; ∂/∂ω = (ω·r)I + ω rᵀ − 2 r ωᵀ.
-        let d_lever_d_r = skew(&x.al) + skew(&x.w) * skew(&x.w);
+        let (w, al) = (x.angular_rate(), x.angular_acceleration());
+        let d_lever_d_r = skew(&al) + skew(&w) * skew(&w);
         let d_att = j.d_tilt_d_attitude - df * d_lever_d_r * skew(&r_t);
         h.fixed_view_mut::<2, 3>(0, TH).copy_from(&d_att);
-        let d_w = Matrix3::identity() * x.w.dot(&r_t) + x.w * r_t.transpose() - 2.0 * r_t * x.w.transpose();
+        let d_w = Matrix3::identity() * w.dot(&r_t) + w * r_t.transpose() - 2.0 * r_t * w.transpose();
         h.fixed_view_mut::<2, 3>(0, W).copy_from(&(df * d_w));
         h.fixed_view_mut::<2, 3>(0, AL).copy_from(&(df * -skew(&r_t)));
         h[(0, BE)] = 1.0;
+        if self.vibration {
+            with_vibration_columns(&mut h, x);
+        }
         let s = self.noise.tilt_sigma_deg.to_radians();
         Some(Linear {
             innovation: Vector2::new(m.eta_rad - predicted.eta_rad, m.theta_rad - predicted.theta_rad),
@@ -1183,6 +1324,7 @@ impl Estimator {
             noise: &self.noise,
             lever_arm_s: self.cal.inclinometer().lever_arm(),
             station_time_jitter_s: self.cfg.station_time_jitter_ms * 1e-3,
+            vibration: self.cfg.roll_vibration_hz.is_some(),
         };
         let mut restart: Option<(&'static str, u32, u64)> = None;
         for e in self.chain.range_mut(from..) {
@@ -1403,7 +1545,15 @@ impl Estimator {
             w: Vector3::zeros(),
             al: Vector3::zeros(),
             b_eta: 0.0,
+            vib: 0.0,
+            vib_rate: 0.0,
+            vib_omega: c
+                .roll_vibration_hz
+                .map_or(0.0, |f| 2.0 * std::f64::consts::PI * f),
         };
+        p[(VF, VF)] = c.roll_vibration_hz.map_or(VIBRATION_OFF_VARIANCE, |_| {
+            (2.0 * std::f64::consts::PI * c.roll_vibration_hz_sigma).powi(2)
+        });
         let mut b = Belief {
             x,
             p,
@@ -1636,8 +1786,8 @@ impl Estimator {
         crate::pose::fill_pose(
             &mut pose,
             &b.x.p,
-            &b.x.r,
-            &position_attitude_covariance(&b.p),
+            &b.x.attitude(),
+            &position_attitude_covariance(&b),
             &self.calibration_attitude_covariance(&b.x),
             &self.limits,
         );
@@ -1646,7 +1796,7 @@ impl Estimator {
             // smoother does not either: its model is the filter's, and what the filter's
             // innovations showed unmodelled is not smoothed away.
             let f = self.with_time_uncertainty(self.chain[idx].post);
-            if let Some(c) = crate::pose::rpy_covariance(&f.x.r, &position_attitude_covariance(&f.p)) {
+            if let Some(c) = crate::pose::rpy_covariance(&f.x.attitude(), &position_attitude_covariance(&f)) {
                 pose.flags |= crate::pose::covariance_flags(&c, &self.limits);
             }
         }
@@ -1661,7 +1811,7 @@ impl Estimator {
         let st = self.cfg.frame_time_sigma_ms * 1e-3;
         let mut w = ErrorState::zeros();
         w.fixed_rows_mut::<3>(P).copy_from(&(b.x.v * st));
-        w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.w * st));
+        w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.angular_rate() * st));
         b.p += w * w.transpose();
         let w = time_base_change(&b.x, self.cfg.station_time_sigma_ms * 1e-3);
         b.p += w * w.transpose();
@@ -1679,9 +1829,10 @@ impl Estimator {
             noise: &self.noise,
             lever_arm_s: self.cal.inclinometer().lever_arm(),
             station_time_jitter_s: 0.0,
+            vibration: self.cfg.roll_vibration_hz.is_some(),
         }
         .specific_force(x);
-        crate::pose::calibration_attitude_covariance(&self.cal, u, &self.noise, &x.r, &x.p, &f)
+        crate::pose::calibration_attitude_covariance(&self.cal, u, &self.noise, &x.attitude(), &x.p, &f)
     }
 }
 
@@ -1844,6 +1995,18 @@ mod tests {
             e.post.q_scale[1],
             e.post.q_scale[2],
         );
+        if est.cfg.roll_vibration_hz.is_some() {
+            let x = &e.post.x;
+            eprintln!(
+                "      vibration {:.4} Hz σ {:.4} Hz, amplitude {:.4}°, σγ {:.4}°",
+                x.vib_omega / std::f64::consts::TAU,
+                e.post.p[(VF, VF)].sqrt() / std::f64::consts::TAU,
+                (x.vib * x.vib + (x.vib_rate / x.vib_omega).powi(2))
+                    .sqrt()
+                    .to_degrees(),
+                e.post.p[(VB, VB)].sqrt().to_degrees(),
+            );
+        }
     }
 
     /// A valid pose of the harness: its scene time, error against the truth, σ and flags.
@@ -2082,6 +2245,132 @@ mod tests {
         }
     }
 
+    /// A sensor 5 cm below the prism at 20 m, turning and vibrating about X_S.
+    fn vibrating(vib: f64, vib_rate: f64, vib_hz: f64, roll: f64, pitch: f64, yaw: f64) -> Belief {
+        let x = Nominal {
+            p: Vector3::new(20.0, 0.5, 0.3),
+            v: Vector3::new(0.2, 1.0, 0.0),
+            a: Vector3::new(0.01, 0.03, 0.0),
+            j: Vector3::zeros(),
+            r: tspose_model::rotation_from_rpy(roll, pitch, yaw),
+            w: Vector3::new(0.01, -0.02, 0.05),
+            al: Vector3::new(0.1, 0.2, -0.1),
+            b_eta: 0.0,
+            vib,
+            vib_rate,
+            vib_omega: std::f64::consts::TAU * vib_hz,
+        };
+        Belief {
+            x,
+            p: Cov::identity() * 1e-6,
+            q_scale: [1.0; 3],
+            roll_innovation_mean: 0.0,
+            r_scale: [1.0; 2],
+        }
+    }
+
+    /// ∂(innovation)/∂(error state k) by central differences: −H's column k.
+    fn numeric_column<const M: usize>(
+        b: &Belief,
+        k: usize,
+        step: f64,
+        innovation: impl Fn(&Belief) -> SVector<f64, M>,
+    ) -> SVector<f64, M> {
+        let at = |sign: f64| {
+            let mut moved = *b;
+            let mut dx = ErrorState::zeros();
+            dx[k] = sign * step;
+            moved.x.inject(&dx);
+            innovation(&moved)
+        };
+        -(at(1.0) - at(-1.0)) / (2.0 * step)
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn the_vibration_s_jacobian_columns_are_the_numeric_ones(
+            vib in -1e-3f64..1e-3,
+            vib_rate in -0.05f64..0.05,
+            vib_hz in 1.0f64..20.0,
+            roll in -0.1f64..0.1,
+            pitch in -0.1f64..0.1,
+            yaw in -0.3f64..0.3,
+        ) {
+            let cal = Calibration::paper();
+            let models = Models {
+                cal: &cal,
+                noise: &NoiseModel::default(),
+                lever_arm_s: Vector3::new(0.0, 0.0, -0.05),
+                station_time_jitter_s: 0.0,
+                vibration: true,
+            };
+            let b = vibrating(vib, vib_rate, vib_hz, roll, pitch, yaw);
+            let tilt = TiltReading { eta_rad: 0.0, theta_rad: 0.0 };
+            let spot = PixelPoint { u_px: 0.0, v_px: 0.0 };
+            let lt = models.tilt(&b, &tilt).unwrap();
+            let ls = models.spot(&b, &spot).unwrap();
+            for (k, step) in [(VB, 1e-6), (VR, 1e-5), (VF, 1e-3)] {
+                let nt = numeric_column(&b, k, step, |m| models.tilt(m, &tilt).unwrap().innovation);
+                let ns = numeric_column(&b, k, step, |m| models.spot(m, &spot).unwrap().innovation);
+                let (at, as_) = (lt.h.column(k).into_owned(), ls.h.column(k).into_owned());
+                proptest::prop_assert!((nt - at).abs().max() <= 1e-5 * at.abs().max() + 1e-9, "tilt {k}: {nt:?} vs {at:?}");
+                proptest::prop_assert!((ns - as_).abs().max() <= 1e-5 * as_.abs().max() + 1e-6, "spot {k}: {ns:?} vs {as_:?}");
+            }
+        }
+
+        #[test]
+        fn the_vibration_s_step_is_the_oscillator_s_and_its_jacobian_the_numeric_one(
+            vib in -1e-3f64..1e-3,
+            vib_rate in -0.05f64..0.05,
+            vib_hz in 0.5f64..20.0,
+            dt in 1e-4f64..0.05,
+        ) {
+            let x = vibrating(vib, vib_rate, vib_hz, 0.0, 0.0, 0.0).x;
+            let v = vibration_transition(&x, dt);
+            // The oscillator's own solution: amplitude and phase.
+            let w = x.vib_omega;
+            let (amplitude, phase) = ((vib * vib + (vib_rate / w).powi(2)).sqrt(), vib.atan2(vib_rate / w));
+            let exact = [amplitude * (w * dt + phase).sin(), amplitude * w * (w * dt + phase).cos()];
+            for (next, exact) in v.next.iter().zip(exact) {
+                proptest::prop_assert!((next - exact).abs() <= 1e-12 + 1e-9 * exact.abs());
+            }
+            for (k, step) in [(0, 1e-7), (1, 1e-5), (2, 1e-4)] {
+                let at = |sign: f64| {
+                    let mut y = x;
+                    match k {
+                        0 => y.vib += sign * step,
+                        1 => y.vib_rate += sign * step,
+                        _ => y.vib_omega += sign * step,
+                    }
+                    vibration_transition(&y, dt).next
+                };
+                let (up, down) = (at(1.0), at(-1.0));
+                for i in 0..2 {
+                    let numeric = (up[i] - down[i]) / (2.0 * step);
+                    proptest::prop_assert!((numeric - v.f[i][k]).abs() <= 1e-6 * v.f[i][k].abs().max(1e-3), "∂{i}/∂{k}: {numeric} vs {}", v.f[i][k]);
+                }
+            }
+            // The process noise: ∫ Φ(s)·b·bᵀ·Φ(s)ᵀ ds, b = (0, 1), by Simpson's rule.
+            let n = 200;
+            let mut q = [[0.0; 2]; 2];
+            for i in 0..=n {
+                let s = dt * i as f64 / n as f64;
+                let weight = if i == 0 || i == n { 1.0 } else if i % 2 == 1 { 4.0 } else { 2.0 };
+                let phi_b = [(w * s).sin() / w, (w * s).cos()];
+                for (r, row) in q.iter_mut().enumerate() {
+                    for (c, cell) in row.iter_mut().enumerate() {
+                        *cell += weight * phi_b[r] * phi_b[c] * dt / (3.0 * n as f64);
+                    }
+                }
+            }
+            for (numeric, closed) in q.iter().flatten().zip(v.q.iter().flatten()) {
+                proptest::prop_assert!((numeric - closed).abs() <= 1e-6 * numeric.abs().max(1e-12), "q: {numeric} vs {closed}");
+            }
+        }
+    }
+
     #[test]
     fn the_sparse_propagation_is_f_p_ft() {
         let x = Nominal {
@@ -2093,15 +2382,25 @@ mod tests {
             w: Vector3::new(0.1, -0.05, 0.2),
             al: Vector3::new(0.3, 0.0, -0.1),
             b_eta: 1e-4,
+            vib: 2e-4,
+            vib_rate: -0.01,
+            vib_omega: 31.0,
         };
         let m = SMatrix::<f64, N, N>::from_fn(|r, c| {
             ((r * 7 + c * 3) % 11) as f64 * 0.1 + if r == c { 5.0 } else { 0.0 }
         });
         let p = m * m.transpose();
-        let (_, f, _) = transition(&x, 0.013, &EstimatorConfig::default(), [1.0; 3]);
-        let rot = f.fixed_view::<3, 3>(TH, TH).into_owned();
-        let dense = f * p * f.transpose();
-        assert!((propagate(0.013, &rot, &p) - dense).abs().max() < 1e-12 * dense.abs().max());
+        for cfg in [
+            EstimatorConfig::default(),
+            EstimatorConfig {
+                roll_vibration_hz: Some(5.0),
+                ..EstimatorConfig::default()
+            },
+        ] {
+            let (_, f, _) = transition(&x, 0.013, &cfg, [1.0; 3]);
+            let dense = f * p * f.transpose();
+            assert!((propagate(0.013, &f, &p) - dense).abs().max() < 1e-12 * dense.abs().max());
+        }
     }
 
     #[test]
@@ -2369,6 +2668,60 @@ mod tests {
         }
         // The attitude's σ honest or pessimistic, never over-confident.
         assert!(z[3..].iter().all(|z| *z < 1.4), "normalised rms {z:?}");
+    }
+
+    /// The `estimator` settings of a launch file's fusion service.
+    fn launch_estimator_config(name: &str) -> EstimatorConfig {
+        let doc = launch_doc(name);
+        let fusion = doc["service"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["kind"].as_str() == Some("fusion"))
+            .unwrap();
+        fusion
+            .get("config")
+            .and_then(|c| c.get("estimator"))
+            .map_or_else(EstimatorConfig::default, |e| e.clone().try_into().unwrap())
+    }
+
+    #[test]
+    fn a_roll_vibration_is_tracked_as_an_oscillator_with_an_honest_sigma() {
+        // Roll 0.02° at 5 Hz behind a 5 cm lever arm: with only white angular jerk the roll's σ
+        // was 0.0175° for 0.005° of error, every pose flagged. The oscillator starts from 5 Hz
+        // (launch/vibration.toml) and finds the frequency within its prior's σ of 0.5 Hz.
+        let cfg = launch_estimator_config("vibration");
+        assert_eq!(cfg.roll_vibration_hz, Some(5.0));
+        for roll_hz in [5.0, 4.2, 5.8] {
+            let mut doc: toml::Table = launch_scene("vibration").parse().unwrap();
+            doc["oscillation"]["roll"]["frequency_hz"] = toml::Value::Float(roll_hz);
+            let poses = run_scene(
+                &toml::to_string(&doc).unwrap(),
+                8.0,
+                false,
+                cfg,
+                &launch_calibration("vibration"),
+            );
+            let tail = &poses[300..];
+            let clean = unflagged(tail);
+            assert!(
+                clean.len() as f64 >= 0.9 * tail.len() as f64,
+                "{roll_hz} Hz: {} of {} unflagged",
+                clean.len(),
+                tail.len()
+            );
+            let (e, z, _) = rms(&clean, 0);
+            assert!(
+                e[3].to_degrees() <= 0.01,
+                "{roll_hz} Hz: roll {}°",
+                e[3].to_degrees()
+            );
+            assert!(
+                (0.7..1.4).contains(&z[3]),
+                "{roll_hz} Hz: roll normalised rms {}",
+                z[3]
+            );
+        }
     }
 
     #[test]
