@@ -855,7 +855,17 @@ fn with_vibration_columns<const M: usize>(h: &mut SMatrix<f64, M, N>, x: &Nomina
     h.set_column(VF, &(d_al * (-2.0 * x.vib_omega * x.vib)));
 }
 
-impl Models<'_> {
+impl<'a> Models<'a> {
+    fn new(cal: &'a Calibration, noise: &'a NoiseModel, cfg: &EstimatorConfig) -> Self {
+        Self {
+            cal,
+            noise,
+            lever_arm_s: cal.inclinometer().lever_arm(),
+            station_time_jitter_s: cfg.station_time_jitter_ms * 1e-3,
+            vibration: cfg.roll_vibration_hz.is_some(),
+        }
+    }
+
     fn station(&self, b: &Belief, m: &StationMeasurement) -> Option<Linear<3>> {
         let p = b.x.p;
         let d = StationMeasurement::jacobian_of_position(&p)?;
@@ -1319,13 +1329,7 @@ impl Estimator {
     }
 
     fn refilter(&mut self, from: usize) {
-        let models = Models {
-            cal: &self.cal,
-            noise: &self.noise,
-            lever_arm_s: self.cal.inclinometer().lever_arm(),
-            station_time_jitter_s: self.cfg.station_time_jitter_ms * 1e-3,
-            vibration: self.cfg.roll_vibration_hz.is_some(),
-        };
+        let models = Models::new(&self.cal, &self.noise, &self.cfg);
         let mut restart: Option<(&'static str, u32, u64)> = None;
         for e in self.chain.range_mut(from..) {
             e.onset = false;
@@ -1824,14 +1828,7 @@ impl Estimator {
         let Some(u) = self.cal.uncertainty() else {
             return Matrix3::zeros();
         };
-        let (f, _) = Models {
-            cal: &self.cal,
-            noise: &self.noise,
-            lever_arm_s: self.cal.inclinometer().lever_arm(),
-            station_time_jitter_s: 0.0,
-            vibration: self.cfg.roll_vibration_hz.is_some(),
-        }
-        .specific_force(x);
+        let (f, _) = Models::new(&self.cal, &self.noise, &self.cfg).specific_force(x);
         crate::pose::calibration_attitude_covariance(&self.cal, u, &self.noise, &x.attitude(), &x.p, &f)
     }
 }
