@@ -20,7 +20,7 @@ use tspose_ipc_types::{
     Pose, SpotCentroid, StationObservation, TiltSample, input, model_status, pose_flags, spot_flags,
     station_flags, tilt_flags, topic,
 };
-use tspose_model::nalgebra::{Matrix2, Matrix3, Matrix6, SMatrix, SVector, Vector2, Vector3};
+use tspose_model::nalgebra::{Matrix2, Matrix3, Matrix6, SMatrix, SVector, Vector2, Vector3, Vector6};
 use tspose_model::{
     Calibration, CameraChecks, GRAVITY_M_S2, PixelPoint, RawObservation, StationMeasurement, TiltReading,
     exp_rotation, lever_arm_acceleration, log_rotation, skew, solve_pose_with, spot_from_beam, spot_jacobian,
@@ -360,12 +360,25 @@ impl Nominal {
 
 /// The covariance of the position and of the attitude `R·Rx(γ)` (δp, δθ + X_S·δγ).
 fn position_attitude_covariance(b: &Belief) -> Matrix6<f64> {
-    let mut e = SMatrix::<f64, 6, N>::zeros();
-    e.fixed_view_mut::<3, 3>(0, P).copy_from(&Matrix3::identity());
-    e.fixed_view_mut::<3, 3>(3, TH).copy_from(&Matrix3::identity());
-    e.fixed_view_mut::<3, 1>(3, VB).copy_from(&b.x.roll_axis());
-    let c = e * b.p * e.transpose();
-    (c + c.transpose()) * 0.5
+    let p = &b.p;
+    let rows = [P, P + 1, P + 2, TH, TH + 1, TH + 2];
+    let mut c = Matrix6::from_fn(|i, j| p[(rows[i], rows[j])]);
+    // E·P·Eᵀ with E = [I 0; 0 I u] over (δp, δθ, δγ), u = X_S: the attitude rows gain u·δγ.
+    let u = b.x.roll_axis();
+    let mut with_vib = Vector6::from_fn(|j, _| p[(VB, rows[j])]);
+    for k in 0..3 {
+        with_vib[3 + k] += u[k] * p[(VB, VB)];
+    }
+    for i in 0..3 {
+        for j in 0..6 {
+            c[(3 + i, j)] += u[i] * with_vib[j];
+            c[(j, 3 + i)] += u[i] * with_vib[j];
+        }
+        for k in 0..3 {
+            c[(3 + i, 3 + k)] -= u[i] * u[k] * p[(VB, VB)];
+        }
+    }
+    c
 }
 
 fn orthonormalise(r: &Matrix3<f64>) -> Matrix3<f64> {
@@ -715,8 +728,22 @@ fn start_angular(b: &mut Belief, cfg: &EstimatorConfig) {
     b.roll_innovation_mean = 0.0;
 }
 
+/// `A·Hᵀ` over H's non-zero columns: a measurement sees few of the states.
+fn times_ht<const M: usize>(a: &Cov, h: &SMatrix<f64, M, N>) -> SMatrix<f64, N, M> {
+    let mut out = SMatrix::<f64, N, M>::zeros();
+    for k in 0..N {
+        for r in 0..M {
+            let hrk = h[(r, k)];
+            if hrk != 0.0 {
+                out.column_mut(r).axpy(hrk, &a.column(k), 1.0);
+            }
+        }
+    }
+    out
+}
+
 fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome<M> {
-    let pht = b.p * m.h.transpose();
+    let pht = times_ht(&b.p, &m.h);
     let s = m.h * pht + m.r;
     let Some(s_inv) = s.try_inverse() else {
         return Outcome::Unusable;
@@ -732,9 +759,10 @@ fn update<const M: usize>(b: &Belief, m: &Linear<M>, gate: f64) -> Outcome<M> {
     for row in m.consider.clone() {
         k.row_mut(row).fill(0.0);
     }
-    // (I − KH)·P·(I − KH)ᵀ + K·R·Kᵀ without forming I − KH: X = P − K·(PHᵀ)ᵀ, X − (X·Hᵀ)·Kᵀ.
+    // (I − KH)·P·(I − KH)ᵀ + K·R·Kᵀ without forming I − KH: X = P − K·(PHᵀ)ᵀ,
+    // X − (X·Hᵀ − K·R)·Kᵀ.
     let x_ = b.p - k * pht.transpose();
-    let p = x_ - (x_ * m.h.transpose()) * k.transpose() + k * m.r * k.transpose();
+    let p = x_ - (times_ht(&x_, &m.h) - k * m.r) * k.transpose();
     let mut x = b.x;
     x.inject(&(k * m.innovation));
     Outcome::Fused(
@@ -2366,6 +2394,21 @@ mod tests {
                 proptest::prop_assert!((numeric - closed).abs() <= 1e-6 * numeric.abs().max(1e-12), "q: {numeric} vs {closed}");
             }
         }
+    }
+
+    #[test]
+    fn the_pose_covariance_is_e_p_et_with_the_vibration_about_x_s() {
+        let mut b = vibrating(2e-4, -0.01, 5.0, 0.01, 0.02, 0.3);
+        let m = SMatrix::<f64, N, N>::from_fn(|r, c| {
+            ((r * 5 + c * 7) % 13) as f64 * 0.01 + if r == c { 1.0 } else { 0.0 }
+        });
+        b.p = m * m.transpose();
+        let mut e = SMatrix::<f64, 6, N>::zeros();
+        e.fixed_view_mut::<3, 3>(0, P).copy_from(&Matrix3::identity());
+        e.fixed_view_mut::<3, 3>(3, TH).copy_from(&Matrix3::identity());
+        e.fixed_view_mut::<3, 1>(3, VB).copy_from(&b.x.roll_axis());
+        let dense = e * b.p * e.transpose();
+        assert!((position_attitude_covariance(&b) - dense).abs().max() < 1e-12 * dense.abs().max());
     }
 
     #[test]
