@@ -2095,15 +2095,20 @@ mod tests {
         toml::to_string(&launch_doc(name)["scene"]).unwrap()
     }
 
-    /// The calibration file of a launch file's fusion service (the paper's without one).
-    pub(crate) fn launch_calibration(name: &str) -> Calibration {
+    /// A key of a launch file's fusion service's `config`.
+    fn launch_fusion_config(name: &str, key: &str) -> Option<toml::Value> {
         let doc = launch_doc(name);
-        let file = doc["service"]
+        let fusion = doc["service"]
             .as_array()
             .unwrap()
             .iter()
-            .find(|s| s["kind"].as_str() == Some("fusion"))
-            .and_then(|s| s.get("config")?.get("calibration")?.as_str().map(String::from));
+            .find(|s| s["kind"].as_str() == Some("fusion"))?;
+        fusion.get("config")?.get(key).cloned()
+    }
+
+    /// The calibration file of a launch file's fusion service (the paper's without one).
+    pub(crate) fn launch_calibration(name: &str) -> Calibration {
+        let file = launch_fusion_config(name, "calibration").and_then(|f| f.as_str().map(String::from));
         match file {
             Some(f) if f != "paper" => {
                 let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../launch");
@@ -2712,17 +2717,8 @@ mod tests {
 
     /// The `estimator` settings of a launch file's fusion service.
     fn launch_estimator_config(name: &str) -> EstimatorConfig {
-        let doc = launch_doc(name);
-        let fusion = doc["service"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["kind"].as_str() == Some("fusion"))
-            .unwrap();
-        fusion
-            .get("config")
-            .and_then(|c| c.get("estimator"))
-            .map_or_else(EstimatorConfig::default, |e| e.clone().try_into().unwrap())
+        launch_fusion_config(name, "estimator")
+            .map_or_else(EstimatorConfig::default, |e| e.try_into().unwrap())
     }
 
     #[test]
