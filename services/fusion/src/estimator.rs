@@ -365,17 +365,14 @@ fn position_attitude_covariance(b: &Belief) -> Matrix6<f64> {
     let mut c = Matrix6::from_fn(|i, j| p[(rows[i], rows[j])]);
     // E·P·Eᵀ with E = [I 0; 0 I u] over (δp, δθ, δγ), u = X_S: the attitude rows gain u·δγ.
     let u = b.x.roll_axis();
-    let mut with_vib = Vector6::from_fn(|j, _| p[(VB, rows[j])]);
-    for k in 0..3 {
-        with_vib[3 + k] += u[k] * p[(VB, VB)];
-    }
+    let cross = Vector6::from_fn(|j, _| p[(VB, rows[j])]);
     for i in 0..3 {
         for j in 0..6 {
-            c[(3 + i, j)] += u[i] * with_vib[j];
-            c[(j, 3 + i)] += u[i] * with_vib[j];
+            c[(3 + i, j)] += u[i] * cross[j];
+            c[(j, 3 + i)] += u[i] * cross[j];
         }
         for k in 0..3 {
-            c[(3 + i, 3 + k)] -= u[i] * u[k] * p[(VB, VB)];
+            c[(3 + i, 3 + k)] += u[i] * u[k] * p[(VB, VB)];
         }
     }
     c
@@ -939,16 +936,28 @@ impl<'a> Models<'a> {
 
     /// The specific force at the inclinometer (frame T) and the lever arm in T.
     fn specific_force(&self, x: &Nominal) -> (Vector3<f64>, Vector3<f64>) {
-        let r_t = x.attitude() * self.lever_arm_s;
         let (w, al) = (x.angular_rate(), x.angular_acceleration());
-        let f = x.a + lever_arm_acceleration(&w, &al, &r_t) + Vector3::new(0.0, 0.0, GRAVITY_M_S2);
+        self.specific_force_at(x, &x.attitude(), &w, &al)
+    }
+
+    /// The same with the attitude, the angular rate and acceleration already at hand.
+    fn specific_force_at(
+        &self,
+        x: &Nominal,
+        r: &Matrix3<f64>,
+        w: &Vector3<f64>,
+        al: &Vector3<f64>,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        let r_t = r * self.lever_arm_s;
+        let f = x.a + lever_arm_acceleration(w, al, &r_t) + Vector3::new(0.0, 0.0, GRAVITY_M_S2);
         (f, r_t)
     }
 
     fn tilt(&self, b: &Belief, m: &TiltReading) -> Option<Linear<2>> {
         let x = &b.x;
-        let (f, r_t) = self.specific_force(x);
         let r = x.attitude();
+        let (w, al) = (x.angular_rate(), x.angular_acceleration());
+        let (f, r_t) = self.specific_force_at(x, &r, &w, &al);
         let mut predicted = tilt_from_specific_force(&r, &f);
         predicted.eta_rad += x.b_eta;
         let j = tilt_jacobian(&r, &f);
@@ -956,7 +965,6 @@ impl<'a> Models<'a> {
         let mut h = SMatrix::<f64, 2, N>::zeros();
         h.fixed_view_mut::<2, 3>(0, A).copy_from(&df);
         // Lever arm: ∂/∂r = [α]× + [ω]×[ω]×, ∂r/∂δθ = −[r]×; ∂/∂ω = (ω·r)I + ω rᵀ − 2 r ωᵀ.
-        let (w, al) = (x.angular_rate(), x.angular_acceleration());
         let d_lever_d_r = skew(&al) + skew(&w) * skew(&w);
         let d_att = j.d_tilt_d_attitude - df * d_lever_d_r * skew(&r_t);
         h.fixed_view_mut::<2, 3>(0, TH).copy_from(&d_att);
@@ -1579,12 +1587,10 @@ impl Estimator {
             b_eta: 0.0,
             vib: 0.0,
             vib_rate: 0.0,
-            vib_omega: c
-                .roll_vibration_hz
-                .map_or(0.0, |f| 2.0 * std::f64::consts::PI * f),
+            vib_omega: c.roll_vibration_hz.map_or(0.0, |f| std::f64::consts::TAU * f),
         };
         p[(VF, VF)] = c.roll_vibration_hz.map_or(VIBRATION_OFF_VARIANCE, |_| {
-            (2.0 * std::f64::consts::PI * c.roll_vibration_hz_sigma).powi(2)
+            (std::f64::consts::TAU * c.roll_vibration_hz_sigma).powi(2)
         });
         let mut b = Belief {
             x,
