@@ -28,8 +28,8 @@ use tspose_model::{
 };
 
 /// Error-state dimension: δp, δv, δa, δj, δθ, δω, δα (3 each), δb_η, and the roll vibration's
-/// δγ, δγ̇, δω_v.
-pub const N: usize = 25;
+/// δγ, δγ̇, δω_v, and the track's turn rate squared δκ.
+pub const N: usize = 26;
 const P: usize = 0;
 const V: usize = 3;
 const A: usize = 6;
@@ -48,6 +48,10 @@ const BE: usize = 21;
 const VB: usize = 22;
 const VR: usize = 23;
 const VF: usize = 24;
+/// The square of the track's horizontal turn rate, κ = ω_t² ((rad/s)², ≥ 0): the horizontal
+/// acceleration and jerk turn as an oscillator, j̇ = −κ·a, so that a turn at constant speed
+/// (a and j rotating at ω_t) needs no snap. κ = 0 is the constant-jerk track.
+const KT: usize = 25;
 
 type Cov = SMatrix<f64, N, N>;
 
@@ -70,6 +74,8 @@ const ETA_BIAS_FLOOR_RAD: f64 = 1e-6;
 /// for the smoother).
 const VIBRATION_FREQUENCY_WALK_RAD2_S3: f64 = 0.0158;
 const VIBRATION_OFF_VARIANCE: f64 = 1e-12;
+/// κ's bound: a turn of 1 rad/s (the series of `turn_coefficients` converge far beyond).
+const MAX_TURN_RATE_SQUARED: f64 = 1.0;
 type ErrorState = SVector<f64, N>;
 
 /// Settings of the estimator (`[estimator]` of the fusion config).
@@ -79,6 +85,9 @@ pub struct EstimatorConfig {
     /// Spectral density of the prism's snap (white noise driving the jerk), (m/s⁴)²·s per axis:
     /// the floor, for a still prism; it adapts upwards (`track_adapt_max`).
     pub snap_psd_m2_s7: f64,
+    /// The same for the vertical axis: the station alone sees it (the tilt only through
+    /// sin(tilt)/g), and a lower floor left its height over-confident.
+    pub vertical_snap_psd_m2_s7: f64,
     /// Spectral density of the angular jerk (white noise driving the angular acceleration),
     /// (rad/s³)²·s, about the sensor's X_S (roll, about the beam: only gravity sees it), Y_S
     /// and Z_S (the camera sees those): the floor, for a still sensor; it adapts upwards
@@ -153,12 +162,18 @@ pub struct EstimatorConfig {
     /// by psd/ω_v² per second.
     pub roll_vibration_amplitude_deg: f64,
     pub roll_vibration_psd_rad2_s3: f64,
+    /// The track's turn: the σ of the prior of its turn rate squared κ ((rad/s)²; 0: no turn
+    /// state, the constant-jerk track) and the spectral density of its random walk
+    /// ((rad/s)⁴/s).
+    pub turn_rate_squared_sigma_rad2_s2: f64,
+    pub turn_rate_squared_psd_rad4_s5: f64,
 }
 
 impl Default for EstimatorConfig {
     fn default() -> Self {
         Self {
-            snap_psd_m2_s7: 1e-7,
+            snap_psd_m2_s7: 1e-8,
+            vertical_snap_psd_m2_s7: 1e-7,
             angular_jerk_psd_rad2_s5: [1e-7, 1e-5, 1e-5],
             angular_adapt_max: [1e7, 1e6],
             angular_adapt_samples: 10.0,
@@ -189,6 +204,8 @@ impl Default for EstimatorConfig {
             roll_vibration_hz_sigma: 0.5,
             roll_vibration_amplitude_deg: 0.05,
             roll_vibration_psd_rad2_s3: 3e-5,
+            turn_rate_squared_sigma_rad2_s2: 0.05,
+            turn_rate_squared_psd_rad4_s5: 1e-5,
         }
     }
 }
@@ -197,6 +214,7 @@ impl EstimatorConfig {
     pub fn validate(&self) -> Result<(), String> {
         for (key, v) in [
             ("snap_psd_m2_s7", self.snap_psd_m2_s7),
+            ("vertical_snap_psd_m2_s7", self.vertical_snap_psd_m2_s7),
             ("angular_jerk_psd_rad2_s5[0]", self.angular_jerk_psd_rad2_s5[0]),
             ("angular_jerk_psd_rad2_s5[1]", self.angular_jerk_psd_rad2_s5[1]),
             ("angular_jerk_psd_rad2_s5[2]", self.angular_jerk_psd_rad2_s5[2]),
@@ -270,6 +288,20 @@ impl EstimatorConfig {
                 self.station_time_jitter_ms
             ));
         }
+        for (key, v) in [
+            (
+                "turn_rate_squared_sigma_rad2_s2",
+                self.turn_rate_squared_sigma_rad2_s2,
+            ),
+            (
+                "turn_rate_squared_psd_rad4_s5",
+                self.turn_rate_squared_psd_rad4_s5,
+            ),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(format!("estimator.{key} must be finite and ≥ 0, not {v}"));
+            }
+        }
         if !(self.station_time_sigma_ms >= 0.0 && self.station_time_sigma_ms.is_finite()) {
             return Err(format!(
                 "estimator.station_time_sigma_ms must be a finite σ ≥ 0, not {}",
@@ -300,6 +332,8 @@ struct Nominal {
     vib: f64,
     vib_rate: f64,
     vib_omega: f64,
+    /// The turn rate squared κ (`KT`).
+    turn: f64,
 }
 
 impl Nominal {
@@ -315,6 +349,7 @@ impl Nominal {
         self.vib += dx[VB];
         self.vib_rate += dx[VR];
         self.vib_omega += dx[VF];
+        self.turn = (self.turn + dx[KT]).clamp(0.0, MAX_TURN_RATE_SQUARED);
     }
 
     /// X_S in T: the axis of the roll vibration.
@@ -354,6 +389,7 @@ impl Nominal {
         d[VB] = self.vib - other.vib;
         d[VR] = self.vib_rate - other.vib_rate;
         d[VF] = self.vib_omega - other.vib_omega;
+        d[KT] = self.turn - other.turn;
         d
     }
 }
@@ -466,11 +502,9 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
     let (dt2, dt3) = (dt * dt, dt * dt * dt);
     let phi = x.w * dt + x.al * (0.5 * dt2);
     let rot = exp_rotation(&phi);
+    let turning = turn_coefficients(x.turn, dt);
+    let straight = turn_coefficients(0.0, dt);
     let mut next = Nominal {
-        p: x.p + x.v * dt + x.a * (0.5 * dt2) + x.j * (dt3 / 6.0),
-        v: x.v + x.a * dt + x.j * (0.5 * dt2),
-        a: x.a + x.j * dt,
-        j: x.j,
         r: rot * x.r,
         w: x.w + x.al * dt,
         al: x.al,
@@ -478,23 +512,51 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
         ..*x
     };
     let mut f = Cov::identity();
+    // The track per axis: horizontally the turn's oscillator, vertically constant jerk.
+    for k in 0..3 {
+        let t = if k < 2 { &turning } else { &straight };
+        let (a, j) = (x.a[k], x.j[k]);
+        let c = &t.c;
+        next.p[k] = x.p[k] + x.v[k] * dt + c[2] * a + c[3] * j;
+        next.v[k] = x.v[k] + c[1] * a + c[2] * j;
+        next.a[k] = c[0] * a + c[1] * j;
+        next.j[k] = -x.turn * c[1] * a + c[0] * j;
+        for (row, col, v) in [
+            (P, V, dt),
+            (P, A, c[2]),
+            (P, J, c[3]),
+            (V, A, c[1]),
+            (V, J, c[2]),
+            (A, A, c[0]),
+            (A, J, c[1]),
+            (J, A, t.j_from_a),
+            (J, J, c[0]),
+        ] {
+            f[(row + k, col + k)] = v;
+        }
+        if k < 2 {
+            let d = &t.d;
+            for (row, v) in [
+                (P, d[2] * a + d[3] * j),
+                (V, d[1] * a + d[2] * j),
+                (A, d[0] * a + d[1] * j),
+                (J, t.d_j_from_a * a + d[0] * j),
+            ] {
+                f[(row + k, KT)] = v;
+            }
+        }
+    }
     let i3 = Matrix3::<f64>::identity();
-    for (row, col, c) in [
-        (P, V, dt),
-        (P, A, 0.5 * dt2),
-        (P, J, dt3 / 6.0),
-        (V, A, dt),
-        (V, J, 0.5 * dt2),
-        (A, J, dt),
-        (TH, W, dt),
-        (TH, AL, 0.5 * dt2),
-        (W, AL, dt),
-    ] {
+    for (row, col, c) in [(TH, W, dt), (TH, AL, 0.5 * dt2), (W, AL, dt)] {
         f.fixed_view_mut::<3, 3>(row, col).copy_from(&(i3 * c));
     }
     f.fixed_view_mut::<3, 3>(TH, TH).copy_from(&rot);
     let mut q = Cov::zeros();
-    let qs = cfg.snap_psd_m2_s7 * q_scale[0];
+    let qs = Matrix3::from_diagonal(&Vector3::new(
+        cfg.snap_psd_m2_s7,
+        cfg.snap_psd_m2_s7,
+        cfg.vertical_snap_psd_m2_s7,
+    )) * q_scale[0];
     let qa_s = cfg.angular_jerk_psd_rad2_s5;
     let qa =
         x.r * Matrix3::from_diagonal(&Vector3::new(
@@ -518,8 +580,7 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
     ];
     for (a, ra) in [P, V, A, J].iter().enumerate() {
         for (b, rb) in [P, V, A, J].iter().enumerate() {
-            q.fixed_view_mut::<3, 3>(*ra, *rb)
-                .copy_from(&(i3 * (qs * track[a][b])));
+            q.fixed_view_mut::<3, 3>(*ra, *rb).copy_from(&(qs * track[a][b]));
         }
     }
     for (a, ra) in [TH, W, AL].iter().enumerate() {
@@ -531,6 +592,11 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
     // The zero drifts (temperature): a slow random walk, which also keeps its variance
     // positive for the smoother.
     q[(BE, BE)] = ETA_BIAS_WALK_RAD2_S * dt;
+    q[(KT, KT)] = if cfg.turn_rate_squared_sigma_rad2_s2 > 0.0 {
+        cfg.turn_rate_squared_psd_rad4_s5 * dt
+    } else {
+        0.0
+    };
     if cfg.roll_vibration_hz.is_some() {
         let v = vibration_transition(x, dt);
         (next.vib, next.vib_rate) = (v.next[0], v.next[1]);
@@ -545,6 +611,48 @@ fn transition(x: &Nominal, dt: f64, cfg: &EstimatorConfig, q_scale: [f64; 3]) ->
         q[(VF, VF)] = VIBRATION_FREQUENCY_WALK_RAD2_S3 * dt;
     }
     (next, f, q)
+}
+
+/// The track's step over `dt` on an axis turning at ω_t (κ = ω_t²): p' = p + v·dt + c₂·a + c₃·j,
+/// v' = v + c₁·a + c₂·j, a' = c₀·a + c₁·j, j' = −κ·c₁·a + c₀·j with c₀ = cos ω_t·dt,
+/// c₁ = sin(ω_t·dt)/ω_t, c₂ = (1 − c₀)/ω_t², c₃ = (dt − c₁)/ω_t² (their series in κ·dt², which
+/// also hold at κ = 0: constant jerk), and their derivatives by κ.
+struct TurnStep {
+    c: [f64; 4],
+    d: [f64; 4],
+    j_from_a: f64,
+    d_j_from_a: f64,
+}
+
+fn turn_coefficients(kappa: f64, dt: f64) -> TurnStep {
+    let x = kappa * dt * dt;
+    let mut c = [0.0; 4];
+    let mut d = [0.0; 4];
+    for m in 0..4 {
+        // Sₘ(x) = Σₙ (−x)ⁿ/(2n + m)! and Sₘ'(x); cₘ = dtᵐ·Sₘ(κ·dt²).
+        let mut factorial: f64 = (1..=m).map(|k| k as f64).product();
+        let (mut power, mut previous) = (1.0, 0.0);
+        let (mut sum, mut derivative) = (0.0, 0.0);
+        for n in 0..8 {
+            if n > 0 {
+                let k = (2 * n + m) as f64;
+                factorial *= (k - 1.0) * k;
+                previous = power;
+                power *= -x;
+            }
+            sum += power / factorial;
+            derivative -= n as f64 * previous / factorial;
+        }
+        let scale = dt.powi(m as i32);
+        c[m] = sum * scale;
+        d[m] = derivative * scale * dt * dt;
+    }
+    TurnStep {
+        c,
+        d,
+        j_from_a: -kappa * c[1],
+        d_j_from_a: -c[1] - kappa * d[1],
+    }
 }
 
 /// The roll vibration over `dt`: the oscillator's exact step, its Jacobian (rows γ, γ̇; columns
@@ -574,9 +682,9 @@ fn vibration_transition(x: &Nominal, dt: f64) -> VibrationStep {
 }
 
 /// `F·M` for the transition `f` over `dt`, by rows (F is block-sparse: the chains
-/// p ← v ← a ← j and θ ← ω ← α, the attitude block, the vibration's oscillator).
+/// p ← v ← a ⇄ j ← κ per axis and θ ← ω ← α, the attitude block, the vibration's oscillator).
 fn transition_rows(m: &Cov, dt: f64, f: &Cov) -> Cov {
-    let (h2, h3) = (0.5 * dt * dt, dt * dt * dt / 6.0);
+    let h2 = 0.5 * dt * dt;
     let rot = f.fixed_view::<3, 3>(TH, TH);
     let mut out = *m;
     for c in 0..N {
@@ -585,9 +693,12 @@ fn transition_rows(m: &Cov, dt: f64, f: &Cov) -> Cov {
         }
         for k in 0..3 {
             let (p, v, a, j) = (m[(P + k, c)], m[(V + k, c)], m[(A + k, c)], m[(J + k, c)]);
-            out[(P + k, c)] = p + dt * v + h2 * a + h3 * j;
-            out[(V + k, c)] = v + dt * a + h2 * j;
-            out[(A + k, c)] = a + dt * j;
+            let turn = m[(KT, c)];
+            let row = |r: usize| f[(r + k, A + k)] * a + f[(r + k, J + k)] * j + f[(r + k, KT)] * turn;
+            out[(P + k, c)] = p + dt * v + row(P);
+            out[(V + k, c)] = v + row(V);
+            out[(A + k, c)] = row(A);
+            out[(J + k, c)] = row(J);
             let (w, al) = (m[(W + k, c)], m[(AL + k, c)]);
             out[(TH + k, c)] = rot[(k, 0)] * m[(TH, c)]
                 + rot[(k, 1)] * m[(TH + 1, c)]
@@ -1588,6 +1699,11 @@ impl Estimator {
             vib: 0.0,
             vib_rate: 0.0,
             vib_omega: c.roll_vibration_hz.map_or(0.0, |f| std::f64::consts::TAU * f),
+            turn: 0.0,
+        };
+        p[(KT, KT)] = match c.turn_rate_squared_sigma_rad2_s2 {
+            0.0 => VIBRATION_OFF_VARIANCE,
+            s => s * s,
         };
         p[(VF, VF)] = c.roll_vibration_hz.map_or(VIBRATION_OFF_VARIANCE, |_| {
             (std::f64::consts::TAU * c.roll_vibration_hz_sigma).powi(2)
@@ -2295,6 +2411,7 @@ mod tests {
             vib,
             vib_rate,
             vib_omega: std::f64::consts::TAU * vib_hz,
+            turn: 0.0,
         };
         Belief {
             x,
@@ -2405,6 +2522,45 @@ mod tests {
                 proptest::prop_assert!((numeric - closed).abs() <= 1e-6 * numeric.abs().max(1e-12), "q: {numeric} vs {closed}");
             }
         }
+
+        #[test]
+        fn the_turn_s_step_follows_the_circle_and_its_jacobian_is_the_numeric_one(
+            radius in 2.0f64..50.0,
+            speed in 0.05f64..1.9,
+            angle in 0.0f64..std::f64::consts::TAU,
+            dt in 1e-3f64..0.5,
+        ) {
+            // A horizontal circle at constant speed: p = c + r·(cos φ, sin φ), φ = φ₀ + ω·t.
+            let w = speed / radius;
+            let centre = Vector3::new(20.0, 0.0, 0.3);
+            let on_circle = |t: f64| {
+                let (s, c) = (angle + w * t).sin_cos();
+                let (u, du) = (Vector3::new(c, s, 0.0), Vector3::new(-s, c, 0.0));
+                (centre + u * radius, du * speed, -u * (speed * w), -du * (speed * w * w))
+            };
+            let (p, v, a, j) = on_circle(0.0);
+            let x = Nominal { p, v, a, j, turn: w * w, ..vibrating(0.0, 0.0, 5.0, 0.0, 0.0, 0.0).x };
+            let cfg = EstimatorConfig::default();
+            let (next, f, _) = transition(&x, dt, &cfg, [1.0; 3]);
+            let (p1, v1, a1, j1) = on_circle(dt);
+            for (got, want) in [(next.p, p1), (next.v, v1), (next.a, a1), (next.j, j1)] {
+                proptest::prop_assert!((got - want).norm() <= 1e-9 * (1.0 + want.norm()), "{got:?} vs {want:?}");
+            }
+            // F's track columns, κ's included, against central differences of the step.
+            for (col, step) in [(A, 1e-4), (A + 1, 1e-4), (J, 1e-4), (J + 1, 1e-4), (KT, 1e-6)] {
+                let at = |sign: f64| {
+                    let mut dx = ErrorState::zeros();
+                    dx[col] = sign * step;
+                    let mut y = x;
+                    y.inject(&dx);
+                    transition(&y, dt, &cfg, [1.0; 3]).0
+                };
+                let d = at(1.0).difference(&at(-1.0)) / (2.0 * step);
+                for row in P..P + 12 {
+                    proptest::prop_assert!((d[row] - f[(row, col)]).abs() <= 1e-6 * (1.0 + f[(row, col)].abs()), "F[{row}, {col}]: {} vs {}", d[row], f[(row, col)]);
+                }
+            }
+        }
     }
 
     #[test]
@@ -2436,6 +2592,7 @@ mod tests {
             vib: 2e-4,
             vib_rate: -0.01,
             vib_omega: 31.0,
+            turn: 0.01,
         };
         let m = SMatrix::<f64, N, N>::from_fn(|r, c| {
             ((r * 7 + c * 3) % 11) as f64 * 0.1 + if r == c { 5.0 } else { 0.0 }
@@ -2459,6 +2616,38 @@ mod tests {
         check("dynamic", 0.99, [1.0, 0.005, 0.003, 0.001]);
         check("turn", 0.95, [1.5, 0.01, 0.005, 0.002]);
         check("braking", 0.95, [1.5, 0.005, 0.005, 0.002]);
+    }
+
+    #[test]
+    fn a_1_m_s_turn_on_a_10_m_radius_keeps_an_honest_roll() {
+        // 0.1 m/s² turning at 0.1 rad/s: the acceleration's direction turns, a snap of 1 mm/s⁴.
+        // The constant-jerk track lagged it with a roll error/σ of 1.75 at the still sensor's
+        // floor (1.43 at 100× it); the turn state follows it.
+        let mut doc: toml::Table = launch_scene("turn").parse().unwrap();
+        let trajectory = doc["trajectory"].as_table_mut().unwrap();
+        trajectory.insert("radius_m".into(), toml::Value::Float(10.0));
+        trajectory.insert("speed_m_s".into(), toml::Value::Float(1.0));
+        trajectory.insert(
+            "center_m".into(),
+            toml::Value::try_from([25.0, 0.0, 0.3]).unwrap(),
+        );
+        let mut clean = Vec::new();
+        for seed in 100..103 {
+            doc.insert("seed".into(), toml::Value::Integer(seed));
+            let poses = run_scene(
+                &toml::to_string(&doc).unwrap(),
+                10.0,
+                false,
+                EstimatorConfig::default(),
+                &Calibration::paper(),
+            );
+            clean.extend(unflagged(&poses[200..]));
+        }
+        assert!(clean.len() >= 3 * 720, "{} unflagged", clean.len());
+        let (e, z, _) = rms(&clean, 0);
+        assert!(e[3].to_degrees() <= 0.01, "roll {}°", e[3].to_degrees());
+        assert!((0.7..1.2).contains(&z[3]), "roll normalised rms {}", z[3]);
+        assert!((0.7..1.3).contains(&z[1]), "y normalised rms {}", z[1]);
     }
 
     #[test]
