@@ -73,7 +73,8 @@ const ETA_BIAS_FLOOR_RAD: f64 = 1e-6;
 /// variance its states keep when no vibration is configured (decoupled, never seen; positive
 /// for the smoother).
 const VIBRATION_FREQUENCY_WALK_RAD2_S3: f64 = 0.0158;
-const VIBRATION_OFF_VARIANCE: f64 = 1e-12;
+/// The variance a switched-off state (the vibration's, the turn's) keeps: decoupled, unseen.
+const UNUSED_STATE_VARIANCE: f64 = 1e-12;
 /// κ's bound: a turn of 1 rad/s (the series of `turn_coefficients` converge far beyond).
 const MAX_TURN_RATE_SQUARED: f64 = 1.0;
 type ErrorState = SVector<f64, N>;
@@ -826,7 +827,7 @@ fn start_angular(b: &mut Belief, cfg: &EstimatorConfig) {
     }
     let (amplitude, omega) = match cfg.roll_vibration_hz {
         Some(_) => (cfg.roll_vibration_amplitude_deg.to_radians(), b.x.vib_omega),
-        None => (VIBRATION_OFF_VARIANCE.sqrt(), 1.0),
+        None => (UNUSED_STATE_VARIANCE.sqrt(), 1.0),
     };
     b.p[(VB, VB)] = amplitude * amplitude;
     b.p[(VR, VR)] = (amplitude * omega).powi(2);
@@ -1701,11 +1702,13 @@ impl Estimator {
             vib_omega: c.roll_vibration_hz.map_or(0.0, |f| std::f64::consts::TAU * f),
             turn: 0.0,
         };
-        p[(KT, KT)] = match c.turn_rate_squared_sigma_rad2_s2 {
-            0.0 => VIBRATION_OFF_VARIANCE,
-            s => s * s,
+        let turn_sigma = c.turn_rate_squared_sigma_rad2_s2;
+        p[(KT, KT)] = if turn_sigma > 0.0 {
+            turn_sigma * turn_sigma
+        } else {
+            UNUSED_STATE_VARIANCE
         };
-        p[(VF, VF)] = c.roll_vibration_hz.map_or(VIBRATION_OFF_VARIANCE, |_| {
+        p[(VF, VF)] = c.roll_vibration_hz.map_or(UNUSED_STATE_VARIANCE, |_| {
             (std::f64::consts::TAU * c.roll_vibration_hz_sigma).powi(2)
         });
         let mut b = Belief {
@@ -2241,7 +2244,7 @@ mod tests {
     }
 
     /// `seconds` of a launch file's scene with scene seed `seed`, through the estimator with
-    /// the launch file's calibration.
+    /// the launch file's calibration, the scene edited first by `edit` (its `[scene]` table).
     fn run_launch_scene(
         name: &str,
         seed: i64,
@@ -2249,9 +2252,11 @@ mod tests {
         smoothed: bool,
         cfg: EstimatorConfig,
         timing: StreamTiming,
+        edit: impl FnOnce(&mut toml::Table),
     ) -> Vec<Scored> {
         let mut doc: toml::Table = launch_scene(name).parse().unwrap();
         doc.insert("seed".into(), toml::Value::Integer(seed));
+        edit(&mut doc);
         run_scene_timed(
             &toml::to_string(&doc).unwrap(),
             seconds,
@@ -2282,7 +2287,7 @@ mod tests {
     ) -> ([f64; 6], [f64; 6], usize, [u32; 16]) {
         let mut poses = Vec::new();
         for seed in 0..seeds {
-            let p = run_launch_scene(name, 100 + seed as i64, seconds, smoothed, cfg, timing);
+            let p = run_launch_scene(name, 100 + seed as i64, seconds, smoothed, cfg, timing, |_| {});
             let tail = &p[200.min(p.len())..];
             let clean = unflagged(tail);
             let (e, z, n) = rms(&clean, 0);
@@ -2623,23 +2628,24 @@ mod tests {
         // 0.1 m/s² turning at 0.1 rad/s: the acceleration's direction turns, a snap of 1 mm/s⁴.
         // The constant-jerk track lagged it with a roll error/σ of 1.75 at the still sensor's
         // floor (1.43 at 100× it); the turn state follows it.
-        let mut doc: toml::Table = launch_scene("turn").parse().unwrap();
-        let trajectory = doc["trajectory"].as_table_mut().unwrap();
-        trajectory.insert("radius_m".into(), toml::Value::Float(10.0));
-        trajectory.insert("speed_m_s".into(), toml::Value::Float(1.0));
-        trajectory.insert(
-            "center_m".into(),
-            toml::Value::try_from([25.0, 0.0, 0.3]).unwrap(),
-        );
         let mut clean = Vec::new();
         for seed in 100..103 {
-            doc.insert("seed".into(), toml::Value::Integer(seed));
-            let poses = run_scene(
-                &toml::to_string(&doc).unwrap(),
+            let poses = run_launch_scene(
+                "turn",
+                seed,
                 10.0,
                 false,
                 EstimatorConfig::default(),
-                &Calibration::paper(),
+                StreamTiming::default(),
+                |doc| {
+                    let trajectory = doc["trajectory"].as_table_mut().unwrap();
+                    trajectory.insert("radius_m".into(), toml::Value::Float(10.0));
+                    trajectory.insert("speed_m_s".into(), toml::Value::Float(1.0));
+                    trajectory.insert(
+                        "center_m".into(),
+                        toml::Value::try_from([25.0, 0.0, 0.3]).unwrap(),
+                    );
+                },
             );
             clean.extend(unflagged(&poses[200..]));
         }
@@ -2662,7 +2668,15 @@ mod tests {
         };
         let mut clean = Vec::new();
         for seed in 100..108 {
-            let poses = run_launch_scene("braking", seed, 11.0, false, EstimatorConfig::default(), timing);
+            let poses = run_launch_scene(
+                "braking",
+                seed,
+                11.0,
+                false,
+                EstimatorConfig::default(),
+                timing,
+                |_| {},
+            );
             clean.extend(unflagged(&poses).into_iter().filter(|p| p.t_s >= 3.0));
         }
         let beyond: Vec<f64> = clean
@@ -2717,19 +2731,19 @@ mod tests {
         // them: over 4 seeds, unflagged poses up to 6.1σ off after the gap, x error/σ 3.0.
         let mut after: Vec<Scored> = Vec::new();
         for seed in 100..104 {
-            let mut doc: toml::Table = launch_scene("dynamic").parse().unwrap();
-            doc.insert("seed".into(), toml::Value::Integer(seed));
-            doc.insert(
-                "faults".into(),
-                toml::from_str("[[camera.occlusion]]\nat_s = 5.0\nduration_s = 1.0\n").unwrap(),
-            );
-            let poses = run_scene_timed(
-                &toml::to_string(&doc).unwrap(),
+            let poses = run_launch_scene(
+                "dynamic",
+                seed,
                 9.0,
                 false,
                 EstimatorConfig::default(),
-                &Calibration::paper(),
                 StreamTiming::default(),
+                |doc| {
+                    doc.insert(
+                        "faults".into(),
+                        toml::from_str("[[camera.occlusion]]\nat_s = 5.0\nduration_s = 1.0\n").unwrap(),
+                    );
+                },
             );
             after.extend(unflagged(&poses).into_iter().filter(|p| p.t_s >= 6.0));
         }
@@ -2790,6 +2804,7 @@ mod tests {
                 false,
                 EstimatorConfig::default(),
                 timing,
+                |_| {},
             );
             poses.extend(unflagged(&p[200..]));
         }
@@ -2825,6 +2840,7 @@ mod tests {
                 smoothed,
                 EstimatorConfig::default(),
                 timing,
+                |_| {},
             );
             out.extend(unflagged(&p).into_iter().filter(|s| window.contains(&s.t_s)));
         }
