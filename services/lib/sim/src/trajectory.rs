@@ -33,7 +33,8 @@ pub enum Trajectory {
         brake_at_s: f64,
         deceleration_m_s2: f64,
     },
-    /// Piecewise cubic Hermite (Catmull-Rom tangents) through timed points; held at the ends.
+    /// A natural cubic spline through timed points (acceleration continuous, none at the end
+    /// points), at constant velocity before the first and after the last.
     Waypoints {
         points: Vec<Waypoint>,
     },
@@ -122,7 +123,7 @@ impl Trajectory {
                 *deceleration_m_s2,
                 t_s,
             ),
-            Self::Waypoints { points } => hermite(points, t_s),
+            Self::Waypoints { points } => natural_spline(points, t_s),
         }
     }
 
@@ -215,42 +216,64 @@ fn braking(
     )
 }
 
-/// Cubic Hermite through the points with Catmull-Rom tangents (zero at the ends).
-fn hermite(points: &[Waypoint], t_s: f64) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+/// The natural cubic spline through the points at `t_s`: second derivatives M from the
+/// tridiagonal system h₋·M₋ + 2(h₋ + h₊)·M + h₊·M₊ = 6·(Δ₊/h₊ − Δ₋/h₋), M = 0 at the ends
+/// (Thomas algorithm), so that the acceleration is continuous; a straight line continues it
+/// beyond the ends.
+fn natural_spline(points: &[Waypoint], t_s: f64) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
     let n = points.len();
+    let y = |k: usize| v3(points[k].position_m);
     if n == 0 {
         return (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
     }
-    if n == 1 || t_s <= points[0].t_s {
-        return (v3(points[0].position_m), Vector3::zeros(), Vector3::zeros());
+    if n == 1 {
+        return (y(0), Vector3::zeros(), Vector3::zeros());
     }
-    if t_s >= points[n - 1].t_s {
-        return (v3(points[n - 1].position_m), Vector3::zeros(), Vector3::zeros());
+    let h = |k: usize| points[k + 1].t_s - points[k].t_s;
+    let slope = |k: usize| (y(k + 1) - y(k)) / h(k);
+    // Forward sweep over the interior points 1..n−1, then back-substitution.
+    let mut diag = vec![0.0; n];
+    let mut rhs = vec![Vector3::zeros(); n];
+    for k in 1..n - 1 {
+        let lower = h(k - 1);
+        let mut d = 2.0 * (h(k - 1) + h(k));
+        let mut r = 6.0 * (slope(k) - slope(k - 1));
+        if k > 1 {
+            let w = lower / diag[k - 1];
+            d -= w * h(k - 1);
+            r -= rhs[k - 1] * w;
+        }
+        diag[k] = d;
+        rhs[k] = r;
     }
-    let i = points.partition_point(|p| p.t_s <= t_s) - 1;
-    let tangent = |k: usize| -> Vector3<f64> {
-        if k == 0 || k == n - 1 {
-            Vector3::zeros()
+    let mut m = vec![Vector3::zeros(); n];
+    for k in (1..n - 1).rev() {
+        m[k] = (rhs[k] - m[k + 1] * h(k)) / diag[k];
+    }
+    let velocity_at = |k: usize, after: bool| {
+        if after {
+            slope(k) - h(k) * (2.0 * m[k] + m[k + 1]) / 6.0
         } else {
-            (v3(points[k + 1].position_m) - v3(points[k - 1].position_m))
-                / (points[k + 1].t_s - points[k - 1].t_s)
+            slope(k - 1) + h(k - 1) * (m[k - 1] + 2.0 * m[k]) / 6.0
         }
     };
-    let (p0, p1) = (v3(points[i].position_m), v3(points[i + 1].position_m));
-    let h = points[i + 1].t_s - points[i].t_s;
-    let (m0, m1) = (tangent(i) * h, tangent(i + 1) * h);
-    let s = (t_s - points[i].t_s) / h;
-    let (s2, s3) = (s * s, s * s * s);
-    let p = (2.0 * s3 - 3.0 * s2 + 1.0) * p0
-        + (s3 - 2.0 * s2 + s) * m0
-        + (-2.0 * s3 + 3.0 * s2) * p1
-        + (s3 - s2) * m1;
-    let dp = (6.0 * s2 - 6.0 * s) * p0
-        + (3.0 * s2 - 4.0 * s + 1.0) * m0
-        + (-6.0 * s2 + 6.0 * s) * p1
-        + (3.0 * s2 - 2.0 * s) * m1;
-    let ddp = (12.0 * s - 6.0) * p0 + (6.0 * s - 4.0) * m0 + (-12.0 * s + 6.0) * p1 + (6.0 * s - 2.0) * m1;
-    (p, dp / h, ddp / (h * h))
+    let (first, last) = (points[0].t_s, points[n - 1].t_s);
+    if t_s <= first {
+        let v = velocity_at(0, true);
+        return (y(0) + v * (t_s - first), v, Vector3::zeros());
+    }
+    if t_s >= last {
+        let v = velocity_at(n - 1, false);
+        return (y(n - 1) + v * (t_s - last), v, Vector3::zeros());
+    }
+    let i = points.partition_point(|p| p.t_s <= t_s) - 1;
+    let hi = h(i);
+    let (u, w) = ((points[i + 1].t_s - t_s) / hi, (t_s - points[i].t_s) / hi);
+    let (m0, m1) = (m[i], m[i + 1]);
+    let p = y(i) * u + y(i + 1) * w + (m0 * (u * u * u - u) + m1 * (w * w * w - w)) * (hi * hi / 6.0);
+    let v = slope(i) + (m1 * (3.0 * w * w - 1.0) - m0 * (3.0 * u * u - 1.0)) * (hi / 6.0);
+    let a = m0 * u + m1 * w;
+    (p, v, a)
 }
 
 /// The true state at scene time `t_s`: the sensor faces the station (yaw = the line of sight's
@@ -403,7 +426,13 @@ mod tests {
             ],
         };
         assert!((w.kinematics(2.0).0 - Vector3::new(12.0, 1.0, 0.0)).norm() < 1e-12);
-        assert!((w.kinematics(9.0).0 - Vector3::new(13.0, 0.0, 0.0)).norm() < 1e-12);
+        assert!((w.kinematics(4.0).0 - Vector3::new(13.0, 0.0, 0.0)).norm() < 1e-12);
+        // Beyond the ends, straight on at the end's velocity.
+        for (t, end) in [(9.0, 4.0), (-3.0, 0.0)] {
+            let (p, v, a) = w.kinematics(t);
+            let (p_end, v_end, _) = w.kinematics(end);
+            assert!((p - (p_end + v_end * (t - end))).norm() < 1e-12 && v == v_end && a == Vector3::zeros());
+        }
         assert!(w.validate().is_ok());
         let bad = Trajectory::Waypoints {
             points: vec![Waypoint {
@@ -412,6 +441,69 @@ mod tests {
             }],
         };
         assert!(bad.validate().is_err());
+    }
+
+    fn waypoints(times: &[f64], position: impl Fn(f64) -> [f64; 3]) -> Trajectory {
+        Trajectory::Waypoints {
+            points: times
+                .iter()
+                .map(|&t_s| Waypoint {
+                    t_s,
+                    position_m: position(t_s),
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn waypoints_on_a_circle_give_its_centripetal_acceleration_without_steps() {
+        // 3 m/s on 30 m every 0.1 s: the Catmull-Rom Hermite curve put a 10 Hz sawtooth of
+        // ±0.0045 m/s² across the path into it (0.026° of tilt), and ±19 m/s² at its ends.
+        let times: Vec<f64> = (0..=60).map(|k| k as f64 * 0.1).collect();
+        let w = waypoints(&times, |t| {
+            let (s, c) = (0.1 * t).sin_cos();
+            [30.0 * c, 30.0 * s, 0.3]
+        });
+        let mut t = 1.5;
+        while t < 4.5 {
+            let (_, v, a) = w.kinematics(t);
+            let centripetal = -0.3 * Vector3::new((0.1 * t).cos(), (0.1 * t).sin(), 0.0);
+            assert!((a - centripetal).norm() < 2e-5, "a at {t}: {a} vs {centripetal}");
+            assert!((v.norm() - 3.0).abs() < 1e-6, "speed at {t}");
+            t += 0.0137;
+        }
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn waypoints_pass_through_their_points_with_continuous_acceleration(
+            steps in proptest::collection::vec((0.05f64..2.0, -5.0f64..5.0, -5.0f64..5.0, -1.0f64..1.0), 2..12),
+        ) {
+            let mut t = 0.0;
+            let mut points = Vec::new();
+            for (dt, x, y, z) in steps {
+                t += dt;
+                points.push(Waypoint { t_s: t, position_m: [x, y, z] });
+            }
+            let w = Trajectory::Waypoints { points: points.clone() };
+            proptest::prop_assert!(w.validate().is_ok());
+            let eps = 1e-9;
+            for (k, p) in points.iter().enumerate() {
+                let (at, _, _) = w.kinematics(p.t_s);
+                proptest::prop_assert!((at - v3(p.position_m)).norm() < 1e-9, "point {k}");
+                let (p0, v0, a0) = w.kinematics(p.t_s - eps);
+                let (p1, v1, a1) = w.kinematics(p.t_s + eps);
+                let step = |x: Vector3<f64>, y: Vector3<f64>| (x - y).norm() / (1.0 + x.norm().max(y.norm()));
+                proptest::prop_assert!(step(p0, p1) < 1e-6 && step(v0, v1) < 1e-6, "point {k}");
+                // The acceleration changes across the point by no more than the jerk on either
+                // side makes it change over as long.
+                let (_, _, a00) = w.kinematics(p.t_s - 2.0 * eps);
+                let (_, _, a11) = w.kinematics(p.t_s + 2.0 * eps);
+                let across = (a1 - a0).norm();
+                let beside = (a11 - a1).norm() + (a0 - a00).norm();
+                proptest::prop_assert!(across <= 2.0 * beside + 1e-9, "a steps at point {k}: {a0} {a1}");
+            }
+        }
     }
 
     #[test]
