@@ -294,7 +294,9 @@ pub struct StationObservation {
     /// mapped from a device clock, on the sample that starts a (re-)lock and on samples the
     /// mapping does not trust; while `CLOCK_RELOCKED`, the moves of the new mapping settling.
     pub time_shift_ns: i32,
-    pub _pad: u32,
+    /// σ of `time_ns` as the clock mapping judges it (ns, saturated); 0: unknown (no device
+    /// clock, a mapping not settled, a recording from before this field).
+    pub time_sigma_ns: u32,
 }
 
 flag_set! {
@@ -786,7 +788,7 @@ mod layout_print {
         table!(FrameHeader: sequence, exposure_mid_time_ns, device_time_ns, width_px, height_px, stride_bytes, pixel_format, offset_x_px, offset_y_px, exposure_us, gain_db, trail);
         table!(SpotCentroid: sequence, frame_sequence, time_ns, u_px, v_px, intensity_dn, background_dn, peak_dn, _pad0, area_px, components, flags, _pad1, trail);
         table!(TiltSample: sequence, time_ns, device_time_ns, receive_time_ns, eta_rad, theta_rad, temperature_c, flags, time_shift_ns, trail);
-        table!(StationObservation: sequence, time_ns, device_time_ns, receive_time_ns, hz_rad, zenith_rad, slope_distance_m, flags, return_code, trail, time_shift_ns, _pad);
+        table!(StationObservation: sequence, time_ns, device_time_ns, receive_time_ns, hz_rad, zenith_rad, slope_distance_m, flags, return_code, trail, time_shift_ns, time_sigma_ns);
         table!(Pose: sequence, time_ns, frame_sequence, position_m, roll_rad, pitch_rad, yaw_rad, quaternion_wxyz, sigma, input_age_ns, input_sequence, beam_elevation_mismatch_rad, flags, policy, model_status, _pad, trail, covariance, layout_version, _pad2);
         table!(Truth: frame_sequence, time_ns, position_m, roll_rad, pitch_rad, yaw_rad, spot_u_px, spot_v_px);
         table!(ServiceStats: time_ns, processed, published, lost_inputs, errors, process_cpu_ns, sim_cpu_ns, pid, _pad, service);

@@ -125,6 +125,9 @@ pub struct AlignedInputs {
     /// (velocity × a stale input's age, an extrapolation's unmodelled acceleration) and the
     /// tilt (its rate × age).
     pub position_bias_m: Vector3<f64>,
+    /// The station's velocity × its mapped times' σ (`StationObservation::time_sigma_ns`): the
+    /// clock mapping's offset, common to neighbouring samples, puts the track off by it.
+    pub station_time_bias_m: Vector3<f64>,
     pub tilt_bias_rad: [f64; 2],
     /// The tilt's residual variance about a line through the samples around the instant (η, θ;
     /// rad²): the sensor's motion beyond what the policy follows.
@@ -149,6 +152,7 @@ impl AlignedInputs {
             station_variance_scale: 1.0,
             tilt_variance_scale: 1.0,
             position_bias_m: Vector3::zeros(),
+            station_time_bias_m: Vector3::zeros(),
             tilt_bias_rad: [0.0; 2],
         }
     }
@@ -216,6 +220,7 @@ impl Aligner for LatestAligner {
         if let (Some(s), Some(v)) = (self.station, self.history.station_velocity(LATEST_RATE_SAMPLES)) {
             inputs.position_bias_m = v * age_s(s.time_ns);
         }
+        inputs.station_time_bias_m = self.history.station_time_bias_m(LATEST_RATE_SAMPLES);
         if let (Some(t), Some(rate)) = (self.tilt, self.history.tilt_rate(LATEST_RATE_SAMPLES)) {
             inputs.tilt_bias_rad = [rate[0] * age_s(t.time_ns), rate[1] * age_s(t.time_ns)];
         }
@@ -281,6 +286,7 @@ impl HistoryAligner {
             }
         }
         inputs.flags = flags;
+        inputs.station_time_bias_m = history.station_time_bias_m(c.station_fit_samples);
         inputs.acceleration_m_s2 = history.acceleration_at(t, c.acceleration_half_window_s);
         inputs.tilt_residual_variance_rad2 = history.tilt_residual_variance(t, TILT_RESIDUAL_SAMPLES);
         if let Some((_, Derivation::Extrapolated { beyond_ns })) = station {
@@ -577,5 +583,28 @@ mod tests {
         a.push_spot(spot(600, 601));
         let r = a.pop_ready(601_000_000).unwrap();
         assert_ne!(r.flags & pose_flags::BEYOND_HORIZON, 0);
+    }
+
+    #[test]
+    fn the_station_times_sigma_puts_the_track_off_along_its_velocity() {
+        // 1 m/s along the beam (the station test samples), times σ 0.3 ms: 0.3 mm; unknown: 0.
+        for policy in [Policy::Latest, Policy::Interpolate, Policy::Extrapolate] {
+            for (sigma_ns, expected_m) in [(300_000u32, 0.3e-3), (0, 0.0)] {
+                let mut a = policy.aligner(&AlignConfig::default()).unwrap();
+                for t in [0, 10, 20, 30, 40, 50] {
+                    a.push_tilt(tilt(t));
+                }
+                for t in [0, 20, 40, 60] {
+                    a.push_station(StationObservation {
+                        time_sigma_ns: sigma_ns,
+                        ..station(t)
+                    });
+                }
+                a.push_spot(spot(30, 31));
+                let r = a.pop_ready(200_000_000).unwrap();
+                let b = r.station_time_bias_m.norm();
+                assert!((b - expected_m).abs() < 1e-9, "{policy:?}: {b} m");
+            }
+        }
     }
 }

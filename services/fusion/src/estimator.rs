@@ -101,6 +101,10 @@ pub struct EstimatorConfig {
     /// the mean of the tilt's along that rotation, about Y_S and Z_S from the spot's; over
     /// about this many samples.
     pub angular_adapt_max: [f64; 2],
+    /// The limit about X_S when the vibration is modelled (`roll_vibration_hz`): the oscillator
+    /// follows it, the white angular jerk what is left (with 1e7 the smoother's roll σ was
+    /// pessimistic, error/σ 0.62 in the tuning harness).
+    pub vibration_angular_adapt_max: f64,
     pub angular_adapt_samples: f64,
     /// Innovation gates: normalised innovation squared above these is not fused (χ² 99.9 %
     /// for 2 and 3 DOF by default).
@@ -120,8 +124,9 @@ pub struct EstimatorConfig {
     pub reset_after_gated_station: u32,
     /// Uncertainty of the station's mapped times (the clock mapping's residual offset, common
     /// to neighbouring samples: RMS 60–150 µs on the simulated 20 Hz station from 2 s after
-    /// start, idle or beside 3 busy cores): the track is off along the velocity by it, added to
-    /// the pose's covariance.
+    /// start, idle or beside 3 busy cores; 80–290 µs at 10 Hz): the track is off along the
+    /// velocity by it, added to the pose's covariance. The floor: a sample's own σ from its
+    /// mapping (`StationObservation::time_sigma_ns`) counts where larger.
     pub station_time_sigma_ms: f64,
     /// The station's mapped times' scatter from sample to sample (the clock mapping following
     /// the link's jitter): a sample is off by the velocity times it, added to its noise. The
@@ -186,6 +191,7 @@ impl Default for EstimatorConfig {
             vertical_snap_psd_m2_s7: 1e-7,
             angular_jerk_psd_rad2_s5: [1e-7, 1e-5, 1e-5],
             angular_adapt_max: [1e7, 1e6],
+            vibration_angular_adapt_max: 1e4,
             angular_adapt_samples: 10.0,
             gate_2dof: 13.82,
             gate_3dof: 16.27,
@@ -195,7 +201,7 @@ impl Default for EstimatorConfig {
             reset_after_gated: 20,
             reset_after_gated_station: 4,
             station_time_sigma_ms: 0.12,
-            station_time_jitter_ms: 0.3,
+            station_time_jitter_ms: 0.05,
             frame_time_sigma_ms: 0.0,
             track_adapt_max: 1e3,
             track_adapt_samples: 10.0,
@@ -222,6 +228,16 @@ impl Default for EstimatorConfig {
 }
 
 impl EstimatorConfig {
+    /// The process-noise factors' limits about X_S (with or without the vibration modelled) and
+    /// about Y_S, Z_S.
+    fn angular_adapt_limits(&self) -> [f64; 2] {
+        let about_x = match self.roll_vibration_hz {
+            Some(_) => self.vibration_angular_adapt_max,
+            None => self.angular_adapt_max[0],
+        };
+        [about_x, self.angular_adapt_max[1]]
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         for (key, v) in [
             ("snap_psd_m2_s7", self.snap_psd_m2_s7),
@@ -277,6 +293,7 @@ impl EstimatorConfig {
         for (key, v) in [
             ("angular_adapt_max[0]", self.angular_adapt_max[0]),
             ("angular_adapt_max[1]", self.angular_adapt_max[1]),
+            ("vibration_angular_adapt_max", self.vibration_angular_adapt_max),
         ] {
             if !(v >= 1.0 && v.is_finite()) {
                 return Err(format!("estimator.{key} must be a finite factor ≥ 1, not {v}"));
@@ -456,6 +473,8 @@ enum Measurement {
     Station {
         m: StationMeasurement,
         time_shift_s: f64,
+        /// The mapped time's σ as the clock mapping judged it (s), 0 unknown.
+        time_sigma_s: f64,
     },
     Spot(PixelPoint),
     Tilt(TiltReading),
@@ -868,8 +887,7 @@ fn start_angular(b: &mut Belief, cfg: &EstimatorConfig) {
     };
     b.p[(VB, VB)] = amplitude * amplitude;
     b.p[(VR, VR)] = (amplitude * omega).powi(2);
-    b.q_scale[1] = cfg.angular_adapt_max[0];
-    b.q_scale[2] = cfg.angular_adapt_max[1];
+    [b.q_scale[1], b.q_scale[2]] = cfg.angular_adapt_limits();
     b.r_scale = [1.0; 2];
     b.tilt_innovation_mean = [0.0; 2];
 }
@@ -989,7 +1007,7 @@ fn adaptive_update(
         Outcome::Gated(inn) => (*prior, inn, true),
         Outcome::Unusable => return (*prior, true),
     };
-    let max = cfg.angular_adapt_max[which];
+    let max = cfg.angular_adapt_limits()[which];
     let n = cfg.angular_adapt_samples;
     // The tilt judges the rotation about X_S by the running mean of its innovation along what
     // that rotation moves; the spot by both of its DOF.
@@ -1407,7 +1425,11 @@ impl Estimator {
             rank: 0,
             sequence: s.sequence,
             measurement: if usable {
-                Measurement::Station { m, time_shift_s }
+                Measurement::Station {
+                    m,
+                    time_shift_s,
+                    time_sigma_s: f64::from(s.time_sigma_ns) * 1e-9,
+                }
             } else {
                 Measurement::Rejected {
                     sensor: input::STATION,
@@ -1627,8 +1649,8 @@ impl Estimator {
             // A sensor still raising its process noise is not lost yet.
             let adapting = match measurement {
                 Measurement::Station { .. } => post.q_scale[0] < self.cfg.track_adapt_max,
-                Measurement::Tilt(_) => post.q_scale[1] < self.cfg.angular_adapt_max[0],
-                Measurement::Spot(_) => post.q_scale[2] < self.cfg.angular_adapt_max[1],
+                Measurement::Tilt(_) => post.q_scale[1] < self.cfg.angular_adapt_limits()[0],
+                Measurement::Spot(_) => post.q_scale[2] < self.cfg.angular_adapt_limits()[1],
                 _ => false,
             };
             if run >= limit && !adapting && restart.is_none() {
@@ -1941,6 +1963,7 @@ impl Estimator {
         let mut newest_station = None;
         let mut previous_station: Option<(u64, StationMeasurement)> = None;
         let mut stations_fused_since_start = 0;
+        let mut station_time_sigma_s = 0.0;
         if let Some(idx) = idx {
             for e in self.chain.range(..=idx) {
                 if matches!(e.measurement, Measurement::Station { .. })
@@ -1960,8 +1983,9 @@ impl Estimator {
                     newest[sensor] = Some((e.time_ns, e.sequence));
                     newest_gated[sensor] = e.gated;
                 }
-                if let Measurement::Station { m, .. } = e.measurement {
+                if let Measurement::Station { m, time_sigma_s, .. } = e.measurement {
                     previous_station = newest_station.replace((e.time_ns, m));
+                    station_time_sigma_s = time_sigma_s;
                 }
             }
         }
@@ -2000,7 +2024,7 @@ impl Estimator {
         if newest_gated.iter().any(|g| *g) || self.chain[idx].gated {
             pose.flags |= pose_flags::MEASUREMENT_GATED;
         }
-        let b = self.with_time_uncertainty(self.belief_at(idx, smoothed));
+        let b = self.with_time_uncertainty(self.belief_at(idx, smoothed), station_time_sigma_s);
         // A lost track is no pose: the prism must be where the newest station sample, carried
         // forward by the velocity, puts it (within 10 cm + 10 σ of that sample).
         if let Some((t, m)) = newest_station {
@@ -2030,7 +2054,7 @@ impl Estimator {
             // Where the filter could not vouch for the state (its σ beyond the limits), the
             // smoother does not either: its model is the filter's, and what the filter's
             // innovations showed unmodelled is not smoothed away.
-            let f = self.with_time_uncertainty(self.chain[idx].post);
+            let f = self.with_time_uncertainty(self.chain[idx].post, station_time_sigma_s);
             if let Some(c) = crate::pose::rpy_covariance(&f.x.attitude(), &position_attitude_covariance(&f)) {
                 pose.flags |= crate::pose::covariance_flags(&c, &self.limits);
             }
@@ -2040,7 +2064,9 @@ impl Estimator {
     }
 
     /// The belief with the uncertainty of the frame's and the station's mapped times added.
-    fn with_time_uncertainty(&self, mut b: Belief) -> Belief {
+    /// `station_time_sigma_s`: the newest station sample's mapped time σ as its clock mapping
+    /// judged it (0 unknown); `station_time_sigma_ms` is its floor.
+    fn with_time_uncertainty(&self, mut b: Belief, station_time_sigma_s: f64) -> Belief {
         // The frame's time is uncertain: the state moves by its rates times δt. The station's
         // times likewise (`time_base_change`).
         let st = self.cfg.frame_time_sigma_ms * 1e-3;
@@ -2048,7 +2074,10 @@ impl Estimator {
         w.fixed_rows_mut::<3>(P).copy_from(&(b.x.v * st));
         w.fixed_rows_mut::<3>(TH).copy_from(&(b.x.angular_rate() * st));
         b.p += w * w.transpose();
-        let w = time_base_change(&b.x, self.cfg.station_time_sigma_ms * 1e-3);
+        let w = time_base_change(
+            &b.x,
+            station_time_sigma_s.max(self.cfg.station_time_sigma_ms * 1e-3),
+        );
         b.p += w * w.transpose();
         b
     }
@@ -2945,6 +2974,34 @@ mod tests {
         assert!(clean.len() >= 300, "{} unflagged", clean.len());
         let (_, z, _) = rms(&clean, 0);
         assert!(z[5] < 1.6, "yaw normalised rms {}", z[5]);
+    }
+
+    #[test]
+    fn a_station_sample_s_own_time_sigma_enters_the_covariance() {
+        // The same 0.4 ms, the estimator's floor 0: the samples' σ from their clock mapping
+        // (`time_sigma_ns`) is what keeps the yaw honest.
+        let cfg = EstimatorConfig {
+            station_time_sigma_ms: 0.0,
+            ..EstimatorConfig::default()
+        };
+        let yaw_z = |reported_s: f64| {
+            let clean = across_the_beam_at_3_m_s(
+                cfg,
+                StreamTiming {
+                    station_time_error_s: 0.4e-3,
+                    station_time_sigma_s: reported_s,
+                    ..StreamTiming::default()
+                },
+            );
+            assert!(clean.len() >= 300, "{} unflagged", clean.len());
+            rms(&clean, 0).1[5]
+        };
+        let (unknown, told) = (yaw_z(0.0), yaw_z(0.4e-3));
+        assert!(
+            unknown > 2.0,
+            "yaw normalised rms {unknown} without the samples' σ"
+        );
+        assert!(told < 1.6, "yaw normalised rms {told}");
     }
 
     #[test]

@@ -170,6 +170,20 @@ impl History {
         Some(v)
     }
 
+    /// The station's velocity × its mapped times' σ (the newest sample's
+    /// `time_sigma_ns`; zero while unknown): where the track lies off along the velocity.
+    pub fn station_time_bias_m(&self, fit_samples: usize) -> Vector3<f64> {
+        let sigma_s = self
+            .station
+            .back()
+            .map_or(0.0, |s| f64::from(s.0.time_sigma_ns) * 1e-9);
+        if sigma_s == 0.0 {
+            return Vector3::zeros();
+        }
+        self.station_velocity(fit_samples)
+            .map_or_else(Vector3::zeros, |v| v * sigma_s)
+    }
+
     /// The tilt's rate (η, θ per second) from a line through the newest `fit_samples`.
     pub fn tilt_rate(&self, fit_samples: usize) -> Option<[f64; 2]> {
         let from = self.tilt.len().saturating_sub(fit_samples.max(2));

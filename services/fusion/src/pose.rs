@@ -431,13 +431,14 @@ fn aligned_covariance(
     // A systematic position error of the alignment (staleness, a fit's or an interpolation's
     // unmodelled acceleration) enters as the station inputs' error it amounts to, so that it
     // reaches the yaw (the beam direction) as well as the position.
-    let b = inputs.position_bias_m;
-    if let Some(d) = StationMeasurement::jacobian_of_position(&obs.station.position_m())
-        && b.norm() > 0.0
-    {
-        let db = d * b;
-        let polar = db * db.transpose();
-        sz.fixed_view_mut::<3, 3>(0, 0).add_assign(&polar);
+    // The station times' σ likewise, independent of it.
+    if let Some(d) = StationMeasurement::jacobian_of_position(&obs.station.position_m()) {
+        for b in [inputs.position_bias_m, inputs.station_time_bias_m] {
+            if b.norm() > 0.0 {
+                let db = d * b;
+                sz.fixed_view_mut::<3, 3>(0, 0).add_assign(&(db * db.transpose()));
+            }
+        }
     }
     let Some(j) = numeric_jacobian(obs, cal, pose) else {
         return (Matrix6::zeros(), Matrix6::zeros(), f64::INFINITY);

@@ -131,8 +131,10 @@ impl TimedSample for StationObservation {
     fn set_host_time(&mut self, host_ns: u64, mapped: &Mapped) {
         self.time_ns = host_ns;
         self.time_shift_ns = shift_ns_i32(mapped);
+        self.time_sigma_ns = mapped.sigma_ns.round().clamp(0.0, f64::from(u32::MAX)) as u32;
         if mapped.relocking {
             self.flags |= station_flags::CLOCK_RELOCKED;
+            self.time_sigma_ns = 0;
         }
     }
 }

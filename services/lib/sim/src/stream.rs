@@ -42,6 +42,9 @@ pub struct StreamTiming {
     /// residual offset) plus a Gaussian scatter of this σ per sample.
     pub station_time_error_s: f64,
     pub station_time_jitter_s: f64,
+    /// The σ the station samples say their times have (`time_sigma_ns`, as a clock mapping
+    /// judges it; 0 unknown).
+    pub station_time_sigma_s: f64,
     /// (scene time s, δt s): from the first station sample at or after that time on, the
     /// stamped times are δt later (a clock mapping that found a lower delay), and that sample
     /// says so in its `time_shift_ns`.
@@ -61,6 +64,7 @@ impl Default for StreamTiming {
             spot_noise_px: 0.05,
             station_time_error_s: 0.0,
             station_time_jitter_s: 0.0,
+            station_time_sigma_s: 0.0,
             station_time_step: None,
             start_s: 0.0,
         }
@@ -106,6 +110,7 @@ pub fn received_messages(
                     t + timing.station_time_error_s + step_s + timing.station_time_jitter_s * jitter(k),
                 ),
                 time_shift_ns,
+                time_sigma_ns: (timing.station_time_sigma_s * 1e9).round() as u32,
                 receive_time_ns: rx,
                 hz_rad: m.hz_rad,
                 zenith_rad: m.zenith_rad,

@@ -89,6 +89,11 @@ pub struct Mapped {
     /// fed the times sees the device's time base jump by it. 0 on the sample that starts a
     /// (re-)lock and on samples not trusted (a frozen clock, an isolated outlier).
     pub shift_ns: f64,
+    /// The mapped time's σ as the mapping judges it (ns): the delays' mean excess over the
+    /// envelope over √(samples in the window), with what is still being slewed. Simulated
+    /// (10–100 Hz, 1–10 ms of uniform link jitter, 2–12 s after start) this is 0.8–2× the RMS
+    /// error. 0 when not mapped from a device clock (unknown).
+    pub sigma_ns: f64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -105,6 +110,8 @@ pub struct ClockMapper {
     hull: Vec<Point>,
     /// Line h = a + b·(d − d_ref) of the lower envelope (before subtracting the min delay).
     line: Option<(f64, f64, f64)>,
+    /// The window's mean delay above the line (ns).
+    mean_excess_ns: f64,
     /// Mapped times = the line + this (ns): what of the line's changes is still being slewed.
     slewing: f64,
     since_reset: usize,
@@ -126,6 +133,7 @@ impl ClockMapper {
             window: VecDeque::new(),
             hull: Vec::new(),
             line: None,
+            mean_excess_ns: 0.0,
             slewing: 0.0,
             since_reset: 0,
             impossible_run: 0,
@@ -157,6 +165,7 @@ impl ClockMapper {
                 relocking: false,
                 reset: false,
                 shift_ns: 0.0,
+                sigma_ns: 0.0,
             };
         }
         let mut reset = false;
@@ -177,6 +186,7 @@ impl ClockMapper {
                 relocking: true,
                 reset: false,
                 shift_ns: 0.0,
+                sigma_ns: 0.0,
             };
         }
         if let Some(pred) = self.envelope_at(p.d) {
@@ -214,6 +224,7 @@ impl ClockMapper {
                         relocking: true,
                         reset,
                         shift_ns: 0.0,
+                        sigma_ns: 0.0,
                     };
                 }
                 if !relocking {
@@ -240,6 +251,8 @@ impl ClockMapper {
                 Some(b) if !reset => mapped - b,
                 _ => 0.0,
             },
+            sigma_ns: (self.mean_excess_ns.powi(2) / self.window.len().max(1) as f64 + self.slewing.powi(2))
+                .sqrt(),
         }
     }
 
@@ -343,6 +356,16 @@ impl ClockMapper {
                 }
             }
         };
+        self.mean_excess_ns = match self.line {
+            Some((h, slope, d_ref)) => {
+                self.window
+                    .iter()
+                    .map(|p| (p.h - (h + slope * (p.d - d_ref))).max(0.0))
+                    .sum::<f64>()
+                    / n
+            }
+            None => 0.0,
+        };
     }
 
     fn envelope_at(&self, d: f64) -> Option<f64> {
@@ -363,6 +386,43 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn the_mapping_s_sigma_is_its_error_or_somewhat_more() {
+        // Station- and inclinometer-like links, 2–12 s after start: a σ the estimator can take
+        // for the mapped times' error, neither hiding it nor far above it.
+        for (rate_hz, jitter_ms) in [(10.0, 3.0), (20.0, 3.0), (10.0, 10.0), (100.0, 1.0)] {
+            let (mut error2, mut sigma2, mut n) = (0.0, 0.0, 0.0);
+            for seed in 0..40u64 {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let mut m = ClockMapper::new(ClockConfig {
+                    device_clock: true,
+                    min_delay_ms: 36.0,
+                    ..ClockConfig::default()
+                });
+                for k in 0..(12.0 * rate_hz) as u64 {
+                    let t = k as f64 / rate_hz;
+                    let device = ((2.5 + t * (1.0 - 30e-6)) * 1e9) as u64;
+                    let delay_s = 0.036 + rng.random_range(0.0..jitter_ms * 1e-3);
+                    let out = m.map(device, ((1.0 + t + delay_s) * 1e9) as u64);
+                    if t >= 2.0 {
+                        error2 += (out.host_ns as f64 - (1.0 + t) * 1e9).powi(2);
+                        sigma2 += out.sigma_ns.powi(2);
+                        n += 1.0;
+                    }
+                }
+            }
+            let ratio = (error2 / sigma2).sqrt();
+            assert!(
+                (0.4..=1.25).contains(&ratio),
+                "{rate_hz} Hz, {jitter_ms} ms: error {:.3} ms, σ {:.3} ms",
+                (error2 / n).sqrt() * 1e-6,
+                (sigma2 / n).sqrt() * 1e-6
+            );
+        }
+        let mut plain = ClockMapper::new(ClockConfig::default());
+        assert_eq!(plain.map(5, 10).sigma_ns, 0.0, "no device clock: unknown");
+    }
 
     /// A device clock with 1 s offset and 50 ppm drift, 20 Hz samples, 2 ms minimum delay
     /// plus 0–35 ms uniform jitter.
