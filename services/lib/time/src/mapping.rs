@@ -89,7 +89,7 @@ pub struct Mapped {
     /// fed the times sees the device's time base jump by it. 0 on the sample that starts a
     /// (re-)lock and on samples not trusted (a frozen clock, an isolated outlier).
     pub shift_ns: f64,
-    /// The mapped time's σ as the mapping judges it (ns): the delays' mean excess over the
+    /// The mapped time's σ as the mapping judges it (ns): the delays' median excess over the
     /// envelope over √(samples in the window), with what is still being slewed. Simulated
     /// (10–100 Hz, 1–10 ms of uniform link jitter, 2–12 s after start) this is 0.8–2× the RMS
     /// error. 0 when not mapped from a device clock (unknown).
@@ -102,6 +102,9 @@ struct Point {
     h: f64,
 }
 
+/// See [`ClockMapper::envelope_bias_ns`].
+const ENVELOPE_BIAS_FACTOR: f64 = 3.7;
+
 /// Device-time → host-time mapper for one device.
 #[derive(Debug, Clone)]
 pub struct ClockMapper {
@@ -110,8 +113,9 @@ pub struct ClockMapper {
     hull: Vec<Point>,
     /// Line h = a + b·(d − d_ref) of the lower envelope (before subtracting the min delay).
     line: Option<(f64, f64, f64)>,
-    /// The window's mean delay above the line (ns).
-    mean_excess_ns: f64,
+    /// The window's median delay above the line (ns), and its scratch.
+    median_excess_ns: f64,
+    excess: Vec<f64>,
     /// Mapped times = the line + this (ns): what of the line's changes is still being slewed.
     slewing: f64,
     since_reset: usize,
@@ -133,7 +137,8 @@ impl ClockMapper {
             window: VecDeque::new(),
             hull: Vec::new(),
             line: None,
-            mean_excess_ns: 0.0,
+            median_excess_ns: 0.0,
+            excess: Vec::new(),
             slewing: 0.0,
             since_reset: 0,
             impossible_run: 0,
@@ -237,10 +242,11 @@ impl ClockMapper {
         }
         self.impossible_run = 0;
         let before = self.envelope_at(p.d);
+        let before = before.map(|line| line - self.envelope_bias_ns());
         let mapped_before = before.map(|line| line + self.slewing);
         let previous_d = self.window.back().map(|l| l.d);
         self.push(p);
-        let env = self.envelope_at(p.d).unwrap_or(p.h);
+        let env = self.envelope_at(p.d).unwrap_or(p.h) - self.envelope_bias_ns();
         self.slew(before, env, previous_d.map(|d| p.d - d));
         let mapped = env + self.slewing;
         Mapped {
@@ -251,8 +257,9 @@ impl ClockMapper {
                 Some(b) if !reset => mapped - b,
                 _ => 0.0,
             },
-            sigma_ns: (self.mean_excess_ns.powi(2) / self.window.len().max(1) as f64 + self.slewing.powi(2))
-                .sqrt(),
+            sigma_ns: (self.median_excess_ns.powi(2) / self.window.len().max(1) as f64
+                + self.slewing.powi(2))
+            .sqrt(),
         }
     }
 
@@ -356,13 +363,17 @@ impl ClockMapper {
                 }
             }
         };
-        self.mean_excess_ns = match self.line {
+        // The median, not the mean: a busy host's odd late sample moves it little.
+        self.median_excess_ns = match self.line {
             Some((h, slope, d_ref)) => {
-                self.window
-                    .iter()
-                    .map(|p| (p.h - (h + slope * (p.d - d_ref))).max(0.0))
-                    .sum::<f64>()
-                    / n
+                self.excess.clear();
+                self.excess.extend(
+                    self.window
+                        .iter()
+                        .map(|p| (p.h - (h + slope * (p.d - d_ref))).max(0.0)),
+                );
+                let mid = self.excess.len() / 2;
+                *self.excess.select_nth_unstable_by(mid, f64::total_cmp).1
             }
             None => 0.0,
         };
@@ -372,12 +383,20 @@ impl ClockMapper {
         self.line.map(|(h, slope, d_ref)| h + slope * (d - d_ref))
     }
 
+    /// How far the envelope lies above the least delays on average (ns): the tightest of n
+    /// delays exceeds the least possible by about their spread over n, so a line on them is
+    /// late by that. 3.7 × the median excess over n: the mean error of the uncorrected mapping,
+    /// simulated at 10–100 Hz with 1–10 ms of uniform jitter, 2–12 s after start.
+    fn envelope_bias_ns(&self) -> f64 {
+        ENVELOPE_BIAS_FACTOR * self.median_excess_ns / self.window.len().max(1) as f64
+    }
+
     /// Maps a device instant without adding a sample (e.g. the exposure start of a frame whose
     /// pair was already added).
     pub fn host_time_of(&self, device_ns: u64) -> Option<u64> {
         let d0 = self.d0?;
         let env = self.envelope_at(device_ns as f64 - d0 as f64)?;
-        Some(self.host_of(env + self.slewing - self.config.min_delay_ms * 1e6))
+        Some(self.host_of(env + self.slewing - self.envelope_bias_ns() - self.config.min_delay_ms * 1e6))
     }
 }
 
@@ -392,7 +411,7 @@ mod tests {
         // Station- and inclinometer-like links, 2–12 s after start: a σ the estimator can take
         // for the mapped times' error, neither hiding it nor far above it.
         for (rate_hz, jitter_ms) in [(10.0, 3.0), (20.0, 3.0), (10.0, 10.0), (100.0, 1.0)] {
-            let (mut error2, mut sigma2, mut n) = (0.0, 0.0, 0.0);
+            let (mut error2, mut sigma2, mut n, mut sum_e) = (0.0, 0.0, 0.0, 0.0);
             for seed in 0..40u64 {
                 let mut rng = ChaCha8Rng::seed_from_u64(seed);
                 let mut m = ClockMapper::new(ClockConfig {
@@ -406,6 +425,7 @@ mod tests {
                     let delay_s = 0.036 + rng.random_range(0.0..jitter_ms * 1e-3);
                     let out = m.map(device, ((1.0 + t + delay_s) * 1e9) as u64);
                     if t >= 2.0 {
+                        sum_e += out.host_ns as f64 - (1.0 + t) * 1e9;
                         error2 += (out.host_ns as f64 - (1.0 + t) * 1e9).powi(2);
                         sigma2 += out.sigma_ns.powi(2);
                         n += 1.0;
@@ -413,6 +433,11 @@ mod tests {
                 }
             }
             let ratio = (error2 / sigma2).sqrt();
+            let mean_ms = sum_e / n * 1e-6;
+            assert!(
+                mean_ms.abs() <= 0.25 * (error2 / n).sqrt() * 1e-6,
+                "{rate_hz} Hz, {jitter_ms} ms: mean error {mean_ms:.4} ms (the envelope is late)"
+            );
             assert!(
                 (0.4..=1.25).contains(&ratio),
                 "{rate_hz} Hz, {jitter_ms} ms: error {:.3} ms, σ {:.3} ms",
