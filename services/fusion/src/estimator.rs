@@ -2410,15 +2410,19 @@ mod tests {
         timing: StreamTiming,
     ) -> ([f64; 6], [f64; 6], usize, [u32; 16]) {
         let mut poses = Vec::new();
+        let first: i64 = std::env::var("EXP_SEED0")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(100);
         for seed in 0..seeds {
-            let p = run_launch_scene(name, 100 + seed as i64, seconds, smoothed, cfg, timing, |_| {});
+            let p = run_launch_scene(name, first + seed as i64, seconds, smoothed, cfg, timing, |_| {});
             let tail = &p[200.min(p.len())..];
             let clean = unflagged(tail);
             let (e, z, n) = rms(&clean, 0);
             let (e_all, z_all, _) = rms(tail, 0);
             eprintln!(
                 "  seed {}: {n} of {} clean, e {:?} z {:?}; all: e {:?} z {:?}",
-                100 + seed,
+                first + seed as i64,
                 tail.len(),
                 e.map(|v| (v * 1e6).round() / 1e6),
                 z.map(|v| (v * 100.0).round() / 100.0),
@@ -2494,7 +2498,7 @@ mod tests {
     /// `EXP_STATION_TIME_ERROR_MS` and `EXP_STATION_TIME_JITTER_MS` put the station's stamped
     /// times off (as a clock mapping does; then the estimator's settings for them apply),
     /// `EXP_TRACE=N` prints the state at every Nth pose (`EXP_TRACE_JERK=1`: and the jerk, κ, the
-    /// roll–lateral-acceleration correlation).
+    /// roll–lateral-acceleration correlation), `EXP_SEED0=K` runs the seeds from K (100).
     #[test]
     #[ignore]
     fn experiment() {
