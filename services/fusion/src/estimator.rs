@@ -811,8 +811,13 @@ fn augment_turn_step(b: &Belief, before: &Vector3<f64>, after: &Vector3<f64>, on
     };
     let (new, old) = (turn_jerk(after), turn_jerk(before));
     let jerk = (new - old).norm().max(new.norm());
-    let b = augment(b, J, &Vector3::new(jerk, 0.0, 0.0), onset_s);
-    augment(&b, J, &Vector3::new(0.0, jerk, 0.0), onset_s)
+    augment_horizontal(b, J, jerk, onset_s)
+}
+
+/// `augment` by a step of `size` in any horizontal direction (X and Y of T).
+fn augment_horizontal(b: &Belief, at: usize, size: f64, onset_s: f64) -> Belief {
+    let b = augment(b, at, &Vector3::new(size, 0.0, 0.0), onset_s);
+    augment(&b, at, &Vector3::new(0.0, size, 0.0), onset_s)
 }
 
 /// The least-norm change of the 3-state group at `first` that explains the innovation of `m`.
@@ -1037,8 +1042,7 @@ fn adaptive_update(
             let unit = 1.0 / along_x.dot(&(inn.s_inv * along_x)).max(1e-300).sqrt();
             let window_s = n * sensor_dt_s;
             let size = m_track.abs() * unit / window_s;
-            b = augment(&b, J, &Vector3::new(size, 0.0, 0.0), window_s);
-            b = augment(&b, J, &Vector3::new(0.0, size, 0.0), window_s);
+            b = augment_horizontal(&b, J, size, window_s);
             b.tilt_innovation_mean[1] = 0.0;
         }
         z
@@ -1196,8 +1200,10 @@ impl<'a> Models<'a> {
         onset_s: f64,
         cfg: &EstimatorConfig,
     ) -> Option<Belief> {
-        let track = |delta: Vector3<f64>| {
-            (delta.norm() <= cfg.max_manoeuvre_acceleration_m_s2).then(|| augment(prior, A, &delta, onset_s))
+        let track_step = |size: f64| size <= cfg.max_manoeuvre_acceleration_m_s2;
+        // With the turn an acceleration step by `delta` may begin or end.
+        let with_turn = |b: Belief, delta: &Vector3<f64>| {
+            augment_turn_step(&b, &prior.x.a, &(prior.x.a + delta), onset_s)
         };
         let attitude = |delta: Vector3<f64>| {
             (delta.norm() <= cfg.max_manoeuvre_angular_acceleration_deg_s2.to_radians())
@@ -1209,7 +1215,7 @@ impl<'a> Models<'a> {
             Measurement::Station { m: s, .. } => {
                 let l = self.station(prior, s)?;
                 let delta = explaining_change(&l, P)? * (6.0 / (onset_s * onset_s));
-                track(delta).map(|b| augment_turn_step(&b, &prior.x.a, &(prior.x.a + delta), onset_s))
+                track_step(delta.norm()).then(|| with_turn(augment(prior, A, &delta, onset_s), &delta))
             }
             Measurement::Tilt(t) => {
                 // A horizontal change: the tilt does not see the specific force's magnitude,
@@ -1221,9 +1227,7 @@ impl<'a> Models<'a> {
                 // The step's size, in any horizontal direction: θ cannot tell a lateral step
                 // from roll, so the direction it suggests is no prior for the step.
                 let size = delta.norm();
-                track(Vector3::new(size, 0.0, 0.0))
-                    .map(|b| augment(&b, A, &Vector3::new(0.0, size, 0.0), onset_s))
-                    .map(|b| augment_turn_step(&b, &prior.x.a, &(prior.x.a + delta), onset_s))
+                track_step(size).then(|| with_turn(augment_horizontal(prior, A, size, onset_s), &delta))
             }
             Measurement::Spot(s) => {
                 let l = self.spot(prior, s)?;

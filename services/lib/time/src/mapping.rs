@@ -91,7 +91,7 @@ pub struct Mapped {
     pub shift_ns: f64,
     /// The mapped time's σ as the mapping judges it (ns): the delays' median excess over the
     /// envelope over √(samples in the window), with what is still being slewed. Simulated
-    /// (10–100 Hz, 1–10 ms of uniform link jitter, 2–12 s after start) this is 0.8–2× the RMS
+    /// (10–100 Hz, 1–10 ms of uniform link jitter, 2–12 s after start) this is 1.2–2.3× the RMS
     /// error. 0 when not mapped from a device clock (unknown).
     pub sigma_ns: f64,
 }
@@ -241,8 +241,7 @@ impl ClockMapper {
             }
         }
         self.impossible_run = 0;
-        let before = self.envelope_at(p.d);
-        let before = before.map(|line| line - self.envelope_bias_ns());
+        let before = self.envelope_at(p.d).map(|line| line - self.envelope_bias_ns());
         let mapped_before = before.map(|line| line + self.slewing);
         let previous_d = self.window.back().map(|l| l.d);
         self.push(p);
