@@ -114,6 +114,13 @@ pub struct EstimatorConfig {
     /// (16: 4σ; its samples are correlated over `angular_adapt_samples`, so a χ²₁ quantile
     /// would be exceeded often): above it the track's jerk stepped within the mean's window.
     pub gate_1dof: f64,
+    /// The tilt's mean along Y_S (the track's acceleration across the beam, which the tilt does
+    /// not tell from roll) above `gate_1dof` is taken for a jerk step of the track, as along
+    /// X_S, while the roll's process-noise factor is below this: a roll that has been steady is
+    /// more likely to disagree because the track turned (an arc's onset or end) than because it
+    /// began to move. Above it the roll's adaptation follows the tilt alone (1e4: the 2° roll
+    /// oscillation of `dynamic.toml` set it off, 2 % of its poses flagged). 0: never.
+    pub lateral_jerk_step_roll_factor_max: f64,
     /// A disagreement is a manoeuvre only if a step up to these explains it (larger ones stay
     /// rejected: a prism does not jump).
     pub max_manoeuvre_acceleration_m_s2: f64,
@@ -196,6 +203,7 @@ impl Default for EstimatorConfig {
             gate_2dof: 13.82,
             gate_3dof: 16.27,
             gate_1dof: 16.0,
+            lateral_jerk_step_roll_factor_max: 3e3,
             max_manoeuvre_acceleration_m_s2: 20.0,
             max_manoeuvre_angular_acceleration_deg_s2: 2000.0,
             reset_after_gated: 20,
@@ -283,6 +291,14 @@ impl EstimatorConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return Err(format!("estimator.{key} must be a positive number, not {v}"));
             }
+        }
+        if !(self.lateral_jerk_step_roll_factor_max >= 0.0
+            && self.lateral_jerk_step_roll_factor_max.is_finite())
+        {
+            return Err(format!(
+                "estimator.lateral_jerk_step_roll_factor_max must be a finite factor ≥ 0, not {}",
+                self.lateral_jerk_step_roll_factor_max
+            ));
         }
         if !(self.noise_adapt_max >= 1.0 && self.noise_adapt_max.is_finite()) {
             return Err(format!(
@@ -457,9 +473,9 @@ struct Belief {
     /// X_S (tilt), about Y_S and Z_S (spot).
     q_scale: [f64; 3],
     /// Running means of the tilt's normalised innovation along the rotation about X_S and along
-    /// the acceleration along X_S (0 when the model fits: a lagging model shows as a mean, white
-    /// noise does not).
-    tilt_innovation_mean: [f64; 2],
+    /// the acceleration along X_S and along Y_S (0 when the model fits: a lagging model shows as
+    /// a mean, white noise does not).
+    tilt_innovation_mean: [f64; 3],
     /// Noise factors of the tilt and the spot, following their innovations once the process
     /// noise they drive is at its limit (≥ 1).
     r_scale: [f64; 2],
@@ -894,7 +910,7 @@ fn start_angular(b: &mut Belief, cfg: &EstimatorConfig) {
     b.p[(VR, VR)] = (amplitude * omega).powi(2);
     [b.q_scale[1], b.q_scale[2]] = cfg.angular_adapt_limits();
     b.r_scale = [1.0; 2];
-    b.tilt_innovation_mean = [0.0; 2];
+    b.tilt_innovation_mean = [0.0; 3];
 }
 
 /// `A·Hᵀ` over H's non-zero columns: a measurement sees few of the states.
@@ -1026,9 +1042,11 @@ fn adaptive_update(
             n,
         );
         // Along X_S the camera holds the attitude: a mean there is the track's acceleration
-        // lagging, a jerk step within the mean's window, allowed for once.
-        let x_s = prior.x.r * Vector3::x();
-        let along_x = l.h.fixed_view::<2, 3>(0, A) * x_s;
+        // lagging, a jerk step within the mean's window, allowed for once. Along Y_S the tilt
+        // cannot tell the track's acceleration from roll: while the roll has been steady, a
+        // jerk step explains the mean first, and the roll's own mean starts again.
+        let along = |axis: Vector3<f64>| l.h.fixed_view::<2, 3>(0, A) * (prior.x.r * axis);
+        let (along_x, along_y) = (along(Vector3::x()), along(Vector3::y()));
         let (z_track, m_track) = mean_statistic(
             &inn.s_inv,
             &along_x,
@@ -1036,14 +1054,29 @@ fn adaptive_update(
             prior.tilt_innovation_mean[1],
             n,
         );
-        b.tilt_innovation_mean = [m, m_track];
+        let (z_across, m_across) = mean_statistic(
+            &inn.s_inv,
+            &along_y,
+            &l.innovation,
+            prior.tilt_innovation_mean[2],
+            n,
+        );
+        b.tilt_innovation_mean = [m, m_track, m_across];
+        let window_s = n * sensor_dt_s;
+        // The jerk that explains a mean `m` along `d` over the window: its σ units in m/s² are
+        // 1/√(dᵀS⁻¹d).
+        let jerk_step = |b: &Belief, m: f64, d: &Vector2<f64>| {
+            let unit = 1.0 / d.dot(&(inn.s_inv * d)).max(1e-300).sqrt();
+            augment_horizontal(b, J, m.abs() * unit / window_s, window_s)
+        };
         if z_track > cfg.gate_1dof && !gated {
-            // The mean's σ units in m/s² along X_S: 1/√(dᵀS⁻¹d).
-            let unit = 1.0 / along_x.dot(&(inn.s_inv * along_x)).max(1e-300).sqrt();
-            let window_s = n * sensor_dt_s;
-            let size = m_track.abs() * unit / window_s;
-            b = augment_horizontal(&b, J, size, window_s);
+            b = jerk_step(&b, m_track, &along_x);
             b.tilt_innovation_mean[1] = 0.0;
+        }
+        if z_across > cfg.gate_1dof && prior.q_scale[1] < cfg.lateral_jerk_step_roll_factor_max && !gated {
+            b = jerk_step(&b, m_across, &along_y);
+            b.tilt_innovation_mean[0] = 0.0;
+            b.tilt_innovation_mean[2] = 0.0;
         }
         z
     } else {
@@ -1559,7 +1592,7 @@ impl Estimator {
             x: self.chain[idx - 1].post.x,
             p: Cov::zeros(),
             q_scale: [1.0; 3],
-            tilt_innovation_mean: [0.0; 2],
+            tilt_innovation_mean: [0.0; 3],
             r_scale: [1.0; 2],
         };
         self.chain.insert(
@@ -1819,7 +1852,7 @@ impl Estimator {
             x,
             p,
             q_scale: [1.0; 3],
-            tilt_innovation_mean: [0.0; 2],
+            tilt_innovation_mean: [0.0; 3],
             r_scale: [1.0; 2],
         };
         // The track's process noise from its floor: the station's start velocity holds it.
@@ -2555,7 +2588,7 @@ mod tests {
             x,
             p: Cov::identity() * 1e-6,
             q_scale: [1.0; 3],
-            tilt_innovation_mean: [0.0; 2],
+            tilt_innovation_mean: [0.0; 3],
             r_scale: [1.0; 2],
         }
     }
@@ -2857,6 +2890,44 @@ mod tests {
             "roll of all poses {}°",
             e[3].to_degrees()
         );
+    }
+
+    #[test]
+    fn an_arc_s_end_is_taken_for_the_track_s_jerk_while_the_roll_was_steady() {
+        // dynamic-fast's arc ends in the spline's jerk steps (0.3–0.4 m/s³ every 0.3 s). The
+        // tilt saw them across the beam at once; the roll's process noise took them, the track
+        // kept its jerk (σ 0.004 m/s³, 0.4 off) and the roll drifted with the lateral
+        // acceleration's error: 0.19° and 0.24° RMS over all poses from 2 s on, unflagged
+        // 35 % and 21 % (seeds 102 and 124).
+        for seed in [102, 124] {
+            let poses = run_launch_scene(
+                "dynamic-fast",
+                seed,
+                10.0,
+                false,
+                EstimatorConfig::default(),
+                StreamTiming::default(),
+                |_| {},
+            );
+            let after: Vec<Scored> = poses.into_iter().filter(|p| p.t_s >= 2.0).collect();
+            let clean = unflagged(&after);
+            let (e, _, _) = rms(&after, 0);
+            assert!(
+                e[3].to_degrees() <= 0.06,
+                "seed {seed}: roll of all poses {}°",
+                e[3].to_degrees()
+            );
+            assert!(
+                clean.len() * 10 >= after.len() * 4,
+                "seed {seed}: {} of {} unflagged",
+                clean.len(),
+                after.len()
+            );
+            assert!(
+                clean.iter().all(|p| p.error[3].abs() <= 5.0 * p.sigma[3]),
+                "seed {seed}: unflagged roll beyond 5σ"
+            );
+        }
     }
 
     #[test]
