@@ -121,6 +121,15 @@ pub struct EstimatorConfig {
     /// began to move. Above it the roll's adaptation follows the tilt alone (1e4: the 2° roll
     /// oscillation of `dynamic.toml` set it off, 2 % of its poses flagged). 0: never.
     pub lateral_jerk_step_roll_factor_max: f64,
+    /// For this long after the track's jerk was allowed a step, the tilt's mean across the
+    /// beam above `gate_1dof_in_manoeuvre` (9: 3σ) is taken for a further one whatever the
+    /// roll's factor: a manoeuvre comes in steps (at dynamic-fast's arc end the spline's jerk
+    /// steps by 0.3–0.4 m/s³ every 0.3 s), and after the first the roll's factor had often
+    /// risen past `lateral_jerk_step_roll_factor_max` before the mean reached `gate_1dof`: the
+    /// roll drifted with the lateral acceleration's error (0.1–0.2° RMS over all poses on 7 of
+    /// 40 seeds). 0.5 s set it off on a still sensor (99.3 → 98.8 % unflagged). 0: never.
+    pub manoeuvre_window_s: f64,
+    pub gate_1dof_in_manoeuvre: f64,
     /// A disagreement is a manoeuvre only if a step up to these explains it (larger ones stay
     /// rejected: a prism does not jump).
     pub max_manoeuvre_acceleration_m_s2: f64,
@@ -204,6 +213,8 @@ impl Default for EstimatorConfig {
             gate_3dof: 16.27,
             gate_1dof: 16.0,
             lateral_jerk_step_roll_factor_max: 3e3,
+            manoeuvre_window_s: 0.3,
+            gate_1dof_in_manoeuvre: 9.0,
             max_manoeuvre_acceleration_m_s2: 20.0,
             max_manoeuvre_angular_acceleration_deg_s2: 2000.0,
             reset_after_gated: 20,
@@ -256,6 +267,7 @@ impl EstimatorConfig {
             ("gate_2dof", self.gate_2dof),
             ("gate_3dof", self.gate_3dof),
             ("gate_1dof", self.gate_1dof),
+            ("gate_1dof_in_manoeuvre", self.gate_1dof_in_manoeuvre),
             (
                 "max_manoeuvre_acceleration_m_s2",
                 self.max_manoeuvre_acceleration_m_s2,
@@ -291,6 +303,12 @@ impl EstimatorConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return Err(format!("estimator.{key} must be a positive number, not {v}"));
             }
+        }
+        if !(self.manoeuvre_window_s >= 0.0 && self.manoeuvre_window_s.is_finite()) {
+            return Err(format!(
+                "estimator.manoeuvre_window_s must be a finite time ≥ 0, not {}",
+                self.manoeuvre_window_s
+            ));
         }
         if !(self.lateral_jerk_step_roll_factor_max >= 0.0
             && self.lateral_jerk_step_roll_factor_max.is_finite())
@@ -479,6 +497,8 @@ struct Belief {
     /// Noise factors of the tilt and the spot, following their innovations once the process
     /// noise they drive is at its limit (≥ 1).
     r_scale: [f64; 2],
+    /// Time since the track's jerk was last allowed a step (s).
+    since_jerk_step_s: f64,
 }
 
 /// One measurement in the chain.
@@ -774,6 +794,7 @@ fn predict(b: &Belief, dt: f64, cfg: &EstimatorConfig) -> Belief {
     Belief {
         x,
         p: (p + p.transpose()) * 0.5,
+        since_jerk_step_s: b.since_jerk_step_s + dt,
         ..*b
     }
 }
@@ -833,7 +854,11 @@ fn augment_turn_step(b: &Belief, before: &Vector3<f64>, after: &Vector3<f64>, on
 /// `augment` by a step of `size` in any horizontal direction (X and Y of T).
 fn augment_horizontal(b: &Belief, at: usize, size: f64, onset_s: f64) -> Belief {
     let b = augment(b, at, &Vector3::new(size, 0.0, 0.0), onset_s);
-    augment(&b, at, &Vector3::new(0.0, size, 0.0), onset_s)
+    let mut b = augment(&b, at, &Vector3::new(0.0, size, 0.0), onset_s);
+    if at == J {
+        b.since_jerk_step_s = 0.0;
+    }
+    b
 }
 
 /// The least-norm change of the 3-state group at `first` that explains the innovation of `m`.
@@ -1043,8 +1068,9 @@ fn adaptive_update(
         );
         // Along X_S the camera holds the attitude: a mean there is the track's acceleration
         // lagging, a jerk step within the mean's window, allowed for once. Along Y_S the tilt
-        // cannot tell the track's acceleration from roll: while the roll has been steady, a
-        // jerk step explains the mean first, and the roll's own mean starts again.
+        // cannot tell the track's acceleration from roll: while the roll has been steady, or
+        // shortly after a jerk step, a jerk step explains the mean first, and the roll's own
+        // mean starts again.
         let along = |axis: Vector3<f64>| l.h.fixed_view::<2, 3>(0, A) * (prior.x.r * axis);
         let (along_x, along_y) = (along(Vector3::x()), along(Vector3::y()));
         let (z_track, m_track) = mean_statistic(
@@ -1073,7 +1099,12 @@ fn adaptive_update(
             b = jerk_step(&b, m_track, &along_x);
             b.tilt_innovation_mean[1] = 0.0;
         }
-        if z_across > cfg.gate_1dof && prior.q_scale[1] < cfg.lateral_jerk_step_roll_factor_max && !gated {
+        let roll_steady = prior.q_scale[1] < cfg.lateral_jerk_step_roll_factor_max;
+        let in_manoeuvre = prior.since_jerk_step_s < cfg.manoeuvre_window_s;
+        if !gated
+            && ((z_across > cfg.gate_1dof && roll_steady)
+                || (z_across > cfg.gate_1dof_in_manoeuvre && in_manoeuvre))
+        {
             b = jerk_step(&b, m_across, &along_y);
             b.tilt_innovation_mean[0] = 0.0;
             b.tilt_innovation_mean[2] = 0.0;
@@ -1594,6 +1625,7 @@ impl Estimator {
             q_scale: [1.0; 3],
             tilt_innovation_mean: [0.0; 3],
             r_scale: [1.0; 2],
+            since_jerk_step_s: f64::INFINITY,
         };
         self.chain.insert(
             idx,
@@ -1854,6 +1886,7 @@ impl Estimator {
             q_scale: [1.0; 3],
             tilt_innovation_mean: [0.0; 3],
             r_scale: [1.0; 2],
+            since_jerk_step_s: f64::INFINITY,
         };
         // The track's process noise from its floor: the station's start velocity holds it.
         start_angular(&mut b, &self.cfg);
@@ -2590,6 +2623,7 @@ mod tests {
             q_scale: [1.0; 3],
             tilt_innovation_mean: [0.0; 3],
             r_scale: [1.0; 2],
+            since_jerk_step_s: f64::INFINITY,
         }
     }
 
@@ -2883,10 +2917,8 @@ mod tests {
         let (_, z, _) = rms(&clean, 0);
         assert!(z[3] <= 1.4, "roll normalised rms {}", z[3]);
         let (e, _, _) = rms(&all, 0);
-        // The issue asks 0.1°: the roll's process noise, free to follow an unmodelled vibration
-        // (`angular_adapt_max`), follows the lateral track's lag after the arc too.
         assert!(
-            e[3].to_degrees() <= 0.3,
+            e[3].to_degrees() <= 0.1,
             "roll of all poses {}°",
             e[3].to_degrees()
         );
@@ -2925,6 +2957,38 @@ mod tests {
             );
             assert!(
                 clean.iter().all(|p| p.error[3].abs() <= 5.0 * p.sigma[3]),
+                "seed {seed}: unflagged roll beyond 5σ"
+            );
+        }
+    }
+
+    #[test]
+    fn a_manoeuvre_s_further_jerk_steps_are_allowed_for_whatever_the_roll_s_factor() {
+        // After the arc's first jerk step the roll's factor rose past
+        // `lateral_jerk_step_roll_factor_max` within 0.15 s, before the tilt's mean across the
+        // beam reached `gate_1dof`: 0.16° RMS of roll over all poses from 2 s on (seeds 114,
+        // 133).
+        for seed in [114, 133] {
+            let poses = run_launch_scene(
+                "dynamic-fast",
+                seed,
+                10.0,
+                false,
+                EstimatorConfig::default(),
+                StreamTiming::default(),
+                |_| {},
+            );
+            let after: Vec<Scored> = poses.into_iter().filter(|p| p.t_s >= 2.0).collect();
+            let (e, _, _) = rms(&after, 0);
+            assert!(
+                e[3].to_degrees() <= 0.06,
+                "seed {seed}: roll of all poses {}°",
+                e[3].to_degrees()
+            );
+            assert!(
+                unflagged(&after)
+                    .iter()
+                    .all(|p| p.error[3].abs() <= 5.0 * p.sigma[3]),
                 "seed {seed}: unflagged roll beyond 5σ"
             );
         }
