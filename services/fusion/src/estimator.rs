@@ -121,13 +121,17 @@ pub struct EstimatorConfig {
     /// began to move. Above it the roll's adaptation follows the tilt alone (1e4: the 2° roll
     /// oscillation of `dynamic.toml` set it off, 2 % of its poses flagged). 0: never.
     pub lateral_jerk_step_roll_factor_max: f64,
-    /// For this long after the track's jerk was allowed a step, the tilt's mean across the
-    /// beam above `gate_1dof_in_manoeuvre` (9: 3σ) is taken for a further one whatever the
-    /// roll's factor: a manoeuvre comes in steps (at dynamic-fast's arc end the spline's jerk
-    /// steps by 0.3–0.4 m/s³ every 0.3 s), and after the first the roll's factor had often
-    /// risen past `lateral_jerk_step_roll_factor_max` before the mean reached `gate_1dof`: the
-    /// roll drifted with the lateral acceleration's error (0.1–0.2° RMS over all poses on 7 of
-    /// 40 seeds). 0.5 s set it off on a still sensor (99.3 → 98.8 % unflagged). 0: never.
+    /// For this long after the tilt's mean along X_S showed a jerk step of the track, its mean
+    /// across the beam above `gate_1dof_in_manoeuvre` (9: 3σ) is taken for a further one
+    /// whatever the roll's factor: a manoeuvre comes in steps (at dynamic-fast's arc end the
+    /// spline's jerk steps by 0.3–0.4 m/s³ every 0.3 s), and after the first the roll's factor
+    /// had often risen past `lateral_jerk_step_roll_factor_max` before the mean reached
+    /// `gate_1dof`: the roll drifted with the lateral acceleration's error (0.1–0.2° RMS over all
+    /// poses on 7 of 40 seeds). The further steps do not extend the window, nor do the
+    /// station's or the tilt's gated manoeuvres open it: on `turn` (2° of roll oscillating) they
+    /// kept it open in one run and not in another, and a replay of a live run stayed 0.4σ apart
+    /// from it (2 of 4 runs). 0.5 s set it off on a still sensor (99.3 → 98.8 % unflagged).
+    /// 0: never.
     pub manoeuvre_window_s: f64,
     pub gate_1dof_in_manoeuvre: f64,
     /// A disagreement is a manoeuvre only if a step up to these explains it (larger ones stay
@@ -497,7 +501,7 @@ struct Belief {
     /// Noise factors of the tilt and the spot, following their innovations once the process
     /// noise they drive is at its limit (≥ 1).
     r_scale: [f64; 2],
-    /// Time since the track's jerk was last allowed a step (s).
+    /// Time since the tilt's mean along X_S last showed a jerk step of the track (s).
     since_jerk_step_s: f64,
 }
 
@@ -854,11 +858,7 @@ fn augment_turn_step(b: &Belief, before: &Vector3<f64>, after: &Vector3<f64>, on
 /// `augment` by a step of `size` in any horizontal direction (X and Y of T).
 fn augment_horizontal(b: &Belief, at: usize, size: f64, onset_s: f64) -> Belief {
     let b = augment(b, at, &Vector3::new(size, 0.0, 0.0), onset_s);
-    let mut b = augment(&b, at, &Vector3::new(0.0, size, 0.0), onset_s);
-    if at == J {
-        b.since_jerk_step_s = 0.0;
-    }
-    b
+    augment(&b, at, &Vector3::new(0.0, size, 0.0), onset_s)
 }
 
 /// The least-norm change of the 3-state group at `first` that explains the innovation of `m`.
@@ -1098,13 +1098,12 @@ fn adaptive_update(
         if z_track > cfg.gate_1dof && !gated {
             b = jerk_step(&b, m_track, &along_x);
             b.tilt_innovation_mean[1] = 0.0;
+            b.since_jerk_step_s = 0.0;
         }
-        let roll_steady = prior.q_scale[1] < cfg.lateral_jerk_step_roll_factor_max;
-        let in_manoeuvre = prior.since_jerk_step_s < cfg.manoeuvre_window_s;
-        if !gated
-            && ((z_across > cfg.gate_1dof && roll_steady)
-                || (z_across > cfg.gate_1dof_in_manoeuvre && in_manoeuvre))
-        {
+        let first = z_across > cfg.gate_1dof && prior.q_scale[1] < cfg.lateral_jerk_step_roll_factor_max;
+        let further =
+            z_across > cfg.gate_1dof_in_manoeuvre && prior.since_jerk_step_s < cfg.manoeuvre_window_s;
+        if !gated && (first || further) {
             b = jerk_step(&b, m_across, &along_y);
             b.tilt_innovation_mean[0] = 0.0;
             b.tilt_innovation_mean[2] = 0.0;
@@ -2966,9 +2965,9 @@ mod tests {
     fn a_manoeuvre_s_further_jerk_steps_are_allowed_for_whatever_the_roll_s_factor() {
         // After the arc's first jerk step the roll's factor rose past
         // `lateral_jerk_step_roll_factor_max` within 0.15 s, before the tilt's mean across the
-        // beam reached `gate_1dof`: 0.16° RMS of roll over all poses from 2 s on (seeds 114,
-        // 133).
-        for seed in [114, 133] {
+        // beam reached `gate_1dof`: 0.16° and 0.15° RMS of roll over all poses from 2 s on
+        // (seeds 133, 137).
+        for seed in [133, 137] {
             let poses = run_launch_scene(
                 "dynamic-fast",
                 seed,
