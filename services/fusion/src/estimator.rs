@@ -2900,15 +2900,7 @@ mod tests {
         let mut clean = Vec::new();
         let mut all = Vec::new();
         for seed in 100..103 {
-            let poses = run_launch_scene(
-                "dynamic-fast",
-                seed,
-                10.0,
-                false,
-                EstimatorConfig::default(),
-                StreamTiming::default(),
-                |_| {},
-            );
+            let poses = dynamic_fast(seed);
             let tail = &poses[200.min(poses.len())..];
             clean.extend(unflagged(tail));
             all.extend_from_slice(tail);
@@ -2930,6 +2922,44 @@ mod tests {
         );
     }
 
+    /// dynamic-fast's first 10 s on `seed`, the estimator's defaults, exact times.
+    fn dynamic_fast(seed: i64) -> Vec<Scored> {
+        run_launch_scene(
+            "dynamic-fast",
+            seed,
+            10.0,
+            false,
+            EstimatorConfig::default(),
+            StreamTiming::default(),
+            |_| {},
+        )
+    }
+
+    /// dynamic-fast on `seed` from 2 s on (`tspose evaluate`'s warm-up): its all-pose roll
+    /// RMS is at most `max_roll_deg`, its unflagged share at least `min_share`, and no
+    /// unflagged roll lies beyond 5σ.
+    fn dynamic_fast_s_roll_holds(seed: i64, max_roll_deg: f64, min_share: f64) {
+        let poses = dynamic_fast(seed);
+        let after: Vec<Scored> = poses.into_iter().filter(|p| p.t_s >= 2.0).collect();
+        let clean = unflagged(&after);
+        let (e, _, _) = rms(&after, 0);
+        let roll_deg = e[3].to_degrees();
+        assert!(
+            roll_deg <= max_roll_deg,
+            "seed {seed}: roll of all poses {roll_deg}°"
+        );
+        assert!(
+            clean.len() as f64 >= min_share * after.len() as f64,
+            "seed {seed}: {} of {} unflagged",
+            clean.len(),
+            after.len()
+        );
+        assert!(
+            clean.iter().all(|p| p.error[3].abs() <= 5.0 * p.sigma[3]),
+            "seed {seed}: unflagged roll beyond 5σ"
+        );
+    }
+
     #[test]
     fn an_arc_s_end_is_taken_for_the_track_s_jerk_while_the_roll_was_steady() {
         // dynamic-fast's arc ends in the spline's jerk steps (0.3–0.4 m/s³ every 0.3 s). The
@@ -2938,33 +2968,7 @@ mod tests {
         // acceleration's error: 0.19° and 0.24° RMS over all poses from 2 s on, unflagged
         // 35 % and 21 % (seeds 102 and 124).
         for seed in [102, 124] {
-            let poses = run_launch_scene(
-                "dynamic-fast",
-                seed,
-                10.0,
-                false,
-                EstimatorConfig::default(),
-                StreamTiming::default(),
-                |_| {},
-            );
-            let after: Vec<Scored> = poses.into_iter().filter(|p| p.t_s >= 2.0).collect();
-            let clean = unflagged(&after);
-            let (e, _, _) = rms(&after, 0);
-            assert!(
-                e[3].to_degrees() <= 0.06,
-                "seed {seed}: roll of all poses {}°",
-                e[3].to_degrees()
-            );
-            assert!(
-                clean.len() * 10 >= after.len() * 4,
-                "seed {seed}: {} of {} unflagged",
-                clean.len(),
-                after.len()
-            );
-            assert!(
-                clean.iter().all(|p| p.error[3].abs() <= 5.0 * p.sigma[3]),
-                "seed {seed}: unflagged roll beyond 5σ"
-            );
+            dynamic_fast_s_roll_holds(seed, 0.06, 0.4);
         }
     }
 
@@ -2975,28 +2979,7 @@ mod tests {
         // beam reached `gate_1dof`: 0.16° and 0.15° RMS of roll over all poses from 2 s on
         // (seeds 133, 137).
         for seed in [133, 137] {
-            let poses = run_launch_scene(
-                "dynamic-fast",
-                seed,
-                10.0,
-                false,
-                EstimatorConfig::default(),
-                StreamTiming::default(),
-                |_| {},
-            );
-            let after: Vec<Scored> = poses.into_iter().filter(|p| p.t_s >= 2.0).collect();
-            let (e, _, _) = rms(&after, 0);
-            assert!(
-                e[3].to_degrees() <= 0.06,
-                "seed {seed}: roll of all poses {}°",
-                e[3].to_degrees()
-            );
-            assert!(
-                unflagged(&after)
-                    .iter()
-                    .all(|p| p.error[3].abs() <= 5.0 * p.sigma[3]),
-                "seed {seed}: unflagged roll beyond 5σ"
-            );
+            dynamic_fast_s_roll_holds(seed, 0.06, 0.0);
         }
     }
 
