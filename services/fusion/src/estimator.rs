@@ -80,8 +80,10 @@ const MAX_TURN_RATE_SQUARED: f64 = 1.0;
 /// The tightest turn an acceleration onset is taken to begin (a turn at ω needs v ≥ ω·r: near
 /// rest the velocity's direction is noise, no turn).
 const TURN_MIN_RADIUS_M: f64 = 1.0;
-/// The slowest track whose tilt across the beam may show a jerk step (below: at rest).
-const LATERAL_JERK_STEP_MIN_SPEED_M_S: f64 = 0.05;
+/// The slowest track whose tilt across the beam is taken for a jerk step: a turn bends a slow
+/// track little (a⊥ = v·ω), and there a mean across the beam is more likely roll's. At rest
+/// (braking's stop, in `tspose evaluate`) it put the roll 5σ off unflagged for 0.16 s.
+const LATERAL_JERK_STEP_MIN_SPEED_M_S: f64 = 0.5;
 type ErrorState = SVector<f64, N>;
 
 /// Settings of the estimator (`[estimator]` of the fusion config).
@@ -1102,8 +1104,6 @@ fn adaptive_update(
             b.tilt_innovation_mean[1] = 0.0;
             b.since_jerk_step_s = 0.0;
         }
-        // A track at rest does not turn: there a mean across the beam is roll's (braking's
-        // stop: roll 5σ off unflagged for 0.16 s, 2 s after it).
         let moving = prior.x.v.xy().norm() > LATERAL_JERK_STEP_MIN_SPEED_M_S;
         let first =
             moving && z_across > cfg.gate_1dof && prior.q_scale[1] < cfg.lateral_jerk_step_roll_factor_max;
