@@ -133,9 +133,9 @@ pub struct EstimatorConfig {
     /// `gate_1dof`: the roll drifted with the lateral acceleration's error (0.1–0.2° RMS over all
     /// poses on 7 of 40 seeds). The further steps do not extend the window, nor do the
     /// station's or the tilt's gated manoeuvres open it: on `turn` (2° of roll oscillating) they
-    /// kept it open in one run and not in another, and a replay of a live run stayed 0.4σ apart
-    /// from it (2 of 4 runs). 0.5 s set it off on a still sensor (99.3 → 98.8 % unflagged).
-    /// 0: never.
+    /// could keep it open in a live run and not in its replay (`record_replay` failed 2 of 4
+    /// runs; it also fails now and then without them). 0.5 s set it off on a still sensor
+    /// (99.3 → 98.8 % unflagged). 0: never.
     pub manoeuvre_window_s: f64,
     pub gate_1dof_in_manoeuvre: f64,
     /// A disagreement is a manoeuvre only if a step up to these explains it (larger ones stay
