@@ -2,10 +2,18 @@
 //! (`ws://ADDRESS:PORT`, loopback by default).
 //!
 //! It subscribes to poses, spots, tilts, station observations and camera frames through the
-//! node runtime and logs each onto a Foxglove channel. The WebSocket server runs on its own
-//! small tokio runtime (one worker thread); logging only queues a message for each
-//! subscribed client (the oldest dropped when a client is slow), so the event loop never
-//! blocks on the network, and nothing is encoded for a channel no client subscribed to.
+//! node runtime and logs each onto a Foxglove channel. The WebSocket server ([`live`]) runs on
+//! its own small tokio runtime (one worker thread); logging only queues a message for each
+//! subscribed client, so the event loop never blocks on the network, and nothing is encoded
+//! for a channel no client subscribed to.
+//!
+//! Who may connect (see [`live`]): clients sending no `Origin` (not a web page: tools,
+//! scripts), and browsers at an origin in `allowed_origins` (default: the Foxglove web app,
+//! `https://app.foxglove.dev`, and `file://`, the origin Chromium-based desktop apps such as
+//! Foxglove's Electron app send for pages loaded from files); any other origin gets 403.
+//! `null` (sent by sandboxed frames of any site) is not allowed unless listed. At most
+//! `max_clients` clients (503 beyond); each client's backlog holds at most
+//! `client_backlog_bytes`, its oldest message data dropped (counted) when it is slow.
 //!
 //! | channel | schema (encoding) |
 //! | --- | --- |
@@ -23,7 +31,7 @@
 //! `/pose_enu` channel uses.
 
 use foxglove::messages::{FrameTransform, PoseInFrame, Quaternion, RawImage, Timestamp, Vector3};
-use foxglove::{Channel, Context, PartialMetadata, RawChannel, Schema, WebSocketServerHandle};
+use foxglove::{Channel, Context, PartialMetadata, RawChannel, Schema};
 use serde::Deserialize;
 use serde_json::json;
 use std::net::IpAddr;
@@ -37,6 +45,8 @@ use tspose_node::{
     monotonic_ns,
 };
 use tspose_time::WallClock;
+
+pub mod live;
 
 /// The service's config (`[[service]] kind = "foxglove"`).
 #[derive(Debug, Clone, Deserialize)]
@@ -53,6 +63,16 @@ pub struct FoxgloveConfig {
     /// The image is down-scaled by this factor (block mean of `image_scale²` pixels).
     #[serde(default = "default_image_scale")]
     pub image_scale: u32,
+    /// Browser origins allowed to connect (`scheme://host[:port]`, or `null`); clients
+    /// sending no `Origin` (not a web page) always may.
+    #[serde(default = "default_allowed_origins")]
+    pub allowed_origins: Vec<String>,
+    /// At most this many clients at once.
+    #[serde(default = "default_max_clients")]
+    pub max_clients: usize,
+    /// Each client's backlog of unsent messages, at most (its oldest data dropped beyond).
+    #[serde(default = "default_client_backlog_bytes")]
+    pub client_backlog_bytes: usize,
 }
 
 fn default_address() -> String {
@@ -67,6 +87,21 @@ fn default_image_hz() -> f64 {
 fn default_image_scale() -> u32 {
     4
 }
+fn default_allowed_origins() -> Vec<String> {
+    vec!["https://app.foxglove.dev".into(), "file://".into()]
+}
+/// An operator's viewer or two, and a tool.
+fn default_max_clients() -> usize {
+    4
+}
+/// 8 MiB: six full 1280×1024 images (`image_scale = 1`, 1.3 MB each, 3 s at 2 Hz); at the
+/// default `image_scale = 4` (80 kB images) about 30 s of every channel.
+fn default_client_backlog_bytes() -> usize {
+    8 << 20
+}
+/// Room for the server info, the channels' advertisement (schemas) and a few messages.
+const MIN_CLIENT_BACKLOG_BYTES: usize = 256 << 10;
+const MAX_CLIENT_BACKLOG_BYTES: usize = 1 << 30;
 
 impl Default for FoxgloveConfig {
     fn default() -> Self {
@@ -75,6 +110,9 @@ impl Default for FoxgloveConfig {
             port: default_port(),
             image_hz: default_image_hz(),
             image_scale: default_image_scale(),
+            allowed_origins: default_allowed_origins(),
+            max_clients: default_max_clients(),
+            client_backlog_bytes: default_client_backlog_bytes(),
         }
     }
 }
@@ -90,7 +128,28 @@ impl FoxgloveConfig {
         if !(1..=64).contains(&self.image_scale) {
             return Err(format!("image_scale must be 1 to 64, not {}", self.image_scale));
         }
+        self.allowed_origins
+            .iter()
+            .try_for_each(|o| live::check_origin(o))?;
+        if self.max_clients == 0 {
+            return Err("max_clients must be at least 1".into());
+        }
+        if !(MIN_CLIENT_BACKLOG_BYTES..=MAX_CLIENT_BACKLOG_BYTES).contains(&self.client_backlog_bytes) {
+            return Err(format!(
+                "client_backlog_bytes must be {MIN_CLIENT_BACKLOG_BYTES} to {MAX_CLIENT_BACKLOG_BYTES}, not {}",
+                self.client_backlog_bytes
+            ));
+        }
         Ok(())
+    }
+
+    /// Who may connect and how much is held for each client.
+    pub fn policy(&self) -> live::Policy {
+        live::Policy {
+            allowed_origins: self.allowed_origins.clone(),
+            max_clients: self.max_clients,
+            client_backlog_bytes: self.client_backlog_bytes,
+        }
     }
 }
 
@@ -109,18 +168,25 @@ pub enum FoxgloveError {
     Node(#[from] NodeError),
     #[error("config: {0}")]
     Config(String),
-    #[error("foxglove server on {address}:{port}: {message}")]
+    #[error("foxglove server on {address}:{port}: {source}")]
     Server {
         address: String,
         port: u16,
-        message: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("foxglove channel {topic}: {source}")]
+    Channel {
+        topic: String,
+        #[source]
+        source: foxglove::FoxgloveError,
     },
 }
 
 /// The server, its runtime and its channels.
 pub struct View {
     // Dropped in this order: the server stops before its runtime goes.
-    server: Option<WebSocketServerHandle>,
+    server: Option<live::Server>,
     runtime: Option<tokio::runtime::Runtime>,
     // The server and the channels hold it weakly: it lives as long as the view.
     _context: Arc<Context>,
@@ -158,38 +224,41 @@ fn json_channel(
     topic: &str,
     name: &str,
     schema: String,
-) -> Result<Arc<RawChannel>, String> {
+) -> Result<Arc<RawChannel>, FoxgloveError> {
     ctx.channel_builder(topic)
         .message_encoding("json")
         .schema(Schema::new(name, "jsonschema", schema.into_bytes()))
         .build_raw()
-        .map_err(|e| e.to_string())
+        .map_err(|source| FoxgloveError::Channel {
+            topic: topic.into(),
+            source,
+        })
 }
 
 impl View {
     /// Starts the server on `config.address:config.port` (port 0: any free one).
     pub fn start(config: &FoxgloveConfig) -> Result<Self, FoxgloveError> {
-        let err = |message: String| FoxgloveError::Server {
+        let err = |source: std::io::Error| FoxgloveError::Server {
             address: config.address.clone(),
             port: config.port,
-            message,
+            source,
         };
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .thread_name("foxglove-ws")
             .enable_all()
             .build()
-            .map_err(|e| err(e.to_string()))?;
+            .map_err(err)?;
         let ctx = Context::new();
-        let server = ctx
-            .websocket_server()
-            .name("tspose")
-            .bind(config.address.clone(), config.port)
-            .tokio_runtime(runtime.handle())
-            .start_blocking()
-            .map_err(|e| err(e.to_string()))?;
-        let json =
-            |topic: &str, name: &str, schema: String| json_channel(&ctx, topic, name, schema).map_err(err);
+        let server = live::Server::start(
+            &ctx,
+            runtime.handle(),
+            &config.address,
+            config.port,
+            config.policy(),
+        )
+        .map_err(err)?;
+        let json = |topic: &str, name: &str, schema: String| json_channel(&ctx, topic, name, schema);
         Ok(Self {
             pose: ctx.channel_builder("/tspose/pose").build(),
             tf: ctx.channel_builder("/tf").build(),
@@ -207,7 +276,12 @@ impl View {
 
     /// The port the server listens on.
     pub fn port(&self) -> u16 {
-        self.server.as_ref().map_or(0, |s| s.port())
+        self.server.as_ref().map_or(0, |s| s.local_addr().port())
+    }
+
+    /// The server's clients and backlogs.
+    pub fn hub(&self) -> Option<&live::Hub> {
+        self.server.as_ref().map(live::Server::hub)
     }
 
     fn log_json(channel: &RawChannel, value: serde_json::Value, log_time: u64) {
@@ -327,9 +401,7 @@ impl View {
 
 impl Drop for View {
     fn drop(&mut self) {
-        if let Some(server) = self.server.take() {
-            server.stop().wait_blocking();
-        }
+        drop(self.server.take());
         if let Some(rt) = self.runtime.take() {
             rt.shutdown_background();
         }
@@ -555,6 +627,49 @@ pub fn run(rt: &Runtime, _ctx: &ServiceContext, config: FoxgloveConfig) -> Resul
     Ok(())
 }
 
+/// A Foxglove client for the tests.
+#[cfg(test)]
+mod live_test {
+    use std::net::TcpStream;
+    use tokio_tungstenite::tungstenite::{self, client::IntoClientRequest};
+    pub use tokio_tungstenite::tungstenite::{Error, Message};
+
+    pub type Ws = tungstenite::WebSocket<TcpStream>;
+
+    pub fn client(port: u16) -> Ws {
+        let stream = TcpStream::connect(("127.0.0.1", port)).unwrap();
+        stream
+            .set_read_timeout(Some(std::time::Duration::from_secs(30)))
+            .unwrap();
+        let mut request = format!("ws://127.0.0.1:{port}").into_client_request().unwrap();
+        request
+            .headers_mut()
+            .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
+        tungstenite::client(request, stream).unwrap().0
+    }
+
+    /// Reads until the advertisement; the id of `topic`'s channel.
+    pub fn channel_id(ws: &mut Ws, topic: &str) -> Option<u64> {
+        loop {
+            if let Message::Text(t) = ws.read().unwrap() {
+                let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
+                if v["op"] == "advertise" {
+                    return v["channels"]
+                        .as_array()?
+                        .iter()
+                        .find(|c| c["topic"] == topic)
+                        .and_then(|c| c["id"].as_u64());
+                }
+            }
+        }
+    }
+
+    pub fn subscribe(ws: &mut Ws, id: u32, channel: u64) {
+        let sub = serde_json::json!({"op": "subscribe", "subscriptions": [{"id": id, "channelId": channel}]});
+        ws.send(Message::text(sub.to_string())).unwrap();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -580,8 +695,197 @@ mod tests {
             .validate()
             .is_err()
         );
-        assert!(FoxgloveConfig { image_hz: 0.0, ..c }.validate().is_err());
+        assert!(
+            FoxgloveConfig {
+                image_hz: 0.0,
+                ..c.clone()
+            }
+            .validate()
+            .is_err()
+        );
+        assert_eq!(
+            (
+                c.allowed_origins.as_slice(),
+                c.max_clients,
+                c.client_backlog_bytes
+            ),
+            (
+                &["https://app.foxglove.dev".to_string(), "file://".to_string()][..],
+                4,
+                8 << 20
+            )
+        );
+        for bad in [
+            FoxgloveConfig {
+                allowed_origins: vec!["https://app.foxglove.dev/".into()],
+                ..c.clone()
+            },
+            FoxgloveConfig {
+                max_clients: 0,
+                ..c.clone()
+            },
+            FoxgloveConfig {
+                client_backlog_bytes: 1000,
+                ..c.clone()
+            },
+        ] {
+            assert!(bad.validate().is_err(), "{bad:?}");
+        }
         assert!(serde_json::from_str::<FoxgloveConfig>(r#"{"prot": 1}"#).is_err());
+    }
+
+    /// The status code of a raw WebSocket handshake on `port` with `origin`, if any.
+    fn handshake_status(port: u16, origin: Option<&str>) -> u16 {
+        use std::io::{BufRead, BufReader, Write};
+        let mut stream = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+        stream
+            .set_read_timeout(Some(std::time::Duration::from_secs(30)))
+            .unwrap();
+        let origin = origin.map_or(String::new(), |o| format!("Origin: {o}\r\n"));
+        write!(
+            stream,
+            "GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n\
+             Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\
+             Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: foxglove.sdk.v1\r\n{origin}\r\n"
+        )
+        .unwrap();
+        let mut status_line = String::new();
+        BufReader::new(stream).read_line(&mut status_line).unwrap();
+        status_line
+            .split(' ')
+            .nth(1)
+            .and_then(|c| c.parse().ok())
+            .unwrap_or_else(|| panic!("status line `{status_line}`"))
+    }
+
+    #[test]
+    fn live_view_refuses_foreign_origins() {
+        let view = View::start(&FoxgloveConfig {
+            port: 0,
+            ..FoxgloveConfig::default()
+        })
+        .unwrap();
+        assert_eq!(
+            handshake_status(view.port(), Some("http://evil.example.com")),
+            403
+        );
+        assert_eq!(handshake_status(view.port(), None), 101);
+        assert_eq!(
+            handshake_status(view.port(), Some("https://app.foxglove.dev")),
+            101
+        );
+    }
+
+    type Ws = live_test::Ws;
+
+    #[test]
+    fn live_view_caps_its_clients() {
+        let view = View::start(&FoxgloveConfig {
+            port: 0,
+            max_clients: 2,
+            ..FoxgloveConfig::default()
+        })
+        .unwrap();
+        let port = view.port();
+        let first = live_test::client(port);
+        let mut second = live_test::client(port);
+        assert_eq!(handshake_status(port, None), 503);
+        assert_eq!(handshake_status(port, Some("http://evil.example.com")), 403);
+        // A slot comes back once the server has seen a client leave.
+        drop(first);
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        loop {
+            match handshake_status(port, None) {
+                101 => break,
+                503 => assert!(std::time::Instant::now() < deadline, "the slot never came back"),
+                other => panic!("status {other}"),
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        // The clients admitted are served.
+        assert!(live_test::channel_id(&mut second, "/tspose/pose").is_some());
+    }
+
+    #[test]
+    fn live_view_serves_subscribed_channels() {
+        let view = View::start(&FoxgloveConfig {
+            port: 0,
+            ..FoxgloveConfig::default()
+        })
+        .unwrap();
+        let mut ws = live_test::client(view.port());
+        let channel = live_test::channel_id(&mut ws, "/tspose/station").unwrap();
+        live_test::subscribe(&mut ws, 3, channel);
+        let clock = WallClock::new();
+        let station = StationObservation {
+            sequence: 9,
+            ..StationObservation::default()
+        };
+        // The subscription reaches the server asynchronously: log until a message arrives.
+        ws.get_ref()
+            .set_read_timeout(Some(std::time::Duration::from_millis(50)))
+            .unwrap();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        let payload = loop {
+            assert!(std::time::Instant::now() < deadline, "no message data");
+            view.log_station(&station, &clock);
+            match ws.read() {
+                Ok(live_test::Message::Binary(b)) => break b,
+                Ok(_) => {}
+                Err(live_test::Error::Io(e))
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                Err(e) => panic!("{e}"),
+            }
+        };
+        // Opcode 1, subscription id, log time, then the JSON.
+        assert_eq!((payload[0], &payload[1..5]), (1, &3u32.to_le_bytes()[..]));
+        let v: serde_json::Value = serde_json::from_slice(&payload[13..]).unwrap();
+        assert_eq!(v["sequence"], 9);
+    }
+
+    #[test]
+    fn stalled_client_backlog_stays_within_its_bytes() {
+        let budget_bytes = 1 << 20;
+        let view = View::start(&FoxgloveConfig {
+            port: 0,
+            client_backlog_bytes: budget_bytes,
+            ..FoxgloveConfig::default()
+        })
+        .unwrap();
+        let mut ws: Ws = live_test::client(view.port());
+        let channel = live_test::channel_id(&mut ws, "/tspose/image").unwrap();
+        live_test::subscribe(&mut ws, 1, channel);
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while !view.wants_image() {
+            assert!(std::time::Instant::now() < deadline, "never subscribed");
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        // 150 MB to a client that reads nothing: far beyond the socket buffers (tens of MB).
+        let image = RawImage {
+            timestamp: None,
+            frame_id: "camera".into(),
+            width: 400,
+            height: 250,
+            encoding: "mono8".into(),
+            step: 400,
+            data: vec![7u8; 100_000].into(),
+        };
+        let clock = WallClock::new();
+        for _ in 0..1500 {
+            view.log_image(image.clone(), &clock);
+        }
+        let hub = view.hub().unwrap();
+        assert_eq!(hub.client_count(), 1);
+        assert!(hub.dropped_messages() > 0, "nothing dropped");
+        assert!(
+            hub.peak_queued_bytes() <= budget_bytes,
+            "{} bytes queued",
+            hub.peak_queued_bytes()
+        );
+        drop(ws);
     }
 
     #[test]
