@@ -28,14 +28,14 @@ fn run_pose(cal: &Path, obs: &Path) -> Output {
 
 fn random_calibration(rng: &mut ChaCha8Rng) -> String {
     let ax = rng.random_range(2500.0..8000.0);
+    let (width, height) = (rng.random_range(640..2048), rng.random_range(480..1536));
+    // The principal point on the sensor (the loader's rule).
+    let u0 = f64::from(width) * rng.random_range(0.25..0.75);
+    let v0 = f64::from(height) * rng.random_range(0.25..0.75);
     format!(
-        "[camera]\nwidth_px = {}\nheight_px = {}\nax_px = {ax}\nay_px = {}\nu0_px = {}\nv0_px = {}\nk1 = {}\nk2 = {}\n\n\
+        "[camera]\nwidth_px = {width}\nheight_px = {height}\nax_px = {ax}\nay_px = {}\nu0_px = {u0}\nv0_px = {v0}\nk1 = {}\nk2 = {}\n\n\
          [camera_to_sensor]\ntheta_x_deg = {}\ntheta_y_deg = {}\ntheta_z_deg = {}\n\n[inclinometer]\nrange_deg = {}\n",
-        rng.random_range(640..2048),
-        rng.random_range(480..1536),
         ax * rng.random_range(0.97..1.03),
-        rng.random_range(300.0..900.0),
-        rng.random_range(200.0..700.0),
         rng.random_range(-0.2..0.2),
         rng.random_range(-1.5..1.5),
         rng.random_range(-180.0..180.0),
@@ -318,5 +318,151 @@ fn bad_calibration_names_the_key() {
             "case {i}: {stderr}"
         );
     }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+const HEADER: &str = "t_ns,hz_rad,zenith_rad,slope_distance_m,eta_rad,theta_rad,u_px,v_px\n";
+
+/// Issue 34, defect 14 (garbage accepted silently): a finite value no instrument reports stops
+/// the run with its line and column, before any output.
+#[test]
+fn garbage_observation_is_rejected_with_line_and_column() {
+    let dir = scratch("garbage-rows");
+    let cal = dir.join("ideal.toml");
+    std::fs::write(&cal, tspose_model::Calibration::ideal().to_toml_string()).unwrap();
+    let good = "1,0,1.5707963267948966,15,0,0,640,512\n";
+    let cases = [
+        ("2,1e300,1.5707963267948966,15,0,0,640,512\n", "column hz_rad"),
+        ("2,-13,1.5707963267948966,15,0,0,640,512\n", "column hz_rad"),
+        (
+            "2,0,1.5707963267948966,1e-300,0,0,640,512\n",
+            "column slope_distance_m",
+        ),
+        (
+            "2,0,1.5707963267948966,15000000,0,0,640,512\n",
+            "column slope_distance_m",
+        ),
+        ("2,0,90,15,0,0,640,512\n", "column zenith_rad"),
+        ("2,0,-0.01,15,0,0,640,512\n", "column zenith_rad"),
+        ("2,0,1.5707963267948966,15,5,0,640,512\n", "column eta_rad"),
+        ("2,0,1.5707963267948966,15,0,-1e300,640,512\n", "column theta_rad"),
+    ];
+    for (i, (row, column)) in cases.iter().enumerate() {
+        let obs = dir.join(format!("garbage{i}.csv"));
+        std::fs::write(&obs, format!("{HEADER}{good}{row}")).unwrap();
+        let out = run_pose(&cal, &obs);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success(),
+            "case {i} ({row}) accepted: {}",
+            String::from_utf8_lossy(&out.stdout)
+        );
+        assert!(
+            stderr.contains(&format!("line 3, {column}")),
+            "case {i}: `line 3, {column}` not in {stderr}"
+        );
+        assert!(out.stdout.is_empty(), "case {i}: no partial output on stdout");
+    }
+    // The markers of a missing measurement keep their row status (README: the run goes on).
+    let obs = dir.join("markers.csv");
+    std::fs::write(
+        &obs,
+        format!(
+            "{HEADER}{good}2,0,1.5707963267948966,0,0,0,640,512\n3,NaN,1.5707963267948966,15,0,0,640,512\n"
+        ),
+    )
+    .unwrap();
+    let out = run_pose(&cal, &obs);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let status: Vec<String> = parse_output(&String::from_utf8(out.stdout).unwrap())
+        .into_iter()
+        .map(|r| r.2)
+        .collect();
+    assert_eq!(status, ["ok", "invalid_distance", "non_finite_input"]);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Issue 34, defect 14: a calibration value outside what a camera or a mount can be is an error
+/// naming its key, not a run of `no_convergence` rows that exits 0.
+#[test]
+fn garbage_calibration_is_rejected_with_the_key() {
+    let dir = scratch("garbage-cal");
+    let obs = dir.join("obs.csv");
+    std::fs::write(&obs, format!("{HEADER}1,0,1.5707963267948966,15,0,0,640,512\n")).unwrap();
+    let good = tspose_model::Calibration::paper().to_toml_string();
+    let cases = [
+        (good.replace("ax_px = 4739.41", "ax_px = 1e-300"), "camera.ax_px"),
+        (good.replace("ay_px = 4739.77", "ay_px = 3e7"), "camera.ay_px"),
+        (
+            good.replace("width_px = 1280", "width_px = 4000000000")
+                .replace("height_px = 1024", "height_px = 4000000000"),
+            "camera.width_px",
+        ),
+        (
+            good.replace("height_px = 1024", "height_px = 70000"),
+            "camera.height_px",
+        ),
+        (good.replace("u0_px = 628.18", "u0_px = 5000.0"), "camera.u0_px"),
+        (good.replace("v0_px = 510.67", "v0_px = -3.0"), "camera.v0_px"),
+        (good.replace("k1 = 0.039", "k1 = 1e300"), "camera.k1"),
+        (good.replace("k2 = -1.106", "k2 = -2e4"), "camera.k2"),
+        (
+            good.replace("theta_x_deg = -89.7123", "theta_x_deg = 1e300"),
+            "camera_to_sensor.theta_x_deg",
+        ),
+    ];
+    for (i, (text, key)) in cases.iter().enumerate() {
+        let cal = dir.join(format!("cal{i}.toml"));
+        std::fs::write(&cal, text).unwrap();
+        let out = run_pose(&cal, &obs);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains(key),
+            "case {i} (`{key}`): exit {:?}, stderr {stderr}, stdout {}",
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout)
+        );
+        assert!(out.stdout.is_empty(), "case {i}: no output");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Issue 34, defect 14: rows without a pose are flagged on stderr, and a run in which no row
+/// gives a pose fails (its output is still written: each row's status tells why).
+#[test]
+fn a_run_without_a_single_pose_fails() {
+    let dir = scratch("no-pose");
+    let cal = dir.join("ideal.toml");
+    std::fs::write(&cal, tspose_model::Calibration::ideal().to_toml_string()).unwrap();
+    let obs = dir.join("obs.csv");
+    std::fs::write(
+        &obs,
+        format!("{HEADER}1,0,1.5707963267948966,15,0,0,2000,512\n2,0,1.5707963267948966,15,0.3,0,640,512\n"),
+    )
+    .unwrap();
+    let out = run_pose(&cal, &obs);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("no row gave a pose")
+            && stderr.contains("beam_outside_fov: 1")
+            && stderr.contains("tilt_out_of_range: 1"),
+        "{stderr}"
+    );
+    let status: Vec<String> = parse_output(&String::from_utf8(out.stdout).unwrap())
+        .into_iter()
+        .map(|r| r.2)
+        .collect();
+    assert_eq!(status, ["beam_outside_fov", "tilt_out_of_range"]);
+    // One pose among failures: exit 0, the failures counted on stderr.
+    std::fs::write(
+        &obs,
+        format!("{HEADER}1,0,1.5707963267948966,15,0,0,2000,512\n2,0,1.5707963267948966,15,0,0,640,512\n"),
+    )
+    .unwrap();
+    let out = run_pose(&cal, &obs);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("1 of 2 rows have no pose"), "{stderr}");
     std::fs::remove_dir_all(&dir).ok();
 }

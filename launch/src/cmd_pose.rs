@@ -1,7 +1,8 @@
 //! `tspose pose`: offline poses from logged raw observations.
 
 use crate::csv_io::{float, fmt_f64, integer, read_rows};
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
 use tspose_model::{Calibration, PixelPoint, RawObservation, StationMeasurement, TiltReading, solve_pose};
@@ -36,25 +37,36 @@ pub fn run(args: &PoseArgs) -> Result<()> {
     let rows = read_rows(&args.input, &INPUT_COLUMNS)?;
     let mut observations = Vec::with_capacity(rows.len());
     for (line, f) in &rows {
+        let t_ns = integer(*line, "t_ns", &f[0])?;
         let x = |i: usize| float(*line, INPUT_COLUMNS[i], &f[i]);
-        observations.push((
-            integer(*line, "t_ns", &f[0])?,
-            RawObservation {
-                station: StationMeasurement {
-                    hz_rad: x(1)?,
-                    zenith_rad: x(2)?,
-                    slope_distance_m: x(3)?,
-                },
-                tilt: TiltReading {
-                    eta_rad: x(4)?,
-                    theta_rad: x(5)?,
-                },
-                spot: PixelPoint {
-                    u_px: x(6)?,
-                    v_px: x(7)?,
-                },
+        let observation = RawObservation {
+            station: StationMeasurement {
+                hz_rad: x(1)?,
+                zenith_rad: x(2)?,
+                slope_distance_m: x(3)?,
             },
-        ));
+            tilt: TiltReading {
+                eta_rad: x(4)?,
+                theta_rad: x(5)?,
+            },
+            spot: PixelPoint {
+                u_px: x(6)?,
+                v_px: x(7)?,
+            },
+        };
+        // A value no instrument reports says the file is not what it claims: stop, naming it.
+        if let Err(e) = observation.check_domain() {
+            let text = INPUT_COLUMNS
+                .iter()
+                .position(|c| *c == e.field)
+                .map_or_else(|| e.value.to_string(), |c| f[c].clone());
+            bail!(
+                "line {line}, column {}: `{text}` lies outside {}",
+                e.field,
+                e.domain
+            );
+        }
+        observations.push((t_ns, observation));
     }
     let out: Box<dyn Write> = match &args.output {
         Some(p) => {
@@ -64,7 +76,7 @@ pub fn run(args: &PoseArgs) -> Result<()> {
     };
     let mut out = std::io::BufWriter::new(out);
     writeln!(out, "{OUTPUT_HEADER}")?;
-    let mut failed = 0usize;
+    let mut failed: BTreeMap<&'static str, usize> = BTreeMap::new();
     for (t_ns, obs) in &observations {
         match solve_pose(obs, &cal) {
             Ok(p) => {
@@ -79,13 +91,28 @@ pub fn run(args: &PoseArgs) -> Result<()> {
                 writeln!(out, "{t_ns},{},ok", values.map(fmt_f64).join(","))?
             }
             Err(e) => {
-                failed += 1;
+                *failed.entry(e.short_name()).or_default() += 1;
                 tracing::debug!(t_ns, "no pose: {e}");
                 writeln!(out, "{t_ns},NaN,NaN,NaN,NaN,NaN,NaN,{}", e.short_name())?
             }
         }
     }
     out.flush()?;
-    tracing::info!(rows = observations.len(), failed, "poses written");
+    let rows = observations.len();
+    let n_failed: usize = failed.values().sum();
+    let statuses = failed
+        .iter()
+        .map(|(status, n)| format!("{status}: {n}"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    if rows > 0 && n_failed == rows {
+        // Nothing computed: a wrong calibration or wrong units, not a run to pass on.
+        bail!("no row gave a pose ({statuses}); the poses CSV lists each row's status");
+    }
+    if n_failed > 0 {
+        tracing::warn!("{n_failed} of {rows} rows have no pose ({statuses})");
+    } else {
+        tracing::info!(rows, "poses written");
+    }
     Ok(())
 }

@@ -347,6 +347,19 @@ impl Calibration {
     }
 }
 
+// The domains of the calibration's values (issue 34), from what a real camera and mount are.
+/// A sensor side: 1..=65535 px. The largest sensors made are ~15k px a side, and a 65535²
+/// Mono8 frame still fits the u32 sizes of the frame header.
+pub const MAX_SENSOR_SIDE_PX: u32 = 65_535;
+/// a_x, a_y = focal length / pixel pitch: from a 1 mm lens on 10 µm pixels (100 px) to a
+/// 1 m lens on 1 µm pixels (1e6 px).
+pub const MIN_SCALE_FACTOR_PX: f64 = 100.0;
+pub const MAX_SCALE_FACTOR_PX: f64 = 1e6;
+/// Mount angles: one turn either way reaches every rotation.
+pub const MAX_ABS_MOUNT_ANGLE_DEG: f64 = 360.0;
+/// Lever arm and reference point: parts of the one rigid target, within 100 m of the prism.
+pub const MAX_TARGET_OFFSET_M: f64 = 100.0;
+
 fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError> {
     let invalid = |key: &'static str, problem: &str| CalibrationError::Invalid {
         origin: origin.to_string(),
@@ -355,11 +368,16 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
     };
     let c = &file.camera;
     for (key, value) in [("camera.width_px", c.width_px), ("camera.height_px", c.height_px)] {
-        if value == 0 {
-            return Err(invalid(key, "must be positive"));
+        if !(1..=MAX_SENSOR_SIDE_PX).contains(&value) {
+            return Err(invalid(key, &format!("must lie in 1..={MAX_SENSOR_SIDE_PX} px")));
         }
     }
     let m = &file.camera_to_sensor;
+    let mount_angles = [
+        ("camera_to_sensor.theta_x_deg", m.theta_x_deg),
+        ("camera_to_sensor.theta_y_deg", m.theta_y_deg),
+        ("camera_to_sensor.theta_z_deg", m.theta_z_deg),
+    ];
     let mut finite: Vec<(&'static str, f64)> = vec![
         ("camera.ax_px", c.ax_px),
         ("camera.ay_px", c.ay_px),
@@ -367,14 +385,13 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
         ("camera.v0_px", c.v0_px),
         ("camera.k1", c.k1),
         ("camera.k2", c.k2),
-        ("camera_to_sensor.theta_x_deg", m.theta_x_deg),
-        ("camera_to_sensor.theta_y_deg", m.theta_y_deg),
-        ("camera_to_sensor.theta_z_deg", m.theta_z_deg),
     ];
+    finite.extend(mount_angles);
+    let mut offsets: Vec<(&'static str, f64)> = Vec::new();
     if let Some(i) = &file.inclinometer {
         finite.push(("inclinometer.range_deg", i.range_deg));
         for (k, v) in i.lever_arm_m.iter().enumerate() {
-            finite.push((
+            offsets.push((
                 [
                     "inclinometer.lever_arm_m[0]",
                     "inclinometer.lever_arm_m[1]",
@@ -421,20 +438,54 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
         }
     }
     if let Some(p) = &file.reference_point {
-        finite.extend([
+        offsets.extend([
             ("reference_point.x_m", p.x_m),
             ("reference_point.y_m", p.y_m),
             ("reference_point.z_m", p.z_m),
         ]);
     }
-    for (key, value) in finite {
+    for (key, value) in finite.iter().chain(&offsets) {
         if !value.is_finite() {
             return Err(invalid(key, "must be a finite number"));
         }
     }
     for (key, value) in [("camera.ax_px", c.ax_px), ("camera.ay_px", c.ay_px)] {
-        if value <= 0.0 {
-            return Err(invalid(key, "must be positive"));
+        if !(MIN_SCALE_FACTOR_PX..=MAX_SCALE_FACTOR_PX).contains(&value) {
+            return Err(invalid(
+                key,
+                "must lie in [100, 1e6] px (focal length / pixel pitch)",
+            ));
+        }
+    }
+    // The principal point lies on the sensor: [−0.5, W − 0.5] × [−0.5, H − 0.5].
+    let (w, h) = (f64::from(c.width_px), f64::from(c.height_px));
+    for (key, value, side) in [("camera.u0_px", c.u0_px, w), ("camera.v0_px", c.v0_px, h)] {
+        if !(-0.5..=side - 0.5).contains(&value) {
+            return Err(invalid(key, "must lie on the sensor, in [−0.5, size − 0.5] px"));
+        }
+    }
+    // k1, k2: at the sensor's corner farthest from the principal point each term of
+    // `k1 r² + k2 r⁴` moves the image by at most its own distance from the axis; a larger
+    // term folds the image through the axis, which no lens does.
+    let corner_x = (c.u0_px + 0.5).max(w - 0.5 - c.u0_px) / c.ax_px;
+    let corner_y = (c.v0_px + 0.5).max(h - 0.5 - c.v0_px) / c.ay_px;
+    let r2 = corner_x * corner_x + corner_y * corner_y;
+    for (key, term) in [("camera.k1", c.k1 * r2), ("camera.k2", c.k2 * r2 * r2)] {
+        if !(term.abs() <= 1.0) {
+            return Err(invalid(
+                key,
+                "moves the sensor's corner by more than its distance from the axis (|k1|·r², |k2|·r⁴ ≤ 1)",
+            ));
+        }
+    }
+    for (key, value) in mount_angles {
+        if !(value.abs() <= MAX_ABS_MOUNT_ANGLE_DEG) {
+            return Err(invalid(key, "must lie in [−360, 360] degrees"));
+        }
+    }
+    for (key, value) in offsets {
+        if !(value.abs() <= MAX_TARGET_OFFSET_M) {
+            return Err(invalid(key, "must lie within 100 m of the prism"));
         }
     }
     if let Some(i) = &file.inclinometer
@@ -448,7 +499,9 @@ fn validate(file: &CalibrationFile, origin: &str) -> Result<(), CalibrationError
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::camera::PixelPoint;
     use proptest::prelude::*;
+    use proptest::test_runner::TestCaseError;
 
     /// θ of an inclinometer `r` (in S) from the prism while the sensor rolls by
     /// `γ = a·sin(2π f t)` about X_S, level otherwise, at `t_s`: through the model's lever arm
@@ -602,7 +655,7 @@ z_m = 0.043
     #[test]
     fn non_positive_scales_and_sizes_are_named() {
         let e = err(&PAPER.replace("ay_px = 4739.77", "ay_px = -4739.77"));
-        assert!(e.contains("camera.ay_px") && e.contains("positive"), "{e}");
+        assert!(e.contains("camera.ay_px") && e.contains("[100, 1e6] px"), "{e}");
         let e = err(&PAPER.replace("width_px = 1280", "width_px = 0"));
         assert!(e.contains("camera.width_px"), "{e}");
         let e = err(&PAPER.replace("height_px = 1024", "height_px = -3"));
@@ -615,5 +668,281 @@ z_m = 0.043
     fn wrong_type_is_named() {
         let e = err(&PAPER.replace("k1 = 0.039", "k1 = \"small\""));
         assert!(e.contains("k1"), "{e}");
+    }
+
+    /// Issue 34, defect 14: a value no camera or mount has is an error naming its key.
+    #[test]
+    fn garbage_calibration_values_are_rejected_with_the_key() {
+        for (from, to, key) in [
+            ("ax_px = 4739.41", "ax_px = 1e-300", "camera.ax_px"),
+            ("ax_px = 4739.41", "ax_px = 99.0", "camera.ax_px"),
+            ("ay_px = 4739.77", "ay_px = 2e6", "camera.ay_px"),
+            ("width_px = 1280", "width_px = 4000000000", "camera.width_px"),
+            ("height_px = 1024", "height_px = 65536", "camera.height_px"),
+            ("u0_px = 628.18", "u0_px = 1279.6", "camera.u0_px"),
+            ("v0_px = 510.67", "v0_px = -0.6", "camera.v0_px"),
+            ("k1 = 0.039", "k1 = 1e300", "camera.k1"),
+            ("k1 = 0.039", "k1 = -40.0", "camera.k1"),
+            ("k2 = -1.106", "k2 = 1200.0", "camera.k2"),
+            (
+                "theta_x_deg = -89.7123",
+                "theta_x_deg = 1e300",
+                "camera_to_sensor.theta_x_deg",
+            ),
+            (
+                "theta_z_deg = -90.3917",
+                "theta_z_deg = -360.5",
+                "camera_to_sensor.theta_z_deg",
+            ),
+            ("x_m = 0.021", "x_m = 1e300", "reference_point.x_m"),
+            (
+                "range_deg = 15.0",
+                "range_deg = 15.0\nlever_arm_m = [0.0, 0.0, -1e9]",
+                "inclinometer.lever_arm_m[2]",
+            ),
+        ] {
+            assert!(PAPER.contains(from), "{from}");
+            let e = err(&PAPER.replace(from, to));
+            assert!(e.contains(&format!("`{key}`")), "{to}: {e}");
+        }
+        // The bounds themselves are values a camera has.
+        for changes in [
+            &[
+                ("width_px = 1280", "width_px = 65535"),
+                ("ax_px = 4739.41", "ax_px = 1e6"),
+            ][..],
+            &[
+                ("ax_px = 4739.41", "ax_px = 100.0"),
+                ("k1 = 0.039", "k1 = 0.0"),
+                ("k2 = -1.106", "k2 = 0.0"),
+            ],
+            &[
+                ("u0_px = 628.18", "u0_px = -0.5"),
+                ("v0_px = 510.67", "v0_px = 1023.5"),
+            ],
+            &[("k2 = -1.106", "k2 = 1000.0")],
+            &[("theta_y_deg = 0.0993", "theta_y_deg = 360.0")],
+        ] {
+            let text = changes
+                .iter()
+                .fold(PAPER.to_string(), |t, (from, to)| t.replace(from, to));
+            assert!(
+                Calibration::from_toml_str(&text, "t").is_ok(),
+                "{changes:?}: {}",
+                err(&text)
+            );
+        }
+    }
+
+    #[test]
+    fn unreadable_file_names_the_path() {
+        let path = std::env::temp_dir().join(format!("tspose-model-cal-{}.toml", std::process::id()));
+        std::fs::write(&path, b"[camera]\nwidth_px = \xff\xfe\n").unwrap();
+        let e = Calibration::load(&path).unwrap_err();
+        std::fs::remove_file(&path).ok();
+        assert!(matches!(e, CalibrationError::Io { .. }), "{e}");
+        assert!(e.to_string().contains(&path.display().to_string()), "{e}");
+    }
+
+    /// The calibration files shipped with the launch files.
+    const SHIPPED: [&str; 3] = [
+        include_str!("../../../../launch/calibration/paper.toml"),
+        include_str!("../../../../launch/calibration/paper-lever.toml"),
+        include_str!("../../../../launch/calibration/paper-uncertain.toml"),
+    ];
+
+    /// What the loader must give for any text: a calibration every rule holds for, or an error
+    /// naming the file (and, for a bad value, a key the text has).
+    fn check_loader(text: &str) -> Result<(), TestCaseError> {
+        match Calibration::from_toml_str(text, "fuzz.toml") {
+            Ok(c) => {
+                let again = Calibration::new(
+                    *c.camera(),
+                    *c.mount(),
+                    *c.inclinometer(),
+                    c.reference_point().copied(),
+                );
+                prop_assert!(again.is_ok(), "loaded but not valid: {:?}", again);
+                let round = Calibration::from_toml_str(&c.to_toml_string(), "round");
+                prop_assert_eq!(round.as_ref().ok(), Some(&c));
+                let centre = PixelPoint {
+                    u_px: c.camera().u0_px,
+                    v_px: c.camera().v0_px,
+                };
+                prop_assert!(c.camera().unproject(centre, crate::CameraChecks::ALL).is_ok());
+            }
+            Err(e) => {
+                let message = e.to_string();
+                prop_assert!(message.starts_with("calibration fuzz.toml: "), "{}", message);
+                if let CalibrationError::Invalid { key, .. } = e {
+                    let name = key.rsplit('.').next().unwrap_or(key);
+                    let name = name.split('[').next().unwrap_or(name);
+                    prop_assert!(text.contains(name), "`{}` not in the text: {}", key, message);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A value for a key: numbers of every size and sign, TOML's specials, other types.
+    fn any_value() -> impl Strategy<Value = String> {
+        prop_oneof![
+            any::<f64>().prop_map(|v| format!("{v:?}")),
+            any::<f64>().prop_map(|v| format!("{v:e}")),
+            any::<i64>().prop_map(|v| v.to_string()),
+            any::<u64>().prop_map(|v| v.to_string()),
+            (-1e7..1e7f64).prop_map(|v| v.to_string()),
+            (-2.0..2.0f64).prop_map(|v| v.to_string()),
+            prop::sample::select(vec![
+                "nan",
+                "-inf",
+                "+inf",
+                "1e309",
+                "-0.0",
+                "0",
+                "4294967296",
+                "\"4739\"",
+                "[]",
+                "[1.0, 2.0]",
+                "{ a = 1 }",
+                "true",
+                "",
+                "1979-05-27",
+                "0x10",
+                "1_000",
+            ])
+            .prop_map(str::to_string),
+        ]
+    }
+
+    #[derive(Debug, Clone)]
+    enum Mutation {
+        /// A key's value replaced.
+        Value(prop::sample::Index, String),
+        /// A line removed or doubled.
+        DropLine(prop::sample::Index),
+        DoubleLine(prop::sample::Index),
+        /// A byte replaced, bytes inserted, a range cut.
+        Byte(prop::sample::Index, u8),
+        Insert(prop::sample::Index, Vec<u8>),
+        Cut(prop::sample::Index, usize),
+    }
+
+    fn any_mutation() -> impl Strategy<Value = Mutation> {
+        let index = any::<prop::sample::Index>;
+        prop_oneof![
+            4 => (index(), any_value()).prop_map(|(i, v)| Mutation::Value(i, v)),
+            1 => index().prop_map(Mutation::DropLine),
+            1 => index().prop_map(Mutation::DoubleLine),
+            1 => (index(), any::<u8>()).prop_map(|(i, b)| Mutation::Byte(i, b)),
+            1 => (index(), prop::collection::vec(any::<u8>(), 1..12)).prop_map(|(i, b)| Mutation::Insert(i, b)),
+            1 => (index(), 1..40usize).prop_map(|(i, n)| Mutation::Cut(i, n)),
+        ]
+    }
+
+    fn mutate(text: &str, mutations: &[Mutation]) -> String {
+        let mut bytes = text.as_bytes().to_vec();
+        for m in mutations {
+            let lines: Vec<&[u8]> = bytes.split_inclusive(|b| *b == b'\n').collect();
+            bytes = match m {
+                Mutation::Value(i, value) => {
+                    let keyed: Vec<usize> = (0..lines.len()).filter(|&k| lines[k].contains(&b'=')).collect();
+                    if keyed.is_empty() {
+                        continue;
+                    }
+                    let k = keyed[i.index(keyed.len())];
+                    let eq = lines[k].iter().position(|b| *b == b'=').unwrap_or(0);
+                    let mut out = Vec::new();
+                    for (j, line) in lines.iter().enumerate() {
+                        if j == k {
+                            out.extend_from_slice(&line[..=eq]);
+                            out.extend_from_slice(format!(" {value}\n").as_bytes());
+                        } else {
+                            out.extend_from_slice(line);
+                        }
+                    }
+                    out
+                }
+                Mutation::DropLine(i) | Mutation::DoubleLine(i) if !lines.is_empty() => {
+                    let k = i.index(lines.len());
+                    let copies = if matches!(m, Mutation::DropLine(_)) { 0 } else { 2 };
+                    let mut out = Vec::new();
+                    for (j, line) in lines.iter().enumerate() {
+                        for _ in 0..if j == k { copies } else { 1 } {
+                            out.extend_from_slice(line);
+                        }
+                    }
+                    out
+                }
+                Mutation::Byte(i, b) if !bytes.is_empty() => {
+                    let k = i.index(bytes.len());
+                    bytes[k] = *b;
+                    bytes
+                }
+                Mutation::Insert(i, b) => {
+                    let k = i.index(bytes.len() + 1);
+                    bytes.splice(k..k, b.iter().copied());
+                    bytes
+                }
+                Mutation::Cut(i, n) if !bytes.is_empty() => {
+                    let k = i.index(bytes.len());
+                    bytes.drain(k..(k + n).min(bytes.len()));
+                    bytes
+                }
+                _ => bytes,
+            };
+        }
+        String::from_utf8_lossy(&bytes).into_owned()
+    }
+
+    fn seeded_runner(cases: u32) -> proptest::test_runner::TestRunner {
+        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+        let config = Config {
+            cases,
+            failure_persistence: None,
+            ..Config::default()
+        };
+        TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &[34; 32]))
+    }
+
+    /// Issue 34: random mutations of the shipped calibration files never panic the loader.
+    #[test]
+    fn mutated_calibration_files_load_or_fail_clearly() {
+        let mut runner = seeded_runner(4000);
+        let files = prop::sample::select(SHIPPED.iter().chain([&PAPER]).copied().collect::<Vec<_>>());
+        let strategy = (files, prop::collection::vec(any_mutation(), 1..4));
+        runner
+            .run(&strategy, |(text, mutations)| {
+                check_loader(&mutate(text, &mutations))
+            })
+            .unwrap();
+    }
+
+    /// Issue 34: arbitrary bytes (and TOML's worst shapes) never panic the loader.
+    #[test]
+    fn arbitrary_bytes_load_or_fail_clearly() {
+        let mut runner = seeded_runner(2000);
+        runner
+            .run(&prop::collection::vec(any::<u8>(), 0..400), |bytes| {
+                check_loader(&String::from_utf8_lossy(&bytes))
+            })
+            .unwrap();
+        let deep = 20_000;
+        for text in [
+            format!("a = {}{}", "[".repeat(deep), "]".repeat(deep)),
+            format!("a = {}1{}", "{ b = ".repeat(deep), " }".repeat(deep)),
+            format!("[{}]", "a.".repeat(deep) + "b"),
+            "\u{feff}".to_string(),
+            "[camera]\n".repeat(1000),
+        ] {
+            check_loader(&text).unwrap();
+        }
+    }
+
+    #[test]
+    fn shipped_calibration_files_load() {
+        for text in SHIPPED {
+            Calibration::from_toml_str(text, "shipped").unwrap();
+        }
     }
 }

@@ -2,11 +2,35 @@
 //!
 //! η is the depression of +X_S below the horizontal, θ the elevation of +Y_S.
 
+use crate::domain::OutOfDomain;
+
+/// The domain of a reading (issue 34): η and θ are elevations of a sensor axis, |·| ≤ 90°.
+/// Within it, a reading beyond the configured range is a real over-range reading (the model's
+/// `tilt_out_of_range`); beyond it the value is no tilt (degrees logged as radians, garbage).
+pub const MAX_ABS_TILT_RAD: f64 = std::f64::consts::FRAC_PI_2;
+
 /// One reading of the two inclinometer axes, already mapped onto the paper's (η, θ).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TiltReading {
     pub eta_rad: f64,
     pub theta_rad: f64,
+}
+
+impl TiltReading {
+    /// Checks each finite value against [`MAX_ABS_TILT_RAD`] (non-finite values are the
+    /// model's `non_finite_input`).
+    pub fn check_domain(&self) -> Result<(), OutOfDomain> {
+        for (field, value) in [("eta_rad", self.eta_rad), ("theta_rad", self.theta_rad)] {
+            if value.is_finite() && !(value.abs() <= MAX_ABS_TILT_RAD) {
+                return Err(OutOfDomain {
+                    field,
+                    value,
+                    domain: "|tilt| ≤ π/2 rad",
+                });
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Why a reading gives no pitch/roll.
@@ -98,5 +122,19 @@ mod tests {
             pitch_roll_from_tilt(t, None),
             Err(TiltError::OutsideDomain { .. })
         ));
+    }
+
+    /// Issue 34, defect 14: a tilt beyond ±90° is no reading.
+    #[test]
+    fn garbage_tilt_is_out_of_domain() {
+        let t = |eta_rad, theta_rad| {
+            TiltReading { eta_rad, theta_rad }
+                .check_domain()
+                .map_err(|e| e.field)
+        };
+        assert_eq!(t(0.3, -1.5), Ok(()), "over-range, still a tilt");
+        assert_eq!(t(f64::NAN, 0.0), Ok(()), "not a reading");
+        assert_eq!(t(5.0, 0.0), Err("eta_rad"));
+        assert_eq!(t(0.0, -1e300), Err("theta_rad"));
     }
 }

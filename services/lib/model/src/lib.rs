@@ -9,6 +9,7 @@
 pub mod attitude;
 pub mod calibration;
 pub mod camera;
+pub mod domain;
 pub mod enu;
 pub mod inclinometer;
 pub mod pose;
@@ -25,7 +26,10 @@ pub use calibration::{
     UncertaintySection,
 };
 pub use camera::{CameraChecks, CameraError, CameraIntrinsics, PixelPoint, ProjectionJacobian};
-pub use inclinometer::{TiltError, TiltReading, pitch_roll_from_tilt, tilt_from_pitch_roll};
+pub use domain::OutOfDomain;
+pub use inclinometer::{
+    MAX_ABS_TILT_RAD, TiltError, TiltReading, pitch_roll_from_tilt, tilt_from_pitch_roll,
+};
 pub use nalgebra;
 pub use pose::{
     ModelChecks, ObserveError, Pose, PoseError, PoseSolution, RawObservation, observe, observe_with,
@@ -35,4 +39,6 @@ pub use rotation::{
     pitch_roll_matrix, rot_x, rot_y, rot_z, rotation_from_rpy, rotation_from_rpy_partials, rpy_from_rotation,
     wrap_pi,
 };
-pub use station::StationMeasurement;
+pub use station::{
+    MAX_ABS_HZ_RAD, MAX_SLOPE_DISTANCE_M, MAX_ZENITH_RAD, MIN_SLOPE_DISTANCE_M, StationMeasurement,
+};

@@ -2,6 +2,7 @@
 
 use crate::calibration::Calibration;
 use crate::camera::{CameraChecks, CameraError, PixelPoint};
+use crate::domain::OutOfDomain;
 use crate::inclinometer::{TiltError, TiltReading, pitch_roll_from_tilt, tilt_from_pitch_roll};
 use crate::rotation::rotation_from_rpy;
 use crate::station::StationMeasurement;
@@ -37,6 +38,16 @@ pub struct RawObservation {
     pub station: StationMeasurement,
     pub tilt: TiltReading,
     pub spot: PixelPoint,
+}
+
+impl RawObservation {
+    /// The station's and the inclinometer's domains ([`StationMeasurement::check_domain`],
+    /// [`TiltReading::check_domain`]); the spot has its own per-pose rule (a pixel off the
+    /// image is `beam_outside_fov`).
+    pub fn check_domain(&self) -> Result<(), OutOfDomain> {
+        self.station.check_domain()?;
+        self.tilt.check_domain()
+    }
 }
 
 /// Which validity rules the model applies. Everything is on for measurement; the
@@ -392,7 +403,8 @@ mod tests {
             observe(&origin, &cal).unwrap_err().short_name(),
             "invalid_distance"
         );
-        // No distance limit: 10 km is a valid (if blurred) measurement.
+        // No distance limit in the model: 10 km, a station's longest range (the reading's
+        // domain, `RawObservation::check_domain`), is a valid (if blurred) measurement.
         let far_away = Pose {
             position_m: Vector3::new(10_000.0, 0.0, 0.0),
             ..level_pose(0.0)
