@@ -503,7 +503,9 @@ pub struct ServiceStats {
     /// CPU time of simulation work inside the process (rendering), counted apart.
     pub sim_cpu_ns: u64,
     pub pid: u32,
-    pub _pad: u32,
+    /// Restarts of an input's sender seen in its sequence numbers (a jump back, or forward by
+    /// more than a plausible loss), counted apart from `lost_inputs` (saturated; was `_pad`).
+    pub sender_restarts: u32,
     /// Service name, NUL padded UTF-8.
     pub service: [u8; SERVICE_NAME_LEN],
 }
@@ -519,7 +521,7 @@ impl Default for ServiceStats {
             process_cpu_ns: 0,
             sim_cpu_ns: 0,
             pid: 0,
-            _pad: 0,
+            sender_restarts: 0,
             service: [0; SERVICE_NAME_LEN],
         }
     }
@@ -594,7 +596,8 @@ pub struct ServiceHealth {
     pub clock_state: u32,
     /// A code of the last error (0: none): 1 device, 2 publishing, 3 fatal.
     pub last_error_code: u32,
-    pub _pad: u32,
+    /// As [`ServiceStats::sender_restarts`] (total of this life; was `_pad`).
+    pub sender_restarts: u32,
     /// Service name, NUL padded UTF-8.
     pub service: [u8; SERVICE_NAME_LEN],
     /// The last error's text, NUL padded UTF-8 (truncated).
@@ -615,7 +618,7 @@ impl Default for ServiceHealth {
             state: health_state::STARTING,
             clock_state: clock_state::NONE,
             last_error_code: 0,
-            _pad: 0,
+            sender_restarts: 0,
             service: [0; SERVICE_NAME_LEN],
             last_error: [0; LAST_ERROR_LEN],
         }
@@ -652,12 +655,22 @@ impl ServiceHealth {
     }
 }
 
-/// The message types as bytes (for recordings): every type here is `repr(C)` with explicit
-/// padding fields, so all its bytes are initialised.
-pub trait Wire: Copy + Default {
+/// The message types as bytes (for recordings and bridges).
+///
+/// # Safety
+///
+/// An implementor promises that `Self`
+/// - has a fixed layout (`#[repr(C)]` or `#[repr(transparent)]`) with no implicit padding: every
+///   one of its `size_of::<Self>()` bytes is initialised (padding is spelled out as fields);
+/// - is valid for every bit pattern: only integers, floats and arrays or such structs of them
+///   (no `bool`, `char`, enum, reference, pointer, `NonZero*` or `Option`).
+///
+/// `as_bytes` relies on the first, `from_bytes` on the second: a `bool` or enum field, or a
+/// padding gap, makes them undefined behaviour.
+pub unsafe trait Wire: Copy + Default {
     fn as_bytes(&self) -> &[u8] {
-        // SAFETY: Self is one of the repr(C) types below, without implicit padding (their
-        // sizes are asserted), so every byte is initialised; the slice borrows self.
+        // SAFETY: the trait's contract: a fixed layout without implicit padding, so every byte is
+        // initialised; the slice borrows self.
         unsafe {
             core::slice::from_raw_parts((self as *const Self).cast::<u8>(), core::mem::size_of::<Self>())
         }
@@ -667,18 +680,45 @@ pub trait Wire: Copy + Default {
         if bytes.len() != core::mem::size_of::<Self>() {
             return None;
         }
-        // SAFETY: the length matches; every bit pattern is a valid value of these plain
-        // integer/float structs; read_unaligned copes with any alignment.
+        // SAFETY: the length matches; the trait's contract makes every bit pattern a valid value;
+        // read_unaligned copes with any alignment.
         Some(unsafe { core::ptr::read_unaligned(bytes.as_ptr().cast::<Self>()) })
     }
 }
-impl Wire for FrameHeader {}
-impl Wire for SpotCentroid {}
-impl Wire for TiltSample {}
-impl Wire for StationObservation {}
-impl Wire for Pose {}
-impl Wire for Truth {}
-impl Wire for ServiceStats {}
+// SAFETY: repr(C), integers/floats only, padding spelled out (`_pad0`), size asserted below.
+unsafe impl Wire for FrameHeader {}
+// SAFETY: repr(C), integers/floats only, padding spelled out (`_pad0`, `_pad1`), size asserted.
+unsafe impl Wire for SpotCentroid {}
+// SAFETY: repr(C), integers/floats and a `StageTrail` of u64, size asserted (no gap).
+unsafe impl Wire for TiltSample {}
+// SAFETY: repr(C), integers/floats and a `StageTrail` of u64, size asserted (no gap).
+unsafe impl Wire for StationObservation {}
+// SAFETY: repr(C), integers/floats only, padding spelled out (`_pad`, `_pad2`), size asserted.
+unsafe impl Wire for Pose {}
+// SAFETY: repr(C), u64 and f64 fields only, size asserted.
+unsafe impl Wire for Truth {}
+// SAFETY: repr(C), integers and a byte array, no gap (size asserted).
+unsafe impl Wire for ServiceStats {}
+
+/// `impl Wire` without `unsafe` does not compile (issue 34, defect 12); with it, it does:
+///
+/// ```compile_fail
+/// #[derive(Clone, Copy, Default)]
+/// #[repr(C)]
+/// struct Plain { value: u64 }
+/// impl tspose_ipc_types::Wire for Plain {}
+/// ```
+///
+/// ```
+/// #[derive(Clone, Copy, Default)]
+/// #[repr(C)]
+/// struct Plain { value: u64 }
+/// // SAFETY: repr(C), one u64.
+/// unsafe impl tspose_ipc_types::Wire for Plain {}
+/// assert_eq!(tspose_ipc_types::Wire::as_bytes(&Plain { value: 1 }).len(), 8);
+/// ```
+#[cfg(doctest)]
+pub struct WireIsAnUnsafeTrait;
 
 macro_rules! stamped {
     ($($t:ty),*) => {$(
@@ -791,7 +831,7 @@ mod layout_print {
         table!(StationObservation: sequence, time_ns, device_time_ns, receive_time_ns, hz_rad, zenith_rad, slope_distance_m, flags, return_code, trail, time_shift_ns, time_sigma_ns);
         table!(Pose: sequence, time_ns, frame_sequence, position_m, roll_rad, pitch_rad, yaw_rad, quaternion_wxyz, sigma, input_age_ns, input_sequence, beam_elevation_mismatch_rad, flags, policy, model_status, _pad, trail, covariance, layout_version, _pad2);
         table!(Truth: frame_sequence, time_ns, position_m, roll_rad, pitch_rad, yaw_rad, spot_u_px, spot_v_px);
-        table!(ServiceStats: time_ns, processed, published, lost_inputs, errors, process_cpu_ns, sim_cpu_ns, pid, _pad, service);
+        table!(ServiceStats: time_ns, processed, published, lost_inputs, errors, process_cpu_ns, sim_cpu_ns, pid, sender_restarts, service);
     }
 }
 
@@ -805,6 +845,8 @@ mod health_layout {
         assert_eq!(offset_of!(ServiceHealth, pid), 48);
         assert_eq!(offset_of!(ServiceHealth, state), 56);
         assert_eq!(offset_of!(ServiceHealth, last_error_code), 64);
+        assert_eq!(offset_of!(ServiceHealth, sender_restarts), 68);
+        assert_eq!(offset_of!(ServiceStats, sender_restarts), 60);
         assert_eq!(offset_of!(ServiceHealth, service), 72);
         assert_eq!(offset_of!(ServiceHealth, last_error), 104);
         let mut h = ServiceHealth::default();

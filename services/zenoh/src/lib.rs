@@ -31,7 +31,8 @@ use tspose_ipc_types::{
 };
 use tspose_node::source::{Backoff, Connect, DeviceError, DeviceSession, DeviceThread};
 use tspose_node::{
-    Counters, EventHandler, Flow, NodeError, Publisher, Runtime, Sequenced, ServiceContext, Subscriber,
+    Counters, EventHandler, Flow, GapCounter, NodeError, Publisher, Runtime, Sequenced, ServiceContext,
+    Subscriber,
 };
 use tspose_time::WallClock;
 use zenoh::Wait;
@@ -204,6 +205,9 @@ impl ZenohConfig {
             }
             None => zenoh::Config::default(),
         };
+        // Unless the file says otherwise: Zenoh's own default would reassemble 1 GiB messages.
+        let zenoh_default_max_message =
+            config.get_json(MAX_MESSAGE_KEY).ok() == zenoh::Config::default().get_json(MAX_MESSAGE_KEY).ok();
         let mut set = |key: &str, value: serde_json::Value| {
             config
                 .insert_json5(key, &value.to_string())
@@ -216,6 +220,9 @@ impl ZenohConfig {
         set("connect/endpoints", self.connect.clone().into())?;
         set("listen/endpoints", self.listen.clone().into())?;
         set("scouting/multicast/enabled", self.multicast_scouting.into())?;
+        if zenoh_default_max_message {
+            set(MAX_MESSAGE_KEY, MAX_RECEIVED_MESSAGE_BYTES.into())?;
+        }
         let mut leaves = Vec::new();
         flatten("", &toml::Value::Table(self.session.clone()), &mut leaves);
         for (key, value) in leaves {
@@ -226,6 +233,11 @@ impl ZenohConfig {
         Ok(config)
     }
 }
+
+/// The largest message Zenoh reassembles on receipt (per link): a bridged sample is under 1 KiB,
+/// and Zenoh's own default (1 GiB) would let a remote make this host hold that much.
+pub const MAX_RECEIVED_MESSAGE_BYTES: usize = 65_536;
+const MAX_MESSAGE_KEY: &str = "transport/link/rx/max_message_size";
 
 fn check_instance_name(name: &str) -> Result<(), String> {
     if name.is_empty()
@@ -395,6 +407,37 @@ pub fn encode<T: Bridged>(msg: &T, clock: &WallClock) -> (Vec<u8>, [u8; Attachme
     (bytes, attachment.to_bytes())
 }
 
+/// The checks of a received sample that read neither payload nor attachment: its encoding and
+/// their sizes. Made on Zenoh's thread before a sample is queued (so the queue holds only
+/// samples of a bridged type's size), and again by [`decode`].
+pub fn check_shape<T: Bridged>(
+    encoding: &Encoding,
+    payload_bytes: usize,
+    attachment_bytes: Option<usize>,
+) -> Result<(), Refused> {
+    // Compared with the type's own encoding, made once: no string per sample.
+    if encoding != T::encoding() {
+        return Err(Refused::Encoding {
+            found: encoding.to_string(),
+            expected: encoding_of::<T>().to_string(),
+        });
+    }
+    if attachment_bytes != Some(Attachment::BYTES) {
+        return Err(Refused::Attachment);
+    }
+    let size = std::mem::size_of::<T>();
+    if payload_bytes != size {
+        return Err(Refused::Size {
+            found: payload_bytes,
+            expected: size,
+        });
+    }
+    Ok(())
+}
+
+/// [`check_shape`] of one bridged type.
+type ShapeCheck = fn(&Encoding, usize, Option<usize>) -> Result<(), Refused>;
+
 /// Decodes one received sample, its host times re-expressed in this host's monotonic clock.
 pub fn decode<T: Bridged>(
     encoding: &Encoding,
@@ -402,14 +445,7 @@ pub fn decode<T: Bridged>(
     attachment: Option<&[u8]>,
     clock: &WallClock,
 ) -> Result<T, Refused> {
-    // Compared with the type's own encoding, made once: no string per sample.
-    let matches = encoding == T::encoding();
-    if !matches {
-        return Err(Refused::Encoding {
-            found: encoding.to_string(),
-            expected: encoding_of::<T>().to_string(),
-        });
-    }
+    check_shape::<T>(encoding, payload.len(), attachment.map(<[u8]>::len))?;
     let a = attachment
         .and_then(Attachment::from_bytes)
         .ok_or(Refused::Attachment)?;
@@ -420,9 +456,9 @@ pub fn decode<T: Bridged>(
         });
     }
     let size = std::mem::size_of::<T>();
-    if payload.len() != size || a.payload_bytes as usize != size {
+    if a.payload_bytes as usize != size {
         return Err(Refused::Size {
-            found: payload.len(),
+            found: a.payload_bytes as usize,
             expected: size,
         });
     }
@@ -638,13 +674,46 @@ enum Received {
 struct Shared {
     /// Samples dropped because the hand-over queue was full.
     dropped: AtomicU64,
+    /// Samples refused before the queue ([`check_shape`]: encoding or sizes).
+    refused: AtomicU64,
+}
+
+/// How many refusals before the queue are logged (by Zenoh's threads); all are counted.
+const REFUSALS_LOGGED: u64 = 10;
+
+impl Shared {
+    /// Queues `sample` for the loop if its shape is that of the topic's type; counts a
+    /// refusal or a full queue.
+    fn offer(
+        &self,
+        tx: &crossbeam::channel::Sender<Received>,
+        topic: usize,
+        check: ShapeCheck,
+        sample: Sample,
+    ) {
+        let shape = check(
+            sample.encoding(),
+            sample.payload().len(),
+            sample.attachment().map(ZBytes::len),
+        );
+        if let Err(e) = shape {
+            if self.refused.fetch_add(1, Ordering::Relaxed) < REFUSALS_LOGGED {
+                tracing::warn!("{}: refused: {e}", sample.key_expr());
+            }
+            return;
+        }
+        if tx.try_send(Received::Sample { topic, sample }).is_err() {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
 }
 
 /// Opens the session and declares the subscribers; samples go through a bounded queue.
 struct ZenohConnect {
     config: zenoh::Config,
     remote: String,
-    topics: Vec<String>,
+    /// Each topic with the shape check of its type.
+    topics: Vec<(String, ShapeCheck)>,
     shared: Arc<Shared>,
 }
 
@@ -657,6 +726,12 @@ struct ZenohSession {
 
 const QUEUE: usize = 1024;
 
+/// The gap counter of one remote topic: the hand-over queue is what can pile up at once;
+/// restarts go to the runtime's counters.
+fn remote_gaps(rt: &Runtime) -> GapCounter {
+    GapCounter::new(QUEUE as u64).summing_restarts_into(rt.counters().sender_restarts.clone())
+}
+
 impl Connect<Received> for ZenohConnect {
     fn connect(&mut self) -> Result<Box<dyn DeviceSession<Received>>, DeviceError> {
         let session = zenoh::open(self.config.clone())
@@ -664,15 +739,11 @@ impl Connect<Received> for ZenohConnect {
             .map_err(|e| DeviceError::new("zenoh open", BoxedError(e)))?;
         let (tx, rx) = crossbeam::channel::bounded(QUEUE);
         let mut subscribers = Vec::new();
-        for (i, t) in self.topics.iter().enumerate() {
-            let (tx, shared) = (tx.clone(), self.shared.clone());
+        for (i, (t, check)) in self.topics.iter().enumerate() {
+            let (tx, shared, check) = (tx.clone(), self.shared.clone(), *check);
             let s = session
                 .declare_subscriber(key(&self.remote, t))
-                .callback(move |sample| {
-                    if tx.try_send(Received::Sample { topic: i, sample }).is_err() {
-                        shared.dropped.fetch_add(1, Ordering::Relaxed);
-                    }
-                })
+                .callback(move |sample| shared.offer(&tx, i, check, sample))
                 .wait()
                 .map_err(|e| DeviceError::new("zenoh subscriber", BoxedError(e)))?;
             subscribers.push(s);
@@ -739,6 +810,17 @@ impl Inbound {
         })
     }
 
+    /// The shape check of the topic's type.
+    fn shape_check(&self) -> ShapeCheck {
+        match self {
+            Inbound::Pose(_) => check_shape::<Pose>,
+            Inbound::Spot(_) => check_shape::<SpotCentroid>,
+            Inbound::Tilt(_) => check_shape::<TiltSample>,
+            Inbound::Station(_) => check_shape::<StationObservation>,
+            Inbound::Stats(_) => check_shape::<ServiceStats>,
+        }
+    }
+
     /// Decodes and republishes one sample; its sequence number, for gap counting.
     fn republish(&self, sample: &Sample, clock: &WallClock) -> Result<u64, String> {
         fn go<T: Bridged>(p: &Publisher<T>, sample: &Sample, clock: &WallClock) -> Result<u64, String> {
@@ -759,32 +841,17 @@ impl Inbound {
     }
 }
 
-/// Sequence gaps of one remote topic (a restarted remote restarts its numbering).
-#[derive(Debug, Default)]
-struct Gaps {
-    last: Option<u64>,
-}
-
-impl Gaps {
-    fn lost(&mut self, seq: u64) -> u64 {
-        let lost = match self.last {
-            Some(last) if seq > last => seq - last - 1,
-            _ => 0,
-        };
-        self.last = Some(seq);
-        lost
-    }
-}
-
 struct SubscribeLoop<'a> {
     rt: &'a Runtime,
     remote: &'a str,
     device: DeviceThread<Received>,
     inbound: Vec<Inbound>,
-    gaps: Vec<Gaps>,
+    /// Per topic; a restarted remote restarts its numbering (counted apart, not as losses).
+    gaps: Vec<GapCounter>,
     clock: WallClock,
     shared: Arc<Shared>,
     dropped_seen: u64,
+    refused_seen: u64,
     peer_departures: u64,
     peer_arrivals: u64,
     refusals_logged: u64,
@@ -798,14 +865,13 @@ impl SubscribeLoop<'_> {
             match r {
                 Received::Sample { topic, sample } => {
                     Counters::add(&c.processed, 1);
-                    let (Some(inbound), Some(gaps)) = (self.inbound.get(topic), self.gaps.get_mut(topic))
-                    else {
+                    let (Some(inbound), Some(gaps)) = (self.inbound.get(topic), self.gaps.get(topic)) else {
                         continue;
                     };
                     match inbound.republish(&sample, &self.clock) {
                         Ok(seq) => {
                             Counters::add(&c.published, 1);
-                            Counters::add(&c.lost_inputs, gaps.lost(seq));
+                            Counters::add(&c.lost_inputs, gaps.count(seq));
                         }
                         Err(e) => {
                             Counters::add(&c.errors, 1);
@@ -839,6 +905,15 @@ impl SubscribeLoop<'_> {
         let dropped = self.shared.dropped.load(Ordering::Relaxed);
         Counters::add(&c.lost_inputs, dropped - self.dropped_seen);
         self.dropped_seen = dropped;
+        let refused = self.shared.refused.load(Ordering::Relaxed);
+        if refused > self.refused_seen {
+            Counters::add(&c.errors, refused - self.refused_seen);
+            self.rt.set_last_error(
+                tspose_node::error_code::DEVICE,
+                &format!("{refused} samples refused (encoding or size)"),
+            );
+            self.refused_seen = refused;
+        }
     }
 }
 
@@ -880,7 +955,12 @@ fn run_subscribe(rt: &Runtime, ctx: &ServiceContext, config: &ZenohConfig) -> Re
     let connect = ZenohConnect {
         config: config.session_config(ctx)?,
         remote: remote.to_string(),
-        topics: config.topics.clone(),
+        topics: config
+            .topics
+            .iter()
+            .cloned()
+            .zip(inbound.iter().map(Inbound::shape_check))
+            .collect(),
         shared: shared.clone(),
     };
     let device = DeviceThread::spawn(rt, "zenoh", connect, QUEUE, Backoff::default())?;
@@ -902,11 +982,12 @@ fn run_subscribe(rt: &Runtime, ctx: &ServiceContext, config: &ZenohConfig) -> Re
         rt,
         remote,
         device,
-        gaps: config.topics.iter().map(|_| Gaps::default()).collect(),
+        gaps: config.topics.iter().map(|_| remote_gaps(rt)).collect(),
         inbound,
         clock: WallClock::new(),
         shared,
         dropped_seen: 0,
+        refused_seen: 0,
         peer_departures: 0,
         peer_arrivals: 0,
         refusals_logged: 0,
@@ -1057,9 +1138,222 @@ mod tests {
         ));
     }
 
+    /// Issue 34, defect 13: one remote (or replayed) sample numbered `u64::MAX` added ≈ 1.8e19
+    /// lost inputs; now it is a restart of the remote sender, counted apart.
     #[test]
-    fn gaps_count_losses_and_accept_a_restart() {
-        let mut g = Gaps::default();
-        assert_eq!([1, 2, 5, 6, 1, 2].map(|s| g.lost(s)), [0, 0, 2, 0, 0, 0]);
+    fn crafted_sequence_numbers_count_restarts_not_losses() {
+        let rt = Runtime::new_tool(
+            &format!("zgaps{}", std::process::id()),
+            "bridge",
+            TopicsConfig::default(),
+        )
+        .unwrap();
+        let g = remote_gaps(&rt);
+        assert_eq!(
+            [1, 2, 5, 6, u64::MAX, u64::MAX, 7, 8].map(|s| g.count(s)),
+            [0, 0, 2, 0, 0, 0, 0, 0]
+        );
+        assert_eq!((g.skipped(), g.restarts()), (2, 3));
+        assert_eq!(rt.counters().sender_restarts.get(), 3);
+    }
+
+    fn sample(encoding: &Encoding, payload: Vec<u8>, attachment: Option<Vec<u8>>) -> Sample {
+        let key = zenoh::key_expr::KeyExpr::try_from("tspose/a/pose").unwrap();
+        let b = zenoh::sample::SampleBuilder::put(key, payload).encoding(encoding.clone());
+        match attachment {
+            Some(a) => b.attachment(a).into(),
+            None => b.into(),
+        }
+    }
+
+    /// Issue 34, defect 13: the hand-over queue was bounded by count, not bytes, and a sample's
+    /// size was checked only after queueing: 1024 samples of a remote's choosing could be held.
+    #[test]
+    fn oversized_samples_are_refused_before_queueing() {
+        let clock = WallClock::new();
+        let (payload, attachment) = encode(&Pose::default(), &clock);
+        let enc = encoding_of::<Pose>();
+        let (tx, rx) = crossbeam::channel::bounded(QUEUE);
+        let shared = Shared::default();
+        let offer = |s: Sample| shared.offer(&tx, 0, check_shape::<Pose>, s);
+        offer(sample(&enc, vec![0; 16 << 20], Some(attachment.to_vec())));
+        offer(sample(&enc, payload.clone(), Some(vec![0; 1 << 20])));
+        offer(sample(&enc, payload.clone(), None));
+        offer(sample(
+            &Encoding::TEXT_PLAIN,
+            payload.clone(),
+            Some(attachment.to_vec()),
+        ));
+        assert_eq!(shared.refused.load(Ordering::Relaxed), 4);
+        assert!(rx.is_empty(), "nothing refused was queued");
+        offer(sample(&enc, payload.clone(), Some(attachment.to_vec())));
+        assert_eq!(rx.len(), 1);
+        assert_eq!(shared.dropped.load(Ordering::Relaxed), 0);
+    }
+
+    #[test]
+    fn zenoh_reassembles_small_messages_only_unless_told() {
+        let key = MAX_MESSAGE_KEY;
+        let c = parse(r#"direction = "publish""#);
+        let cfg = c.session_config(&ctx("a")).unwrap();
+        assert_eq!(cfg.get_json(key).unwrap(), MAX_RECEIVED_MESSAGE_BYTES.to_string());
+        let c = parse("direction = \"publish\"\n[session]\n\"transport/link/rx/max_message_size\" = 1000000");
+        assert_eq!(
+            c.session_config(&ctx("a")).unwrap().get_json(key).unwrap(),
+            "1000000"
+        );
+    }
+
+    /// Bytes allocated by this thread (for the decoders' memory bound).
+    mod counting_alloc {
+        use std::alloc::{GlobalAlloc, Layout, System};
+        use std::cell::Cell;
+
+        thread_local! {
+            static ALLOCATED_BYTES: Cell<usize> = const { Cell::new(0) };
+        }
+
+        pub struct Counting;
+
+        // SAFETY: forwards to the system allocator; only counts on the side.
+        unsafe impl GlobalAlloc for Counting {
+            unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+                let _ = ALLOCATED_BYTES.try_with(|n| n.set(n.get() + layout.size()));
+                // SAFETY: the caller's contract is `System.alloc`'s.
+                unsafe { System.alloc(layout) }
+            }
+            unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+                // SAFETY: the caller's contract is `System.dealloc`'s.
+                unsafe { System.dealloc(ptr, layout) }
+            }
+        }
+
+        #[global_allocator]
+        static GLOBAL: Counting = Counting;
+
+        /// `f`'s result and the bytes this thread allocated while it ran.
+        pub fn allocated_by<R>(f: impl FnOnce() -> R) -> (R, usize) {
+            let before = ALLOCATED_BYTES.with(Cell::get);
+            let r = f();
+            (r, ALLOCATED_BYTES.with(Cell::get) - before)
+        }
+    }
+
+    fn seeded_runner(cases: u32) -> proptest::test_runner::TestRunner {
+        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+        let config = Config {
+            cases,
+            failure_persistence: None,
+            ..Config::default()
+        };
+        TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &[34; 32]))
+    }
+
+    /// Bytes of about `size` (often exactly), or large: a random head, then `fill` repeated
+    /// (made by [`Spec::bytes`]: a failing case prints short).
+    fn bytes_near(size: usize) -> impl proptest::strategy::Strategy<Value = Spec> {
+        use proptest::prelude::*;
+        let len = prop_oneof![
+            3 => Just(size),
+            2 => 0..size + 16,
+            1 => (1usize << 16)..(1 << 20),
+        ];
+        (proptest::collection::vec(any::<u8>(), 0..64), len, any::<u8>()).prop_map(|(head, len, fill)| Spec {
+            head,
+            len,
+            fill,
+        })
+    }
+
+    #[derive(Debug, Clone)]
+    struct Spec {
+        head: Vec<u8>,
+        len: usize,
+        fill: u8,
+    }
+
+    impl Spec {
+        fn bytes(&self) -> Vec<u8> {
+            let mut b = self.head.clone();
+            b.resize(self.len, self.fill);
+            b
+        }
+    }
+
+    /// Issue 34: arbitrary payloads, attachments and encodings never panic the decoders, a
+    /// sample is taken only at its exact sizes, decoding allocates a bounded amount whatever
+    /// the input's size, and the hand-over queue holds only samples of the type's size.
+    fn decoders_hold_on_arbitrary_bytes<T: Bridged + PartialEq>() {
+        use proptest::prelude::*;
+        let size = std::mem::size_of::<T>();
+        let encodings = prop_oneof![
+            3 => Just(encoding_of::<T>()),
+            1 => "[ -~]{0,40}".prop_map(|s| Encoding::APPLICATION_OCTET_STREAM.with_schema(s)),
+        ];
+        let valid = (any::<u64>(), any::<i64>()).prop_map(move |(time_wall_ns, sender_wall_offset_ns)| {
+            let a = Attachment {
+                time_wall_ns,
+                sender_wall_offset_ns,
+                layout_version: T::LAYOUT_VERSION,
+                payload_bytes: size as u32,
+            };
+            Spec {
+                head: a.to_bytes().to_vec(),
+                len: Attachment::BYTES,
+                fill: 0,
+            }
+        });
+        let attachments = proptest::option::weighted(0.9, prop_oneof![bytes_near(Attachment::BYTES), valid]);
+        let strategy = (encodings, bytes_near(size), attachments);
+        let clock = WallClock::new();
+        let (tx, rx) = crossbeam::channel::bounded(QUEUE);
+        let shared = Shared::default();
+        let accepted = std::cell::Cell::new(0u32);
+        seeded_runner(2000)
+            .run(&strategy, |(enc, payload, attachment)| {
+                let (payload, attachment) = (payload.bytes(), attachment.as_ref().map(Spec::bytes));
+                let parsed = attachment.as_deref().map(Attachment::from_bytes);
+                if let Some(a) = &attachment {
+                    prop_assert_eq!(parsed.flatten().is_some(), a.len() == Attachment::BYTES);
+                }
+                let (r, allocated_bytes) = counting_alloc::allocated_by(|| {
+                    decode::<T>(&enc, &payload, attachment.as_deref(), &clock)
+                });
+                prop_assert!(
+                    allocated_bytes <= 4096,
+                    "{allocated_bytes} bytes for {} in",
+                    payload.len()
+                );
+                if let Ok(msg) = &r {
+                    accepted.set(accepted.get() + 1);
+                    prop_assert_eq!(payload.len(), size);
+                    prop_assert_eq!(attachment.as_ref().map(Vec::len), Some(Attachment::BYTES));
+                    prop_assert_eq!(msg.as_bytes().len(), size);
+                }
+                shared.offer(&tx, 0, check_shape::<T>, sample(&enc, payload, attachment));
+                for queued in rx.try_iter() {
+                    let Received::Sample { sample, .. } = queued else {
+                        continue;
+                    };
+                    prop_assert_eq!(sample.payload().len(), size);
+                    prop_assert_eq!(sample.attachment().map(ZBytes::len), Some(Attachment::BYTES));
+                }
+                Ok(())
+            })
+            .unwrap();
+        assert!(accepted.get() > 0, "no case reached the decoded path");
+    }
+
+    #[test]
+    fn decoders_hold_on_arbitrary_bytes_pose() {
+        decoders_hold_on_arbitrary_bytes::<Pose>();
+    }
+
+    #[test]
+    fn decoders_hold_on_arbitrary_bytes_other_types() {
+        decoders_hold_on_arbitrary_bytes::<SpotCentroid>();
+        decoders_hold_on_arbitrary_bytes::<TiltSample>();
+        decoders_hold_on_arbitrary_bytes::<StationObservation>();
+        decoders_hold_on_arbitrary_bytes::<ServiceStats>();
     }
 }

@@ -27,8 +27,8 @@ use tspose_ipc_types::{ServiceHealth, ServiceStats, clock_state, health_state, s
 pub use context::ServiceContext;
 pub use error::{NodeError, SendError};
 pub use ports::{
-    FrameBuf, FramePublisher, FrameSubscriber, LoanedFrame, Publisher, Sequenced, SetSequence, Subscriber,
-    WrittenFrame,
+    FrameBuf, FramePublisher, FrameSubscriber, GapCounter, LoanedFrame, Publisher, Sequenced, SetSequence,
+    Subscriber, WrittenFrame,
 };
 pub use predict::WaitMode;
 pub use topics::{TopicSettings, TopicsConfig};
@@ -56,6 +56,9 @@ pub struct Counters {
     pub processed: Cell<u64>,
     pub published: Cell<u64>,
     pub lost_inputs: Cell<u64>,
+    /// Restarts of an input's sender seen in its sequence numbers (not losses; every
+    /// subscriber of the runtime adds to it).
+    pub sender_restarts: std::rc::Rc<Cell<u64>>,
     pub errors: Cell<u64>,
     /// CPU a simulated source spent simulating (rendering), reported apart from the service's own.
     pub sim_cpu_ns: Cell<u64>,
@@ -65,6 +68,10 @@ impl Counters {
     pub fn add(cell: &Cell<u64>, n: u64) {
         cell.set(cell.get().wrapping_add(n));
     }
+}
+
+fn saturated_u32(n: u64) -> u32 {
+    u32::try_from(n).unwrap_or(u32::MAX)
 }
 
 /// What the handler wants next.
@@ -339,6 +346,7 @@ impl Runtime {
             expected_output_rate_hz: h.expected_output_rate_hz,
             errors,
             lost_inputs: lost,
+            sender_restarts: saturated_u32(c.sender_restarts.get()),
             pid: std::process::id(),
             restarts: h.restarts,
             state,
@@ -386,6 +394,7 @@ impl Runtime {
             process_cpu_ns: tspose_time::process_cpu_ns(),
             sim_cpu_ns: c.sim_cpu_ns.get(),
             pid: std::process::id(),
+            sender_restarts: saturated_u32(c.sender_restarts.get()),
             ..ServiceStats::default()
         };
         s.set_service(&self.service);
@@ -568,6 +577,7 @@ impl Runtime {
             processed = self.counters.processed.get(),
             published = self.counters.published.get(),
             lost_inputs = self.counters.lost_inputs.get(),
+            sender_restarts = self.counters.sender_restarts.get(),
             errors = self.counters.errors.get(),
             uptime_s = (monotonic_ns() - self.started_ns) as f64 * 1e-9,
             "{} stopped",
@@ -783,6 +793,40 @@ mod tests {
         assert!(n >= 4, "{n} stats messages");
         assert!(h.ticks > 4000, "{} ticks", h.ticks);
     }
+    /// Issue 34, defect 13: a sample numbered `u64::MAX` is a restart of its sender, reported
+    /// in the stats and health apart from the losses (which it used to add ≈ 1.8e19 to).
+    #[test]
+    fn sender_restarts_are_reported_apart_from_losses() {
+        use tspose_ipc_types::Pose;
+        let instance = format!("restarts{}", std::process::id());
+        let rt = Runtime::new(&instance, "fusion", TopicsConfig::default()).unwrap();
+        let tool = Runtime::new_tool(&instance, "probe", TopicsConfig::default()).unwrap();
+        let (stats, health) = (
+            tool.subscriber::<ServiceStats>(topic::STATS).unwrap(),
+            tool.subscriber::<ServiceHealth>(topic::HEALTH).unwrap(),
+        );
+        let poses = tool.publisher::<Pose>(topic::POSE).unwrap();
+        let sub = rt.subscriber::<Pose>(topic::POSE).unwrap();
+        for sequence in [1, 2, u64::MAX, 3, 5] {
+            poses
+                .send(Pose {
+                    sequence,
+                    ..Pose::default()
+                })
+                .unwrap();
+        }
+        let lost = sub.drain(|_| {}).unwrap();
+        Counters::add(&rt.counters().lost_inputs, lost);
+        assert_eq!((lost, sub.lost(), sub.sender_restarts()), (1, 1, 2));
+        rt.publish_stats();
+        let (mut s, mut h) = (None, None);
+        stats.drain(|m| s = Some(*m)).unwrap();
+        health.drain(|m| h = Some(*m)).unwrap();
+        let (s, h) = (s.unwrap(), h.unwrap());
+        assert_eq!((s.lost_inputs, s.sender_restarts), (1, 2));
+        assert_eq!((h.lost_inputs, h.sender_restarts), (1, 2));
+    }
+
     /// A signal that is no termination request (job control's SIGSTOP/SIGCONT, a debugger
     /// attaching, a handled SIGUSR1) interrupts the WaitSet's wait; the loop goes on.
     #[test]

@@ -9,6 +9,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as IoxPublisher;
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use std::cell::Cell;
@@ -90,16 +91,28 @@ fn frame_service(
     open_pubsub!(b, rt, topic::FRAMES, sizing)
 }
 
-/// A subscriber of a service and the listener it wakes through.
+/// A subscriber of a service, the listener it wakes through and its gap counter.
+struct SubscriberPort<P: IceoryxSend + Debug + ?Sized + 'static, H: ZeroCopySend + Debug + 'static> {
+    subscriber: IoxSubscriber<ipc::Service, P, H>,
+    listener: NodeListener,
+    gaps: GapCounter,
+}
+
+/// The [`SubscriberPort`] of a service: the gap counter sized by the service's own buffer and
+/// history, its restarts summed into the runtime's counters.
 fn subscriber_port<P, H>(
     rt: &Runtime,
     topic: &str,
     factory: PortFactory<ipc::Service, P, H>,
-) -> Result<(IoxSubscriber<ipc::Service, P, H>, NodeListener), NodeError>
+) -> Result<SubscriberPort<P, H>, NodeError>
 where
     P: IceoryxSend + Debug + ?Sized + 'static,
     H: ZeroCopySend + Debug + 'static,
 {
+    let config = factory.static_config();
+    let queued_samples = config.subscriber_max_buffer_size() + config.history_size();
+    let gaps =
+        GapCounter::new(queued_samples as u64).summing_restarts_into(rt.counters().sender_restarts.clone());
     let subscriber = factory
         .subscriber_builder()
         .create()
@@ -107,7 +120,11 @@ where
             topic: topic.into(),
             source,
         })?;
-    Ok((subscriber, rt.listener(topic)?))
+    Ok(SubscriberPort {
+        subscriber,
+        listener: rt.listener(topic)?,
+        gaps,
+    })
 }
 
 /// Messages with a sequence number (for loss counting).
@@ -144,29 +161,97 @@ macro_rules! set_sequence {
 }
 set_sequence!(SpotCentroid, TiltSample, StationObservation, Pose, FrameHeader);
 
+/// The fastest any topic can plausibly run: 200 × the fastest rate designed for (a camera at
+/// 500 fps). A sequence gap larger than this rate allows over the time since the previous
+/// sample (plus what the queue held) is a sender that restarted (or a crafted sequence), not
+/// losses.
+pub const MAX_PLAUSIBLE_RATE_HZ: u64 = 100_000;
+
 /// Sequence-gap counting on the receiving side (and on a replay's, of what it was recorded
-/// with); a restart of the publisher (sequence going back) starts a new count.
-#[derive(Debug, Default)]
+/// with). A jump back, or forward by more than a plausible gap, counts as a restart of the
+/// sender, not as losses: the count goes on from the new number. A plausible gap is what
+/// [`MAX_PLAUSIBLE_RATE_HZ`] allows since the previous sample arrived, plus the samples that
+/// can queue with no time passing (`queued_samples`: the subscriber's buffer and the history).
+/// Sequence 0 means "not numbered" and is not counted. Restarts can also be summed into a
+/// shared counter (the runtime's [`Counters::sender_restarts`]).
+#[derive(Debug)]
 pub struct GapCounter {
-    last: Cell<Option<u64>>,
+    /// The previous sequence and when it arrived (monotonic ns).
+    last: Cell<Option<(u64, u64)>>,
     lost: Cell<u64>,
+    restarts: Cell<u64>,
+    queued_samples: u64,
+    restarts_total: Option<std::rc::Rc<Cell<u64>>>,
+}
+
+impl Default for GapCounter {
+    /// With the queue of a topic of default sizes.
+    fn default() -> Self {
+        Self::new(crate::TopicSettings::default().buffer as u64)
+    }
 }
 
 impl GapCounter {
-    /// The sequence numbers skipped before `seq` (0 for the first).
+    /// A counter for a queue of `queued_samples` (buffer + history).
+    pub fn new(queued_samples: u64) -> Self {
+        Self {
+            last: Cell::new(None),
+            lost: Cell::new(0),
+            restarts: Cell::new(0),
+            queued_samples,
+            restarts_total: None,
+        }
+    }
+
+    /// Also adds every restart to `total`.
+    pub fn summing_restarts_into(mut self, total: std::rc::Rc<Cell<u64>>) -> Self {
+        self.restarts_total = Some(total);
+        self
+    }
+
+    /// The sequence numbers skipped before `seq`, which arrived now (0 for the first).
     pub fn count(&self, seq: u64) -> u64 {
-        let gap = match self.last.get() {
-            Some(prev) if seq > prev + 1 => seq - prev - 1,
-            _ => 0,
+        self.count_at(seq, crate::monotonic_ns())
+    }
+
+    /// As [`Self::count`], `seq` having arrived at `now_ns`.
+    pub fn count_at(&self, seq: u64, now_ns: u64) -> u64 {
+        if seq == 0 {
+            return 0;
+        }
+        let previous = self.last.replace(Some((seq, now_ns)));
+        let Some((prev, prev_ns)) = previous else {
+            return 0;
         };
-        self.lost.set(self.lost.get() + gap);
-        self.last.set(Some(seq));
-        gap
+        let gap = seq.wrapping_sub(prev).wrapping_sub(1);
+        if seq > prev && gap <= self.plausible_gap(now_ns.saturating_sub(prev_ns)) {
+            Counters::add(&self.lost, gap);
+            return gap;
+        }
+        Counters::add(&self.restarts, 1);
+        if let Some(total) = &self.restarts_total {
+            Counters::add(total, 1);
+        }
+        tracing::debug!(prev, seq, "sequence restarted: a new sender, not losses");
+        0
+    }
+
+    /// The largest gap a sender can open in `elapsed_ns` without restarting.
+    fn plausible_gap(&self, elapsed_ns: u64) -> u64 {
+        let by_rate = u128::from(elapsed_ns) * u128::from(MAX_PLAUSIBLE_RATE_HZ) / 1_000_000_000;
+        u64::try_from(by_rate)
+            .unwrap_or(u64::MAX)
+            .saturating_add(self.queued_samples)
     }
 
     /// All the sequence numbers skipped so far.
     pub fn skipped(&self) -> u64 {
         self.lost.get()
+    }
+
+    /// The restarts of the sender seen so far (jumps back or beyond a plausible gap).
+    pub fn restarts(&self) -> u64 {
+        self.restarts.get()
     }
 }
 
@@ -246,12 +331,16 @@ pub struct Subscriber<T: ZeroCopySend + Debug + Copy + 'static> {
 
 impl<T: ZeroCopySend + Debug + Copy + Sequenced + 'static> Subscriber<T> {
     pub(crate) fn create(rt: &Runtime, topic: &str, sizing: Sizing) -> Result<Self, NodeError> {
-        let (subscriber, listener) = subscriber_port(rt, topic, message_service::<T>(rt, topic, sizing)?)?;
+        let SubscriberPort {
+            subscriber,
+            listener,
+            gaps,
+        } = subscriber_port(rt, topic, message_service::<T>(rt, topic, sizing)?)?;
         Ok(Self {
             topic: topic.to_string(),
             subscriber,
             listener,
-            gaps: GapCounter::default(),
+            gaps,
         })
     }
 
@@ -292,7 +381,12 @@ impl<T: ZeroCopySend + Debug + Copy + Sequenced + 'static> Subscriber<T> {
 
     /// Messages lost so far (sequence gaps).
     pub fn lost(&self) -> u64 {
-        self.gaps.lost.get()
+        self.gaps.skipped()
+    }
+
+    /// Restarts of the sender seen so far (not counted as losses).
+    pub fn sender_restarts(&self) -> u64 {
+        self.gaps.restarts()
     }
 }
 
@@ -512,11 +606,15 @@ pub struct FrameSubscriber {
 
 impl FrameSubscriber {
     pub(crate) fn create(rt: &Runtime, sizing: Sizing) -> Result<Self, NodeError> {
-        let (subscriber, listener) = subscriber_port(rt, topic::FRAMES, frame_service(rt, sizing)?)?;
+        let SubscriberPort {
+            subscriber,
+            listener,
+            gaps,
+        } = subscriber_port(rt, topic::FRAMES, frame_service(rt, sizing)?)?;
         Ok(Self {
             subscriber,
             listener,
-            gaps: GapCounter::default(),
+            gaps,
         })
     }
 
@@ -576,7 +674,12 @@ impl FrameSubscriber {
     }
 
     pub fn lost(&self) -> u64 {
-        self.gaps.lost.get()
+        self.gaps.skipped()
+    }
+
+    /// Restarts of the sender seen so far (not counted as losses).
+    pub fn sender_restarts(&self) -> u64 {
+        self.gaps.restarts()
     }
 }
 
@@ -588,7 +691,39 @@ mod tests {
     fn gaps_are_counted_and_restarts_forgiven() {
         let g = GapCounter::default();
         assert_eq!([1, 2, 5, 6, 1, 3].map(|s| g.count(s)), [0, 0, 2, 0, 0, 1]);
-        assert_eq!(g.lost.get(), 3);
+        assert_eq!((g.skipped(), g.restarts()), (3, 1));
+    }
+
+    #[test]
+    fn crafted_sequence_numbers_count_restarts_not_losses() {
+        let total = std::rc::Rc::new(Cell::new(0));
+        let g = GapCounter::new(16).summing_restarts_into(total.clone());
+        let s_ns = 1_000_000_000;
+        // u64::MAX (also twice: `prev + 1` overflowed), then the real sender again.
+        let arrivals = [(1, 0), (2, 1), (u64::MAX, 2), (u64::MAX, 3), (3, 4), (4, 5)];
+        let lost = arrivals.map(|(seq, t_s)| g.count_at(seq, t_s * s_ns));
+        assert_eq!(lost, [0; 6]);
+        assert_eq!((g.skipped(), g.restarts(), total.get()), (0, 3, 3));
+
+        // Beyond the bound after one second: a restart; within it (a stall): losses.
+        let g = GapCounter::new(16);
+        g.count_at(10, 0);
+        assert_eq!(g.count_at(10 + MAX_PLAUSIBLE_RATE_HZ + 18, s_ns), 0);
+        assert_eq!(g.restarts(), 1);
+        let stalled_ns = 10 * s_ns;
+        assert_eq!(
+            g.count_at(10 + 2 * MAX_PLAUSIBLE_RATE_HZ, s_ns + stalled_ns),
+            MAX_PLAUSIBLE_RATE_HZ - 19
+        );
+        // No time passed: the queue's worth, no more.
+        let g = GapCounter::new(16);
+        g.count_at(1, 5);
+        assert_eq!(g.count_at(18, 5), 16);
+        assert_eq!(g.count_at(36, 5), 0);
+        assert_eq!((g.skipped(), g.restarts()), (16, 1));
+        // Unnumbered messages (stats) are not counted.
+        assert_eq!([0, 0, 0].map(|s| g.count_at(s, 6)), [0; 3]);
+        assert_eq!(g.restarts(), 1);
     }
 
     #[test]
