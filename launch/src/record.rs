@@ -12,6 +12,14 @@
 //! complete, the oldest removed past `--keep-total-mb`) and frame reduction
 //! (`--full-frame-every N`: the other frames recorded as a `--window-px` square around the spot,
 //! a frame of that size whose header carries its sensor offset).
+//!
+//! What is written reaches the file at least every `--flush-ms` (a SIGKILL loses at most that:
+//! the file reads up to its last whole record); a finished file is fsynced.
+
+pub mod read;
+mod replay;
+
+pub use replay::{Acquisition, Pace, ReplayArgs, Replayed, read_acquisition, read_acquisition_with, replay};
 
 use anyhow::{Context, Result, bail};
 use mcap::records::MessageHeader;
@@ -19,7 +27,7 @@ use std::collections::BTreeMap;
 use std::io::{BufWriter, Seek, Write};
 use std::path::PathBuf;
 use tspose_ipc_types::{
-    FrameHeader, Pose, SpotCentroid, StationObservation, TiltSample, Truth, Wire, pose_flags, stage, topic,
+    FrameHeader, Pose, SpotCentroid, StationObservation, TiltSample, Truth, Wire, pose_flags, topic,
 };
 use tspose_node::{EventHandler, Flow, Runtime, TopicsConfig, monotonic_ns};
 use tspose_time as clock;
@@ -62,6 +70,10 @@ pub struct RecordArgs {
     /// detector's search window (2 × `roi_half_px`, 64 by default) reproduces its centroids.
     #[arg(long, default_value_t = 64)]
     window_px: u32,
+    /// Hand what was recorded to the file at least this often (ms; with --compress the open
+    /// chunk is closed): a recorder killed loses at most this much.
+    #[arg(long, default_value_t = 500)]
+    flush_ms: u64,
 }
 
 fn schema_text(name: &str) -> String {
@@ -162,6 +174,90 @@ impl<W: Seek> Seek for Counting<W> {
 
 type FileWriter = mcap::Writer<Counting<BufWriter<std::fs::File>>>;
 
+/// The chunk size of compressed recordings (a flush closes a chunk sooner).
+const CHUNK_BYTES: u64 = 4 << 20;
+
+/// How recordings are written. Uncompressed: no chunks, every message is written through
+/// (bounded memory, a file cut short stays readable up to its last whole record, replay maps
+/// the pixels in place). Compressed: LZ4 chunks of ~`chunk_bytes` (readable up to the last
+/// whole chunk).
+fn write_options(compress: bool, chunk_bytes: u64) -> mcap::WriteOptions {
+    mcap::WriteOptions::new()
+        .use_chunks(compress)
+        .compression(compress.then_some(mcap::Compression::Lz4))
+        .chunk_size(Some(chunk_bytes))
+        .profile("tspose")
+        .library(concat!("tspose ", env!("CARGO_PKG_VERSION")))
+}
+
+/// Recordings made in memory as the recorder writes them (tests of the readers).
+#[cfg(test)]
+pub(crate) mod testing {
+    use super::*;
+
+    /// A recording of `messages` (topic, log time, message bytes) with the recorder's
+    /// channels; with `compress`, in LZ4 chunks of ~`chunk_bytes`.
+    pub fn recording(compress: bool, chunk_bytes: u64, messages: &[(&'static str, u64, Vec<u8>)]) -> Vec<u8> {
+        let mut file = std::io::Cursor::new(Vec::new());
+        let mut w = write_options(compress, chunk_bytes).create(&mut file).unwrap();
+        let channels =
+            add_channels(&mut w, &[topic::FRAMES, topic::TILT, topic::STATION, topic::POSE]).unwrap();
+        for (k, (t, log_ns, data)) in messages.iter().enumerate() {
+            let header = MessageHeader {
+                channel_id: channels.ids[t],
+                sequence: k as u32,
+                log_time: *log_ns,
+                publish_time: *log_ns,
+            };
+            w.write_to_known_channel(&header, data).unwrap();
+        }
+        w.finish().unwrap();
+        drop(w);
+        file.into_inner()
+    }
+
+    /// A frame message: its header, then `width`×`height` Mono8 pixels.
+    pub fn frame(sequence: u64, exposure_mid_time_ns: u64, width: u32, height: u32) -> Vec<u8> {
+        let h = FrameHeader {
+            sequence,
+            exposure_mid_time_ns,
+            width_px: width,
+            height_px: height,
+            stride_bytes: width,
+            pixel_format: tspose_ipc_types::pixel_format::MONO8,
+            ..FrameHeader::default()
+        };
+        let mut data = h.as_bytes().to_vec();
+        data.extend((0..width * height).map(|i| (i % 251) as u8));
+        data
+    }
+
+    /// A small recording of each acquisition topic (and poses, which replay leaves out).
+    pub fn small(compress: bool) -> Vec<u8> {
+        let mut messages = Vec::new();
+        for k in 0..6u64 {
+            let t = 1_000_000_000 + k * 10_000_000;
+            messages.push((topic::FRAMES, t, frame(k, t, 8, 4)));
+            let tilt = TiltSample {
+                sequence: k,
+                time_ns: t,
+                ..Default::default()
+            };
+            messages.push((topic::TILT, t + 1, tilt.as_bytes().to_vec()));
+            if k % 2 == 0 {
+                let s = StationObservation {
+                    sequence: k / 2,
+                    time_ns: t,
+                    ..Default::default()
+                };
+                messages.push((topic::STATION, t + 2, s.as_bytes().to_vec()));
+            }
+            messages.push((topic::POSE, t + 3, Pose::default().as_bytes().to_vec()));
+        }
+        recording(compress, 400, &messages)
+    }
+}
+
 /// The files of one recording: one file, or a rotating sequence `<stem>-0001.mcap`, ….
 struct Output {
     base: PathBuf,
@@ -180,6 +276,8 @@ struct Output {
     /// Every file written: (path, messages), in order.
     written: Vec<(PathBuf, u64)>,
     removed: Vec<PathBuf>,
+    /// The fsyncs of finished files under way (rotation does not wait for them).
+    syncing: Vec<(PathBuf, std::thread::JoinHandle<std::io::Result<()>>)>,
 }
 
 impl Output {
@@ -207,16 +305,7 @@ impl Output {
             .with_context(|| format!("cannot create {}", self.current.display()))?;
         self.current_size = Default::default();
         self.current_start_ns = monotonic_ns();
-        // Uncompressed: no chunks, every message is written through (bounded memory, a file
-        // cut short stays readable up to its last whole record, replay maps the pixels in
-        // place). Compressed: LZ4 chunks of ~4 MB (readable up to the last whole chunk).
-        let options = mcap::WriteOptions::new()
-            .use_chunks(self.compress)
-            .compression(self.compress.then_some(mcap::Compression::Lz4))
-            .chunk_size(Some(4 << 20))
-            .profile("tspose")
-            .library(concat!("tspose ", env!("CARGO_PKG_VERSION")));
-        let mut writer = options.create(Counting {
+        let mut writer = write_options(self.compress, CHUNK_BYTES).create(Counting {
             inner: BufWriter::with_capacity(1 << 20, file),
             pos: 0,
             size: self.current_size.clone(),
@@ -238,13 +327,38 @@ impl Output {
                 .is_some_and(|d| monotonic_ns().saturating_sub(self.current_start_ns) >= d)
     }
 
-    /// Finishes the current file (summary written, flushed to the file).
+    /// Finishes the current file: summary written, flushed to the file, fsynced (in the
+    /// background: [`Self::synced`] waits for it).
     fn finish(&mut self, mut writer: FileWriter) -> Result<()> {
         writer.finish()?;
-        drop(writer); // flushes the buffer
+        let file = writer
+            .into_inner()
+            .inner
+            .into_inner()
+            .map_err(|e| e.into_error())
+            .with_context(|| format!("cannot write {}", self.current.display()))?;
         let size = self.current_bytes();
         self.finished.push_back((self.current.clone(), size));
         self.finished_bytes += size;
+        let done: Vec<_> = self.syncing.extract_if(.., |(_, s)| s.is_finished()).collect();
+        Self::joined(done)?;
+        self.syncing
+            .push((self.current.clone(), std::thread::spawn(move || file.sync_all())));
+        Ok(())
+    }
+
+    /// Waits for the finished files' fsyncs.
+    fn synced(&mut self) -> Result<()> {
+        Self::joined(std::mem::take(&mut self.syncing))
+    }
+
+    fn joined(syncs: Vec<(PathBuf, std::thread::JoinHandle<std::io::Result<()>>)>) -> Result<()> {
+        for (path, s) in syncs {
+            match s.join() {
+                Ok(r) => r.with_context(|| format!("cannot fsync {}", path.display()))?,
+                Err(_) => bail!("the fsync of {} panicked", path.display()),
+            }
+        }
         Ok(())
     }
 
@@ -338,17 +452,69 @@ pub fn window_header(h: &FrameHeader, u: f64, v: f64, side: u32) -> Option<Frame
     })
 }
 
-/// Copies the pixels of window `win` (from [`window_header`]) out of frame `h`'s pixels.
-pub fn copy_window(h: &FrameHeader, pixels: &[u8], win: &FrameHeader, out: &mut Vec<u8>) {
-    let (x0, y0) = (
-        (win.offset_x_px - h.offset_x_px) as usize,
-        (win.offset_y_px - h.offset_y_px) as usize,
+/// A Mono8 frame's header matches its pixels: a row is at least as long as it is wide, and
+/// the last row ends inside them.
+pub fn mono8_frame_fits(h: &FrameHeader, pixels_len: usize) -> bool {
+    let (w, hh, stride) = (
+        u64::from(h.width_px),
+        u64::from(h.height_px),
+        u64::from(h.stride_bytes),
     );
+    w > 0 && hh > 0 && stride >= w && (hh - 1) * stride + w <= pixels_len as u64
+}
+
+/// Copies the pixels of window `win` (from [`window_header`]) out of frame `h`'s pixels;
+/// `false` (nothing copied) when the window is not inside the frame or the frame's header does
+/// not match its pixels.
+pub fn copy_window(h: &FrameHeader, pixels: &[u8], win: &FrameHeader, out: &mut Vec<u8>) -> bool {
+    let (Some(x0), Some(y0)) = (
+        win.offset_x_px.checked_sub(h.offset_x_px),
+        win.offset_y_px.checked_sub(h.offset_y_px),
+    ) else {
+        return false;
+    };
+    let inside = u64::from(x0) + u64::from(win.width_px) <= u64::from(h.width_px)
+        && u64::from(y0) + u64::from(win.height_px) <= u64::from(h.height_px);
+    if !inside || !mono8_frame_fits(h, pixels.len()) {
+        return false;
+    }
+    let (x0, y0) = (x0 as usize, y0 as usize);
     let (w, stride) = (win.width_px as usize, h.stride_bytes as usize);
     for y in y0..y0 + win.height_px as usize {
-        let row = &pixels[y * stride + x0..y * stride + x0 + w];
-        out.extend_from_slice(row);
+        out.extend_from_slice(&pixels[y * stride + x0..y * stride + x0 + w]);
     }
+    true
+}
+
+/// What a frame is recorded as.
+enum FrameRecord {
+    Whole,
+    Window,
+    /// Its header does not match its pixels: not recorded.
+    Malformed,
+}
+
+/// The message of frame `h` (header then pixels, whole or its window) in `out`.
+fn frame_message(
+    h: &FrameHeader,
+    pixels: &[u8],
+    reduction: Option<&mut Reduction>,
+    out: &mut Vec<u8>,
+) -> FrameRecord {
+    out.clear();
+    if h.pixel_format == tspose_ipc_types::pixel_format::MONO8 && !mono8_frame_fits(h, pixels.len()) {
+        return FrameRecord::Malformed;
+    }
+    if let Some(win) = reduction.and_then(|r| r.window(h)) {
+        out.extend_from_slice(win.as_bytes());
+        if copy_window(h, pixels, &win, out) {
+            return FrameRecord::Window;
+        }
+        out.clear();
+    }
+    out.extend_from_slice(h.as_bytes());
+    out.extend_from_slice(pixels);
+    FrameRecord::Whole
 }
 
 struct Recorder<'a> {
@@ -365,8 +531,12 @@ struct Recorder<'a> {
     truths: Option<&'a tspose_node::Subscriber<Truth>>,
     counts: BTreeMap<&'static str, u64>,
     windowed_frames: u64,
+    /// Frames whose header does not match their pixels (not recorded).
+    malformed_frames: u64,
     error: Option<anyhow::Error>,
     end_ns: Option<u64>,
+    flush_interval_ns: u64,
+    next_flush_ns: u64,
     buf: Vec<u8>,
 }
 
@@ -429,18 +599,25 @@ impl EventHandler for Recorder<'_> {
                 let buf = &mut self.buf;
                 let reduction = &mut self.reduction;
                 let windowed = &mut self.windowed_frames;
+                let malformed = &mut self.malformed_frames;
                 s.drain(|h, px| {
-                    buf.clear();
-                    match reduction.as_mut().and_then(|r| r.window(h)) {
-                        Some(win) => {
-                            buf.extend_from_slice(win.as_bytes());
-                            copy_window(h, px, &win, buf);
-                            *windowed += 1;
+                    match frame_message(h, px, reduction.as_mut(), buf) {
+                        FrameRecord::Malformed => {
+                            *malformed += 1;
+                            if malformed.is_power_of_two() {
+                                tracing::warn!(
+                                    "frame {}: its header ({}×{}, stride {}) does not match its {} bytes of pixels: not recorded ({malformed} so far)",
+                                    h.sequence,
+                                    h.width_px,
+                                    h.height_px,
+                                    h.stride_bytes,
+                                    px.len()
+                                );
+                            }
+                            return;
                         }
-                        None => {
-                            buf.extend_from_slice(h.as_bytes());
-                            buf.extend_from_slice(px);
-                        }
+                        FrameRecord::Window => *windowed += 1,
+                        FrameRecord::Whole => {}
                     }
                     batch.push((h.sequence, h.exposure_mid_time_ns, std::mem::take(buf)));
                 })
@@ -503,10 +680,24 @@ impl EventHandler for Recorder<'_> {
         }
     }
     fn next_deadline_ns(&mut self) -> Option<u64> {
-        self.end_ns
+        Some(
+            self.end_ns
+                .map_or(self.next_flush_ns, |end| end.min(self.next_flush_ns)),
+        )
     }
-    fn on_deadline(&mut self, _now: u64) -> Flow {
-        Flow::Stop
+    fn on_deadline(&mut self, now_ns: u64) -> Flow {
+        if self.end_ns.is_some_and(|end| now_ns >= end) {
+            return Flow::Stop;
+        }
+        if now_ns >= self.next_flush_ns {
+            self.next_flush_ns = now_ns.saturating_add(self.flush_interval_ns);
+            // Closes the open chunk (--compress) and empties the buffer into the file.
+            if let Some(Err(e)) = self.writer.as_mut().map(|w| w.flush()) {
+                self.error.get_or_insert(e.into());
+                return Flow::Stop;
+            }
+        }
+        Flow::Continue
     }
 }
 
@@ -587,6 +778,7 @@ pub fn record(args: &RecordArgs) -> Result<()> {
         "--keep-total-mb needs --rotate-mb or --rotate-s"
     );
     anyhow::ensure!(args.full_frame_every != Some(0), "--full-frame-every must be ≥ 1");
+    anyhow::ensure!(args.flush_ms > 0, "--flush-ms must be ≥ 1");
     let mut output = Output {
         base: args.output.clone(),
         rotating,
@@ -602,6 +794,7 @@ pub fn record(args: &RecordArgs) -> Result<()> {
         current_start_ns: 0,
         written: Vec::new(),
         removed: Vec::new(),
+        syncing: Vec::new(),
     };
     let (writer, channels) = output.open(&topics)?;
     let mut ls: Vec<tspose_node::Input<'_>> = Vec::new();
@@ -620,6 +813,7 @@ pub fn record(args: &RecordArgs) -> Result<()> {
             .full_frame_every
             .map(|every| Reduction::new(every, args.window_px)),
         windowed_frames: 0,
+        malformed_frames: 0,
         frames: frames.as_ref(),
         spots: spots.as_ref(),
         tilts: tilts.as_ref(),
@@ -629,6 +823,8 @@ pub fn record(args: &RecordArgs) -> Result<()> {
         counts: BTreeMap::new(),
         error: None,
         end_ns: args.duration.map(|d| monotonic_ns() + (d.max(0.0) * 1e9) as u64),
+        flush_interval_ns: args.flush_ms.saturating_mul(1_000_000),
+        next_flush_ns: monotonic_ns().saturating_add(args.flush_ms.saturating_mul(1_000_000)),
         buf: Vec::with_capacity(2 << 20),
     };
     eprintln!(
@@ -637,7 +833,10 @@ pub fn record(args: &RecordArgs) -> Result<()> {
         rec.output.current.display()
     );
     rt.run(&ls, &mut rec)?;
-    let finished = rec.writer.take().map(|w| rec.output.finish(w));
+    let finished = rec
+        .writer
+        .take()
+        .map(|w| rec.output.finish(w).and_then(|()| rec.output.synced()));
     if let Some(e) = rec.error {
         let messages: u64 = rec.output.written.iter().map(|(_, n)| n).sum();
         return Err(e.context(format!(
@@ -651,9 +850,10 @@ pub fn record(args: &RecordArgs) -> Result<()> {
     let lost = frames.as_ref().map_or(0, |f| f.lost());
     let messages: u64 = rec.output.written.iter().map(|(_, n)| n).sum();
     eprintln!(
-        "recorded {:?} (frames lost: {lost}, windowed: {}); {messages} messages in {} file(s), {} removed, {} bytes kept",
+        "recorded {:?} (frames lost: {lost}, windowed: {}, malformed and left out: {}); {messages} messages in {} file(s), {} removed, {} bytes kept",
         rec.counts,
         rec.windowed_frames,
+        rec.malformed_frames,
         rec.output.written.len(),
         rec.output.removed.len(),
         rec.output.finished_bytes,
@@ -661,468 +861,9 @@ pub fn record(args: &RecordArgs) -> Result<()> {
     Ok(())
 }
 
-// ---------------------------------------------------------------------------------------- replay
-
-#[derive(clap::Args)]
-pub struct ReplayArgs {
-    file: PathBuf,
-    #[arg(long, default_value = "demo")]
-    instance: String,
-    /// 1: recorded pace; 2: twice as fast; 0: as fast as possible.
-    #[arg(long, default_value_t = 1.0)]
-    speed: f64,
-    /// Start again at the end (times and sequence numbers keep increasing).
-    #[arg(long)]
-    r#loop: bool,
-    /// Stop after this many frames (default: the file once, or forever with --loop).
-    #[arg(long)]
-    frames: Option<u64>,
-    /// The pipeline is lossless (`[topics] safe_overflow = false`): publishers wait for
-    /// their subscribers instead of overwriting.
-    #[arg(long)]
-    lossless: bool,
-    /// Write `{"frames": …, "recorded_frame_gaps": …, "seconds": …, "frames_per_s": …}` here at
-    /// the end (`recorded_frame_gaps`: frame sequence numbers the recording itself lacks).
-    #[arg(long)]
-    report_json: Option<PathBuf>,
-    /// What paces the messages at `--speed` > 0.
-    #[arg(long, value_enum, default_value_t = Pace::Log)]
-    pace: Pace,
-    /// Keep the replay to these CPUs (`0` or `0,1`), as a camera's reader thread would be.
-    #[arg(long, value_delimiter = ',')]
-    cpus: Vec<usize>,
-}
-
-/// The times a replay publishes at.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Pace {
-    /// The recorder's log times (when it received each message).
-    Log,
-    /// When each source published the message live (its `source_published` stamp).
-    Source,
-    /// Frames at their exposure time plus the recording's median exposure → publish delay, as
-    /// a camera's clock paces them; tilt and station samples as with `source`.
-    Exposure,
-}
-
-/// Replaces each item's log time by its pacing time; `log` where a message lacks the stamp.
-fn pace_items(items: &mut [(u64, Replayed<'_>)], pace: Pace) {
-    if pace == Pace::Log {
-        return;
-    }
-    let published = |r: &Replayed<'_>| match r {
-        Replayed::Frame(h, _) => h.trail.stamps_ns[stage::SOURCE_PUBLISHED],
-        Replayed::Tilt(t) => t.trail.stamps_ns[stage::SOURCE_PUBLISHED],
-        Replayed::Station(s) => s.trail.stamps_ns[stage::SOURCE_PUBLISHED],
-    };
-    if items.iter().any(|(_, r)| published(r) == 0) {
-        tracing::warn!("--pace {pace:?}: some messages carry no source_published stamp; pacing by log times");
-        return;
-    }
-    let mut delays: Vec<u64> = items
-        .iter()
-        .filter_map(|(_, r)| match r {
-            Replayed::Frame(h, _) => Some(published(r).saturating_sub(h.exposure_mid_time_ns)),
-            _ => None,
-        })
-        .collect();
-    delays.sort_unstable();
-    let delay = delays.get(delays.len() / 2).copied().unwrap_or(0);
-    for (t, r) in items.iter_mut() {
-        *t = match (pace, &*r) {
-            (Pace::Exposure, Replayed::Frame(h, _)) => h.exposure_mid_time_ns + delay,
-            _ => published(r),
-        };
-    }
-    // Published in the order of their new times (a sample logged before a frame may now be due
-    // after it).
-    items.sort_by_key(|i| i.0);
-}
-
-/// One acquisition message of a recording (pixels borrowed from the mapped file when the
-/// recording is uncompressed).
-pub enum Replayed<'a> {
-    Frame(FrameHeader, std::borrow::Cow<'a, [u8]>),
-    Tilt(TiltSample),
-    Station(StationObservation),
-}
-
-/// The frame header's size in a recording, from its frame channel's schema ("message = N
-/// header bytes …"): 120 before the header gained its flags, the current size if unsaid.
-fn recorded_frame_header_len(schema: Option<&[u8]>) -> usize {
-    let current = std::mem::size_of::<FrameHeader>();
-    let Some(text) = schema.and_then(|s| std::str::from_utf8(s).ok()) else {
-        return current;
-    };
-    text.split_once("message = ")
-        .and_then(|(_, rest)| rest.split_whitespace().next()?.parse::<usize>().ok())
-        .filter(|&n| n > 0 && n <= current)
-        .unwrap_or(current)
-}
-
-/// A recorded message of `n` bytes, `n` up to the current size: one an older, shorter layout
-/// wrote is read with the fields it lacks zero.
-fn zero_extended<T: Wire>(data: &[u8], n: usize) -> Option<T> {
-    if n == std::mem::size_of::<T>() {
-        return T::from_bytes(data.get(..n)?);
-    }
-    let mut bytes = T::default().as_bytes().to_vec();
-    bytes.get_mut(..n)?.copy_from_slice(data.get(..n)?);
-    T::from_bytes(&bytes)
-}
-
-/// `tspose::StationObservation` was 128 bytes before it gained `time_shift_ns`.
-const STATION_OBSERVATION_V1_LEN: usize = 128;
-
-/// The acquisition messages of a recording, in file (receive) order, with their log times.
-pub fn read_acquisition(bytes: &[u8]) -> Result<Vec<(u64, Replayed<'_>)>> {
-    let options = enumset::enum_set!(mcap::read::Options::IgnoreEndMagic);
-    let stream = mcap::read::RawMessageStream::new_with_options(bytes, options)?;
-    let mut stream = stream;
-    let mut out = Vec::new();
-    let mut header_len: BTreeMap<u16, usize> = BTreeMap::new();
-    let mut unreadable = 0usize;
-    loop {
-        let next = stream.next();
-        let Some(item) = next else { break };
-        let msg = match item {
-            Ok(m) => m,
-            // A recording cut short (crash, SIGKILL): keep what came before.
-            Err(e) => {
-                tracing::warn!("recording ends early: {e}");
-                break;
-            }
-        };
-        let Some(ch) = stream.get_channel(msg.header.channel_id) else {
-            continue;
-        };
-        let log = msg.header.log_time;
-        if ch.topic == "/frames" {
-            let n = *header_len
-                .entry(msg.header.channel_id)
-                .or_insert_with(|| recorded_frame_header_len(ch.schema.as_deref().map(|s| &s.data[..])));
-            if let Some(h) = zero_extended::<FrameHeader>(&msg.data, n) {
-                let pixels = match msg.data {
-                    std::borrow::Cow::Borrowed(b) => std::borrow::Cow::Borrowed(&b[n..]),
-                    std::borrow::Cow::Owned(v) => std::borrow::Cow::Owned(v[n..].to_vec()),
-                };
-                out.push((log, Replayed::Frame(h, pixels)));
-            } else {
-                unreadable += 1;
-            }
-            continue;
-        }
-        let data: &[u8] = &msg.data;
-        match ch.topic.as_str() {
-            "/tilt" => match TiltSample::from_bytes(data) {
-                Some(t) => out.push((log, Replayed::Tilt(t))),
-                None => unreadable += 1,
-            },
-            "/station" => {
-                let known = data.len() == STATION_OBSERVATION_V1_LEN
-                    || data.len() == std::mem::size_of::<StationObservation>();
-                match zero_extended::<StationObservation>(data, data.len()).filter(|_| known) {
-                    Some(s) => out.push((log, Replayed::Station(s))),
-                    None => unreadable += 1,
-                }
-            }
-            _ => {}
-        }
-    }
-    if unreadable > 0 {
-        tracing::warn!("{unreadable} recorded messages of an unknown size were left out");
-    }
-    Ok(out)
-}
-
-struct Player<'a> {
-    rt: &'a Runtime,
-    items: Vec<(u64, Replayed<'a>)>,
-    next: usize,
-    lap: u64,
-    lap_span_ns: u64,
-    /// Per topic (frames, tilt, station): sequences per lap, so laps continue without gaps.
-    seq_span: [u64; 3],
-    start_wall_ns: u64,
-    first_log: u64,
-    speed: f64,
-    looping: bool,
-    frames_left: u64,
-    frames: tspose_node::FramePublisher,
-    tilts: tspose_node::Publisher<TiltSample>,
-    stations: tspose_node::Publisher<StationObservation>,
-    published_frames: u64,
-    /// Frame sequence numbers missing from the recording itself (the live camera's losses).
-    recorded_frame_gaps: tspose_node::ports::GapCounter,
-}
-
-impl Player<'_> {
-    fn due_ns(&self) -> u64 {
-        if self.speed <= 0.0 {
-            return 0;
-        }
-        let log = self.items[self.next].0.saturating_sub(self.first_log) + self.lap * self.lap_span_ns;
-        self.start_wall_ns + (log as f64 / self.speed) as u64
-    }
-
-    fn publish_one(&mut self) {
-        let dt = self.lap * self.lap_span_ns;
-        let ds = |i: usize| self.lap * self.seq_span[i];
-        let counters = self.rt.counters();
-        let now = monotonic_ns();
-        let fresh = |trail: &mut tspose_ipc_types::StageTrail| {
-            *trail = Default::default();
-            trail.stamp(stage::ACQUIRED, now);
-        };
-        match &self.items[self.next].1 {
-            Replayed::Frame(h, px) => {
-                let mut h = *h;
-                h.sequence += ds(0);
-                h.exposure_mid_time_ns += dt;
-                let r = self.frames.publish(counters, px.len(), |header, pixels| {
-                    *header = h;
-                    let copy_started_ns = monotonic_ns();
-                    if pixels.write_from(px).is_none() {
-                        return false;
-                    }
-                    // Complete in (shared) host memory now, as a zero-copy camera's frame would be.
-                    header.trail = Default::default();
-                    header.trail.stamp(stage::COPY_STARTED, copy_started_ns);
-                    header.trail.stamp(stage::ACQUIRED, monotonic_ns());
-                    true
-                });
-                if let Err(e) = r {
-                    tracing::warn!("{e}");
-                }
-                self.published_frames += 1;
-                self.recorded_frame_gaps.count(h.sequence);
-                self.frames_left = self.frames_left.saturating_sub(1);
-            }
-            Replayed::Tilt(t) => {
-                let mut t = *t;
-                t.sequence += ds(1);
-                t.time_ns += dt;
-                fresh(&mut t.trail);
-                if let Err(e) = self.tilts.publish(counters, stage::SOURCE_PUBLISHED, t) {
-                    tracing::warn!("tilt {}: {e}", t.sequence);
-                }
-            }
-            Replayed::Station(s) => {
-                let mut s = *s;
-                s.sequence += ds(2);
-                s.time_ns += dt;
-                fresh(&mut s.trail);
-                if let Err(e) = self.stations.publish(counters, stage::SOURCE_PUBLISHED, s) {
-                    tracing::warn!("station {}: {e}", s.sequence);
-                }
-            }
-        }
-        self.next += 1;
-        if self.next == self.items.len() && self.looping {
-            self.next = 0;
-            self.lap += 1;
-        }
-    }
-}
-
-impl EventHandler for Player<'_> {
-    fn next_deadline_ns(&mut self) -> Option<u64> {
-        (self.next < self.items.len() && self.frames_left > 0).then(|| self.due_ns())
-    }
-    fn on_deadline(&mut self, now_ns: u64) -> Flow {
-        while self.next < self.items.len() && self.frames_left > 0 && self.due_ns() <= now_ns {
-            self.publish_one();
-        }
-        if self.next >= self.items.len() || self.frames_left == 0 {
-            Flow::Stop
-        } else {
-            Flow::Continue
-        }
-    }
-}
-
-pub fn replay(args: &ReplayArgs) -> Result<()> {
-    crate::launchfile::check_instance(&args.instance)?;
-    if !args.cpus.is_empty() {
-        tspose_node::affinity::pin_to(&args.cpus).context("--cpus")?;
-    }
-    anyhow::ensure!(args.speed >= 0.0 && args.speed.is_finite(), "--speed must be ≥ 0");
-    let file =
-        std::fs::File::open(&args.file).with_context(|| format!("cannot open {}", args.file.display()))?;
-    // SAFETY: the recording is only read; a file truncated while mapped would fault, which a
-    // replay of a finished recording does not meet.
-    // Populated: the page tables are set up front, so that a frame's copy at its due time does
-    // not fault in its pages one by one.
-    let map = unsafe { memmap2::MmapOptions::new().populate().map(&file) }
-        .with_context(|| format!("cannot map {}", args.file.display()))?;
-    let mut items = read_acquisition(&map).with_context(|| format!("reading {}", args.file.display()))?;
-    pace_items(&mut items, args.pace);
-    if items.is_empty() {
-        bail!("{}: no frames, tilt or station messages", args.file.display());
-    }
-    let max_frame = items
-        .iter()
-        .filter_map(|(_, r)| {
-            if let Replayed::Frame(_, px) = r {
-                Some(px.len())
-            } else {
-                None
-            }
-        })
-        .max()
-        .unwrap_or(1);
-    let first_log = items.iter().map(|i| i.0).min().unwrap_or(0);
-    let last_log = items.iter().map(|i| i.0).max().unwrap_or(0);
-    let mut ranges = [(u64::MAX, 0u64); 3];
-    for (_, r) in &items {
-        let (i, seq) = match r {
-            Replayed::Frame(h, _) => (0, h.sequence),
-            Replayed::Tilt(t) => (1, t.sequence),
-            Replayed::Station(s) => (2, s.sequence),
-        };
-        ranges[i] = (ranges[i].0.min(seq), ranges[i].1.max(seq));
-    }
-    let seq_span = ranges.map(|(lo, hi)| if hi >= lo { hi - lo + 1 } else { 0 });
-    // Times advance by the recording's span plus one frame period per lap.
-    let frame_times: Vec<u64> = items
-        .iter()
-        .filter_map(|(_, r)| {
-            if let Replayed::Frame(h, _) = r {
-                Some(h.exposure_mid_time_ns)
-            } else {
-                None
-            }
-        })
-        .collect();
-    let period = if frame_times.len() > 1 {
-        (frame_times[frame_times.len() - 1] - frame_times[0]) / (frame_times.len() as u64 - 1)
-    } else {
-        10_000_000
-    };
-    let sensor_span = items.iter().map(|(_, r)| sensor_time(r)).max().unwrap_or(0)
-        - items.iter().map(|(_, r)| sensor_time(r)).min().unwrap_or(0);
-    let topics = TopicsConfig {
-        safe_overflow: !args.lossless,
-        ..TopicsConfig::default()
-    };
-    let rt = Runtime::new(&args.instance, &format!("replay-{}", std::process::id()), topics)?;
-    let frames = rt.frame_publisher(max_frame)?;
-    let tilts = rt.publisher::<TiltSample>(topic::TILT)?;
-    let stations = rt.publisher::<StationObservation>(topic::STATION)?;
-    let mut player = Player {
-        rt: &rt,
-        lap_span_ns: (last_log - first_log).max(sensor_span) + period,
-        items,
-        next: 0,
-        lap: 0,
-        seq_span,
-        start_wall_ns: monotonic_ns(),
-        first_log,
-        speed: args.speed,
-        looping: args.r#loop,
-        // Without --frames: the whole file (including the tilt and station samples after its
-        // last frame), or forever with --loop.
-        frames_left: args.frames.unwrap_or(u64::MAX),
-        frames,
-        tilts,
-        stations,
-        published_frames: 0,
-        recorded_frame_gaps: Default::default(),
-    };
-    let t0 = std::time::Instant::now();
-    rt.run(&[], &mut player)?;
-    let s = t0.elapsed().as_secs_f64();
-    let fps = player.published_frames as f64 / s.max(1e-9);
-    eprintln!(
-        "replayed {} frames in {s:.2} s ({fps:.0} frames/s)",
-        player.published_frames
-    );
-    if let Some(path) = &args.report_json {
-        let j = serde_json::json!({
-            "frames": player.published_frames,
-            "recorded_frame_gaps": player.recorded_frame_gaps.skipped(),
-            "seconds": s,
-            "frames_per_s": fps,
-        });
-        std::fs::write(path, j.to_string()).with_context(|| format!("cannot write {}", path.display()))?;
-    }
-    Ok(())
-}
-
-fn sensor_time(r: &Replayed<'_>) -> u64 {
-    match r {
-        Replayed::Frame(h, _) => h.exposure_mid_time_ns,
-        Replayed::Tilt(t) => t.time_ns,
-        Replayed::Station(s) => s.time_ns,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_recording_made_before_the_frame_header_had_flags_still_reads() {
-        let old = b"tspose::FrameHeader: little-endian #[repr(C)] struct, layout in ipc-types/README.md \
-                    of tspose (type name `tspose::FrameHeader`); message = 120 header bytes then \
-                    width\xc2\xb7height Mono8 pixels";
-        assert_eq!(recorded_frame_header_len(Some(old)), 120);
-        let now = schema_text("tspose::FrameHeader");
-        assert_eq!(recorded_frame_header_len(Some(now.as_bytes())), 128);
-        assert_eq!(recorded_frame_header_len(None), 128);
-        let h = FrameHeader {
-            sequence: 7,
-            width_px: 2,
-            flags: 1,
-            ..FrameHeader::default()
-        };
-        let mut data = h.as_bytes()[..120].to_vec();
-        data.extend([9, 9]);
-        let read = zero_extended::<FrameHeader>(&data, 120).unwrap();
-        assert_eq!((read.sequence, read.width_px, read.flags), (7, 2, 0));
-        assert!(zero_extended::<FrameHeader>(&data[..100], 120).is_none());
-    }
-
-    #[test]
-    fn station_messages_recorded_before_the_time_shift_still_read() {
-        let mut file = std::io::Cursor::new(Vec::new());
-        let mut w = mcap::Writer::new(&mut file).unwrap();
-        let channels = add_channels(&mut w, &[topic::STATION]).unwrap();
-        let id = channels.ids[topic::STATION];
-        let s = StationObservation {
-            sequence: 3,
-            slope_distance_m: 20.0,
-            time_shift_ns: -2_400_000,
-            ..StationObservation::default()
-        };
-        let bytes = s.as_bytes();
-        for (k, data) in [&bytes[..STATION_OBSERVATION_V1_LEN], bytes, &bytes[..100]]
-            .into_iter()
-            .enumerate()
-        {
-            let header = mcap::records::MessageHeader {
-                channel_id: id,
-                sequence: k as u32,
-                log_time: k as u64,
-                publish_time: k as u64,
-            };
-            w.write_to_known_channel(&header, data).unwrap();
-        }
-        w.finish().unwrap();
-        drop(w);
-        let read = read_acquisition(file.get_ref()).unwrap();
-        let stations: Vec<&StationObservation> = read
-            .iter()
-            .filter_map(|(_, r)| match r {
-                Replayed::Station(s) => Some(s),
-                _ => None,
-            })
-            .collect();
-        // The 100-byte one is refused (and counted), not read as garbage.
-        assert_eq!(stations.len(), 2);
-        assert_eq!((stations[0].sequence, stations[0].time_shift_ns), (3, 0));
-        assert_eq!(*stations[1], s);
-    }
 
     #[test]
     fn windows_are_cut_inside_the_frame_and_keep_sensor_offsets() {
@@ -1151,7 +892,7 @@ mod tests {
             (16, 16, 16, 242, 133, 7)
         );
         let mut out = Vec::new();
-        copy_window(&h, &px, &w, &mut out);
+        assert!(copy_window(&h, &px, &w, &mut out));
         assert_eq!(out.len(), 256);
         // Window pixel (x, y) is frame pixel (42 + x, 33 + y).
         assert_eq!(out[5 * 16 + 3], px[(33 + 5) * 104 + 42 + 3]);
@@ -1171,6 +912,60 @@ mod tests {
         assert!(window_header(&h, 150.0, 140.0, 16).is_none());
         assert!(window_header(&h, f64::NAN, 140.0, 16).is_none());
         assert!(window_header(&h, 250.0, 140.0, 128).is_none());
+    }
+
+    /// Issue 34, defect 6: the recorder panicked (`range start index 26304 out of range for slice
+    /// of length 100`) cutting the window of a frame whose header does not match its payload.
+    #[test]
+    fn a_frame_whose_header_does_not_match_its_payload_is_counted_and_skipped() {
+        let mono8 = |width_px, height_px, stride_bytes, sequence| FrameHeader {
+            width_px,
+            height_px,
+            stride_bytes,
+            sequence,
+            pixel_format: tspose_ipc_types::pixel_format::MONO8,
+            ..Default::default()
+        };
+        // A 320×240 header over 100 bytes of pixels, to be windowed around (160, 82).
+        let (h, px) = (mono8(320, 240, 320, 2), vec![7u8; 100]);
+        let win = window_header(&h, 160.0, 82.0, 64).unwrap();
+        let mut out = Vec::new();
+        assert!(!copy_window(&h, &px, &win, &mut out));
+        assert!(out.is_empty());
+        let mut r = Reduction::new(10, 64);
+        assert!(r.window(&mono8(320, 240, 320, 1)).is_none()); // the 1st frame: whole
+        r.on_spot(&SpotCentroid {
+            frame_sequence: 1,
+            u_px: 160.0,
+            v_px: 82.0,
+            flags: tspose_ipc_types::spot_flags::VALID,
+            ..Default::default()
+        });
+        assert!(matches!(
+            frame_message(&h, &px, Some(&mut r), &mut out),
+            FrameRecord::Malformed
+        ));
+        assert!(out.is_empty());
+        // Whole, too: a stride shorter than a row, no rows, a last row past the pixels.
+        for bad in [mono8(100, 1, 99, 3), mono8(0, 0, 0, 3), mono8(10, 10, 10, 3)] {
+            assert!(matches!(
+                frame_message(&bad, &px[..99], None, &mut out),
+                FrameRecord::Malformed
+            ));
+        }
+        // Frames that fit are recorded: the last row may stop at its width.
+        let (fits, px) = (mono8(10, 10, 11, 4), vec![7u8; 9 * 11 + 10]);
+        assert!(matches!(
+            frame_message(&fits, &px, None, &mut out),
+            FrameRecord::Whole
+        ));
+        assert_eq!(out.len(), std::mem::size_of::<FrameHeader>() + 9 * 11 + 10);
+        let (h, px) = (mono8(320, 240, 320, 2), vec![7u8; 320 * 240]);
+        assert!(matches!(
+            frame_message(&h, &px, Some(&mut r), &mut out),
+            FrameRecord::Window
+        ));
+        assert_eq!(out.len(), std::mem::size_of::<FrameHeader>() + 64 * 64);
     }
 
     #[test]
