@@ -190,3 +190,89 @@ fn emulator_ports_exist_at_run_time() {
     assert!(d.row("camera", "device").contains("simulated"));
     assert!(d.row("station-emulator", "device").contains("simulated"));
 }
+
+/// `tspose doctor` on a launch file of this text: success, stdout, stderr.
+fn doctor_text(name: &str, text: &str) -> (bool, String, String) {
+    let dir = std::env::temp_dir().join(format!("tspose-doctor-test-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("launch.toml");
+    std::fs::write(&path, text).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tspose"))
+        .arg("doctor")
+        .arg(&path)
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout).to_string(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    );
+    println!("{stdout}{stderr}");
+    (out.status.success(), stdout, stderr)
+}
+
+#[test]
+fn doctor_prints_the_computed_shared_memory_figure() {
+    let spot = "[[service]]\nname = \"spot\"\nkind = \"spot\"\n";
+    // The spot topic: 8 subscribers · (60000 queued + 2 borrowed) centroids, each at least
+    // its message size, for the spot service's publisher.
+    let text = format!("instance = \"doctor\"\n[topics.spot]\nbuffer = 60000\n{spot}");
+    let (ok, stdout, _) = doctor_text("shm", &text);
+    assert!(ok, "{stdout}");
+    let d = Doctor { ok, stdout };
+    let row = d.row("(system)", "shared memory");
+    let need_mib: f64 = row
+        .split("need ≈ ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no figure in {row}"));
+    let lower_bytes = 8 * 60_002 * std::mem::size_of::<tspose_ipc_types::SpotCentroid>();
+    assert!(
+        need_mib * 1_048_576.0 >= lower_bytes as f64,
+        "{need_mib} MiB < {lower_bytes} bytes: {row}"
+    );
+    // Sizes past any machine are the launch file's error, naming the key.
+    let text = format!(
+        "instance = \"doctor\"\n[topics.frames]\nbuffer = 1000000000\nmax_subscribers = 100000\n{spot}"
+    );
+    let (ok, _, stderr) = doctor_text("shm-huge", &text);
+    assert!(!ok);
+    assert!(
+        stderr.contains("[topics.frames]") && stderr.contains("buffer"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn doctor_warns_on_a_non_loopback_live_view_address() {
+    let view = |address: &str| {
+        format!(
+            "instance = \"doctor\"\n[[service]]\nname = \"view\"\nkind = \"foxglove\"\n\
+             config = {{ address = \"{address}\" }}\n"
+        )
+    };
+    let (ok, stdout, _) = doctor_text("view-any", &view("0.0.0.0"));
+    assert!(ok, "a warning is not a failure: {stdout}");
+    let d = Doctor { ok, stdout };
+    let row = d.row("view", "address");
+    assert!(
+        row.contains("warn") && row.contains("0.0.0.0") && row.contains("127.0.0.1"),
+        "{row}"
+    );
+    let (ok, stdout, _) = doctor_text("view-loopback", &view("127.0.0.1"));
+    let d = Doctor { ok, stdout };
+    assert!(d.ok && d.row("view", "address").contains(" ok "), "{}", d.stdout);
+}
+
+#[test]
+fn doctor_says_how_to_turn_the_geocom_crc_off() {
+    // Whatever the default, a station with the CRC on is told how to turn it off.
+    let with_crc = station("/dev/null", 19200).replace("baud = 19200", "baud = 19200, crc = true");
+    let d = doctor("crc", &with_crc);
+    let row = d.row("station", "crc");
+    assert!(
+        row.contains("[config.geocom]") && row.contains("crc = false"),
+        "{row}"
+    );
+}

@@ -3,13 +3,16 @@
 //! per device service, its serial port (exists, may be opened read/write, is a terminal) and
 //! the instrument itself through the service's own driver (GeoCOM: name, serial number and
 //! firmware; HCA / Nivel: one valid frame; GenICam: the camera opens with the configured pixel
-//! format and region), each bounded in time; then the system: room in `/dev/shm` for the
-//! topics, and the PM QoS request of `[realtime]`. One table; every failure says the fix.
+//! format and region), each bounded in time; a warning for a live view served beyond loopback;
+//! then the system: room in `/dev/shm` for the topics (the figure computed from the message
+//! and frame sizes, [`crate::launchfile::shm`]), and the PM QoS request of `[realtime]`. One
+//! table; every failure says the fix; warnings do not fail.
 //!
 //! Doctor has no run directory: `${run_dir}` expands to a temporary one, and a port there
 //! (an emulator service's link) is reported as provided at run time.
 
-use crate::launchfile::LaunchFile;
+use crate::launchfile::{LaunchFile, shm};
+use crate::registry::Ports;
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -34,6 +37,8 @@ pub struct DoctorArgs {
 pub enum Outcome {
     Ok,
     Fail,
+    /// Works, but think twice (the fix column says why); not a failure.
+    Warn,
     /// Nothing to check (simulated, not configured, provided at run time).
     Skip,
 }
@@ -43,6 +48,7 @@ impl Outcome {
         match self {
             Self::Ok => "ok",
             Self::Fail => "FAIL",
+            Self::Warn => "warn",
             Self::Skip => "skip",
         }
     }
@@ -88,10 +94,14 @@ impl Rows {
     }
 
     fn fail(&mut self, service: &str, check: &'static str, f: Failure) {
+        self.with_fix(service, check, Outcome::Fail, f);
+    }
+
+    fn with_fix(&mut self, service: &str, check: &'static str, outcome: Outcome, f: Failure) {
         self.rows.push(Row {
             service: service.to_string(),
             check,
-            outcome: Outcome::Fail,
+            outcome,
             detail: f.detail,
             fix: f.fix,
         });
@@ -123,7 +133,10 @@ pub fn run(args: &DoctorArgs) -> Result<()> {
     if failed > 0 {
         bail!("{failed} check(s) failed");
     }
-    println!("all checks passed");
+    match rows.iter().filter(|r| r.outcome == Outcome::Warn).count() {
+        0 => println!("all checks passed"),
+        n => println!("all checks passed, {n} warning(s)"),
+    }
     Ok(())
 }
 
@@ -169,20 +182,24 @@ pub fn diagnose(lf: &LaunchFile, run_dir: &Path, device_budget: Duration) -> Vec
         emulators: &emulators,
         budget: device_budget,
     };
-    for (entry, ctx) in lf.services.iter().zip(&contexts) {
+    // The ports of the services whose config passed (for the shared memory).
+    let mut checked_ports: Vec<(usize, Ports)> = Vec::new();
+    for (i, (entry, ctx)) in lf.services.iter().zip(&contexts).enumerate() {
         let name = entry.name.as_str();
-        let checked = crate::registry::kind(&entry.kind).and_then(|k| k.check(ctx));
-        if let Err(e) = checked {
-            let genicam_missing =
-                !tspose_camera::GENICAM_BUILT && format!("{e:#}").contains(tspose_camera::GENICAM_MISSING);
-            let fix = if genicam_missing {
-                "rebuild with the camera: `cargo build --release -p tspose --features genicam` \
-                 (Debian libaravis-dev, libusb-1.0-0-dev)"
-            } else {
-                "correct this service's config in the launch file (the message names the key)"
-            };
-            rows.fail(name, "config", failure(format!("{e:#}"), fix));
-            continue;
+        match crate::registry::kind(&entry.kind).and_then(|k| k.check(ctx)) {
+            Ok(ports) => checked_ports.push((i, ports)),
+            Err(e) => {
+                let genicam_missing = !tspose_camera::GENICAM_BUILT
+                    && format!("{e:#}").contains(tspose_camera::GENICAM_MISSING);
+                let fix = if genicam_missing {
+                    "rebuild with the camera: `cargo build --release -p tspose --features genicam` \
+                     (Debian libaravis-dev, libusb-1.0-0-dev)"
+                } else {
+                    "correct this service's config in the launch file (the message names the key)"
+                };
+                rows.fail(name, "config", failure(format!("{e:#}"), fix));
+                continue;
+            }
         }
         rows.push(
             name,
@@ -194,6 +211,7 @@ pub fn diagnose(lf: &LaunchFile, run_dir: &Path, device_budget: Duration) -> Vec
             "station" => station(&mut rows, name, ctx, &env),
             "inclinometer" => inclinometer(&mut rows, name, ctx, &env),
             "camera" => camera(&mut rows, name, ctx),
+            "foxglove" => live_view(&mut rows, name, ctx),
             "emulator" => {
                 let what = ctx
                     .config::<EmulatorConfig>()
@@ -204,7 +222,10 @@ pub fn diagnose(lf: &LaunchFile, run_dir: &Path, device_budget: Duration) -> Vec
             _ => {}
         }
     }
-    rows.result("(system)", "shared memory", shared_memory(lf, &contexts));
+    let services = checked_ports
+        .iter()
+        .map(|(i, ports)| (&lf.services[*i], &contexts[*i], ports));
+    rows.result("(system)", "shared memory", shared_memory(lf, services));
     pm_qos(&mut rows, lf);
     rows.rows
 }
@@ -250,6 +271,15 @@ fn station(rows: &mut Rows, service: &str, ctx: &ServiceContext, env: &Env) {
         (StationSourceKind::Geocom, Some(g)) => g,
         _ => return simulated(rows, service),
     };
+    // The key of `tspose_station::GeocomSourceConfig::crc`.
+    let crc = if g.crc {
+        "on (geocom.crc = true): requests carry a CRC-16 and replies must; for an instrument \
+         without CRC set `crc = false` in [config.geocom]"
+    } else {
+        "off (geocom.crc = false): a digit changed on the line passes unseen; if the instrument \
+         supports it set `crc = true` in [config.geocom]"
+    };
+    rows.push(service, "crc", Outcome::Ok, format!("GeoCOM CRC-16 {crc}"));
     let link = g.link();
     let target = link_target(&link);
     if let Some(r) = env.provided(&target) {
@@ -362,6 +392,41 @@ fn inclinometer(rows: &mut Rows, service: &str, ctx: &ServiceContext, env: &Env)
     rows.result(service, "sensor", result);
 }
 
+/// The live view's address: anything but loopback serves every frame and pose to the network.
+fn live_view(rows: &mut Rows, service: &str, ctx: &ServiceContext) {
+    let Ok(c) = ctx.config::<tspose_foxglove::FoxgloveConfig>() else {
+        return;
+    };
+    let loopback = c
+        .address
+        .parse::<std::net::IpAddr>()
+        .is_ok_and(|a| a.is_loopback());
+    if loopback {
+        return rows.push(
+            service,
+            "address",
+            Outcome::Ok,
+            format!("{}:{}: loopback only", c.address, c.port),
+        );
+    }
+    rows.with_fix(
+        service,
+        "address",
+        Outcome::Warn,
+        failure(
+            format!(
+                "{}:{}: the live view (frames, poses, the pipeline's health) is served beyond this host",
+                c.address, c.port
+            ),
+            format!(
+                "bind `address = \"127.0.0.1\"` and reach it through a tunnel (`ssh -L {0}:127.0.0.1:{0} HOST`), \
+                 or keep {1}:{0} behind a firewall",
+                c.port, c.address
+            ),
+        ),
+    );
+}
+
 fn camera(rows: &mut Rows, service: &str, ctx: &ServiceContext) {
     let Ok(c) = ctx.config::<CameraConfig>() else {
         return;
@@ -467,68 +532,32 @@ fn geocom_failure(e: &InfoError, link: &LinkConfig, crc: bool) -> Failure {
     failure(e.to_string(), fix)
 }
 
-/// iceoryx2 preallocates every publisher's samples in `/dev/shm`: the frame topic dominates
-/// (subscribers · (buffer + 2 borrowed) + 2 loaned frames of width · height bytes a camera).
-fn shared_memory(lf: &LaunchFile, contexts: &[ServiceContext]) -> Result<String, Failure> {
-    const SMALL_TOPICS_BYTES: u64 = 16 << 20;
+/// The topics' shared memory as `tspose run` computes it (and refuses), against `/dev/shm`.
+fn shared_memory<'a>(
+    lf: &LaunchFile,
+    services: impl IntoIterator<Item = (&'a crate::launchfile::ServiceEntry, &'a ServiceContext, &'a Ports)>,
+) -> Result<String, Failure> {
     const MIB: f64 = 1_048_576.0;
-    let mut frame_bytes = 0u64;
-    for (entry, ctx) in lf.services.iter().zip(contexts) {
-        if entry.kind != "camera" {
-            continue;
-        }
-        let Ok(c) = ctx.config::<CameraConfig>() else {
-            continue;
-        };
-        frame_bytes += camera_frame_bytes(&c, ctx).unwrap_or(0);
-    }
-    let f = &lf.topics.frames;
-    let frames = (f.max_subscribers * (f.buffer + 2) + 2) as u64;
-    let need = frames * frame_bytes + SMALL_TOPICS_BYTES;
-    let shm = "/dev/shm";
-    let st = rustix::fs::statvfs(shm).map_err(|e| {
+    let fix = "enlarge /dev/shm (`sudo mount -o remount,size=2G /dev/shm`, a tmpfs line in /etc/fstab; \
+               Docker: `--shm-size`), remove iceoryx2 files of crashed runs, or lower the named topic's \
+               max_subscribers / buffer / history";
+    let need = shm::need(lf, services).map_err(|e| failure(format!("{e:#}"), fix))?;
+    let free = shm::free_bytes().map_err(|e| {
         failure(
-            format!("{shm}: {e}"),
+            format!("{e:#}"),
             "mount a tmpfs on /dev/shm (iceoryx2 keeps its topics there)",
         )
     })?;
-    let free = st.f_bavail.saturating_mul(st.f_frsize);
-    let frames_text = if frame_bytes == 0 {
-        "no camera service".to_string()
-    } else {
-        format!("{frames} frames of {:.1} MiB", frame_bytes as f64 / MIB)
-    };
     let text = format!(
-        "{shm}: {:.0} MiB free, the topics need ≈ {:.0} MiB ({frames_text})",
+        "{}: {:.0} MiB free, the topics need {}",
+        shm::SHM_DIR,
         free as f64 / MIB,
-        need as f64 / MIB,
+        need.describe()
     );
-    if free < need {
-        return Err(failure(
-            text,
-            "enlarge /dev/shm (`sudo mount -o remount,size=2G /dev/shm`, a tmpfs line in /etc/fstab; \
-             Docker: `--shm-size`), remove iceoryx2 files of crashed runs, or lower \
-             [topics.frames] max_subscribers / buffer",
-        ));
+    match need.check_fits(free) {
+        Ok(()) => Ok(text),
+        Err(e) => Err(failure(format!("{e:#}"), fix)),
     }
-    Ok(text)
-}
-
-/// Bytes of one Mono8 frame of a camera service (None: unknown).
-fn camera_frame_bytes(c: &CameraConfig, ctx: &ServiceContext) -> Option<u64> {
-    let (w, h) = match c.source {
-        CameraSourceKind::Sim => {
-            let scene = tspose_sim::Scene::load_relative_to(ctx.scene_path.as_ref()?, &ctx.base_dir).ok()?;
-            let cal = scene.true_calibration().ok()?;
-            (cal.camera().width_px, cal.camera().height_px)
-        }
-        // Without a configured region the camera keeps its own: a 1280×1024 sensor assumed.
-        CameraSourceKind::Genicam => {
-            let g = c.genicam.as_ref()?;
-            (g.width_px.unwrap_or(1280), g.height_px.unwrap_or(1024))
-        }
-    };
-    Some(u64::from(w) * u64::from(h))
 }
 
 fn pm_qos(rows: &mut Rows, lf: &LaunchFile) {

@@ -1,10 +1,16 @@
-//! A launch file made ready to run: a run directory with the scene and one spec file per
-//! service, the [`ServicePlan`]s the supervisor starts, the launcher's own node, and the
-//! real-time settings held while the run lasts. The run directory goes when this does.
+//! A launch file made ready to run: the instance's lock (one launcher an instance), a run
+//! directory with the scene and one spec file per service, the [`ServicePlan`]s the
+//! supervisor starts, the launcher's own node, and the real-time settings held while the run
+//! lasts. The run directory goes when this does; the directories of launchers that died
+//! without that (SIGKILL) go when the next launcher prepares.
 
-use crate::launchfile::{LaunchFile, RestartBackoff, ServiceSpec};
+use crate::launchfile::shm::{self, ShmError};
+use crate::launchfile::{LaunchFile, LimitError, RestartBackoff, ServiceSpec, launcher_node};
 use crate::supervisor::{ServicePlan, Supervisor};
+use rustix::fs::{FlockOperation, Mode, OFlags};
+use rustix::io::Errno;
 use std::io::Write;
+use std::os::fd::OwnedFd;
 use std::path::{Path, PathBuf};
 use tspose_node::{NodeError, Runtime, TopicsConfig, monotonic_ns};
 
@@ -31,6 +37,30 @@ pub enum PipelineError {
     /// A service's config failed the registry's check (the message names file, service, key).
     #[error("{0:#}")]
     Check(anyhow::Error),
+    #[error("launch file {path}")]
+    Limits {
+        path: PathBuf,
+        #[source]
+        source: Box<LimitError>,
+    },
+    #[error("launch file {path}")]
+    SharedMemory {
+        path: PathBuf,
+        #[source]
+        source: Box<ShmError>,
+    },
+    #[error(
+        "instance `{instance}` is already running ({holder}): stop it first, or run this one with another --instance"
+    )]
+    AlreadyRunning { instance: String, holder: String },
+    #[error("cannot lock {path}")]
+    Lock {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("lock file {path} is not a file of ours (owner uid {owner}): refusing to use it")]
+    ForeignLock { path: PathBuf, owner: u32 },
 }
 
 /// A prepared run of a launch file under an instance name.
@@ -43,13 +73,34 @@ pub struct Pipeline {
     /// Host time of scene time 0 (CLOCK_MONOTONIC ns).
     epoch_ns: u64,
     _cpu_latency: Option<CpuLatencyRequest>,
+    /// Held while the run directory exists (dropped after it is removed).
+    _run_dir_lock: OwnedFd,
+    _instance_lock: InstanceLock,
 }
 
 impl Pipeline {
     /// Writes the scene and the service specs to a fresh run directory (the scene is
-    /// validated now: a bad scene is the launch file's error, not a crash loop).
+    /// validated now: a bad scene is the launch file's error, not a crash loop). Refuses an
+    /// instance another launcher runs (its lock, or its live launcher node: one with another
+    /// run-directory base) before anything is written.
     pub fn prepare(lf: &LaunchFile, instance: &str) -> Result<Self, PipelineError> {
-        let run_dir = private_run_dir(&run_dir_base(), instance, std::process::id())?;
+        let limits = |source| PipelineError::Limits {
+            path: lf.path.clone(),
+            source: Box::new(source),
+        };
+        lf.check_names(instance).map_err(limits)?;
+        let base = run_dir_base();
+        remove_dead_run_dirs(&base);
+        let instance_lock = InstanceLock::acquire(&base, instance)?;
+        if let Some(node) = live_launcher(instance) {
+            return Err(PipelineError::AlreadyRunning {
+                instance: instance.to_string(),
+                holder: format!("its launcher node `{node}` is alive"),
+            });
+        }
+        let pid = std::process::id();
+        let run_dir = private_run_dir(&base, instance, pid)?;
+        let run_dir_lock = lock_run_dir(&run_dir, pid)?;
         let mut pipeline = Self {
             instance: instance.to_string(),
             run_dir,
@@ -58,6 +109,8 @@ impl Pipeline {
             backoff: lf.restart,
             epoch_ns: 0,
             _cpu_latency: None,
+            _run_dir_lock: run_dir_lock,
+            _instance_lock: instance_lock,
         };
         pipeline.write_specs(lf)?;
         pipeline._cpu_latency = lf.realtime.cpu_dma_latency_us.and_then(cpu_latency_request);
@@ -81,6 +134,16 @@ impl Pipeline {
         // Every service's config is checked before any process starts.
         let contexts = lf.contexts(&self.instance, &self.run_dir, epoch_ns, scene.clone());
         let ports = lf.check_services(&contexts).map_err(PipelineError::Check)?;
+        // The topics' shared memory, with checked arithmetic, against what /dev/shm has.
+        let shared_memory = |source| PipelineError::SharedMemory {
+            path: lf.path.clone(),
+            source: Box::new(source),
+        };
+        let services = lf.services.iter().zip(&contexts).zip(&ports);
+        let need = shm::need(lf, services.map(|((e, c), p)| (e, c, p))).map_err(shared_memory)?;
+        need.check_fits(shm::free_bytes().map_err(shared_memory)?)
+            .map_err(shared_memory)?;
+        tracing::debug!("shared memory of the topics: {}", need.describe());
         for ((entry, ctx), ports) in lf.services.iter().zip(&contexts).zip(ports) {
             let kind = crate::registry::kind(&entry.kind).map_err(PipelineError::Check)?;
             let spec = ServiceSpec {
@@ -127,7 +190,7 @@ impl Pipeline {
     pub fn runtime(&self) -> Result<Runtime, NodeError> {
         Runtime::new_tool(
             &self.instance,
-            &format!("launcher-{}", std::process::id()),
+            &launcher_node(std::process::id()),
             self.topics.clone(),
         )
     }
@@ -178,6 +241,164 @@ fn private_run_dir(base: &Path, instance: &str, pid: u32) -> Result<PathBuf, Pip
     // The umask cannot widen 0700, but say it outright.
     std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o700)).map_err(write_error(&path))?;
     Ok(path)
+}
+
+/// The name of a run directory's lock file: held by its launcher while it lives.
+const RUN_DIR_LOCK: &str = "launcher.lock";
+
+fn lock_error(path: &Path) -> impl FnOnce(Errno) -> PipelineError {
+    let path = path.to_path_buf();
+    move |e| PipelineError::Lock {
+        path,
+        source: e.into(),
+    }
+}
+
+/// Creates and locks the run directory's lock file (which marks it a launcher's).
+fn lock_run_dir(run_dir: &Path, pid: u32) -> Result<OwnedFd, PipelineError> {
+    let path = run_dir.join(RUN_DIR_LOCK);
+    let flags = OFlags::RDWR | OFlags::CREATE | OFlags::EXCL | OFlags::NOFOLLOW | OFlags::CLOEXEC;
+    let fd = rustix::fs::open(&path, flags, Mode::from_raw_mode(0o600)).map_err(lock_error(&path))?;
+    // Blocking: a launcher cleaning up may hold it for a moment (it sees this pid alive).
+    rustix::fs::flock(&fd, FlockOperation::LockExclusive).map_err(lock_error(&path))?;
+    rustix::io::write(&fd, format!("{pid}\n").as_bytes()).map_err(lock_error(&path))?;
+    Ok(fd)
+}
+
+/// The pid of a run directory's name `tspose-<instance>-<pid>`.
+fn run_dir_pid(name: &str) -> Option<u32> {
+    let (instance, pid) = name.strip_prefix("tspose-")?.rsplit_once('-')?;
+    let digits = !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit());
+    (digits && crate::launchfile::check_instance(instance).is_ok())
+        .then(|| pid.parse().ok())
+        .flatten()
+}
+
+fn process_alive(pid: u32) -> bool {
+    match rustix::process::Pid::from_raw(pid as i32) {
+        Some(p) => !matches!(rustix::process::test_kill_process(p), Err(Errno::SRCH)),
+        None => false,
+    }
+}
+
+/// Removes this user's run directories under `base` whose launcher is dead: its lock file
+/// (the kernel releases a dead process's lock, however it died) can be taken and its pid
+/// runs no more. A directory without the lock file is not a launcher's, and is left alone.
+fn remove_dead_run_dirs(base: &Path) {
+    let Ok(entries) = std::fs::read_dir(base) else {
+        return;
+    };
+    let me = rustix::process::geteuid().as_raw();
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(pid) = name.to_str().and_then(run_dir_pid) else {
+            continue;
+        };
+        if pid == std::process::id() {
+            continue;
+        }
+        let dir = entry.path();
+        let lock = dir.join(RUN_DIR_LOCK);
+        let Ok(fd) = rustix::fs::open(
+            &lock,
+            OFlags::RDONLY | OFlags::NOFOLLOW | OFlags::CLOEXEC,
+            Mode::empty(),
+        ) else {
+            continue;
+        };
+        let ours = rustix::fs::fstat(&fd).is_ok_and(|st| st.st_uid == me)
+            && std::fs::symlink_metadata(&dir).is_ok_and(|m| {
+                use std::os::unix::fs::MetadataExt;
+                m.is_dir() && m.uid() == me
+            });
+        if !ours
+            || rustix::fs::flock(&fd, FlockOperation::NonBlockingLockExclusive).is_err()
+            || process_alive(pid)
+        {
+            continue;
+        }
+        match std::fs::remove_dir_all(&dir) {
+            Ok(()) => tracing::info!(
+                "removed {}, the run directory of dead launcher {pid}",
+                dir.display()
+            ),
+            Err(e) => tracing::debug!("cannot remove {}: {e}", dir.display()),
+        }
+    }
+}
+
+/// The instance's lock: `base/tspose-<instance>.lock`, locked (flock) while the pipeline
+/// lives, holding the launcher's pid; the kernel releases it when the launcher dies however.
+/// Removed when the pipeline goes.
+struct InstanceLock {
+    path: PathBuf,
+    _fd: OwnedFd,
+}
+
+impl InstanceLock {
+    fn acquire(base: &Path, instance: &str) -> Result<Self, PipelineError> {
+        let path = base.join(format!("tspose-{instance}.lock"));
+        let me = rustix::process::geteuid().as_raw();
+        // Another try only when a launcher that finished removed the file meanwhile.
+        for _ in 0..16 {
+            let flags = OFlags::RDWR | OFlags::CREATE | OFlags::NOFOLLOW | OFlags::CLOEXEC;
+            let fd = rustix::fs::open(&path, flags, Mode::from_raw_mode(0o600)).map_err(lock_error(&path))?;
+            let st = rustix::fs::fstat(&fd).map_err(lock_error(&path))?;
+            if st.st_uid != me {
+                return Err(PipelineError::ForeignLock {
+                    path,
+                    owner: st.st_uid,
+                });
+            }
+            match rustix::fs::flock(&fd, FlockOperation::NonBlockingLockExclusive) {
+                Ok(()) => {}
+                Err(Errno::WOULDBLOCK) => {
+                    let pid = std::fs::read_to_string(&path).unwrap_or_default();
+                    let pid = pid.trim();
+                    let pid = if pid.is_empty() { "?" } else { pid };
+                    return Err(PipelineError::AlreadyRunning {
+                        instance: instance.to_string(),
+                        holder: format!("launcher pid {pid} holds {}", path.display()),
+                    });
+                }
+                Err(e) => return Err(lock_error(&path)(e)),
+            }
+            let same = rustix::fs::stat(&path).is_ok_and(|p| p.st_dev == st.st_dev && p.st_ino == st.st_ino);
+            if !same {
+                continue;
+            }
+            rustix::fs::ftruncate(&fd, 0).map_err(lock_error(&path))?;
+            rustix::io::pwrite(&fd, format!("{}\n", std::process::id()).as_bytes(), 0)
+                .map_err(lock_error(&path))?;
+            return Ok(Self { path, _fd: fd });
+        }
+        Err(lock_error(&path)(Errno::AGAIN))
+    }
+}
+
+impl Drop for InstanceLock {
+    fn drop(&mut self) {
+        // Before the lock goes (the descriptor closes after): a launcher that opened this
+        // file meanwhile sees it gone and makes a new one.
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// The live launcher node of another process in this instance, if any.
+fn live_launcher(instance: &str) -> Option<String> {
+    let prefix = crate::launchfile::node_name(instance, crate::launchfile::LAUNCHER_NODE_PREFIX);
+    let me = std::process::id();
+    tspose_node::list_nodes(instance, false)
+        .ok()?
+        .into_iter()
+        .find(|(name, liveness)| {
+            *liveness == tspose_node::NodeLiveness::Alive
+                && name
+                    .strip_prefix(&prefix)
+                    .and_then(|pid| pid.parse::<u32>().ok())
+                    .is_some_and(|pid| pid != me)
+        })
+        .map(|(name, _)| name)
 }
 
 fn write_error(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError {

@@ -423,8 +423,9 @@ impl Supervisor {
                     s.backoff_ms = self.backoff.initial_ms;
                 }
                 s.died_at = Some(now);
-                s.restart_at = Some(now + Duration::from_millis(s.backoff_ms));
-                s.backoff_ms = (s.backoff_ms * 2).min(self.backoff.max_ms);
+                // The launch file bounds the backoff; saturate all the same.
+                s.restart_at = Some(later(now, s.backoff_ms));
+                s.backoff_ms = s.backoff_ms.saturating_mul(2).min(self.backoff.max_ms);
             }
             if let Some(at) = s.restart_at
                 && now >= at
@@ -437,7 +438,7 @@ impl Supervisor {
                         std::error::Error::source(&e).map_or(String::new(), ToString::to_string)
                     );
                     let s = &mut self.services[i];
-                    s.restart_at = Some(now + Duration::from_millis(s.backoff_ms));
+                    s.restart_at = Some(later(now, s.backoff_ms));
                 }
             }
         }
@@ -485,6 +486,17 @@ impl Supervisor {
         if alive.len() > 1 {
             tracing::warn!("nodes still alive after stop: {alive:?}");
         }
+    }
+}
+
+/// `ms` after `now`, or the furthest instant this clock holds.
+fn later(now: Instant, ms: u64) -> Instant {
+    let mut d = Duration::from_millis(ms);
+    loop {
+        if let Some(t) = now.checked_add(d) {
+            return t;
+        }
+        d /= 2;
     }
 }
 
