@@ -383,6 +383,111 @@ mod tests {
         }
     }
 
+    /// Ends the test process if `limit` passes before the returned sender is dropped: a
+    /// device thread that never stops would hang the test instead of failing it.
+    fn watchdog(limit: Duration) -> std::sync::mpsc::Sender<()> {
+        let (tx, rx) = std::sync::mpsc::channel::<()>();
+        std::thread::spawn(move || {
+            if rx.recv_timeout(limit) == Err(std::sync::mpsc::RecvTimeoutError::Timeout) {
+                eprintln!("the device thread did not stop within {limit:?}");
+                std::process::exit(101);
+            }
+        });
+        tx
+    }
+
+    fn hca_on(port: &str) -> InclinometerConfig {
+        toml::from_str(&format!(
+            "source = \"hca\"\nclock = {{ min_delay_ms = 1.0 }}\n[hca]\nport = \"{port}\"\nbaud = 9600\nresolution_deg = 0.0001\n"
+        ))
+        .unwrap()
+    }
+
+    /// Polls `f` every 5 ms until it gives a value or `limit` passes.
+    fn wait_for<T>(limit: Duration, mut f: impl FnMut() -> Option<T>) -> Option<T> {
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < limit {
+            if let Some(x) = f() {
+                return Some(x);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        None
+    }
+
+    #[test]
+    fn a_line_that_never_goes_quiet_is_named_counted_and_does_not_block_stop() {
+        use tspose_node::source::Acquisition;
+        use tspose_sim::emulators::hca;
+        let _watchdog = watchdog(Duration::from_secs(120));
+        let scene = tspose_sim::Scene::from_toml_str(
+            "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[inclinometer]\nrate_hz = 100.0\n",
+            "t",
+            std::path::Path::new("."),
+        )
+        .unwrap();
+        // After 20 polls the sensor restarts in automatic output: 16-byte frames at 100 Hz on
+        // a 9600-baud line (16.7 ms each) keep it busy for good.
+        let options = hca::HcaOptions {
+            baud: 9600,
+            address: 0,
+            angle_bytes: 4,
+            decimals: 4,
+            to_device: Box::new(|eta, theta| (eta, theta)),
+            auto_at_start: false,
+        };
+        let emu = hca::spawn_pty_power_cycling(scene, tspose_time::monotonic_ns(), options, 20).unwrap();
+        let instance = format!("inclquiet{}", std::process::id());
+        let rt = Runtime::new_tool(&instance, "inclinometer", tspose_node::TopicsConfig::default()).unwrap();
+        let mut source = device_source(&rt, &hca_on(emu.path())).unwrap();
+        assert!(
+            source.wait_first(Duration::from_secs(20)),
+            "polled readings first"
+        );
+        let t0 = std::time::Instant::now();
+        let error = wait_for(Duration::from_secs(30), || source.take_last_error());
+        let named_after = t0.elapsed();
+        let error = error.expect("the device thread reports an error");
+        println!("after the power cycle: `{error}` ({named_after:?} after the first reading)");
+        assert!(error.contains("never went quiet"), "{error}");
+        assert!(source.take_errors() >= 1, "counted");
+        // The session ended, the link was reopened and the output mode set again: readings.
+        let produced = source.produced();
+        assert!(
+            wait_for(Duration::from_secs(30), || (source.produced() >= produced + 10)
+                .then_some(()))
+            .is_some(),
+            "readings again"
+        );
+        let t0 = std::time::Instant::now();
+        source.stop();
+        let stopped_in = t0.elapsed();
+        println!("stopped in {stopped_in:?}");
+        assert!(stopped_in < Duration::from_secs(1), "{stopped_in:?}");
+        emu.stop();
+    }
+
+    #[test]
+    fn a_chattering_line_is_named_and_does_not_block_stop() {
+        use tspose_node::source::Acquisition;
+        let _watchdog = watchdog(Duration::from_secs(120));
+        let line =
+            tspose_sim::emulators::chatter::spawn_pty(vec![0x55; 8], Duration::from_millis(1)).unwrap();
+        let instance = format!("inclchatter{}", std::process::id());
+        let rt = Runtime::new_tool(&instance, "inclinometer", tspose_node::TopicsConfig::default()).unwrap();
+        let mut source = device_source(&rt, &hca_on(line.path())).unwrap();
+        let error = wait_for(Duration::from_secs(30), || source.take_last_error()).expect("an error");
+        println!("chattering line: `{error}`");
+        assert!(error.contains("another device"), "{error}");
+        assert!(source.take_errors() >= 1);
+        let t0 = std::time::Instant::now();
+        source.stop();
+        let stopped_in = t0.elapsed();
+        println!("stopped in {stopped_in:?}");
+        assert!(stopped_in < Duration::from_secs(1), "{stopped_in:?}");
+        line.stop();
+    }
+
     #[test]
     fn readings_become_messages() {
         let m = to_message(&TiltReading {

@@ -8,7 +8,8 @@ use serde::{Deserialize, Serialize};
 use std::time::Duration;
 use tspose_devices::LinkConfig;
 use tspose_devices::geocom::{
-    Client, ClientConfig, Observation, ObservationKind, RelockPolicy, TrackingConfig, TrackingSession,
+    Client, ClientConfig, DEFAULT_MAX_DISTANCE_M, Observation, ObservationKind, RelockPolicy, TrackingConfig,
+    TrackingSession,
 };
 use tspose_ipc_types::{StationObservation, stage, station_flags};
 use tspose_node::source::{Connect, DeviceError, DeviceSession};
@@ -23,7 +24,8 @@ pub struct GeocomSourceConfig {
     pub tcp: Option<String>,
     /// Serial rate (the instrument's default is 19200; up to 115200).
     pub baud: u32,
-    /// Add the CRC-16 field to requests and require it in replies.
+    /// Add the CRC-16 field to requests and require it in replies (on by default: without it
+    /// a digit changed by line noise passes; off only for an instrument without CRC support).
     pub crc: bool,
     /// Timeout of one measurement call.
     pub timeout_ms: u64,
@@ -46,6 +48,9 @@ pub struct GeocomSourceConfig {
     pub relock_max_attempts: u32,
     /// Observations the ring holds between the reader thread and the loop.
     pub ring_capacity: usize,
+    /// The instrument's range (m): a longer (or non-positive) slope distance is rejected as a
+    /// corrupt reply. Default: the TS30/TM30 prism range, [`DEFAULT_MAX_DISTANCE_M`].
+    pub max_distance_m: f64,
 }
 
 impl Default for GeocomSourceConfig {
@@ -54,7 +59,7 @@ impl Default for GeocomSourceConfig {
             port: None,
             tcp: None,
             baud: 19200,
-            crc: false,
+            crc: ClientConfig::default().crc,
             timeout_ms: 300,
             setup_timeout_ms: 5000,
             connect_timeout_ms: 2000,
@@ -66,6 +71,7 @@ impl Default for GeocomSourceConfig {
             relock_interval_ms: 200,
             relock_max_attempts: 0,
             ring_capacity: 256,
+            max_distance_m: DEFAULT_MAX_DISTANCE_M,
         }
     }
 }
@@ -85,6 +91,12 @@ impl GeocomSourceConfig {
         if self.timeout_ms == 0 || self.setup_timeout_ms == 0 || self.ring_capacity == 0 {
             return Err("geocom: timeouts and ring_capacity must be positive".into());
         }
+        if !(self.max_distance_m > 0.0 && self.max_distance_m.is_finite()) {
+            return Err(format!(
+                "geocom.max_distance_m must be positive, not {}",
+                self.max_distance_m
+            ));
+        }
         Ok(())
     }
 
@@ -99,6 +111,7 @@ impl GeocomSourceConfig {
                 interval: Duration::from_millis(self.relock_interval_ms),
                 max_attempts: self.relock_max_attempts,
             },
+            max_distance_m: self.max_distance_m,
             ..TrackingConfig::default()
         }
     }
@@ -203,6 +216,7 @@ impl DeviceSession<StationObservation> for GeocomSession {
             lock_losses = s.lock_losses,
             relocks = s.relocks,
             repeats = s.repeats,
+            impossible_values = s.impossible_values,
             calls = c.calls,
             timeouts = c.timeouts,
             stale_replies = c.stale_replies,

@@ -101,10 +101,32 @@ mod tests {
                 "the retired emulate key",
                 "source = \"geocom\"\n[geocom]\nemulate = true\n",
             ),
+            (
+                "no range",
+                "source = \"geocom\"\n[geocom]\nport = \"/dev/x\"\nmax_distance_m = 0.0\n",
+            ),
         ];
         for (why, text) in rejected {
             let ok = toml::from_str::<StationConfig>(text).is_ok_and(|c| c.validate().is_ok());
             assert!(!ok, "{why} is accepted");
         }
+    }
+
+    #[test]
+    fn geocom_crc_is_on_by_default_and_values_are_range_checked() {
+        let c: StationConfig = toml::from_str("source = \"geocom\"\n[geocom]\nport = \"/dev/x\"\n").unwrap();
+        let g = c.geocom.unwrap();
+        assert!(
+            g.crc && g.client().crc,
+            "CRC on unless the launch file turns it off"
+        );
+        assert_eq!(g.tracking().max_distance_m, 3500.0);
+        let off: StationConfig = toml::from_str(
+            "source = \"geocom\"\n[geocom]\nport = \"/dev/x\"\ncrc = false\nmax_distance_m = 7000.0\n",
+        )
+        .unwrap();
+        let g = off.geocom.unwrap();
+        assert!(!g.client().crc);
+        assert_eq!(g.tracking().max_distance_m, 7000.0);
     }
 }

@@ -20,6 +20,10 @@ pub const SYNC: u8 = 0x68;
 /// Data bytes of the longest frame accepted.
 pub const MAX_DATA: usize = 24;
 const MIN_LEN: u8 = 4;
+/// Bytes of the longest frame.
+const MAX_FRAME_BYTES: usize = MAX_DATA + 5;
+/// A drain drops at most a few stale frames; more means the line streams on its own.
+const MAX_STALE_BYTES: usize = 4 * MAX_FRAME_BYTES;
 
 pub mod cmd {
     pub const READ_ANGLES: u8 = 0x04;
@@ -324,6 +328,8 @@ pub struct HcaDriver {
     pub timeouts: u64,
     pub bad_frames: u64,
     pub io_errors: u64,
+    /// Drains that gave up: the line never went quiet (each one ends the session).
+    pub never_quiet: u64,
     log: RateLimitedLog,
     next_poll_ns: u64,
     buf: Vec<u8>,
@@ -338,6 +344,7 @@ impl HcaDriver {
             timeouts: 0,
             bad_frames: 0,
             io_errors: 0,
+            never_quiet: 0,
             log: RateLimitedLog::per_second("inclinometer"),
             next_poll_ns: 0,
             buf: vec![0; 1024],
@@ -374,7 +381,7 @@ impl HcaDriver {
     /// Reads until a frame is complete or `deadline_ns`. After a framing failure (already
     /// counted) the wait is cut short: in polled mode that failure most likely was the reply.
     fn read_frame(&mut self, deadline_ns: u64) -> Result<ReadOutcome, TransportError> {
-        let grace = self.transport.wire_time_ns(MAX_DATA + 5) + 2_000_000;
+        let grace = self.transport.wire_time_ns(MAX_FRAME_BYTES) + 2_000_000;
         let mut deadline = deadline_ns;
         let mut corrupt = false;
         loop {
@@ -430,13 +437,9 @@ impl HcaDriver {
             // A late reply may still come: wait for the line to be quiet, or it would be
             // taken for the answer to the next request.
             let quiet = self.config.timeout;
-            if let Err(source) = crate::transport::wait_quiet(self.transport.as_mut(), &mut self.buf, quiet) {
-                self.io_errors += 1;
-                return Err(TransportError::Io {
-                    what: "read".into(),
-                    source,
-                });
-            }
+            let drained =
+                crate::transport::wait_quiet(self.transport.as_mut(), &mut self.buf, quiet, MAX_STALE_BYTES);
+            self.drained(drained)?;
         }
         let timeout = self.config.timeout;
         self.warn(format_args!(
@@ -448,21 +451,34 @@ impl HcaDriver {
     /// Drops a stale reply (or its tail) still arriving on the link.
     fn discard_input(&mut self) -> Result<(), TransportError> {
         let quiet =
-            Duration::from_nanos(self.transport.wire_time_ns(MAX_DATA + 5)) + Duration::from_millis(2);
-        if let Err(source) = crate::transport::discard_stale(self.transport.as_mut(), &mut self.buf, quiet) {
-            self.io_errors += 1;
-            return Err(TransportError::Io {
-                what: "read".into(),
-                source,
-            });
-        }
+            Duration::from_nanos(self.transport.wire_time_ns(MAX_FRAME_BYTES)) + Duration::from_millis(2);
+        let drained =
+            crate::transport::discard_stale(self.transport.as_mut(), &mut self.buf, quiet, MAX_STALE_BYTES);
+        self.drained(drained)?;
         self.framer.clear();
         Ok(())
+    }
+
+    /// Counts a failed drain (a line that never went quiet, or an I/O error).
+    fn drained(&mut self, result: Result<usize, TransportError>) -> Result<(), TransportError> {
+        match result {
+            Ok(_) => Ok(()),
+            Err(e) => {
+                if matches!(e, TransportError::LineNeverQuiet { .. }) {
+                    self.never_quiet += 1;
+                } else {
+                    self.io_errors += 1;
+                }
+                self.warn(&e);
+                Err(e)
+            }
+        }
     }
 
     /// Switches the output mode (command 0x0C) and waits for the sensor's acknowledgement;
     /// frames that arrive meanwhile are read (and their faults counted) but not returned.
     pub fn set_output_mode(&mut self, code: u8) -> Result<(), TransportError> {
+        let (good_before, failures_before) = (self.framer.sync.good, self.framer.sync.failures);
         for _ in 0..3 {
             let f = encode_frame(self.config.address, cmd::SET_OUTPUT_MODE, &[code]);
             self.write(&f)?;
@@ -482,9 +498,17 @@ impl HcaDriver {
                 }
             }
         }
+        let other_frames = self.framer.sync.good - good_before;
+        let faults = self.framer.sync.failures - failures_before;
+        // The cause first: a health message keeps the first 96 bytes.
         Err(TransportError::Config(format!(
-            "no reply to the output-mode command on {}",
-            self.transport.describe()
+            "no reply to the output-mode command ({other_frames} other frames, {faults} framing faults{}) on {}",
+            if other_frames + faults > 0 {
+                ": another device or address?"
+            } else {
+                ""
+            },
+            self.transport.describe(),
         )))
     }
 }
@@ -500,13 +524,13 @@ impl TiltDriver for HcaDriver {
         self.set_output_mode(code)
     }
 
-    /// In polled mode sends the request when due, then waits for the frame.
+    /// In polled mode sends the request when due (`Ok(None)` after a wait of at most
+    /// [`crate::MAX_STEP_WAIT`] when it is not), then waits for the frame.
     fn next_reading(&mut self) -> Result<Option<TiltReading>, TransportError> {
         let timeout_ns = self.config.timeout.as_nanos() as u64;
         let deadline = if self.config.mode == OutputMode::Polled {
-            let now = monotonic_ns();
-            if now < self.next_poll_ns {
-                std::thread::sleep(Duration::from_nanos(self.next_poll_ns - now));
+            if !crate::wait_due(self.next_poll_ns) {
+                return Ok(None);
             }
             let period = (1e9 / self.config.poll_rate_hz.max(0.001)) as u64;
             let now = monotonic_ns();
@@ -559,7 +583,7 @@ impl TiltDriver for HcaDriver {
     }
 
     fn errors(&self) -> u64 {
-        self.framer.sync.errors + self.timeouts + self.bad_frames + self.io_errors
+        self.framer.sync.errors + self.timeouts + self.bad_frames + self.io_errors + self.never_quiet
     }
 }
 

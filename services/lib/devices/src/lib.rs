@@ -23,6 +23,19 @@ pub use tilt::{TiltDriver, TiltReading};
 pub use transport::{LinkConfig, SerialTransport, TcpTransport, Transport, TransportError};
 pub use tspose_time::monotonic_ns;
 
+/// Longest wait of one driver step (a GeoCOM session's step, an inclinometer reading) for a
+/// request that is not due yet: a caller's stop flag is checked between steps.
+pub const MAX_STEP_WAIT: std::time::Duration = std::time::Duration::from_millis(20);
+
+/// Sleeps towards `due_ns` (CLOCK_MONOTONIC), at most [`MAX_STEP_WAIT`]; whether it is due.
+pub fn wait_due(due_ns: u64) -> bool {
+    let now = monotonic_ns();
+    if now < due_ns {
+        std::thread::sleep(std::time::Duration::from_nanos(due_ns - now).min(MAX_STEP_WAIT));
+    }
+    monotonic_ns() >= due_ns
+}
+
 /// Serial rates a link may be configured with (8N1).
 pub const STANDARD_BAUDS: [u32; 8] = [1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200];
 

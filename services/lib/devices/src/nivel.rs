@@ -19,6 +19,10 @@ pub const STX: u8 = 0x02;
 pub const ETX: u8 = 0x03;
 /// Longest information block (the manual's limit) plus the two addresses.
 pub const MAX_TEXT: usize = 204;
+/// Bytes of the longest answer (SYN STX text ETX and two checksum bytes, with slack).
+const MAX_ANSWER_BYTES: usize = MAX_TEXT + 8;
+/// A drain drops at most a couple of stale answers; more means the line streams on its own.
+const MAX_STALE_BYTES: usize = 2 * MAX_ANSWER_BYTES;
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum NivelError {
@@ -242,6 +246,8 @@ pub struct NivelDriver {
     pub io_errors: u64,
     /// Late answers to an earlier command, dropped.
     pub stale_answers: u64,
+    /// Drains that gave up: the line never went quiet (each one ends the session).
+    pub never_quiet: u64,
     status_ok: bool,
     polls: u64,
     next_poll_ns: u64,
@@ -259,6 +265,7 @@ impl NivelDriver {
             bad_answers: 0,
             io_errors: 0,
             stale_answers: 0,
+            never_quiet: 0,
             status_ok: true,
             polls: 0,
             next_poll_ns: 0,
@@ -285,6 +292,22 @@ impl NivelDriver {
         self.log.warn(monotonic_ns(), message);
     }
 
+    /// Counts a failed drain (a line that never went quiet, or an I/O error).
+    fn drained(&mut self, result: Result<usize, TransportError>) -> Result<(), TransportError> {
+        match result {
+            Ok(_) => Ok(()),
+            Err(e) => {
+                if matches!(e, TransportError::LineNeverQuiet { .. }) {
+                    self.never_quiet += 1;
+                } else {
+                    self.io_errors += 1;
+                }
+                self.warn(&e);
+                Err(e)
+            }
+        }
+    }
+
     /// Sends `command` and returns the parsed answer and its receive time; `None` on a
     /// timeout or a bad answer (counted).
     fn exchange(
@@ -295,13 +318,9 @@ impl NivelDriver {
         let req = encode_request(&self.config.sensor_address, &self.config.host_address, command);
         // No transaction ids: a late answer (or its tail) still arriving is stale.
         let quiet = Duration::from_nanos(self.transport.wire_time_ns(64)) + Duration::from_millis(2);
-        if let Err(source) = crate::transport::discard_stale(self.transport.as_mut(), &mut self.buf, quiet) {
-            self.io_errors += 1;
-            return Err(TransportError::Io {
-                what: "read".into(),
-                source,
-            });
-        }
+        let drained =
+            crate::transport::discard_stale(self.transport.as_mut(), &mut self.buf, quiet, MAX_STALE_BYTES);
+        self.drained(drained)?;
         self.framer.clear();
         if let Err(source) = self.transport.write_all(&req) {
             self.io_errors += 1;
@@ -313,7 +332,7 @@ impl NivelDriver {
         }
         let mut deadline =
             monotonic_ns() + self.transport.wire_time_ns(req.len()) + self.config.timeout.as_nanos() as u64;
-        let grace = self.transport.wire_time_ns(MAX_TEXT + 8) + 2_000_000;
+        let grace = self.transport.wire_time_ns(MAX_ANSWER_BYTES) + 2_000_000;
         let mut corrupt = false;
         loop {
             loop {
@@ -359,15 +378,13 @@ impl NivelDriver {
                 self.warn(format_args!("`{command}`: no answer ({partial} bytes pending)"));
                 // A late answer may still come: wait for the line to be quiet.
                 let quiet = self.config.timeout;
-                if let Err(source) =
-                    crate::transport::wait_quiet(self.transport.as_mut(), &mut self.buf, quiet)
-                {
-                    self.io_errors += 1;
-                    return Err(TransportError::Io {
-                        what: "read".into(),
-                        source,
-                    });
-                }
+                let drained = crate::transport::wait_quiet(
+                    self.transport.as_mut(),
+                    &mut self.buf,
+                    quiet,
+                    MAX_STALE_BYTES,
+                );
+                self.drained(drained)?;
                 return Ok(None);
             }
             let wait = Duration::from_nanos((deadline - now).min(50_000_000));
@@ -391,12 +408,12 @@ impl NivelDriver {
 }
 
 impl TiltDriver for NivelDriver {
-    /// Waits for the next poll instant, asks `G A` (and `G P` when due). Out of range: a
-    /// device axis at the model's range, or the last status `F`.
+    /// Waits for the next poll instant (`Ok(None)` after at most [`crate::MAX_STEP_WAIT`]
+    /// when it is not due), asks `G A` (and `G P` when due). Out of range: a device axis at
+    /// the model's range, or the last status `F`.
     fn next_reading(&mut self) -> Result<Option<TiltReading>, TransportError> {
-        let now = monotonic_ns();
-        if now < self.next_poll_ns {
-            std::thread::sleep(Duration::from_nanos(self.next_poll_ns - now));
+        if !crate::wait_due(self.next_poll_ns) {
+            return Ok(None);
         }
         let now = monotonic_ns();
         self.next_poll_ns = (self.next_poll_ns + self.config.poll_period.as_nanos() as u64).max(now);
@@ -449,7 +466,7 @@ impl TiltDriver for NivelDriver {
     }
 
     fn errors(&self) -> u64 {
-        self.framer.sync.errors + self.timeouts + self.bad_answers + self.io_errors
+        self.framer.sync.errors + self.timeouts + self.bad_answers + self.io_errors + self.never_quiet
     }
 }
 

@@ -4,7 +4,6 @@
 
 use crate::mapping::AxisMapping;
 use crate::transport::TransportError;
-
 /// One inclinometer reading on the paper's axes (after the axis mapping).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TiltReading {
@@ -37,8 +36,10 @@ pub trait TiltDriver: Send {
     fn start(&mut self) -> Result<(), TransportError> {
         Ok(())
     }
-    /// Waits for the next reading (bounded by the driver's timeout). Ok(None): nothing this
-    /// time (a bad frame or a timeout, counted in errors()); Err: the link failed, reopen it.
+    /// Waits for the next reading (bounded by the driver's timeout; a poll not due yet is
+    /// waited for at most [`crate::MAX_STEP_WAIT`]). Ok(None): nothing this time (not due, a bad
+    /// frame or a timeout, counted in errors()); Err: the link failed (or never goes quiet),
+    /// reopen it.
     fn next_reading(&mut self) -> Result<Option<TiltReading>, TransportError>;
     /// Device errors counted since the driver was made.
     fn errors(&self) -> u64;

@@ -18,6 +18,13 @@ pub enum TransportError {
     Serial { path: String, message: String },
     #[error("{0}")]
     Config(String),
+    /// A drain before a request (or after a timeout) found no quiet moment: something on the
+    /// line sends on its own (a sensor in automatic output, line noise, another device on the
+    /// port). Short: it fits a health message's last error.
+    #[error(
+        "line never went quiet: {bytes} bytes in {elapsed_ms} ms (sensor streaming, noise, other device?)"
+    )]
+    LineNeverQuiet { bytes: usize, elapsed_ms: u64 },
 }
 
 /// Where a device is connected.
@@ -47,32 +54,68 @@ pub trait Transport: Send {
     fn wire_time_ns(&self, n: usize) -> u64;
 }
 
+/// Time a drain may run beyond its quiet windows and its bytes' wire time (a loaded host's
+/// scheduling delays).
+const DRAIN_SLACK: Duration = Duration::from_millis(20);
+
 /// Reads and drops whatever is arriving: returns at once when the link is idle, else waits
 /// until it has been quiet for `quiet` (the tail of a stale reply must not be taken for the
-/// next one). Returns the number of bytes dropped.
-pub fn discard_stale(t: &mut dyn Transport, buf: &mut [u8], quiet: Duration) -> io::Result<usize> {
-    let mut total = 0;
-    let mut timeout = Duration::ZERO;
-    loop {
-        let n = t.read(buf, timeout)?;
-        if n == 0 {
-            return Ok(total);
-        }
-        total += n;
-        timeout = quiet;
-    }
+/// next one). Returns the number of bytes dropped; more than `max_bytes`, or no quiet window
+/// in time (see [`drain`]), is [`TransportError::LineNeverQuiet`].
+pub fn discard_stale(
+    t: &mut dyn Transport,
+    buf: &mut [u8],
+    quiet: Duration,
+    max_bytes: usize,
+) -> Result<usize, TransportError> {
+    drain(t, buf, Duration::ZERO, quiet, max_bytes)
 }
 
 /// Reads and drops everything until the link has been silent for `quiet` (after a timeout:
-/// a late reply must not be taken for the answer to the next request).
-pub fn wait_quiet(t: &mut dyn Transport, buf: &mut [u8], quiet: Duration) -> io::Result<usize> {
+/// a late reply must not be taken for the answer to the next request). Bounded like
+/// [`discard_stale`].
+pub fn wait_quiet(
+    t: &mut dyn Transport,
+    buf: &mut [u8],
+    quiet: Duration,
+    max_bytes: usize,
+) -> Result<usize, TransportError> {
+    drain(t, buf, quiet, quiet, max_bytes)
+}
+
+/// Drops bytes until a read of `quiet` brings none (the first read waits `first_wait`). A
+/// stale reply is at most `max_bytes` long and takes its wire time: a line that brings more,
+/// or has no quiet window within two of them plus that wire time, streams on its own (a
+/// sensor in automatic output, line noise, another device): the drain gives up with
+/// [`TransportError::LineNeverQuiet`], within that time plus one `quiet`.
+pub fn drain(
+    t: &mut dyn Transport,
+    buf: &mut [u8],
+    first_wait: Duration,
+    quiet: Duration,
+    max_bytes: usize,
+) -> Result<usize, TransportError> {
+    let start_ns = tspose_time::monotonic_ns();
+    let limit_ns = (2 * quiet + DRAIN_SLACK).as_nanos() as u64 + t.wire_time_ns(max_bytes);
     let mut total = 0;
+    let mut wait = first_wait;
     loop {
-        let n = t.read(buf, quiet)?;
+        let n = t.read(buf, wait).map_err(|source| TransportError::Io {
+            what: "read".into(),
+            source,
+        })?;
         if n == 0 {
             return Ok(total);
         }
         total += n;
+        wait = quiet;
+        let elapsed_ns = tspose_time::monotonic_ns().saturating_sub(start_ns);
+        if total > max_bytes || elapsed_ns > limit_ns {
+            return Err(TransportError::LineNeverQuiet {
+                bytes: total,
+                elapsed_ms: elapsed_ns / 1_000_000,
+            });
+        }
     }
 }
 
@@ -265,5 +308,72 @@ mod tests {
         t.reopen().unwrap();
         assert!(SerialTransport::open(&path, 12345).is_err());
         drop(slave);
+    }
+
+    /// Runs `drain` on its own thread: a drain that never returns fails the test instead of
+    /// hanging it.
+    fn drain_within(
+        mut t: SerialTransport,
+        limit: Duration,
+        drain: fn(&mut dyn Transport, &mut [u8]) -> Result<usize, TransportError>,
+    ) -> (Result<usize, TransportError>, Duration) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let t0 = std::time::Instant::now();
+            let r = drain(&mut t, &mut [0u8; 1024]);
+            let _ = tx.send((r, t0.elapsed()));
+        });
+        rx.recv_timeout(limit).expect("the drain returned")
+    }
+
+    #[test]
+    fn a_drain_of_a_line_that_never_goes_quiet_names_it_in_time() {
+        use tspose_sim::emulators::chatter;
+        // 9600 baud: a quiet window of 32 ms (a 29-byte frame and 2 ms); bytes every 1 ms (more
+        // than the 116 allowed, fast) or one every 10 ms (never quiet, slow).
+        const QUIET: Duration = Duration::from_millis(32);
+        let discard: fn(&mut dyn Transport, &mut [u8]) -> _ = |t, b| discard_stale(t, b, QUIET, 116);
+        let after_timeout: fn(&mut dyn Transport, &mut [u8]) -> _ = |t, b| wait_quiet(t, b, QUIET, 116);
+        for (chunk, every_ms) in [(vec![0x55u8; 8], 1), (vec![0x68u8], 10)] {
+            for (name, drain) in [("discard_stale", discard), ("wait_quiet", after_timeout)] {
+                let line = chatter::spawn_pty(chunk.clone(), Duration::from_millis(every_ms)).unwrap();
+                let t = SerialTransport::open(line.path(), 9600).unwrap();
+                // Bytes are arriving (an idle line passes the zero-wait first read of
+                // `discard_stale`).
+                let sent = line.faults().replies;
+                let t0 = std::time::Instant::now();
+                while line.faults().replies < sent + 3 {
+                    assert!(t0.elapsed() < Duration::from_secs(10), "the line streams");
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                // Acceptance: an error naming the cause within 2 s (here within ~0.2 s).
+                let (r, took) = drain_within(t, Duration::from_secs(10), drain);
+                let what = format!(
+                    "{name}, {} bytes every {every_ms} ms: {r:?} after {took:?}",
+                    chunk.len()
+                );
+                println!("{what}");
+                assert!(matches!(r, Err(TransportError::LineNeverQuiet { .. })), "{what}");
+                assert!(took < Duration::from_secs(2), "{what}");
+                assert!(r.unwrap_err().to_string().contains("never went quiet"));
+                line.stop();
+            }
+        }
+    }
+
+    #[test]
+    fn a_drain_of_a_quiet_line_returns_what_it_dropped() {
+        let (mut master, slave) = TTYPort::pair().expect("pty pair");
+        let path = slave.name().expect("slave name");
+        let mut t = SerialTransport::open(&path, 115200).unwrap();
+        let mut buf = [0u8; 64];
+        assert_eq!(
+            discard_stale(&mut t, &mut buf, Duration::from_millis(5), 116).unwrap(),
+            0
+        );
+        master.write_all(&[1u8; 20]).unwrap();
+        master.flush().unwrap();
+        let quiet = Duration::from_millis(200);
+        assert_eq!(wait_quiet(&mut t, &mut buf, quiet, 116).unwrap(), 20);
     }
 }

@@ -8,7 +8,7 @@ use std::path::Path;
 use std::time::Duration;
 use tspose_devices::hca::{HcaConfig, HcaDriver, OutputMode, Resolution};
 use tspose_devices::nivel::{NivelConfig, NivelDriver};
-use tspose_devices::{AxisMapping, AxisSource, SerialTransport, TiltDriver, monotonic_ns};
+use tspose_devices::{AxisMapping, AxisSource, SerialTransport, TiltDriver, TransportError, monotonic_ns};
 use tspose_model::tilt_from_pitch_roll;
 use tspose_sim::Scene;
 use tspose_sim::emulators::{hca, nivel};
@@ -202,4 +202,98 @@ fn nivel_maps_flags_saturation_and_counts_faults() {
     assert!(x.out_of_range && !d.status_ok(), "{x:?}");
     drop(d);
     emu.stop();
+}
+
+/// Runs `body` on a thread of its own: a driver that hangs fails the test (after `limit`)
+/// instead of hanging it.
+fn within<T: Send + 'static>(limit: Duration, body: impl FnOnce() -> T + Send + 'static) -> T {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(body());
+    });
+    rx.recv_timeout(limit).expect("the driver returned in time")
+}
+
+#[test]
+fn hca_power_cycled_into_automatic_output_is_named_and_recovers() {
+    // 4-byte angles: 16-byte frames take 16.7 ms at 9600 baud, the sensor sends one every
+    // 10 ms: once it restarts in automatic output the line is never quiet. A poll may still
+    // take a streamed frame for its reply (no transaction ids); the first drain that finds
+    // the stream running (bytes arrive while the driver waits for its next poll) gives up.
+    let s = scene(2.0, -1.0, 0.0, "");
+    let res = Resolution::BCD4_DEG_0_0001;
+    let options = hca::HcaOptions {
+        baud: 9600,
+        address: 0,
+        angle_bytes: res.bytes,
+        decimals: res.decimals,
+        to_device: Box::new(|eta, theta| MAPPING.invert(eta, theta)),
+        auto_at_start: false,
+    };
+    let emu = hca::spawn_pty_power_cycling(s, monotonic_ns(), options, 20).unwrap();
+    let t = SerialTransport::open(emu.path(), 9600).unwrap();
+    let mut d = HcaDriver::new(Box::new(t), hca_config(OutputMode::Polled, res, 200));
+    let (before, error, error_after_ms, never_quiet, errors, after) =
+        within(Duration::from_secs(60), move || {
+            d.start().unwrap();
+            let mut before = 0;
+            let mut last_ns = monotonic_ns();
+            let error = loop {
+                match d.next_reading() {
+                    Ok(Some(_)) => {
+                        before += 1;
+                        last_ns = monotonic_ns();
+                    }
+                    Ok(None) => {}
+                    Err(e) => break e,
+                }
+                assert!(before < 1000, "the line never went busy");
+            };
+            let error_after_ms = (monotonic_ns() - last_ns) / 1_000_000;
+            let (never_quiet, errors) = (d.never_quiet, d.errors());
+            // What the device thread does next: the link reopened, the output mode set again
+            // (15 polls: the sensor restarts again after 20).
+            d.start().unwrap();
+            let after = (0..15)
+                .filter(|_| matches!(d.next_reading(), Ok(Some(_))))
+                .count();
+            (before, error, error_after_ms, never_quiet, errors, after)
+        });
+    println!(
+        "hca power-cycled: {before} readings, then `{error}` {error_after_ms} ms after the last; {after} of 15 polls after set-up"
+    );
+    emu.stop();
+    assert!(matches!(error, TransportError::LineNeverQuiet { .. }), "{error}");
+    // Acceptance: an error naming the cause within 2 s.
+    assert!(error_after_ms < 2000, "{error_after_ms} ms");
+    assert!(before >= 20, "{before}");
+    assert_eq!(never_quiet, 1);
+    assert!(errors >= 1, "counted");
+    assert!(after >= 13, "back to polled output: {after} of 15");
+}
+
+#[test]
+fn nivel_on_a_line_that_never_goes_quiet_names_it() {
+    let line = tspose_sim::emulators::chatter::spawn_pty(vec![0x16; 8], Duration::from_millis(1)).unwrap();
+    let t = SerialTransport::open(line.path(), 9600).unwrap();
+    let config = NivelConfig {
+        sensor_address: "N1".into(),
+        host_address: "C1".into(),
+        poll_period: Duration::from_millis(20),
+        timeout: Duration::from_millis(250),
+        range_mrad: 1.51,
+        status_every: 0,
+        mapping: MAPPING,
+    };
+    let mut d = NivelDriver::new(Box::new(t), config);
+    let (r, took_ms, never_quiet) = within(Duration::from_secs(30), move || {
+        let t0 = monotonic_ns();
+        let r = d.next_reading();
+        (r, (monotonic_ns() - t0) / 1_000_000, d.never_quiet)
+    });
+    line.stop();
+    println!("nivel on a chattering line: {r:?} after {took_ms} ms");
+    assert!(matches!(r, Err(TransportError::LineNeverQuiet { .. })), "{r:?}");
+    assert!(took_ms < 2000, "{took_ms} ms");
+    assert_eq!(never_quiet, 1);
 }

@@ -30,7 +30,9 @@ pub struct ClientConfig {
 impl Default for ClientConfig {
     fn default() -> Self {
         Self {
-            crc: false,
+            // On: without it a digit changed by line noise passes as a measurement. An
+            // instrument without CRC support (before TPS1200) needs it off.
+            crc: true,
             timeout: Duration::from_millis(300),
             reconnect_after_timeouts: 3,
         }

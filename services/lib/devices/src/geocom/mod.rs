@@ -18,8 +18,8 @@ pub use frame::{
 pub use info::{InfoError, InstrumentInfo, instrument_info};
 pub use rc::{RcClass, ReturnCode};
 pub use session::{
-    FullMeasurement, MAX_STEP_WAIT, Observation, ObservationKind, RelockPolicy, SessionError, SessionState,
-    TrackingConfig, TrackingSession,
+    DEFAULT_MAX_DISTANCE_M, FullMeasurement, ImpossibleValue, MAX_STEP_WAIT, Observation, ObservationKind,
+    RelockPolicy, SessionError, SessionState, TrackingConfig, TrackingSession,
 };
 
 /// RPC numbers used here.

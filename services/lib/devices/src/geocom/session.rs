@@ -17,7 +17,7 @@ use tspose_time::monotonic_ns;
 
 /// Longest pacing sleep of one [`TrackingSession::step`] (a caller's stop flag is checked
 /// between steps).
-pub const MAX_STEP_WAIT: Duration = Duration::from_millis(20);
+pub use crate::MAX_STEP_WAIT;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RelockPolicy {
@@ -52,7 +52,15 @@ pub struct TrackingConfig {
     /// Timeout of the set-up and re-lock calls (they move the telescope).
     pub setup_timeout: Duration,
     pub relock: RelockPolicy,
+    /// Slope distances beyond this are impossible for the instrument (see
+    /// [`DEFAULT_MAX_DISTANCE_M`]): such a reply is rejected.
+    pub max_distance_m: f64,
 }
+
+/// The prism range of the Leica TS30/TM30-class instruments this client drives (data sheet:
+/// 3500 m to a GPR1 circular prism in average atmosphere); a distance beyond it is a corrupt
+/// reply. Long-range modes reach farther: raise `max_distance_m` for them.
+pub const DEFAULT_MAX_DISTANCE_M: f64 = 3500.0;
 
 impl Default for TrackingConfig {
     fn default() -> Self {
@@ -65,6 +73,7 @@ impl Default for TrackingConfig {
             search_v_rad: 0.0175,
             setup_timeout: Duration::from_secs(5),
             relock: RelockPolicy::default(),
+            max_distance_m: DEFAULT_MAX_DISTANCE_M,
         }
     }
 }
@@ -91,8 +100,42 @@ pub struct FullMeasurement {
     pub dist_time_ms: i64,
 }
 
+/// A measured value outside what the instrument can report: line noise that got past the
+/// framing (a changed digit), never a measurement.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum ImpossibleValue {
+    /// Hz is read on the horizontal circle: [0, 2π).
+    #[error("Hz {0} rad outside [0, 2π)")]
+    Hz(f64),
+    /// V is read on the vertical circle: [0, 2π) (face I below π, face II above).
+    #[error("V {0} rad outside [0, 2π)")]
+    V(f64),
+    #[error("slope distance {distance_m} m outside (0, {max_m}] m")]
+    Distance { distance_m: f64, max_m: f64 },
+}
+
 impl FullMeasurement {
     pub const FIELDS: usize = 8;
+
+    /// Checks the values an observation carries against their domains; `with_distance`:
+    /// the distance too (not for angles-only results, whose distance is a placeholder).
+    pub fn check(&self, with_distance: bool, max_distance_m: f64) -> Result<(), ImpossibleValue> {
+        let circle = 0.0..std::f64::consts::TAU;
+        if !circle.contains(&self.hz_rad) {
+            return Err(ImpossibleValue::Hz(self.hz_rad));
+        }
+        if !circle.contains(&self.v_rad) {
+            return Err(ImpossibleValue::V(self.v_rad));
+        }
+        let d = self.slope_distance_m;
+        if with_distance && !(d > 0.0 && d <= max_distance_m) {
+            return Err(ImpossibleValue::Distance {
+                distance_m: d,
+                max_m: max_distance_m,
+            });
+        }
+        Ok(())
+    }
 
     pub fn from_reply(r: &Reply) -> Result<Self, ReplyError> {
         r.expect_values(Self::FIELDS)?;
@@ -167,6 +210,8 @@ pub struct TrackingSession {
     pub instrument_errors: u64,
     /// Replies that repeated an already delivered measurement.
     pub repeats: u64,
+    /// Replies with an impossible value ([`ImpossibleValue`]), rejected.
+    pub impossible_values: u64,
 }
 
 const MAX_SETUP_TRIES: u32 = 3;
@@ -182,6 +227,7 @@ impl TrackingSession {
             relocks: 0,
             instrument_errors: 0,
             repeats: 0,
+            impossible_values: 0,
         }
     }
 
@@ -202,10 +248,10 @@ impl TrackingSession {
         self.pacer.period_ns()
     }
 
-    /// Device errors: the link's (corrupted stretches, timeouts, I/O) plus lock losses and
-    /// instrument error codes.
+    /// Device errors: the link's (corrupted stretches, timeouts, I/O) plus lock losses,
+    /// instrument error codes and replies with impossible values.
     pub fn errors(&self) -> u64 {
-        self.client.errors() + self.lock_losses + self.instrument_errors
+        self.client.errors() + self.lock_losses + self.instrument_errors + self.impossible_values
     }
 
     /// A set-up call, retried on timeouts and corrupt replies.
@@ -336,14 +382,8 @@ impl TrackingSession {
             self.relock_attempt(attempts + 1)?;
             return Ok(None);
         }
-        let due_ns = self.pacer.next_request_at_ns();
-        let now = monotonic_ns();
-        if now < due_ns {
-            let wait = Duration::from_nanos(due_ns - now).min(MAX_STEP_WAIT);
-            std::thread::sleep(wait);
-            if monotonic_ns() < due_ns {
-                return Ok(None);
-            }
+        if !crate::wait_due(self.pacer.next_request_at_ns()) {
+            return Ok(None);
         }
         let params = format!("{},{}", self.config.wait_ms, self.config.incline_mode);
         let received = match self.client.call(rpc::TMC_GET_FULL_MEAS, &params) {
@@ -393,6 +433,11 @@ impl TrackingSession {
                 return Ok(None);
             }
         };
+        if let Err(e) = m.check(kind != ObservationKind::AnglesOnly, self.config.max_distance_m) {
+            self.impossible_values += 1;
+            self.client.warn(format_args!("measurement rejected: {e}"));
+            return Ok(None);
+        }
         // Paced from the request's send time: its phase in the instrument's cycle does not
         // depend on the reply's length on the wire.
         if self.pacer.reply(m.dist_time_ms, received.sent_ns, monotonic_ns()) == Freshness::Repeat {
@@ -414,5 +459,166 @@ impl TrackingSession {
             kind,
             lock_lost,
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geocom::{ClientConfig, crc16_arc};
+    use crate::transport::{Transport, TransportError};
+    use std::collections::VecDeque;
+    use std::io;
+    use std::sync::{Arc, Mutex};
+
+    /// An instrument in memory: answers every request at once (with the CRC field when the
+    /// request had one); TMC_GetFullMeas with the next scripted values.
+    #[derive(Default)]
+    struct Script {
+        measurements: VecDeque<(u32, String)>,
+        measurement_calls: u64,
+        out: Vec<u8>,
+    }
+
+    struct Scripted(Arc<Mutex<Script>>);
+
+    impl Transport for Scripted {
+        fn write_all(&mut self, bytes: &[u8]) -> io::Result<()> {
+            let line = String::from_utf8_lossy(bytes);
+            let header = line.split(':').next().unwrap_or("");
+            let f: Vec<&str> = header.split(',').collect();
+            let (rpc, trid, crc) = (f[1], f[2], f.len() > 3);
+            let mut s = self.0.lock().unwrap();
+            let body = match rpc {
+                "2167" => {
+                    s.measurement_calls += 1;
+                    let (rc, values) = s.measurements.pop_front().unwrap_or((0, String::new()));
+                    format!("{rc},{values}")
+                }
+                "6021" => "0,1".to_string(),
+                _ => "0".to_string(),
+            };
+            let reply = if crc {
+                let c = crc16_arc(format!("%R1P,0,{trid}:{body}").as_bytes());
+                format!("%R1P,0,{trid},{c}:{body}\r\n")
+            } else {
+                format!("%R1P,0,{trid}:{body}\r\n")
+            };
+            s.out.extend_from_slice(reply.as_bytes());
+            Ok(())
+        }
+        fn read(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
+            let mut s = self.0.lock().unwrap();
+            if s.out.is_empty() {
+                drop(s);
+                std::thread::sleep(timeout.min(Duration::from_millis(1)));
+                return Ok(0);
+            }
+            let n = buf.len().min(s.out.len());
+            buf[..n].copy_from_slice(&s.out[..n]);
+            s.out.drain(..n);
+            Ok(n)
+        }
+        fn reopen(&mut self) -> Result<(), TransportError> {
+            Ok(())
+        }
+        fn describe(&self) -> String {
+            "scripted".into()
+        }
+        fn wire_time_ns(&self, _n: usize) -> u64 {
+            0
+        }
+    }
+
+    fn values(hz: &str, v: &str, d: &str, dist_time_ms: u64) -> String {
+        format!("{hz},{v},0.0000048481,0.0,0.0,0.0000048481,{d},{dist_time_ms}")
+    }
+
+    #[test]
+    fn geocom_impossible_values_are_rejected_and_counted() {
+        let script = Arc::new(Mutex::new(Script::default()));
+        // (return code, Hz, V, distance, published?)
+        let cases = [
+            (0, "0.5", "1.5", "20.00000", true),
+            (0, "6.2831853072", "1.5", "20.00000", false), // Hz = 2π: a digit off
+            (0, "-0.5", "1.5", "20.00000", false),
+            (0, "0.5", "7.5", "20.00000", false),
+            (0, "0.5", "4.5", "20.00000", true), // face II
+            (0, "0.5", "1.5", "0.00000", false),
+            (0, "0.5", "1.5", "-20.00000", false),
+            (0, "0.5", "1.5", "3500.00001", false),
+            (0, "0.5", "1.5", "3500.00000", true),
+            // Angles only: the distance field is a placeholder, not checked.
+            (1285, "0.5", "1.5", "0.00000", true),
+            (1285, "0.5", "9.5", "0.00000", false),
+        ];
+        {
+            let mut s = script.lock().unwrap();
+            for (k, (rc, hz, v, d, _)) in cases.iter().enumerate() {
+                s.measurements
+                    .push_back((*rc, values(hz, v, d, 1_000 + 50 * k as u64)));
+            }
+        }
+        let client = Client::new(Box::new(Scripted(script.clone())), ClientConfig::default());
+        let mut session = TrackingSession::new(client, TrackingConfig::default());
+        session.start().unwrap();
+        assert_eq!(session.state(), SessionState::Tracking);
+        let deadline = monotonic_ns() + 20_000_000_000;
+        for (k, (rc, hz, v, d, published)) in cases.iter().enumerate() {
+            let before = session.impossible_values;
+            let got = loop {
+                let calls = script.lock().unwrap().measurement_calls;
+                let r = session.step().unwrap();
+                if script.lock().unwrap().measurement_calls > calls {
+                    break r;
+                }
+                assert!(monotonic_ns() < deadline, "case {k}: no request");
+            };
+            let case = format!("case {k}: rc {rc} Hz {hz} V {v} d {d}: {got:?}");
+            assert_eq!(got.is_some(), *published, "{case}");
+            assert_eq!(
+                session.impossible_values - before,
+                u64::from(!published),
+                "{case}"
+            );
+        }
+        assert_eq!(session.impossible_values, 7);
+        assert_eq!(session.errors(), 7, "each one a device error");
+    }
+
+    #[test]
+    fn value_domains() {
+        let m = FullMeasurement {
+            hz_rad: 0.0,
+            v_rad: 0.0,
+            angle_accuracy_rad: 0.0,
+            cross_incline_rad: 0.0,
+            length_incline_rad: 0.0,
+            incline_accuracy_rad: 0.0,
+            slope_distance_m: 1.0,
+            dist_time_ms: 0,
+        };
+        assert_eq!(m.check(true, 3500.0), Ok(()));
+        let with = |f: &dyn Fn(&mut FullMeasurement)| {
+            let mut x = m;
+            f(&mut x);
+            x.check(true, 3500.0)
+        };
+        assert_eq!(
+            with(&|x| x.hz_rad = std::f64::consts::TAU),
+            Err(ImpossibleValue::Hz(std::f64::consts::TAU))
+        );
+        assert!(matches!(with(&|x| x.v_rad = -1e-9), Err(ImpossibleValue::V(_))));
+        assert!(matches!(
+            with(&|x| x.slope_distance_m = 0.0),
+            Err(ImpossibleValue::Distance { .. })
+        ));
+        assert!(matches!(
+            with(&|x| x.slope_distance_m = 3500.5),
+            Err(ImpossibleValue::Distance { .. })
+        ));
+        let mut no_distance = m;
+        no_distance.slope_distance_m = 0.0;
+        assert_eq!(no_distance.check(false, 3500.0), Ok(()));
     }
 }

@@ -1,7 +1,7 @@
 //! An emulated `0x68`-family two-axis inclinometer (Rion HCA726S-class). It measures at the
 //! scene's `inclinometer.rate_hz`, answers command 0x04 (read angles, reply 0x84) and 0x0C
-//! (output mode, reply 0x8C), and in automatic mode sends every measurement on its own.
-//! The angles are the scene's (η, θ) turned into the sensor's own axes (the inverse of the
+//! (output mode, reply 0x8C), and in automatic mode sends every measurement on its own
+//! (0x04 is answered in answer mode only). The angles are the scene's (η, θ) turned into the sensor's own axes (the inverse of the
 //! driver's mapping), in packed BCD of the configured resolution, followed by a
 //! temperature group (±XXX.XX °C, 3 bytes).
 
@@ -66,9 +66,30 @@ fn bcd(value: f64, bytes: usize, decimals: u32) -> Vec<u8> {
 }
 
 pub fn spawn_pty(scene: Scene, epoch_ns: u64, options: HcaOptions) -> io::Result<EmulatorHandle> {
+    spawn(scene, epoch_ns, options, None)
+}
+
+/// A sensor on a loose power connector: after every `polls` read requests it answers, it
+/// restarts in automatic output (as a sensor configured so does); a polled driver then finds
+/// the line busy until it sets the output mode again.
+pub fn spawn_pty_power_cycling(
+    scene: Scene,
+    epoch_ns: u64,
+    options: HcaOptions,
+    polls: u64,
+) -> io::Result<EmulatorHandle> {
+    spawn(scene, epoch_ns, options, Some(polls))
+}
+
+fn spawn(
+    scene: Scene,
+    epoch_ns: u64,
+    options: HcaOptions,
+    auto_after_polls: Option<u64>,
+) -> io::Result<EmulatorHandle> {
     let (link, slave, path) = pty_pair(options.baud)?;
     EmulatorHandle::spawn("hca-emulator", path, Some(slave), move |stop, counts| {
-        run(link, scene, epoch_ns, options, &stop, counts)
+        run(link, scene, epoch_ns, options, auto_after_polls, &stop, counts)
     })
 }
 
@@ -150,10 +171,12 @@ fn run(
     scene: Scene,
     epoch_ns: u64,
     options: HcaOptions,
+    auto_after_polls: Option<u64>,
     stop: &AtomicBool,
     counts: Arc<FaultCounts>,
 ) {
     let faults = scene.faults.inclinometer.clone();
+    let mut polls = 0u64;
     let mut auto = options.auto_at_start;
     let sensor = Sensor {
         schedule: Schedule::new(epoch_ns, scene.inclinometer.rate_hz, 0.0),
@@ -174,16 +197,17 @@ fn run(
     let late_ms = sensor.scene.faults.inclinometer.late_reply_ms;
     while !stop.load(Ordering::Relaxed) {
         let now = monotonic_ns();
-        let due = sensor.schedule.time_ns(next_k);
-        if now >= due {
+        if now >= sensor.schedule.time_ns(next_k) {
             let k = sensor.latest_k(now);
             if auto && !out.send(&mut link, &mut auto_plan, sensor.angles_frame(k), late_ms) {
                 std::thread::sleep(Duration::from_millis(5));
             }
             next_k = k + 1;
-            continue;
         }
-        let wait = Duration::from_nanos((due - now).min(5_000_000));
+        // Commands are read between frames even when the output cannot keep up with the
+        // rate (a slow line): the sensor's receiver works while it sends.
+        let due = sensor.schedule.time_ns(next_k);
+        let wait = Duration::from_nanos(due.saturating_sub(monotonic_ns()).min(5_000_000));
         let n = match link.read(&mut buf, wait) {
             Ok(n) => n,
             Err(_) => {
@@ -216,14 +240,24 @@ fn run(
             if addr != sensor.options.address {
                 continue;
             }
-            // The command's own time on the wire.
-            super::sleep_until(monotonic_ns() + total as u64 * out.pacer.byte_ns());
+            // A reply follows the command's own time on the wire (the output stream does not
+            // wait for it: the receiver works while the sensor sends).
+            let received_ns = monotonic_ns() + total as u64 * out.pacer.byte_ns();
             match cmd {
+                // In automatic output the stream carries the angles: no separate answer.
+                0x04 if auto => {}
                 0x04 => {
+                    super::sleep_until(received_ns);
                     let k = sensor.latest_k(monotonic_ns());
                     out.send(&mut link, &mut polled_plan, sensor.angles_frame(k), late_ms);
+                    polls += 1;
+                    if auto_after_polls.is_some_and(|n| n > 0 && polls.is_multiple_of(n)) {
+                        tracing::info!(polls, "hca emulator: power cycle, back in automatic output");
+                        auto = true;
+                    }
                 }
                 0x0C => {
+                    super::sleep_until(received_ns);
                     auto = f.get(4).copied().unwrap_or(0) != 0;
                     let reply = frame(sensor.options.address, 0x8C, &[0x00]);
                     if let Some(w) = link.writer() {

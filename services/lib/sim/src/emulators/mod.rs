@@ -5,6 +5,7 @@
 //! counting each one. Their protocol code is written apart from the drivers' (in
 //! `tspose-devices`) so that each checks the other.
 
+pub mod chatter;
 pub mod geocom;
 pub mod hca;
 pub mod nivel;

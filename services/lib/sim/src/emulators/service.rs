@@ -135,6 +135,10 @@ pub enum EmulatorServiceError {
     Start(std::io::Error),
     #[error("cannot link {link} to the emulated port: {source}")]
     Link { link: PathBuf, source: std::io::Error },
+    #[error(
+        "{link} is {found}, not a link to a pseudo-terminal an emulator made: not replaced (remove it, or choose another `link`)"
+    )]
+    LinkOccupied { link: PathBuf, found: String },
     #[error(transparent)]
     Node(#[from] NodeError),
 }
@@ -217,28 +221,74 @@ impl EmulatorConfig {
     }
 }
 
-/// A symbolic link that is removed again when dropped.
-struct PortLink(PathBuf);
+/// Where the pseudo-terminals an emulator links to live: a symbolic link into it is one an
+/// emulator made (left by a run that was killed), anything else at `link` is not ours.
+const PTY_DIR: &str = "/dev/pts/";
+
+/// A symbolic link to the emulated port, removed again when dropped (if it is still ours).
+struct PortLink {
+    link: PathBuf,
+    target: PathBuf,
+}
 
 impl PortLink {
+    /// Links `link` to `target`, replacing only a stale link to a pseudo-terminal; a device
+    /// node, a file, a directory or any other link is refused and left as it is.
     fn create(link: &Path, target: &str) -> Result<Self, EmulatorServiceError> {
         let err = |source| EmulatorServiceError::Link {
             link: link.to_path_buf(),
             source,
         };
-        match std::fs::remove_file(link) {
-            Ok(()) => {}
+        match std::fs::symlink_metadata(link) {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
             Err(e) => return Err(err(e)),
+            Ok(m) => {
+                let to_pty =
+                    m.file_type().is_symlink() && std::fs::read_link(link).map_err(err)?.starts_with(PTY_DIR);
+                if !to_pty {
+                    return Err(EmulatorServiceError::LinkOccupied {
+                        link: link.to_path_buf(),
+                        found: describe_file_type(&m, link),
+                    });
+                }
+                // Removes the link itself, never what it points to.
+                std::fs::remove_file(link).map_err(err)?;
+            }
         }
+        // Fails (EEXIST) rather than replacing anything that appeared meanwhile.
         std::os::unix::fs::symlink(target, link).map_err(err)?;
-        Ok(Self(link.to_path_buf()))
+        Ok(Self {
+            link: link.to_path_buf(),
+            target: PathBuf::from(target),
+        })
+    }
+}
+
+/// What is at a path, in words.
+fn describe_file_type(m: &std::fs::Metadata, path: &Path) -> String {
+    use std::os::unix::fs::FileTypeExt;
+    let t = m.file_type();
+    if t.is_symlink() {
+        match std::fs::read_link(path) {
+            Ok(to) => format!("a symbolic link to {}", to.display()),
+            Err(_) => "a symbolic link".into(),
+        }
+    } else if t.is_dir() {
+        "a directory".into()
+    } else if t.is_char_device() || t.is_block_device() {
+        "a device node".into()
+    } else if t.is_file() {
+        "a regular file".into()
+    } else {
+        "a socket or FIFO".into()
     }
 }
 
 impl Drop for PortLink {
     fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.0);
+        if std::fs::read_link(&self.link).is_ok_and(|to| to == self.target) {
+            let _ = std::fs::remove_file(&self.link);
+        }
     }
 }
 
@@ -323,6 +373,63 @@ mod tests {
             assert!(c.validate().is_err(), "{bad}");
         }
         assert!(toml::from_str::<EmulatorConfig>("device = \"geocom\"\nlnk = \"x\"\n").is_err());
+    }
+
+    /// A fresh directory under the temp dir.
+    fn temp_dir(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("tspose-portlink-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn emulator_link_refuses_to_delete_what_it_did_not_make() {
+        let d = temp_dir("refuse");
+        let file = d.join("ttyUSB0");
+        std::fs::write(&file, b"not ours").unwrap();
+        let e = PortLink::create(&file, "/dev/pts/7")
+            .err()
+            .expect("a regular file is refused");
+        assert!(matches!(e, EmulatorServiceError::LinkOccupied { .. }), "{e}");
+        assert!(e.to_string().contains("a regular file"), "{e}");
+        assert_eq!(std::fs::read(&file).unwrap(), b"not ours", "untouched");
+        let dir = d.join("dir.tty");
+        std::fs::create_dir(&dir).unwrap();
+        std::fs::write(dir.join("inside"), b"x").unwrap();
+        let e = PortLink::create(&dir, "/dev/pts/7")
+            .err()
+            .expect("a directory is refused");
+        assert!(e.to_string().contains("a directory"), "{e}");
+        assert!(dir.join("inside").exists(), "untouched");
+        // A link somewhere else (e.g. /dev/serial/by-id/… to a real port) is not ours either.
+        let other = d.join("by-id");
+        std::os::unix::fs::symlink(&file, &other).unwrap();
+        let e = PortLink::create(&other, "/dev/pts/7")
+            .err()
+            .expect("another link is refused");
+        assert!(e.to_string().contains("a symbolic link to"), "{e}");
+        assert_eq!(std::fs::read_link(&other).unwrap(), file);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn emulator_link_replaces_a_stale_link_to_a_pty() {
+        let d = temp_dir("stale");
+        let link = d.join("station.tty");
+        // Left by a killed run: dangling, to a pseudo-terminal that is gone.
+        std::os::unix::fs::symlink("/dev/pts/4096", &link).unwrap();
+        let made = PortLink::create(&link, "/dev/pts/5").unwrap();
+        assert_eq!(std::fs::read_link(&link).unwrap(), Path::new("/dev/pts/5"));
+        drop(made);
+        assert!(std::fs::symlink_metadata(&link).is_err(), "removed on drop");
+        // Drop leaves a link that is no longer its own.
+        let made = PortLink::create(&link, "/dev/pts/5").unwrap();
+        std::fs::remove_file(&link).unwrap();
+        std::fs::write(&link, b"someone else's").unwrap();
+        drop(made);
+        assert_eq!(std::fs::read(&link).unwrap(), b"someone else's");
+        std::fs::remove_dir_all(&d).unwrap();
     }
 
     #[test]
