@@ -590,7 +590,8 @@ impl Player<'_> {
                 }
                 self.published_frames += 1;
                 // The recorded time, not replay's: a stall in the recording is a gap at any speed.
-                self.recorded_frame_gaps.count_at(h.sequence, h.exposure_mid_time_ns);
+                self.recorded_frame_gaps
+                    .count_at(h.sequence, h.exposure_mid_time_ns);
                 self.frames_left = self.frames_left.saturating_sub(1);
             }
             Some(Replayed::Tilt(mut t)) => {
