@@ -737,14 +737,7 @@ mod tests {
     #[test]
     fn launch_file_checks_never_panic() {
         use proptest::prelude::*;
-        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
         let scene_path = std::env::temp_dir().join(format!("tspose-prop-scene-{}.toml", std::process::id()));
-        let config = |cases| Config {
-            cases,
-            failure_persistence: None,
-            ..Config::default()
-        };
-        let seed = |b| TestRng::from_seed(RngAlgorithm::ChaCha, &[b; 32]);
         let check = |text: &str| -> Result<(), TestCaseError> {
             if let Err(e) = prepare_like_run(text, &scene_path) {
                 prop_assert!(!e.trim().is_empty(), "an empty error for {text:?}");
@@ -757,7 +750,7 @@ mod tests {
             1 => any::<char>().prop_map(|c| c.to_string()),
         ];
         let tomlish = proptest::collection::vec(fragment, 0..120).prop_map(|v| v.concat());
-        TestRunner::new_with_rng(config(2000), seed(11))
+        tspose_testkit::seeded_runner(2000, 11)
             .run(&tomlish, |text| check(&text))
             .unwrap();
         // The demo, mutated: lines dropped, doubled, swapped, values replaced, text cut.
@@ -821,7 +814,7 @@ mod tests {
             }
             text
         });
-        TestRunner::new_with_rng(config(2000), seed(12))
+        tspose_testkit::seeded_runner(2000, 12)
             .run(&mutated, |text| check(&text))
             .unwrap();
         let _ = std::fs::remove_file(&scene_path);

@@ -668,16 +668,6 @@ mod tests {
         Ok(())
     }
 
-    fn seeded_runner(cases: u32) -> proptest::test_runner::TestRunner {
-        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
-        let config = Config {
-            cases,
-            failure_persistence: None,
-            ..Config::default()
-        };
-        TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &[34; 32]))
-    }
-
     #[derive(Debug, Clone)]
     enum Mutation {
         Byte(prop::sample::Index, u8),
@@ -753,7 +743,7 @@ mod tests {
     fn arbitrary_bytes_read_or_fail_clearly_in_bounded_memory() {
         let bytes = prop::collection::vec(any::<u8>(), 0..600);
         let strategy = (any::<bool>(), bytes);
-        seeded_runner(2000)
+        tspose_testkit::seeded_runner(2000, 34)
             .run(&strategy, |(magic, bytes)| {
                 let file = if magic {
                     [&MAGIC[..], &bytes].concat()
@@ -777,7 +767,7 @@ mod tests {
             );
         }
         let strategy = (0..files.len(), prop::collection::vec(any_mutation(), 1..4));
-        seeded_runner(4000)
+        tspose_testkit::seeded_runner(4000, 34)
             .run(&strategy, |(k, mutations)| check(&mutate(&files[k], &mutations)))
             .unwrap();
     }

@@ -734,7 +734,6 @@ impl Drop for Server {
 mod tests {
     use super::*;
     use proptest::prelude::*;
-    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
 
     fn data(n: usize, tag: u8) -> Message {
         Message::binary(vec![tag; n])
@@ -829,13 +828,7 @@ mod tests {
             ],
             0..200,
         );
-        let config = Config {
-            cases: 2000,
-            rng_algorithm: RngAlgorithm::ChaCha,
-            ..Config::default()
-        };
-        let rng = TestRng::from_seed(RngAlgorithm::ChaCha, &[34; 32]);
-        let mut runner = TestRunner::new_with_rng(config, rng);
+        let mut runner = tspose_testkit::seeded_runner(2000, 34);
         runner
             .run(&(100usize..2000, ops), |(budget, ops)| {
                 let mut outbox = Outbox::new(budget);

@@ -1239,16 +1239,6 @@ mod tests {
         }
     }
 
-    fn seeded_runner(cases: u32) -> proptest::test_runner::TestRunner {
-        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
-        let config = Config {
-            cases,
-            failure_persistence: None,
-            ..Config::default()
-        };
-        TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &[34; 32]))
-    }
-
     /// Bytes of about `size` (often exactly), or large: a random head, then `fill` repeated
     /// (made by [`Spec::bytes`]: a failing case prints short).
     fn bytes_near(size: usize) -> impl proptest::strategy::Strategy<Value = Spec> {
@@ -1309,7 +1299,7 @@ mod tests {
         let (tx, rx) = crossbeam::channel::bounded(QUEUE);
         let shared = Shared::default();
         let accepted = std::cell::Cell::new(0u32);
-        seeded_runner(2000)
+        tspose_testkit::seeded_runner(2000, 34)
             .run(&strategy, |(enc, payload, attachment)| {
                 let (payload, attachment) = (payload.bytes(), attachment.as_ref().map(Spec::bytes));
                 let parsed = attachment.as_deref().map(Attachment::from_bytes);

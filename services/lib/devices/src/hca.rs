@@ -461,18 +461,9 @@ impl HcaDriver {
 
     /// Counts a failed drain (a line that never went quiet, or an I/O error).
     fn drained(&mut self, result: Result<usize, TransportError>) -> Result<(), TransportError> {
-        match result {
-            Ok(_) => Ok(()),
-            Err(e) => {
-                if matches!(e, TransportError::LineNeverQuiet { .. }) {
-                    self.never_quiet += 1;
-                } else {
-                    self.io_errors += 1;
-                }
-                self.warn(&e);
-                Err(e)
-            }
-        }
+        crate::transport::count_drain_fault(result, &mut self.never_quiet, &mut self.io_errors)
+            .map(drop)
+            .inspect_err(|e| self.warn(e))
     }
 
     /// Switches the output mode (command 0x0C) and waits for the sensor's acknowledgement;

@@ -83,6 +83,22 @@ pub fn wait_quiet(
     drain(t, buf, quiet, quiet, max_bytes)
 }
 
+/// Counts a failed drain: a line that never went quiet into `never_quiet`, any other error
+/// into `io_errors`; the result is passed on.
+pub fn count_drain_fault(
+    result: Result<usize, TransportError>,
+    never_quiet: &mut u64,
+    io_errors: &mut u64,
+) -> Result<usize, TransportError> {
+    if let Err(e) = &result {
+        match e {
+            TransportError::LineNeverQuiet { .. } => *never_quiet += 1,
+            _ => *io_errors += 1,
+        }
+    }
+    result
+}
+
 /// Drops bytes until a read of `quiet` brings none (the first read waits `first_wait`). A
 /// stale reply is at most `max_bytes` long and takes its wire time: a line that brings more,
 /// or has no quiet window within two of them plus that wire time, streams on its own (a

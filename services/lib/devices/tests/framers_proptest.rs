@@ -4,20 +4,14 @@
 //! arrives and however it is cut into reads. The random-seed fuzzing is `tests/fuzz.rs`.
 
 use proptest::prelude::*;
-use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
 use tspose_devices::geocom::frame::MAX_LINE_BYTES;
 use tspose_devices::geocom::{FullMeasurement, LineEvent, LineFramer, parse_line};
 use tspose_devices::{hca, nivel};
 
 const CASES: u32 = 3000;
 
-fn runner(seed: u8) -> TestRunner {
-    let config = Config {
-        cases: CASES,
-        failure_persistence: None,
-        ..Config::default()
-    };
-    TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &[seed; 32]))
+fn runner(seed: u8) -> proptest::test_runner::TestRunner {
+    tspose_testkit::seeded_runner(CASES, seed)
 }
 
 /// Bytes of any value, with the ones the protocols give a meaning to over-represented (so

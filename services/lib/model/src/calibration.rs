@@ -895,20 +895,10 @@ z_m = 0.043
         String::from_utf8_lossy(&bytes).into_owned()
     }
 
-    fn seeded_runner(cases: u32) -> proptest::test_runner::TestRunner {
-        use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
-        let config = Config {
-            cases,
-            failure_persistence: None,
-            ..Config::default()
-        };
-        TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &[34; 32]))
-    }
-
     /// Issue 34: random mutations of the shipped calibration files never panic the loader.
     #[test]
     fn mutated_calibration_files_load_or_fail_clearly() {
-        let mut runner = seeded_runner(4000);
+        let mut runner = tspose_testkit::seeded_runner(4000, 34);
         let files = prop::sample::select(SHIPPED.iter().chain([&PAPER]).copied().collect::<Vec<_>>());
         let strategy = (files, prop::collection::vec(any_mutation(), 1..4));
         runner
@@ -921,7 +911,7 @@ z_m = 0.043
     /// Issue 34: arbitrary bytes (and TOML's worst shapes) never panic the loader.
     #[test]
     fn arbitrary_bytes_load_or_fail_clearly() {
-        let mut runner = seeded_runner(2000);
+        let mut runner = tspose_testkit::seeded_runner(2000, 34);
         runner
             .run(&prop::collection::vec(any::<u8>(), 0..400), |bytes| {
                 check_loader(&String::from_utf8_lossy(&bytes))
