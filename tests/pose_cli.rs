@@ -289,6 +289,24 @@ fn malformed_input_stops_with_the_line() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Each calibration text of `cases` stops `tspose pose` with an error naming its key and
+/// prints no pose.
+fn assert_each_refused_naming_its_key(dir: &Path, obs: &Path, cases: &[(String, &str)]) {
+    for (i, (text, key)) in cases.iter().enumerate() {
+        let cal = dir.join(format!("cal{i}.toml"));
+        std::fs::write(&cal, text).unwrap();
+        let out = run_pose(&cal, obs);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains(key),
+            "case {i} (`{key}`): exit {:?}, stderr {stderr}, stdout {}",
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout)
+        );
+        assert!(out.stdout.is_empty(), "case {i}: no output");
+    }
+}
+
 #[test]
 fn bad_calibration_names_the_key() {
     let dir = scratch("badcal");
@@ -308,16 +326,7 @@ fn bad_calibration_names_the_key() {
             "sigma_deg",
         ),
     ];
-    for (i, (text, key)) in cases.iter().enumerate() {
-        let cal = dir.join(format!("cal{i}.toml"));
-        std::fs::write(&cal, text).unwrap();
-        let out = run_pose(&cal, &obs);
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            !out.status.success() && stderr.contains(key),
-            "case {i}: {stderr}"
-        );
-    }
+    assert_each_refused_naming_its_key(&dir, &obs, &cases);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -411,19 +420,7 @@ fn garbage_calibration_is_rejected_with_the_key() {
             "camera_to_sensor.theta_x_deg",
         ),
     ];
-    for (i, (text, key)) in cases.iter().enumerate() {
-        let cal = dir.join(format!("cal{i}.toml"));
-        std::fs::write(&cal, text).unwrap();
-        let out = run_pose(&cal, &obs);
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            !out.status.success() && stderr.contains(key),
-            "case {i} (`{key}`): exit {:?}, stderr {stderr}, stdout {}",
-            out.status.code(),
-            String::from_utf8_lossy(&out.stdout)
-        );
-        assert!(out.stdout.is_empty(), "case {i}: no output");
-    }
+    assert_each_refused_naming_its_key(&dir, &obs, &cases);
     std::fs::remove_dir_all(&dir).ok();
 }
 

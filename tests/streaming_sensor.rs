@@ -8,7 +8,6 @@ mod common;
 
 use std::process::Stdio;
 use std::time::{Duration, Instant};
-use tspose_sim::Scene;
 use tspose_sim::emulators::hca;
 
 /// The inclinometer row of `tspose status --json`, once it shows an error.
@@ -35,23 +34,8 @@ fn exited(pid: u32) -> bool {
 
 #[test]
 fn a_streaming_hca_is_named_in_status_and_the_service_stops_on_sigterm() {
-    let scene = Scene::from_toml_str(
-        "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[inclinometer]\nrate_hz = 100.0\n",
-        "streaming",
-        std::path::Path::new("."),
-    )
-    .unwrap();
-    // 16-byte frames at 100 Hz take 16.7 ms each at 9600 baud: while the sensor streams
-    // (after every 25 polls, until the driver sets the output mode again) the line is busy.
-    let options = hca::HcaOptions {
-        baud: 9600,
-        address: 0,
-        angle_bytes: 4,
-        decimals: 4,
-        to_device: Box::new(|eta, theta| (eta, theta)),
-        auto_at_start: false,
-    };
-    let emu = hca::spawn_pty_power_cycling(scene, tspose_time::monotonic_ns(), options, 25).unwrap();
+    // The sensor streams after every 25 polls, until the driver sets the output mode again.
+    let emu = hca::spawn_pty_streaming_after(25).unwrap();
     let instance = format!("t-streaming-{}", std::process::id());
     let dir = std::env::temp_dir().join(format!("tspose-{instance}"));
     std::fs::create_dir_all(&dir).unwrap();

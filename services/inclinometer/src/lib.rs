@@ -420,23 +420,8 @@ mod tests {
         use tspose_node::source::Acquisition;
         use tspose_sim::emulators::hca;
         let _watchdog = watchdog(Duration::from_secs(120));
-        let scene = tspose_sim::Scene::from_toml_str(
-            "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[inclinometer]\nrate_hz = 100.0\n",
-            "t",
-            std::path::Path::new("."),
-        )
-        .unwrap();
-        // After 20 polls the sensor restarts in automatic output: 16-byte frames at 100 Hz on
-        // a 9600-baud line (16.7 ms each) keep it busy for good.
-        let options = hca::HcaOptions {
-            baud: 9600,
-            address: 0,
-            angle_bytes: 4,
-            decimals: 4,
-            to_device: Box::new(|eta, theta| (eta, theta)),
-            auto_at_start: false,
-        };
-        let emu = hca::spawn_pty_power_cycling(scene, tspose_time::monotonic_ns(), options, 20).unwrap();
+        // After 20 polls the sensor restarts in automatic output and keeps the line busy.
+        let emu = hca::spawn_pty_streaming_after(20).unwrap();
         let instance = format!("inclquiet{}", std::process::id());
         let rt = Runtime::new_tool(&instance, "inclinometer", tspose_node::TopicsConfig::default()).unwrap();
         let mut source = device_source(&rt, &hca_on(emu.path())).unwrap();

@@ -81,6 +81,27 @@ pub fn spawn_pty_power_cycling(
     spawn(scene, epoch_ns, options, Some(polls))
 }
 
+/// A line that is busy for good once the sensor streams: a static target 20 m out read at
+/// 100 Hz, 4-byte angles at 9600 baud (16-byte frames take 16.7 ms, one is due every 10 ms),
+/// restarting in automatic output after every `polls` polls.
+pub fn spawn_pty_streaming_after(polls: u64) -> io::Result<EmulatorHandle> {
+    let scene = Scene::from_toml_str(
+        "[trajectory]\nkind = \"static\"\nposition_m = [20.0, 0.0, 0.0]\n[inclinometer]\nrate_hz = 100.0\n",
+        "streaming sensor",
+        std::path::Path::new("."),
+    )
+    .map_err(io::Error::other)?;
+    let options = HcaOptions {
+        baud: 9600,
+        address: 0,
+        angle_bytes: 4,
+        decimals: 4,
+        to_device: Box::new(|eta, theta| (eta, theta)),
+        auto_at_start: false,
+    };
+    spawn_pty_power_cycling(scene, monotonic_ns(), options, polls)
+}
+
 fn spawn(
     scene: Scene,
     epoch_ns: u64,
