@@ -846,6 +846,42 @@ mod tests {
         assert_eq!(v["sequence"], 9);
     }
 
+    /// A stopping live view closes its connections with a close frame: a client sees the
+    /// server go away, not a connection reset (which `tspose bench`'s client took for an error).
+    #[test]
+    fn a_stopping_live_view_closes_its_clients_with_a_close_frame() {
+        let view = View::start(&FoxgloveConfig {
+            port: 0,
+            ..FoxgloveConfig::default()
+        })
+        .unwrap();
+        let mut ws = live_test::client(view.port());
+        live_test::channel_id(&mut ws, "/tspose/station").unwrap();
+        drop(view);
+        ws.get_ref()
+            .set_read_timeout(Some(std::time::Duration::from_secs(30)))
+            .unwrap();
+        let close = loop {
+            match ws.read() {
+                Ok(live_test::Message::Close(frame)) => break frame,
+                Ok(_) => {}
+                Err(e) => panic!("the connection ended without a close frame: {e}"),
+            }
+        };
+        assert_eq!(
+            close.map(|f| f.code),
+            Some(tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode::Away)
+        );
+        // The client's answer completes the closing handshake.
+        loop {
+            match ws.read() {
+                Ok(_) => {}
+                Err(live_test::Error::ConnectionClosed) => break,
+                Err(e) => panic!("after the close frame: {e}"),
+            }
+        }
+    }
+
     #[test]
     fn stalled_client_backlog_stays_within_its_bytes() {
         let budget_bytes = 1 << 20;

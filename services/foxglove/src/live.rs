@@ -15,7 +15,7 @@
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError, RwLock, RwLockReadGuard, RwLockWriteGuard, Weak};
 use std::time::Duration;
 
@@ -43,6 +43,8 @@ const SUBPROTOCOLS: [&str; 2] = ["foxglove.sdk.v1", "foxglove.websocket.v1"];
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 /// Clients only send small JSON (subscribe, unsubscribe): larger messages end the connection.
 const CLIENT_MESSAGE_MAX_BYTES: usize = 64 * 1024;
+/// How long a stopping server waits for its clients to answer its close frame.
+const CLOSE_TIMEOUT: Duration = Duration::from_secs(1);
 /// At most one warning of a kind (refused origin, full, slow client…) this often.
 const WARN_EVERY_NS: u64 = 10_000_000_000;
 
@@ -254,6 +256,9 @@ pub struct Hub {
     refused_origin: Throttle,
     refused_full: Throttle,
     oversized: Throttle,
+    /// The server is stopping: writers send a close frame, the accept loop ends.
+    closing: AtomicBool,
+    shutdown: Notify,
 }
 
 /// A client slot, given back when dropped.
@@ -574,7 +579,7 @@ enum WriteEnd {
     WebSocket(#[from] tungstenite::Error),
 }
 
-async fn write_loop(client: &Client, mut tx: SplitSink<Ws, Message>) -> Result<(), WriteEnd> {
+async fn write_loop(hub: &Hub, client: &Client, mut tx: SplitSink<Ws, Message>) -> Result<(), WriteEnd> {
     loop {
         client.wake.notified().await;
         loop {
@@ -584,6 +589,15 @@ async fn write_loop(client: &Client, mut tx: SplitSink<Ws, Message>) -> Result<(
             let next = lock(&client.outbox).pop();
             let Some(message) = next else { break };
             tx.feed(message).await?;
+        }
+        if hub.closing.load(Ordering::Acquire) {
+            let close = tungstenite::protocol::CloseFrame {
+                code: tungstenite::protocol::frame::coding::CloseCode::Away,
+                reason: "tspose is stopping".into(),
+            };
+            tx.send(Message::Close(Some(close))).await?;
+            // The reader ends the connection on the client's answer (or the server's timeout).
+            return std::future::pending().await;
         }
         tx.flush().await?;
     }
@@ -635,7 +649,7 @@ async fn serve_connection(hub: Arc<Hub>, stream: TcpStream, addr: SocketAddr) {
     let (tx, rx) = ws.split();
     tokio::select! {
         () = read_loop(&hub, &client, rx) => {}
-        r = write_loop(&client, tx) => {
+        r = write_loop(&hub, &client, tx) => {
             if let Err(e) = r {
                 tracing::warn!("foxglove: client {addr} disconnected: {e}");
             }
@@ -662,13 +676,16 @@ async fn accept_loop(hub: Arc<Hub>, listener: TcpListener) {
                 }
             },
             Some(_) = connections.join_next(), if !connections.is_empty() => {}
+            () = hub.shutdown.notified() => break,
         }
     }
+    while connections.join_next().await.is_some() {}
 }
 
 /// The running server; stops (connections closed) when dropped.
 pub struct Server {
     hub: Arc<Hub>,
+    runtime: tokio::runtime::Handle,
     context: Arc<Context>,
     accept: JoinHandle<()>,
     local_addr: SocketAddr,
@@ -702,11 +719,14 @@ impl Server {
             refused_origin: Throttle::default(),
             refused_full: Throttle::default(),
             oversized: Throttle::default(),
+            closing: AtomicBool::new(false),
+            shutdown: Notify::new(),
         });
         context.add_sink(hub.clone());
         let accept = runtime.spawn(accept_loop(hub.clone(), listener));
         Ok(Self {
             hub,
+            runtime: runtime.clone(),
             context: context.clone(),
             accept,
             local_addr,
@@ -724,7 +744,20 @@ impl Server {
 
 impl Drop for Server {
     fn drop(&mut self) {
-        // The accept loop owns the connections: aborting it aborts them.
+        // Each client gets a close frame (a client sees the server stop, not a reset); the
+        // accept loop ends when their connections have, or is aborted, with them, after
+        // CLOSE_TIMEOUT.
+        self.hub.closing.store(true, Ordering::Release);
+        for client in read(&self.hub.clients).iter() {
+            client.wake.notify_one();
+        }
+        self.hub.shutdown.notify_one();
+        if tokio::runtime::Handle::try_current().is_err() {
+            let accept = &mut self.accept;
+            let _ = self
+                .runtime
+                .block_on(async { tokio::time::timeout(CLOSE_TIMEOUT, accept).await });
+        }
         self.accept.abort();
         self.context.remove_sink(self.hub.sink_id);
     }
