@@ -209,8 +209,35 @@ fn a_recorder_killed_after_5_s_leaves_at_least_4_s_of_every_topic() {
     let _run = spawn_run("demo.toml", &inst, 60.0);
     let topics = "spot,tilt,station,pose,truth";
     let (mut rec, started) = start_recorder(&inst, &file, topics);
-    let kill_at = started + Duration::from_secs(5);
+    // The file, flushed every 0.5 s, is read while it grows: the 5 s count from the recorder's
+    // start, or from when every topic is in the file if the pipeline is slower to produce them
+    // on a loaded machine (the 4 s asked of each topic are then still there to be kept).
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let all_seen_at = loop {
+        let seen = std::fs::read(&file).ok().and_then(|bytes| {
+            let mut topics_seen = std::collections::BTreeSet::new();
+            read::scan(&bytes, ReadLimits::default(), |m| {
+                topics_seen.insert(m.topic.to_string());
+            })
+            .ok()
+            .map(|_| topics_seen)
+        });
+        if seen.is_some_and(|seen| topics.split(',').all(|t| seen.contains(&format!("/{t}")))) {
+            break Instant::now();
+        }
+        assert!(
+            Instant::now() < deadline,
+            "not every topic in {} after 60 s",
+            file.display()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let kill_at = (started + Duration::from_secs(5)).max(all_seen_at + Duration::from_millis(4600));
     std::thread::sleep(kill_at.saturating_duration_since(Instant::now()));
+    let killed_wall_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64;
     rec.kill().unwrap(); // SIGKILL
     let status = rec.wait().unwrap();
     assert_eq!(
@@ -228,6 +255,13 @@ fn a_recorder_killed_after_5_s_leaves_at_least_4_s_of_every_topic() {
         assert!(
             s >= 4.0,
             "/{t}: {s:.2} s in the {size} bytes of the killed recorder's file; {spans:?}"
+        );
+        // What the kill lost: at most the flush interval (0.5 s), plus 0.5 s for a loaded host.
+        let last_ns = spans[&format!("/{t}")].2;
+        let lost_s = killed_wall_ns.saturating_sub(last_ns) as f64 / 1e9;
+        assert!(
+            lost_s <= 1.0,
+            "/{t}: the last {lost_s:.2} s before the kill are lost"
         );
     }
     eprintln!("killed after 5 s: {size} bytes, {ending:?}; seconds by topic {seconds:?}");

@@ -702,7 +702,7 @@ unsafe impl Wire for ServiceStats {}
 
 /// `impl Wire` without `unsafe` does not compile (issue 34, defect 12); with it, it does:
 ///
-/// ```compile_fail
+/// ```compile_fail,E0200
 /// #[derive(Clone, Copy, Default)]
 /// #[repr(C)]
 /// struct Plain { value: u64 }

@@ -275,7 +275,8 @@ fn run_dir_pid(name: &str) -> Option<u32> {
 }
 
 fn process_alive(pid: u32) -> bool {
-    match rustix::process::Pid::from_raw(pid as i32) {
+    // A pid beyond i32 (a crafted directory name) is no process: kill(2) would take it for a group.
+    match i32::try_from(pid).ok().and_then(rustix::process::Pid::from_raw) {
         Some(p) => !matches!(rustix::process::test_kill_process(p), Err(Errno::SRCH)),
         None => false,
     }

@@ -342,8 +342,20 @@ impl Output {
         self.finished_bytes += size;
         let done: Vec<_> = self.syncing.extract_if(.., |(_, s)| s.is_finished()).collect();
         Self::joined(done)?;
-        self.syncing
-            .push((self.current.clone(), std::thread::spawn(move || file.sync_all())));
+        // The file, then its directory: a rotated file's entry survives a power loss too.
+        let dir = self
+            .current
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .unwrap_or(std::path::Path::new("."))
+            .to_path_buf();
+        self.syncing.push((
+            self.current.clone(),
+            std::thread::spawn(move || {
+                file.sync_all()?;
+                std::fs::File::open(dir)?.sync_all()
+            }),
+        ));
         Ok(())
     }
 

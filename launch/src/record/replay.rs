@@ -302,7 +302,7 @@ impl Acquisition {
             unreadable,
             frame_times_backwards: frames.backwards,
             max_frame_bytes,
-            seq_span: seq.map(|(lo, hi)| if hi >= lo { hi - lo + 1 } else { 0 }),
+            seq_span: seq.map(|(lo, hi)| if hi >= lo { (hi - lo).saturating_add(1) } else { 0 }),
             first_due_ns,
             lap_span_ns: (last_due_ns - first_due_ns)
                 .max(sensor_span_ns)

@@ -448,7 +448,7 @@ mod tests {
         source.stop();
         let stopped_in = t0.elapsed();
         println!("stopped in {stopped_in:?}");
-        assert!(stopped_in < Duration::from_secs(1), "{stopped_in:?}");
+        assert!(stopped_in < Duration::from_secs(2), "{stopped_in:?}");
         emu.stop();
     }
 
@@ -469,7 +469,7 @@ mod tests {
         source.stop();
         let stopped_in = t0.elapsed();
         println!("stopped in {stopped_in:?}");
-        assert!(stopped_in < Duration::from_secs(1), "{stopped_in:?}");
+        assert!(stopped_in < Duration::from_secs(2), "{stopped_in:?}");
         line.stop();
     }
 

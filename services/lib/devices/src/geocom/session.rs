@@ -120,7 +120,9 @@ impl FullMeasurement {
     /// Checks the values an observation carries against their domains; `with_distance`:
     /// the distance too (not for angles-only results, whose distance is a placeholder).
     pub fn check(&self, with_distance: bool, max_distance_m: f64) -> Result<(), ImpossibleValue> {
-        let circle = 0.0..std::f64::consts::TAU;
+        // A reply's 10 decimals round an angle just below 2π up to 6.2831853072 (> 2π).
+        const ROUNDING_RAD: f64 = 1e-9;
+        let circle = -ROUNDING_RAD..std::f64::consts::TAU + ROUNDING_RAD;
         if !circle.contains(&self.hz_rad) {
             return Err(ImpossibleValue::Hz(self.hz_rad));
         }
@@ -436,6 +438,8 @@ impl TrackingSession {
         if let Err(e) = m.check(kind != ObservationKind::AnglesOnly, self.config.max_distance_m) {
             self.impossible_values += 1;
             self.client.warn(format_args!("measurement rejected: {e}"));
+            // Paced as no measurement: a value that stays impossible is not asked for at link rate.
+            self.pacer.no_measurement(monotonic_ns());
             return Ok(None);
         }
         // Paced from the request's send time: its phase in the instrument's cycle does not
@@ -540,7 +544,8 @@ mod tests {
         // (return code, Hz, V, distance, published?)
         let cases = [
             (0, "0.5", "1.5", "20.00000", true),
-            (0, "6.2831853072", "1.5", "20.00000", false), // Hz = 2π: a digit off
+            (0, "6.2831853072", "1.5", "20.00000", true), // Hz just below 2π, rounded up
+            (0, "6.2831853172", "1.5", "20.00000", false), // a digit off
             (0, "-0.5", "1.5", "20.00000", false),
             (0, "0.5", "7.5", "20.00000", false),
             (0, "0.5", "4.5", "20.00000", true), // face II
@@ -604,11 +609,14 @@ mod tests {
             f(&mut x);
             x.check(true, 3500.0)
         };
+        // A reply's last decimal rounds onto 2π: accepted; beyond that rounding: refused.
+        assert_eq!(with(&|x| x.hz_rad = std::f64::consts::TAU), Ok(()));
+        assert_eq!(with(&|x| x.hz_rad = -5e-11), Ok(()));
         assert_eq!(
-            with(&|x| x.hz_rad = std::f64::consts::TAU),
-            Err(ImpossibleValue::Hz(std::f64::consts::TAU))
+            with(&|x| x.hz_rad = std::f64::consts::TAU + 2e-9),
+            Err(ImpossibleValue::Hz(std::f64::consts::TAU + 2e-9))
         );
-        assert!(matches!(with(&|x| x.v_rad = -1e-9), Err(ImpossibleValue::V(_))));
+        assert!(matches!(with(&|x| x.v_rad = -2e-9), Err(ImpossibleValue::V(_))));
         assert!(matches!(
             with(&|x| x.slope_distance_m = 0.0),
             Err(ImpossibleValue::Distance { .. })
