@@ -35,6 +35,9 @@ pub struct ServiceStatus {
     pub expected_output_rate_hz: Option<f64>,
     pub errors: u64,
     pub lost_inputs: u64,
+    /// Jumps of an input's sequence back or beyond what its rate allows: a sender restarted
+    /// (or sent crafted numbers); not counted as lost inputs.
+    pub sender_restarts: u32,
     pub clock: String,
     pub last_error_code: u32,
     pub last_error: String,
@@ -63,6 +66,7 @@ impl ServiceStatus {
                 .then_some(h.expected_output_rate_hz),
             errors: h.errors,
             lost_inputs: h.lost_inputs,
+            sender_restarts: h.sender_restarts,
             clock: name(&clock_state::NAMES, h.clock_state),
             last_error_code: h.last_error_code,
             last_error: h.last_error_text().to_string(),
@@ -74,15 +78,26 @@ impl ServiceStatus {
 /// The table `tspose status` prints.
 pub fn table(rows: &[ServiceStatus]) -> String {
     let mut out = format!(
-        "{:<22} {:<9} {:>7} {:>4} {:>8} {:>8} {:>8} {:>7} {:>6} {:<12} {:>5}  last error\n",
-        "service", "state", "pid", "life", "in Hz", "out Hz", "expected", "errors", "lost", "clock", "age s"
+        "{:<22} {:<9} {:>7} {:>4} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:<12} {:>5}  last error\n",
+        "service",
+        "state",
+        "pid",
+        "life",
+        "in Hz",
+        "out Hz",
+        "expected",
+        "errors",
+        "lost",
+        "senders",
+        "clock",
+        "age s"
     );
     for r in rows {
         let expected = r
             .expected_output_rate_hz
             .map_or_else(|| "-".to_string(), |e| format!("{e:.1}"));
         out += &format!(
-            "{:<22} {:<9} {:>7} {:>4} {:>8.1} {:>8.1} {:>8} {:>7} {:>6} {:<12} {:>5.1}  {}\n",
+            "{:<22} {:<9} {:>7} {:>4} {:>8.1} {:>8.1} {:>8} {:>7} {:>6} {:>7} {:<12} {:>5.1}  {}\n",
             r.service,
             r.state,
             r.pid,
@@ -92,6 +107,7 @@ pub fn table(rows: &[ServiceStatus]) -> String {
             expected,
             r.errors,
             r.lost_inputs,
+            r.sender_restarts,
             r.clock,
             r.age_s,
             r.last_error
@@ -190,5 +206,26 @@ mod tests {
             t.contains("station") && t.contains("cannot open the link") && t.lines().count() == 2,
             "{t}"
         );
+    }
+
+    /// Sender restarts (sequences that jump back or beyond their rate) are shown apart from
+    /// lost inputs, under their own column.
+    #[test]
+    fn sender_restarts_are_shown_apart_from_lost_inputs() {
+        let mut h = ServiceHealth {
+            lost_inputs: 3,
+            sender_restarts: 7,
+            ..ServiceHealth::default()
+        };
+        h.set_service("fusion");
+        let r = ServiceStatus::from_health(&h, 0);
+        assert_eq!((r.lost_inputs, r.sender_restarts), (3, 7));
+        let t = table(&[r]);
+        let mut lines = t.lines();
+        let header: Vec<&str> = lines.next().unwrap_or_default().split_whitespace().collect();
+        let row: Vec<&str> = lines.next().unwrap_or_default().split_whitespace().collect();
+        let column = |name: &str| header.iter().position(|h| *h == name).map(|i| row[i - 2]);
+        // "in Hz" and "out Hz" are two words each in the header, one value each in the row.
+        assert_eq!((column("lost"), column("senders")), (Some("3"), Some("7")), "{t}");
     }
 }
